@@ -1,0 +1,417 @@
+"""MATD3 (Ackermann et al., 2019): MADDPG with twin critics, target smoothing and delayed actors.
+
+All ``N`` agents are updated together with batched-weights networks
+(:class:`flockrl.nets.StackedMLP`), so there is no Python loop over agents on the
+hot path:
+
+* actors ``mu_i(o_i) -> [-1, 1]^A``: one ``StackedMLP`` with ``N`` stacks
+  (decentralised execution: agent ``i``'s actor sees only its own observation);
+* critics ``Q_i^k(x, a_1..a_N)``, ``k = 1..K``: one ``StackedMLP`` with ``K * N``
+  stacks, *k-major* (stack ``k * N + i``), each fed agent ``i``'s own sampled
+  batch ``x = concat(o_1..o_N)``, ``a = concat(a_1..a_N)`` (centralised training).
+
+With ``share_params=True`` there is one actor and ``K`` critics shared by all
+agents; their inputs get ``one_hot(i, N)`` appended and all agents' rows are
+flattened into the batch axis. Internally both cases are handled by *groups*:
+``G = N`` groups of ``R = rows`` rows, or ``G = 1`` group of ``R = N * rows``.
+
+MADDPG is this class with ``n_critics=1, policy_delay=1, target_noise=0``
+(see :mod:`flockrl.algos.maddpg`).
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, ClassVar, Protocol
+
+import torch
+
+from flockrl.algos.core import polyak_update, smoothed_actions, td_target, weighted_mse
+from flockrl.nets import StackedMLP, clip_grad_norm_per_stack_, mlp_forward
+
+__all__ = ["MATD3", "MATD3Config", "BatchLike"]
+
+
+class BatchLike(Protocol):
+    """What :meth:`MATD3.update` reads (duck-typed; e.g. ``flockrl.buffers.ReplaySample``).
+
+    Row ``i`` of every field is agent ``i``'s own sampled minibatch (``N`` agents, ``B`` rows).
+    """
+
+    weights: torch.Tensor  # (N, B) importance-sampling weights
+    obs: torch.Tensor  # (N, B, N, obs_dim) joint observations
+    actions: torch.Tensor  # (N, B, N, act_dim) joint actions
+    rewards: torch.Tensor  # (N, B) agent i's own reward
+    next_obs: torch.Tensor  # (N, B, N, obs_dim)
+    terminated: torch.Tensor  # (N, B) 1.0 = terminal (no bootstrap)
+
+
+@dataclass(frozen=True)
+class MATD3Config:
+    """Hyper-parameters of MATD3 (defaults: the paper's Table II and the TD3 defaults)."""
+
+    n_critics: int = 2
+    """Critics per agent K (>= 1); the TD target uses the min over them (2 = TD3's twin)."""
+    policy_delay: int = 2
+    """Actors and all targets are updated on every ``policy_delay``-th call of update (>= 1)."""
+    target_noise: float = 0.2
+    """Std of the Gaussian target-policy smoothing noise (>= 0; the paper's critic-action noise)."""
+    target_noise_clip: float = 0.5
+    """The smoothing noise is clipped to [-c, c] (>= 0; TD3's default)."""
+    gamma: float = 0.95
+    """Discount factor in [0, 1]."""
+    tau: float = 0.01
+    """Polyak rate of the target networks in (0, 1] (openai/maddpg: 1 - 0.99)."""
+    lr_actor: float = 1e-2
+    """Adam learning rate of the actors (> 0)."""
+    lr_critic: float = 1e-2
+    """Adam learning rate of the critics (> 0)."""
+    grad_clip: float = 0.5
+    """Max L2 gradient norm per network (> 0; ``math.inf`` disables), as in openai/maddpg."""
+    num_units: int = 64
+    """Hidden width of every network (>= 1): in -> units -> units -> out."""
+    share_params: bool = False
+    """One actor and K critics shared by all agents, fed ``one_hot(agent)`` as extra input."""
+    check_finite: bool = True
+    """Raise FloatingPointError from update() on a non-finite loss (one host sync per loss)."""
+
+    def __post_init__(self) -> None:
+        def need(ok: bool, field: str, rule: str) -> None:
+            if not ok:
+                raise ValueError(f"{field} must be {rule}, got {getattr(self, field)!r}")
+
+        for field in ("n_critics", "policy_delay", "num_units"):
+            value = getattr(self, field)
+            need(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                 field, "an integer >= 1")
+        for field in ("target_noise", "target_noise_clip"):
+            need(_is_real(getattr(self, field)) and getattr(self, field) >= 0, field, "finite >= 0")
+        need(_is_real(self.gamma) and 0.0 <= self.gamma <= 1.0, "gamma", "in [0, 1]")
+        need(_is_real(self.tau) and 0.0 < self.tau <= 1.0, "tau", "in (0, 1]")
+        for field in ("lr_actor", "lr_critic"):
+            need(_is_real(getattr(self, field)) and getattr(self, field) > 0, field, "finite > 0")
+        need(_is_number(self.grad_clip) and self.grad_clip > 0, "grad_clip", "> 0")
+        for field in ("share_params", "check_finite"):
+            need(isinstance(getattr(self, field), bool), field, "a bool")
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool) and not math.isnan(x)
+
+
+def _is_real(x: Any) -> bool:
+    return _is_number(x) and math.isfinite(x)
+
+
+def _adam(params: Any, lr: float, device: torch.device) -> torch.optim.Adam:
+    """Adam with the fused multi-tensor kernel (fastest on CPU and CUDA; see benchmarks/).
+
+    One optimiser over all agents' stacked weights is exactly equivalent to one
+    optimiser per agent, because Adam is elementwise.
+    """
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except (RuntimeError, TypeError):  # device/dtype without a fused kernel
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+def _raise_if_nonfinite(name: str, loss: torch.Tensor) -> None:
+    """``loss``: ``(N,)`` per-agent losses; raise naming the offending agents (one sync)."""
+    if not bool(torch.isfinite(loss).all()):
+        bad = [i for i, ok in enumerate(torch.isfinite(loss).tolist()) if not ok]
+        raise FloatingPointError(
+            f"non-finite {name} loss for agent(s) {bad}: {loss.tolist()} "
+            "(check rewards/observations for NaN/inf, or lower the learning rate)"
+        )
+
+
+class MATD3:
+    """Batched MATD3 learner for ``n_agents`` agents with continuous actions in [-1, 1].
+
+    Args:
+        n_agents: number of agents ``N`` (>= 1).
+        obs_dim: per-agent observation size ``O``.
+        act_dim: per-agent action size ``A``.
+        config: hyper-parameters (default: ``type(self).default_config()``).
+        device: where networks live; batches passed to :meth:`update` must be there too.
+
+    Attributes:
+        actor, critic: the online :class:`StackedMLP` networks (``G`` and ``K * G`` stacks).
+        actor_target, critic_target: their Polyak-averaged copies.
+        n_updates: number of :meth:`update` calls so far.
+        noise_generator: RNG of the target smoothing noise (seeded from the global torch
+            RNG at construction, so ``torch.manual_seed`` makes a run reproducible).
+    """
+
+    default_config: ClassVar[Callable[[], MATD3Config]] = MATD3Config
+
+    def __init__(
+        self,
+        n_agents: int,
+        obs_dim: int,
+        act_dim: int,
+        config: MATD3Config | None = None,
+        device: torch.device | str = "cpu",
+    ) -> None:
+        for name, value in (("n_agents", n_agents), ("obs_dim", obs_dim), ("act_dim", act_dim)):
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        self.config = config if config is not None else type(self).default_config()
+        self.n_agents, self.obs_dim, self.act_dim = int(n_agents), int(obs_dim), int(act_dim)
+        self.device = torch.device(device)
+        cfg, n, dev = self.config, self.n_agents, self.device
+
+        self.n_groups = 1 if cfg.share_params else n  # G: networks per role
+        one_hot_dim = n if cfg.share_params else 0
+        self.critic_in_dim = n * (obs_dim + act_dim) + one_hot_dim
+        self.actor = StackedMLP(
+            self.n_groups, obs_dim + one_hot_dim, act_dim, cfg.num_units, 3, "tanh"
+        ).to(dev)
+        self.critic = StackedMLP(
+            cfg.n_critics * self.n_groups, self.critic_in_dim, 1, cfg.num_units, 3, None
+        ).to(dev)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_optim = _adam(self.actor.parameters(), cfg.lr_actor, dev)
+        self.critic_optim = _adam(self.critic.parameters(), cfg.lr_critic, dev)
+
+        self.noise_generator = torch.Generator(dev)
+        self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
+        self.n_updates = 0
+        self._last_actor_loss = torch.full((n,), math.nan, device=dev)
+
+        # Constant index helpers (built once, so the hot path only does tensor ops).
+        self._eye = torch.eye(n, device=dev)
+        agents = torch.arange(n, device=dev)
+        # Group (stack) that evaluates agent i: i itself, or the single shared net.
+        self._group_of = torch.zeros_like(agents) if cfg.share_params else agents
+        # Columns of agent i's own action a_i in the critic input: (N, A).
+        self._own_act_cols = (
+            n * obs_dim + agents[:, None] * act_dim + torch.arange(act_dim, device=dev)
+        )
+
+    # ------------------------------------------------------------------ layout
+    def _grouped(self, x: torch.Tensor) -> torch.Tensor:
+        """Agent-major rows ``(N, M, F)`` -> network input ``(G, R, F [+ N])``.
+
+        Without sharing this is the identity (stack ``i`` = agent ``i``); with sharing
+        ``one_hot(i)`` is appended and the agents are flattened into the row axis.
+        """
+        if not self.config.share_params:
+            return x
+        n, m, _ = x.shape
+        one_hot = self._eye[:, None, :].expand(n, m, n)
+        return torch.cat([x, one_hot], dim=-1).reshape(1, n * m, -1)
+
+    def _policy(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
+        """``obs``: ``(N, M, O)`` row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``."""
+        n, m, _ = obs.shape
+        return net(self._grouped(obs)).reshape(n, m, self.act_dim)
+
+    def _critic_input(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> ``(G, R, critic_in_dim)``."""
+        n, b = obs.shape[:2]
+        z = torch.cat([obs.reshape(n, b, -1), actions.reshape(n, b, -1)], dim=-1)
+        return self._grouped(z)
+
+    def _critic_values(self, net: StackedMLP, z: torch.Tensor) -> torch.Tensor:
+        """All ``K`` critics of every agent on its own batch: ``(G, R, D)`` -> ``(K, N, B)``."""
+        k = self.config.n_critics
+        g, r, d = z.shape
+        if k > 1:
+            # The K critics of a group read the same rows; a copy is as fast as any
+            # fused-twin layout here (measured, benchmarks/update_throughput.py).
+            z = z.unsqueeze(0).expand(k, g, r, d).reshape(k * g, r, d)
+        return net(z).view(k, self.n_agents, -1)
+
+    def _target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
+        """Smoothed target actions ``a'_j = mu'_j(o'_j)`` for every agent's batch.
+
+        ``next_obs (N_i, B, N_j, O)`` -> ``(N_i, B, N_j, A)``. Actor ``j`` evaluates
+        ``o'_j`` of all ``N_i * B`` sampled rows in one pass (a strided view, no copy).
+        """
+        n, b = next_obs.shape[:2]
+        rows = next_obs.reshape(n * b, n, self.obs_dim).transpose(0, 1)  # (N_j, N_i*B, O)
+        a = self._policy(self.actor_target, rows)
+        a = smoothed_actions(
+            a, self.config.target_noise, self.config.target_noise_clip,
+            generator=self.noise_generator,
+        )
+        return a.view(n, n, b, self.act_dim).permute(1, 2, 0, 3)
+
+    # ----------------------------------------------------------------- acting
+    @torch.no_grad()
+    def act(
+        self, obs: torch.Tensor, noise_std: float = 0.0, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """Decentralised actions ``clip(mu_i(o_i) + N(0, noise_std), -1, 1)``.
+
+        Args:
+            obs: ``(..., N, O)`` (any leading batch dims, e.g. parallel worlds).
+            noise_std: Gaussian exploration noise std (0: deterministic policy).
+            generator: RNG for the noise (default: torch's global generator).
+
+        Returns:
+            ``(..., N, A)`` actions on the learner's device.
+        """
+        obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
+        if obs.shape[-2:] != (self.n_agents, self.obs_dim):
+            raise ValueError(
+                f"obs: expected shape (..., {self.n_agents}, {self.obs_dim}), got {tuple(obs.shape)}"
+            )
+        lead = obs.shape[:-2]
+        rows = obs.reshape(-1, self.n_agents, self.obs_dim).transpose(0, 1)  # (N, M, O)
+        a = self._policy(self.actor, rows).transpose(0, 1)  # (M, N, A)
+        if noise_std > 0:
+            noise = torch.randn(a.shape, generator=generator, device=a.device, dtype=a.dtype)
+            a = (a + noise_std * noise).clamp_(-1.0, 1.0)
+        return a.reshape(*lead, self.n_agents, self.act_dim)
+
+    # ----------------------------------------------------------------- update
+    def update(self, batch: BatchLike) -> dict[str, Any]:
+        """One update of every agent's critics and, on schedule, actors and targets.
+
+        Args:
+            batch: a :class:`BatchLike` (e.g. ``ReplaySample``) on the learner's device.
+
+        Returns:
+            ``critic_loss (N,)``: ``sum_k mean_b w (Q_i^k - y_i)^2`` before the step;
+            ``actor_loss (N,)``: ``-mean_b Q_i^1(x, .., mu_i(o_i), ..)`` of the last actor
+            update (NaN before the first one); ``q_mean (N,)``: mean ``Q_i^1``;
+            ``target_mean (N,)``: mean ``y_i``; ``td_abs (N, B)``: ``max_k |Q_i^k - y_i|``
+            for the buffer priorities; ``actor_updated``: python bool. All tensors are
+            detached; nothing here calls ``.item()`` (``check_finite`` syncs once per loss).
+
+        Raises:
+            FloatingPointError: a loss is non-finite (with ``config.check_finite``).
+        """
+        self._validate(batch)
+        cfg = self.config
+        self.n_updates += 1
+
+        y = self._td_targets(batch)  # (N, B), no grad
+        q = self._critic_values(self.critic, self._critic_input(batch.obs, batch.actions))
+        critic_loss = weighted_mse(q, y, batch.weights).sum(0)  # (N,)
+        if cfg.check_finite:
+            _raise_if_nonfinite("critic", critic_loss)
+        self._step(self.critic, self.critic_optim, critic_loss)
+        q = q.detach()
+
+        actor_updated = self.n_updates % cfg.policy_delay == 0
+        if actor_updated:
+            actor_loss = self._actor_loss(batch)
+            if cfg.check_finite:
+                _raise_if_nonfinite("actor", actor_loss)
+            self._step(self.actor, self.actor_optim, actor_loss)
+            self._last_actor_loss = actor_loss.detach()
+            self._update_targets()
+
+        return {
+            "critic_loss": critic_loss.detach(),
+            "actor_loss": self._last_actor_loss,
+            "q_mean": q[0].mean(1),
+            "target_mean": y.mean(1),
+            "td_abs": (q - y).abs_().amax(0),
+            "actor_updated": actor_updated,
+        }
+
+    @torch.no_grad()
+    def _td_targets(self, batch: BatchLike) -> torch.Tensor:
+        """``y_i = r_i + gamma (1 - d_i) min_k Q'_i^k(x', a')``, ``(N, B)``."""
+        next_actions = self._target_actions(batch.next_obs)
+        z_next = self._critic_input(batch.next_obs, next_actions)
+        next_q = self._critic_values(self.critic_target, z_next)
+        return td_target(batch.rewards, batch.terminated, next_q, self.config.gamma)
+
+    def _actor_loss(self, batch: BatchLike) -> torch.Tensor:
+        """``-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N)`` per agent, ``(N,)``.
+
+        Other agents' actions come from the batch (openai/maddpg, MATD3 reference).
+        The critic is evaluated with *detached* weights, so the backward pass computes
+        only the gradient w.r.t. ``mu_i`` (no critic weight gradients are formed, and
+        the critic optimiser can never see this loss). Only critic 1 is evaluated.
+
+        The first layer is linear in its input, and only agent ``i``'s own action
+        columns change, so ``h1 = [x, a] W1 + b1 + (mu_i - a_i) W1[a_i rows]``: the
+        big ``[x, a] W1`` product needs no gradient at all.
+        """
+        g = self.n_groups
+        own_obs = torch.diagonal(batch.obs, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, O)
+        own_act = torch.diagonal(batch.actions, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, A)
+        mu = self._policy(self.actor, own_obs)  # (N, B, A)
+
+        layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
+        (w1, b1), rest = layers[0], layers[1:]
+        z = self._critic_input(batch.obs, batch.actions)  # (G, R, D)
+        with torch.no_grad():
+            h = torch.baddbmm(b1, z, w1)  # (G, R, H)
+        w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
+        h = h + torch.bmm(mu - own_act, w_own).view(h.shape)
+        q = mlp_forward(torch.relu_(h), rest).view(self.n_agents, -1)  # (N, B)
+        return -q.mean(1)
+
+    def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+        """Backward the summed per-agent losses (agents' params are disjoint), clip per net, step."""
+        optim.zero_grad(set_to_none=True)
+        loss.sum().backward()
+        clip_grad_norm_per_stack_(net.parameters(), self.config.grad_clip)
+        optim.step()
+
+    def _update_targets(self) -> None:
+        online = [*self.actor.parameters(), *self.critic.parameters()]
+        target = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+        polyak_update(online, target, self.config.tau)
+
+    def _validate(self, batch: BatchLike) -> None:
+        n, o, a = self.n_agents, self.obs_dim, self.act_dim
+        b = batch.rewards.shape[-1]
+        expected = {
+            "weights": (n, b), "obs": (n, b, n, o), "actions": (n, b, n, a),
+            "rewards": (n, b), "next_obs": (n, b, n, o), "terminated": (n, b),
+        }
+        for field, shape in expected.items():
+            got = tuple(getattr(batch, field).shape)
+            if got != shape:
+                raise ValueError(f"batch.{field}: expected shape {shape}, got {got}")
+
+    # ------------------------------------------------------------ persistence
+    _NETS: ClassVar[tuple[str, ...]] = ("actor", "critic", "actor_target", "critic_target")
+    _OPTIMS: ClassVar[tuple[str, ...]] = ("actor_optim", "critic_optim")
+    _STRUCTURE: ClassVar[tuple[str, ...]] = ("n_critics", "num_units", "share_params")
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, targets, optimiser states, counter and RNG state.
+
+        Only tensors, ints, floats, bools, strings, lists and dicts, so the result
+        loads with ``torch.load(..., weights_only=True)``.
+        """
+        state: dict[str, Any] = {name: getattr(self, name).state_dict() for name in self._NETS}
+        state.update({name: getattr(self, name).state_dict() for name in self._OPTIMS})
+        state.update(
+            n_updates=self.n_updates,
+            last_actor_loss=self._last_actor_loss.clone(),
+            noise_rng=self.noise_generator.get_state(),
+            config=dataclasses.asdict(self.config),
+            shapes=[self.n_agents, self.obs_dim, self.act_dim],
+        )
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output (shapes and network structure must match)."""
+        shapes = [self.n_agents, self.obs_dim, self.act_dim]
+        if list(state["shapes"]) != shapes:
+            raise ValueError(f"state is for (n_agents, obs_dim, act_dim)={state['shapes']}, "
+                             f"this learner has {shapes}")
+        for field in self._STRUCTURE:
+            if state["config"][field] != getattr(self.config, field):
+                raise ValueError(f"state has {field}={state['config'][field]!r}, "
+                                 f"this learner has {getattr(self.config, field)!r}")
+        for name in self._NETS + self._OPTIMS:
+            getattr(self, name).load_state_dict(state[name])
+        self.n_updates = int(state["n_updates"])
+        self._last_actor_loss = state["last_actor_loss"].to(self.device).clone()
+        self.noise_generator.set_state(state["noise_rng"].cpu())

@@ -1,0 +1,15 @@
+"""Flocking environments: the batched torch world and its PettingZoo adapter."""
+
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import EVENTS, PARTS, FlockingEnv, WorldState
+from flockrl.envs.formation import diamond_offsets, formation_links
+
+__all__ = ["EVENTS", "PARTS", "FlockingConfig", "FlockingEnv", "WorldState", "diamond_offsets",
+           "formation_links", "parallel_env"]
+
+
+def parallel_env(render_mode: str | None = None, **config: object):
+    """A PettingZoo ``ParallelEnv`` over one world; keyword arguments are FlockingConfig fields."""
+    from flockrl.envs.pettingzoo import FlockingParallelEnv
+
+    return FlockingParallelEnv(FlockingConfig(**config), render_mode=render_mode)  # type: ignore[arg-type]

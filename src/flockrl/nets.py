@@ -1,0 +1,196 @@
+"""Stacked (batched-weights) networks: ``S`` independent MLPs evaluated in one batched matmul.
+
+Every agent (and every twin critic) of MADDPG / MATD3 owns a small, separate
+network. Instead of ``S`` ``nn.Module`` objects and a Python loop, the weights of
+all ``S`` networks live in one tensor with a leading *stack* axis and each layer
+is a single :func:`torch.baddbmm`. Mathematically this is exactly ``S`` separate
+``nn.Linear`` stacks; the equivalence is what :func:`clip_grad_norm_per_stack_`
+and the tests rely on.
+
+Shape convention: activations are ``(S, B, features)`` -- stack ``s`` sees its own
+batch ``B`` of rows.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from typing import Literal
+
+import torch
+from torch import nn
+
+__all__ = ["StackedLinear", "StackedMLP", "clip_grad_norm_per_stack_", "mlp_forward"]
+
+OutAct = Literal["tanh"] | None
+
+
+class StackedLinear(nn.Module):
+    """``n_stacks`` independent affine maps ``y_s = x_s @ W_s + b_s``.
+
+    Attributes:
+        weight: ``(n_stacks, in_dim, out_dim)``; note ``weight[s]`` is the *transpose*
+            of the equivalent ``nn.Linear(in_dim, out_dim).weight`` (so the forward
+            is a plain ``baddbmm`` without a transpose).
+        bias: ``(n_stacks, 1, out_dim)`` (the singleton broadcasts over the batch).
+    """
+
+    def __init__(self, n_stacks: int, in_dim: int, out_dim: int) -> None:
+        super().__init__()
+        for name, value in (("n_stacks", n_stacks), ("in_dim", in_dim), ("out_dim", out_dim)):
+            if value < 1:
+                raise ValueError(f"{name} must be >= 1, got {value}")
+        self.n_stacks, self.in_dim, self.out_dim = n_stacks, in_dim, out_dim
+        self.weight = nn.Parameter(torch.empty(n_stacks, in_dim, out_dim))
+        self.bias = nn.Parameter(torch.empty(n_stacks, 1, out_dim))
+        self.reset_parameters()
+
+    @torch.no_grad()
+    def reset_parameters(self) -> None:
+        """Initialise like ``nn.Linear``: weight and bias ~ U(-1/sqrt(in), 1/sqrt(in)).
+
+        (``nn.Linear``'s ``kaiming_uniform_(a=sqrt(5))`` reduces to exactly this bound.)
+        Drawn from the global torch RNG, so ``torch.manual_seed`` makes it reproducible;
+        every stack gets its own independent draw.
+        """
+        bound = 1.0 / math.sqrt(self.in_dim)
+        self.weight.uniform_(-bound, bound)
+        self.bias.uniform_(-bound, bound)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: ``(n_stacks, B, in_dim)`` -> ``(n_stacks, B, out_dim)``."""
+        return torch.baddbmm(self.bias, x, self.weight)
+
+    def extra_repr(self) -> str:
+        return f"n_stacks={self.n_stacks}, in_dim={self.in_dim}, out_dim={self.out_dim}"
+
+
+def mlp_forward(
+    x: torch.Tensor,
+    layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    out_act: OutAct = None,
+) -> torch.Tensor:
+    """Functional stacked MLP: ReLU between layers, optional tanh at the end.
+
+    Args:
+        x: ``(S, B, in_dim)``.
+        layers: ``(weight (S, in, out), bias (S, 1, out))`` per layer; may be slices
+            or detached views of a :class:`StackedMLP`'s parameters.
+        out_act: ``"tanh"`` or ``None``.
+
+    Returns:
+        ``(S, B, out_dim)``.
+    """
+    last = len(layers) - 1
+    for i, (w, b) in enumerate(layers):
+        x = torch.baddbmm(b, x, w)
+        if i < last:
+            # In place: baddbmm's backward does not need its output, relu's needs
+            # only its own output, so this saves one allocation per layer.
+            x = torch.relu_(x)
+    if out_act == "tanh":
+        x = torch.tanh(x)
+    elif out_act is not None:
+        raise ValueError(f"out_act must be 'tanh' or None, got {out_act!r}")
+    return x
+
+
+class StackedMLP(nn.Module):
+    """``n_stacks`` independent MLPs ``in -> hidden -> ... -> out`` evaluated together.
+
+    ``n_layers`` counts *linear* layers (``n_layers - 1`` hidden layers of width
+    ``hidden``, ReLU after each, then the output layer). The paper's "three layers
+    of 64 neurons" is read the way its reference code (openai/maddpg ``mlp_model``:
+    two ``num_units`` fully-connected ReLU layers plus an output layer) builds it,
+    i.e. the default ``n_layers=3`` gives ``in -> 64 -> 64 -> out``.
+
+    Args:
+        n_stacks: number of independent networks ``S``.
+        in_dim, out_dim: per-network input and output sizes.
+        hidden: hidden width.
+        n_layers: number of linear layers (>= 1).
+        out_act: ``"tanh"`` (actors, actions in [-1, 1]) or ``None`` (critics).
+    """
+
+    def __init__(
+        self,
+        n_stacks: int,
+        in_dim: int,
+        out_dim: int,
+        hidden: int = 64,
+        n_layers: int = 3,
+        out_act: OutAct = None,
+    ) -> None:
+        super().__init__()
+        if n_layers < 1:
+            raise ValueError(f"n_layers must be >= 1, got {n_layers}")
+        if out_act not in ("tanh", None):
+            raise ValueError(f"out_act must be 'tanh' or None, got {out_act!r}")
+        dims = [in_dim] + [hidden] * (n_layers - 1) + [out_dim]
+        self.layers = nn.ModuleList(
+            StackedLinear(n_stacks, d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:])
+        )
+        self.n_stacks, self.in_dim, self.out_dim, self.out_act = n_stacks, in_dim, out_dim, out_act
+
+    def layer_params(
+        self, stacks: slice | None = None, detach: bool = False
+    ) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """``(weight, bias)`` per layer, optionally restricted to ``stacks`` and/or detached.
+
+        Detached views let a caller back-propagate *through* the network to its
+        input without computing (or accumulating) gradients for its weights.
+        """
+        out = []
+        for layer in self.layers:
+            w, b = layer.weight, layer.bias
+            if stacks is not None:
+                w, b = w[stacks], b[stacks]
+            if detach:
+                w, b = w.detach(), b.detach()
+            out.append((w, b))
+        return out
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``x``: ``(n_stacks, B, in_dim)`` -> ``(n_stacks, B, out_dim)``."""
+        return mlp_forward(x, self.layer_params(), self.out_act)
+
+    def extra_repr(self) -> str:
+        return f"out_act={self.out_act}"
+
+
+@torch.no_grad()
+def clip_grad_norm_per_stack_(
+    params: Iterable[torch.Tensor], max_norm: float, eps: float = 1e-6
+) -> torch.Tensor:
+    """Clip gradients per stack, as if each stack slice were a separate network.
+
+    For every stack ``s`` the global L2 norm of ``grad[s]`` over *all* ``params``
+    is computed, and stack ``s``'s gradients are scaled by
+    ``min(1, max_norm / (norm_s + eps))`` -- the exact rule of
+    :func:`torch.nn.utils.clip_grad_norm_`, applied to each stack independently.
+    Vectorised over stacks (the only loop is over the few parameter tensors).
+
+    Args:
+        params: tensors whose first dimension is the stack axis ``S`` (all equal);
+            ones without ``.grad`` are skipped.
+        max_norm: largest allowed per-stack norm (> 0).
+        eps: added to the norm like torch does.
+
+    Returns:
+        ``(S,)`` per-stack gradient norms *before* clipping (empty if no grads).
+    """
+    grads = [p.grad for p in params if p.grad is not None]
+    if not grads:
+        return torch.zeros(0)
+    n_stacks = grads[0].shape[0]
+    if any(g.shape[0] != n_stacks for g in grads):
+        raise ValueError(
+            "all params must share the leading stack dimension, got "
+            f"{sorted({g.shape[0] for g in grads})}"
+        )
+    sq = torch.stack([g.reshape(n_stacks, -1).pow(2).sum(1) for g in grads]).sum(0)
+    norms = sq.sqrt()
+    coef = (max_norm / (norms + eps)).clamp_(max=1.0)
+    for g in grads:
+        g.mul_(coef.view(n_stacks, *([1] * (g.dim() - 1))))
+    return norms
