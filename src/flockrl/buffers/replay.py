@@ -370,7 +370,7 @@ class ReplayBuffer:
         # All checks passed: now mutate.
         for name in _FIELDS:
             dst = getattr(self, name)
-            pass
+            dst[:size] = state[name]
             dst[size:] = 0
         self.max_priority.copy_(state["max_priority"])
         if self.tree is not None:

@@ -123,7 +123,7 @@ class FlockingEnv:
         first = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         return cand[torch.arange(n, device=self.device), first]
 
-    def _sample_obstacles(self, goal: torch.Tensor, k: int = 24) -> torch.Tensor:
+    def _sample_obstacles(self, goal: torch.Tensor, k: int = 128) -> torch.Tensor:
         """(n, M, 2) obstacle centres: k candidates per obstacle, accepted greedily in order."""
         c = self.config
         n, m = goal.shape[0], c.n_obstacles

@@ -1,0 +1,329 @@
+"""MATD3 / MADDPG updates against an explicit per-agent hand computation.
+
+The hand computation slices each agent's (and each critic's) weights out of the
+stacked tensors and runs plain ``nn.functional`` ops agent by agent, in a Python
+loop -- the "obviously correct" version of the batched update.
+"""
+
+import copy
+import io
+from collections import namedtuple
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from flockrl.algos import MADDPG, MATD3, MATD3Config, make_learner, maddpg_config
+from flockrl.nets import clip_grad_norm_per_stack_
+
+# Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
+Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
+
+N, B, O, A = 2, 3, 3, 2
+
+
+def make_batch(n=N, b=B, o=O, a=A, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return Sample(
+        indices=torch.randint(0, 100, (n, b), generator=g),
+        weights=torch.rand(n, b, generator=g) + 0.5,
+        obs=torch.randn(n, b, n, o, generator=g),
+        actions=torch.rand(n, b, n, a, generator=g) * 2 - 1,
+        rewards=torch.randn(n, b, generator=g),
+        next_obs=torch.randn(n, b, n, o, generator=g),
+        terminated=torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])[:n, :b]
+        if (n, b) == (N, B) else (torch.rand(n, b, generator=g) < 0.3).float(),
+    )
+
+
+# ------------------------------------------------------------------ hand maths
+def mlp(net, s, x, out_act):
+    """Stack s of a StackedMLP, as separate nn.functional.linear layers."""
+    for i, layer in enumerate(net.layers):
+        x = F.linear(x, layer.weight[s].T, layer.bias[s, 0])
+        x = torch.relu(x) if i < len(net.layers) - 1 else x
+    return torch.tanh(x) if out_act == "tanh" else x
+
+
+def net_in(learner, i, x):
+    """Input of agent i's network: x, plus one_hot(i) when parameters are shared."""
+    if not learner.config.share_params:
+        return x
+    oh = F.one_hot(torch.tensor(i), learner.n_agents).float().expand(x.shape[0], -1)
+    return torch.cat([x, oh], -1)
+
+
+def hand_actor(learner, net, j, o):
+    s = 0 if learner.config.share_params else j
+    return mlp(net, s, net_in(learner, j, o), "tanh")
+
+
+def hand_critic(learner, net, i, k, x, a):
+    g = 1 if learner.config.share_params else learner.n_agents
+    s = k * g + (0 if learner.config.share_params else i)
+    z = torch.cat([x.reshape(x.shape[0], -1), a.reshape(a.shape[0], -1)], -1)
+    return mlp(net, s, net_in(learner, i, z), None)[:, 0]
+
+
+def hand_update(learner, batch, noise=None):
+    """Critic loss, targets, td_abs and Q_i^1 of agent by agent (nets before the update)."""
+    cfg, n = learner.config, learner.n_agents
+    out = {k: [] for k in ("critic_loss", "target_mean", "q_mean", "td_abs")}
+    for i in range(n):
+        a_next = torch.stack(
+            [hand_actor(learner, learner.actor_target, j, batch.next_obs[i, :, j]) for j in range(n)],
+            dim=1,
+        )  # (B, N, A)
+        if noise is not None:  # drawn as (N_j, N_i*B, A), see MATD3._target_actions
+            eps = noise.view(n, n, -1, learner.act_dim)[:, i].transpose(0, 1)
+            a_next = (a_next + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(-1, 1)
+        q_next = torch.stack(
+            [hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
+             for k in range(cfg.n_critics)]
+        ).min(0).values
+        y = batch.rewards[i] + cfg.gamma * (1 - batch.terminated[i]) * q_next
+        qs = [hand_critic(learner, learner.critic, i, k, batch.obs[i], batch.actions[i])
+              for k in range(cfg.n_critics)]
+        out["critic_loss"].append(sum((batch.weights[i] * (q - y) ** 2).mean() for q in qs))
+        out["target_mean"].append(y.mean())
+        out["q_mean"].append(qs[0].mean())
+        out["td_abs"].append(torch.stack([(q - y).abs() for q in qs]).max(0).values)
+    return {k: torch.stack(v) for k, v in out.items()}
+
+
+def hand_actor_loss(learner, actor, critic, batch, i):
+    """-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N) with explicit concatenation."""
+    acts = batch.actions[i].clone()
+    acts[:, i] = hand_actor(learner, actor, i, batch.obs[i, :, i])
+    return -hand_critic(learner, critic, i, 0, batch.obs[i], acts).mean()
+
+
+def snapshot(learner):
+    return copy.deepcopy(
+        {n: getattr(learner, n) for n in ("actor", "critic", "actor_target", "critic_target")}
+    )
+
+
+def same(net_a, net_b):
+    return all(torch.equal(p, q) for p, q in zip(net_a.parameters(), net_b.parameters()))
+
+
+def view_of(learner, nets):
+    """A stand-in exposing a snapshot's nets with the learner's config (for hand maths)."""
+    stand_in = copy.copy(learner)
+    for name, net in nets.items():
+        setattr(stand_in, name, net)
+    return stand_in
+
+
+# ------------------------------------------------------------------- tests
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+@pytest.mark.parametrize("share", [False, True])
+def test_update_matches_hand_computation(algo, share):
+    torch.manual_seed(0)
+    overrides = {"share_params": share, "policy_delay": 1}
+    if algo == "matd3":
+        overrides["target_noise"] = 0.0  # noise-free exact check; noise checked below
+    learner = make_learner(algo, N, O, A, **overrides)
+    batch = make_batch()
+    before = view_of(learner, snapshot(learner))
+    expected = hand_update(before, batch)
+    out = learner.update(batch)
+    for key, value in expected.items():
+        torch.testing.assert_close(out[key], value, msg=key)
+    assert out["actor_updated"] is True
+    # Actor loss: pre-update actor, post-critic-step critic (openai/maddpg order).
+    exp_actor = torch.stack(
+        [hand_actor_loss(learner, before.actor, learner.critic, batch, i) for i in range(N)]
+    )
+    torch.testing.assert_close(out["actor_loss"], exp_actor)
+
+
+def test_update_with_target_smoothing_matches_hand_computation():
+    torch.manual_seed(1)
+    learner = MATD3(N, O, A, MATD3Config(target_noise=0.7, target_noise_clip=0.3))
+    batch = make_batch(seed=1)
+    gen = torch.Generator().manual_seed(0)
+    gen.set_state(learner.noise_generator.get_state())
+    noise = torch.randn((N, N * B, A), generator=gen) * 0.7
+    assert noise.abs().max() > 0.3  # the clip matters
+    expected = hand_update(view_of(learner, snapshot(learner)), batch, noise)
+    out = learner.update(batch)
+    for key, value in expected.items():
+        torch.testing.assert_close(out[key], value, msg=key)
+    noiseless = hand_update(view_of(learner, snapshot(learner)), batch)
+    assert not torch.allclose(noiseless["target_mean"], expected["target_mean"])
+
+
+def test_actor_gradient_only_into_own_actor_and_not_into_critic():
+    torch.manual_seed(2)
+    learner = MATD3(3, O, A)
+    batch = make_batch(n=3, b=4)
+    loss = learner._actor_loss(batch)  # (N,)
+    loss[0].backward()
+    for layer in learner.actor.layers:
+        assert layer.weight.grad[0].abs().sum() > 0
+        assert layer.weight.grad[1:].abs().sum() == 0 and layer.bias.grad[1:].abs().sum() == 0
+    assert all(p.grad is None for p in learner.critic.parameters())
+    # The gradient equals autograd through an explicit per-agent computation.
+    actor = copy.deepcopy(learner.actor)
+    hand_actor_loss(learner, actor, learner.critic, batch, 0).backward()
+    for mine, ref in zip(learner.actor.parameters(), actor.parameters()):
+        torch.testing.assert_close(mine.grad, ref.grad)
+
+
+def test_critic_grads_come_from_the_critic_loss_alone():
+    """After a full update (actor step included) the critic's grads are those of its own loss."""
+    batch = make_batch()
+    torch.manual_seed(3)
+    learner = MADDPG(N, O, A)
+    torch.manual_seed(3)
+    fresh = MADDPG(N, O, A)  # identical twin, never updated
+    learner.update(batch)
+    q = torch.stack([hand_critic(fresh, fresh.critic, i, 0, batch.obs[i], batch.actions[i])
+                     for i in range(N)])
+    y = torch.stack([batch.rewards[i] + 0.95 * (1 - batch.terminated[i]) * hand_critic(
+        fresh, fresh.critic_target, i, 0, batch.next_obs[i], torch.stack(
+            [hand_actor(fresh, fresh.actor_target, j, batch.next_obs[i, :, j]) for j in range(N)], 1))
+        for i in range(N)]).detach()
+    (batch.weights * (q - y) ** 2).mean(-1).sum().backward()
+    clip_grad_norm_per_stack_(fresh.critic.parameters(), fresh.config.grad_clip)
+    for mine, ref in zip(learner.critic.parameters(), fresh.critic.parameters()):
+        torch.testing.assert_close(mine.grad, ref.grad)
+
+
+@pytest.mark.parametrize("algo,delay", [("matd3", 2), ("maddpg", 1)])
+def test_policy_delay_schedule(algo, delay):
+    torch.manual_seed(4)
+    learner = make_learner(algo, N, O, A)
+    assert learner.config.policy_delay == delay
+    batch = make_batch()
+    for call in range(1, 5):
+        prev = snapshot(learner)
+        out = learner.update(batch)
+        due = call % delay == 0
+        assert out["actor_updated"] is due
+        assert not same(prev["critic"], learner.critic)  # critics every call
+        assert same(prev["actor"], learner.actor) is not due
+        assert same(prev["actor_target"], learner.actor_target) is not due
+        assert same(prev["critic_target"], learner.critic_target) is not due
+        if call == 1 and not due:
+            assert torch.isnan(out["actor_loss"]).all()  # no actor update yet
+    assert learner.n_updates == 4
+
+
+def test_polyak_targets_after_actor_step():
+    torch.manual_seed(5)
+    learner = MATD3(N, O, A, MATD3Config(policy_delay=1, tau=0.3))
+    prev = snapshot(learner)
+    learner.update(make_batch())
+    for name in ("actor", "critic"):
+        for p, t0, t in zip(getattr(learner, name).parameters(),
+                            prev[f"{name}_target"].parameters(),
+                            getattr(learner, f"{name}_target").parameters()):
+            torch.testing.assert_close(t, 0.7 * t0 + 0.3 * p)
+
+
+@pytest.mark.parametrize("n_agents", [2, 3])
+def test_share_params_shapes(n_agents):
+    torch.manual_seed(6)
+    learner = MATD3(n_agents, O, A, MATD3Config(share_params=True, policy_delay=1))
+    assert learner.actor.n_stacks == 1 and learner.actor.in_dim == O + n_agents
+    assert learner.critic.n_stacks == 2 and learner.critic.in_dim == n_agents * (O + A) + n_agents
+    out = learner.update(make_batch(n=n_agents, b=5))
+    assert out["critic_loss"].shape == (n_agents,) and out["td_abs"].shape == (n_agents, 5)
+    assert torch.isfinite(out["actor_loss"]).all()
+    # The one-hot makes identical observations act differently per agent.
+    obs = torch.randn(1, 1, O).expand(4, n_agents, O)
+    act = learner.act(obs)
+    assert act.shape == (4, n_agents, A) and not torch.allclose(act[:, 0], act[:, 1])
+
+
+def test_act_shapes_bounds_and_noise():
+    torch.manual_seed(7)
+    learner = MATD3(N, O, A)
+    obs = torch.randn(6, 4, N, O)
+    a = learner.act(obs)
+    assert a.shape == (6, 4, N, A) and a.abs().max() <= 1
+    ref = torch.stack([hand_actor(learner, learner.actor, i, obs[..., i, :]) for i in range(N)], -2)
+    torch.testing.assert_close(a, ref)
+    g = torch.Generator().manual_seed(0)
+    noisy = learner.act(obs, noise_std=5.0, generator=g)
+    assert noisy.abs().max() == 1.0 and not torch.equal(noisy, a)
+    assert torch.equal(noisy, learner.act(obs, 5.0, torch.Generator().manual_seed(0)))
+    with pytest.raises(ValueError, match="obs"):
+        learner.act(torch.randn(3, N + 1, O))
+
+
+def _outputs_equal(x, y):
+    for key in ("critic_loss", "actor_loss", "q_mean", "target_mean", "td_abs"):
+        torch.testing.assert_close(x[key], y[key], rtol=0, atol=0, msg=key)
+    assert x["actor_updated"] == y["actor_updated"]
+
+
+def test_state_dict_round_trip_gives_identical_next_update():
+    torch.manual_seed(8)
+    learner = MATD3(N, O, A)  # with target noise: the RNG state must travel too
+    batch = make_batch()
+    for _ in range(3):
+        learner.update(batch)
+    buf = io.BytesIO()
+    torch.save(learner.state_dict(), buf)
+    buf.seek(0)
+    state = torch.load(buf, weights_only=True)
+    torch.manual_seed(123)  # a different init that the load must overwrite
+    clone = MATD3(N, O, A)
+    clone.load_state_dict(state)
+    assert clone.n_updates == 3
+    for _ in range(2):  # call 4 updates the actor: counter and Adam states matter
+        _outputs_equal(learner.update(batch), clone.update(batch))
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        assert same(getattr(learner, name), getattr(clone, name))
+    with pytest.raises(ValueError, match="n_critics"):
+        MADDPG(N, O, A).load_state_dict(state)
+
+
+def test_same_seed_same_update():
+    results = []
+    for seed in (9, 9, 10):
+        torch.manual_seed(seed)
+        learner = MATD3(N, O, A, MATD3Config(policy_delay=1))
+        results.append(learner.update(make_batch()))
+    _outputs_equal(results[0], results[1])
+    assert not torch.equal(results[0]["critic_loss"], results[2]["critic_loss"])
+
+
+def test_nonfinite_loss_raises_naming_agent():
+    torch.manual_seed(11)
+    learner = MATD3(N, O, A)
+    batch = make_batch()
+    batch.rewards[1, 0] = float("nan")
+    with pytest.raises(FloatingPointError, match=r"critic loss for agent\(s\) \[1\]"):
+        learner.update(batch)
+
+
+def test_batch_shape_validation():
+    learner = MATD3(N, O, A)
+    batch = make_batch()._replace(obs=torch.zeros(N, B, N, O + 1))
+    with pytest.raises(ValueError, match="batch.obs"):
+        learner.update(batch)
+
+
+def test_config_validation_and_factories():
+    for field, bad in [("gamma", 1.5), ("tau", 0.0), ("policy_delay", 0), ("n_critics", 1.5),
+                       ("target_noise", -0.1), ("lr_actor", 0.0), ("grad_clip", 0.0),
+                       ("share_params", 1)]:
+        with pytest.raises(ValueError, match=field):
+            MATD3Config(**{field: bad})
+    cfg = maddpg_config(lr_actor=1e-3)
+    assert (cfg.n_critics, cfg.policy_delay, cfg.target_noise, cfg.lr_actor) == (1, 1, 0.0, 1e-3)
+    assert MADDPG(N, O, A).config == maddpg_config()
+    assert MATD3(N, O, A).config == MATD3Config()
+    learner = make_learner("maddpg", N, O, A, gamma=0.9)
+    assert isinstance(learner, MADDPG) and learner.config.gamma == 0.9
+    assert learner.critic.n_stacks == N
+    assert make_learner("MATD3", N, O, A).critic.n_stacks == 2 * N
+    with pytest.raises(ValueError, match="algo"):
+        make_learner("sac", N, O, A)
+    with pytest.raises(TypeError):
+        make_learner("matd3", N, O, A, no_such_field=1)

@@ -1,0 +1,241 @@
+"""Behaviour of the batched world: shapes, dynamics, each reward term, events, seeding, errors."""
+
+import math
+
+import pytest
+import torch
+
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import FlockingEnv, WorldState
+
+W = (1.5, 0.315, 2.588, 1.187)
+
+
+def place(env: FlockingEnv, positions, obstacles=None, goal=(2.0, 0.0), velocities=None, step=0):
+    e, n, m = env.num_envs, env.n_agents, env.n_obstacles
+    pos = torch.as_tensor(positions, dtype=torch.float32).expand(e, n, 2).clone()
+    obs_c = (torch.as_tensor(obstacles, dtype=torch.float32).expand(e, m, 2).clone()
+             if obstacles is not None else torch.full((e, m, 2), 2.7))
+    vel = (torch.zeros(e, n, 2) if velocities is None
+           else torch.as_tensor(velocities, dtype=torch.float32).expand(e, n, 2).clone())
+    st = WorldState(pos, vel, obs_c, torch.tensor(goal, dtype=torch.float32).expand(e, 2).clone(),
+                    torch.full((e,), step, dtype=torch.long))
+    return env.set_state(st)
+
+
+def test_shapes_dtypes_and_spaces() -> None:
+    env = FlockingEnv(num_envs=3)
+    obs = env.reset(seed=0)
+    assert obs.shape == (3, 5, 34) and obs.dtype == torch.float32
+    assert env.obs_dim == 34 and env.act_dim == 2
+    assert env.observation_space.shape == (34,) and env.action_space.shape == (2,)
+    obs, rew, term, trunc, info = env.step(torch.zeros(3, 5, 2))
+    assert rew.shape == (3, 5) and rew.dtype == torch.float32
+    assert term.shape == trunc.shape == (3,) and term.dtype == torch.bool
+    assert info["reward_parts"].shape == (3, 5, 4)
+    assert torch.allclose(info["reward_parts"].sum(-1), rew)
+    for k in ("collisions", "obstacle_hits", "lost_links", "agents_in_slot"):
+        assert info["events"][k].shape == (3,)
+
+
+def test_observation_layout() -> None:
+    cfg = FlockingConfig(n_agents=3, n_obstacles=2)
+    env = FlockingEnv(cfg)
+    pos = [[0.0, 0.0], [0.45, 0.1], [-0.45, -0.2]]
+    obs = place(env, pos, obstacles=[[1.5, 0.0], [0.3, 0.0]], goal=(2.0, 0.5),
+                velocities=[[0.1, 0.2], [0.0, 0.0], [0.0, 0.0]])[0, 0]
+    off0 = env.offsets[0]
+    assert torch.allclose(obs[0:2], torch.tensor([0.1, 0.2]))
+    assert torch.allclose(obs[2:4], torch.tensor([0.0, 0.0]))
+    assert torch.allclose(obs[4:6], torch.tensor([2.0, 0.5]) + off0)
+    assert torch.allclose(obs[6:10], torch.tensor([0.45, 0.1, -0.45, -0.2]))
+    # nearest obstacle first
+    assert torch.allclose(obs[10:14], torch.tensor([0.3, 0.0, 1.5, 0.0]))
+
+
+def test_dynamics_and_speed_cap() -> None:
+    env = FlockingEnv(FlockingConfig(n_obstacles=0))
+    place(env, env.offsets, velocities=[[0.2, 0.0]] * 5)
+    env.step(torch.full((1, 5, 2), 0.5) * torch.tensor([1.0, 0.0]))
+    # v = 0.2 * 0.75 + 5 * 0.5 * 0.1 = 0.4 ; p = p0 + 0.04
+    assert torch.allclose(env.state.velocities[0, :, 0], torch.full((5,), 0.4))
+    assert torch.allclose(env.state.positions[0], env.offsets + torch.tensor([0.04, 0.0]), atol=1e-6)
+    for _ in range(20):
+        env.step(torch.ones(1, 5, 2))
+    speed = env.state.velocities.norm(dim=-1)
+    assert (speed <= 1.0 + 1e-5).all() and speed.max() > 0.99
+
+
+def test_walls_clamp_position_and_zero_normal_velocity() -> None:
+    env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=0))
+    wall_x = 5.5 / 2 - 0.1
+    place(env, [[wall_x - 0.01, 0.0], [wall_x - 0.5, 0.0]], velocities=[[1.0, 0.5], [0.0, 0.0]], goal=(1.0, 0.0))
+    env.step(torch.tensor([[[1.0, 0.0], [0.0, 0.0]]]))
+    assert env.state.positions[0, 0, 0].item() == pytest.approx(wall_x)
+    assert env.state.velocities[0, 0, 0].item() == 0.0
+    # tangential part kept: v = (1.25, 0.375) rescaled to the speed cap, then v_x zeroed
+    assert env.state.velocities[0, 0, 1].item() == pytest.approx(0.375 / math.hypot(1.25, 0.375), rel=1e-5)
+
+
+def _one_step_parts(env: FlockingEnv, positions, **kw) -> tuple[torch.Tensor, dict]:
+    place(env, positions, **kw)
+    _, _, _, _, info = env.step(torch.zeros(env.num_envs, env.n_agents, 2))
+    return info["reward_parts"][0], info["events"]
+
+
+def test_goal_term() -> None:
+    env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=0))
+    slots = torch.tensor([2.0, 0.0]) + env.offsets
+    # agent 0 within rho_g of its slot, agent 1 at 0.3 from its slot
+    pos = torch.stack([slots[0] + torch.tensor([0.05, 0.0]), slots[1] + torch.tensor([0.0, 0.3])])
+    parts, ev = _one_step_parts(env, pos)
+    assert parts[0, 0].item() == pytest.approx(1.5 * 4.0)
+    assert parts[1, 0].item() == pytest.approx(-1.5 * 0.3, abs=1e-5)
+    assert ev["agents_in_slot"].item() == 1
+
+
+def test_comm_separation_obstacle_terms_constant_and_linear() -> None:
+    # 3 agents in a line: links 0-1 and 0-2 (spacing 0.45). Put agent 2 at 0.6 (link lost),
+    # agent 1 at 0.35 (collision with 0, link kept), an obstacle 0.3 from agent 2.
+    for mode in ("constant", "linear"):
+        env = FlockingEnv(FlockingConfig(n_agents=3, n_obstacles=1, penalty=mode))
+        pos = [[0.0, 0.0], [0.35, 0.0], [-0.6, 0.0]]
+        parts, ev = _one_step_parts(env, pos, obstacles=[[-0.6, 0.3]])
+        if mode == "constant":
+            assert parts[:, 1].tolist() == pytest.approx([-10 * W[1], 0.0, -10 * W[1]])
+            assert parts[:, 3].tolist() == pytest.approx([-10 * W[3], -10 * W[3], 0.0])
+            assert parts[:, 2].tolist() == pytest.approx([0.0, 0.0, -10 * W[2]])
+        else:
+            assert parts[:, 1].tolist() == pytest.approx([-0.1 * W[1], 0.0, -0.1 * W[1]], abs=1e-5)
+            assert parts[:, 3].tolist() == pytest.approx([-0.05 * W[3], -0.05 * W[3], 0.0], abs=1e-5)
+            assert parts[:, 2].tolist() == pytest.approx([0.0, 0.0, -0.1 * W[2]], abs=1e-5)
+        # set_state counts the placed configuration as already inside the zones: no new events
+        assert ev["collisions"].item() == 0 and ev["lost_links"].item() == 0
+
+
+def test_events_count_entries_not_steps() -> None:
+    env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=1, max_steps=50))
+    # agent 1 flies into agent 0 and through the obstacle's zone, then stays
+    place(env, [[0.0, 0.0], [0.6, 0.0]], obstacles=[[0.3, 0.3]], goal=(1.0, 0.0))
+    coll = hits = lost = 0
+    for t in range(6):
+        a = torch.tensor([[[0.0, 0.0], [-1.0, 0.0]]]) if t < 2 else torch.zeros(1, 2, 2)
+        _, _, _, _, info = env.step(a)
+        coll += info["events"]["collisions"].item()
+        hits += info["events"]["obstacle_hits"].item()
+        lost += info["events"]["lost_links"].item()
+    d = (env.state.positions[0, 0] - env.state.positions[0, 1]).norm().item()
+    assert d < 0.4
+    assert coll == 1  # one pair entered the zone once, although it stays inside
+    assert hits == 1
+    assert lost == 0  # the link was broken at placement (0.6 > 0.5): not a new event
+
+
+def test_truncation_reset_and_final_obs() -> None:
+    env = FlockingEnv(FlockingConfig(max_steps=5), num_envs=2)
+    env.reset(seed=1)
+    for t in range(5):
+        obs, _, term, trunc, info = env.step(torch.ones(2, 5, 2) * 0.3)
+        assert not term.any()
+        if t < 4:
+            assert not trunc.any() and "episode" not in info
+    assert trunc.all()
+    assert (env.state.step == 0).all()
+    # the returned obs is the new episode's first one: agents back at the start formation
+    assert torch.allclose(obs[:, :, 2:4], env.offsets.expand(2, -1, -1))
+    assert not torch.allclose(info["final_obs"][:, :, 2:4], obs[:, :, 2:4])
+    assert (info["episode"]["length"] == 5).all()
+    assert info["episode"]["reward_parts"].shape == (2, 5, 4)
+
+
+def test_episode_totals_match_step_sums() -> None:
+    env = FlockingEnv(FlockingConfig(max_steps=10), num_envs=4)
+    env.reset(seed=2)
+    g = torch.Generator().manual_seed(0)
+    total = torch.zeros(4, 5, 4)
+    ev = torch.zeros(4, 3, dtype=torch.long)
+    for _ in range(10):
+        _, _, _, _, info = env.step(torch.rand(4, 5, 2, generator=g) * 2 - 1)
+        total += info["reward_parts"]
+        ev += torch.stack([info["events"][k] for k in ("collisions", "obstacle_hits", "lost_links")], 1)
+    assert torch.allclose(info["episode"]["reward_parts"], total, atol=1e-4)
+    assert torch.equal(info["episode"]["collisions"], ev[:, 0])
+    assert torch.equal(info["episode"]["lost_links"], ev[:, 2])
+
+
+def test_seeding_is_deterministic() -> None:
+    def run(seed: int) -> torch.Tensor:
+        env = FlockingEnv(num_envs=8)
+        obs = [env.reset(seed=seed)]
+        g = torch.Generator().manual_seed(5)
+        for _ in range(120):  # crosses two automatic resets
+            obs.append(env.step(torch.rand(8, 5, 2, generator=g) * 2 - 1)[0])
+        return torch.stack(obs)
+
+    a, b, c = run(7), run(7), run(8)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, c)
+
+
+def test_obstacle_band_constraints_default_config() -> None:
+    cfg = FlockingConfig()
+    env = FlockingEnv(cfg, num_envs=512)
+    env.reset(seed=0)
+    s = env.state
+    goal = s.goal
+    assert (goal.norm(dim=-1) >= cfg.min_goal_distance - 1e-5).all()
+    L = goal.norm(dim=-1, keepdim=True)
+    u = goal / L
+    t = (s.obstacles * u[:, None]).sum(-1) / L
+    lat = (s.obstacles[..., 0] * u[:, None, 1] - s.obstacles[..., 1] * u[:, None, 0]).abs()
+    assert (t >= cfg.obstacle_band_start - 1e-4).all() and (t <= cfg.obstacle_band_end + 1e-4).all()
+    assert (lat <= cfg.obstacle_band + 1e-4).all()
+    assert (lat.min(1).values <= cfg.obstacle_near_segment + 1e-4).all(), "flock meets an obstacle"
+    slots = torch.cat([env.offsets.expand(512, -1, -1), goal[:, None] + env.offsets], 1)
+    clear = torch.cdist(s.obstacles, slots).amin((1, 2))
+    sep = torch.cdist(s.obstacles, s.obstacles) + torch.eye(10) * 9
+    # the greedy sampler meets the clearances in (nearly) every world
+    assert (clear >= cfg.obstacle_slot_clearance - 1e-4).float().mean() > 0.99
+    assert (sep.amin((1, 2)) >= cfg.obstacle_min_separation - 1e-4).float().mean() > 0.99
+
+
+def test_uniform_layout_spreads_obstacles() -> None:
+    env = FlockingEnv(FlockingConfig(obstacle_layout="uniform"), num_envs=256)
+    env.reset(seed=0)
+    o = env.state.obstacles
+    assert o[..., 0].min() < -2.0 and o[..., 0].max() > 2.0
+
+
+@pytest.mark.parametrize("field,value", [
+    ("n_agents", 1), ("comm_range", -0.5), ("separation_zone", 0.5), ("formation_spacing", 0.6),
+    ("penalty", "quadratic"), ("arena_height", 0.9), ("damping", 1.0), ("dt", float("nan")),
+])
+def test_bad_config_names_the_field(field: str, value) -> None:
+    with pytest.raises(ValueError, match=field if field not in ("separation_zone",) else "formation_spacing"):
+        FlockingConfig(**{field: value})
+
+
+def test_bad_actions() -> None:
+    env = FlockingEnv(num_envs=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="shape"):
+        env.step(torch.zeros(2, 4, 2))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(torch.full((2, 5, 2), math.nan))
+    with pytest.raises(ValueError, match="NaN"):
+        env.step(torch.full((2, 5, 2), math.inf))
+    # out-of-range finite actions are clipped: identical to a = 1
+    st = env.state.clone()
+    env.step(torch.full((2, 5, 2), 7.0))
+    p_big = env.state.positions.clone()
+    env.set_state(st)
+    env.step(torch.ones(2, 5, 2))
+    assert torch.allclose(env.state.positions, p_big)
+
+
+def test_set_state_rejects_bad_shapes() -> None:
+    env = FlockingEnv(num_envs=2)
+    st = env.state.clone()
+    st.positions = torch.zeros(2, 4, 2)
+    with pytest.raises(ValueError, match="positions"):
+        env.set_state(st)

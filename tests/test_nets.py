@@ -1,0 +1,99 @@
+"""Stacked networks equal S separate nn.Linear networks; per-stack clipping equals per-net clipping."""
+
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from flockrl.nets import StackedLinear, StackedMLP, clip_grad_norm_per_stack_
+
+
+def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Stack slice (w: (in, out), b: (1, out)) as nn.functional.linear."""
+    return F.linear(x, w.T, b[0])
+
+
+def test_stacked_linear_matches_per_stack_linear():
+    torch.manual_seed(0)
+    layer = StackedLinear(3, 4, 5)
+    x = torch.randn(3, 7, 4)
+    y = layer(x)
+    assert y.shape == (3, 7, 5)
+    for s in range(3):
+        torch.testing.assert_close(y[s], _linear(x[s], layer.weight[s], layer.bias[s]))
+
+
+def test_stacked_linear_init_bound_and_seed():
+    torch.manual_seed(1)
+    a = StackedLinear(4, 16, 8)
+    torch.manual_seed(1)
+    b = StackedLinear(4, 16, 8)
+    torch.testing.assert_close(a.weight, b.weight, rtol=0, atol=0)
+    bound = 1 / math.sqrt(16)
+    assert a.weight.abs().max() <= bound and a.bias.abs().max() <= bound
+    assert a.weight.abs().max() > 0.8 * bound  # really uniform on the full range
+    assert not torch.equal(a.weight[0], a.weight[1])  # independent draws per stack
+    assert a.weight.shape == (4, 16, 8) and a.bias.shape == (4, 1, 8)
+
+
+def test_stacked_mlp_structure_and_forward():
+    torch.manual_seed(2)
+    net = StackedMLP(2, 6, 3, hidden=64, n_layers=3, out_act="tanh")
+    dims = [(layer.in_dim, layer.out_dim) for layer in net.layers]
+    assert dims == [(6, 64), (64, 64), (64, 3)]  # openai/maddpg mlp_model reading
+    x = torch.randn(2, 5, 6)
+    y = net(x)
+    for s in range(2):
+        h = x[s]
+        for i, layer in enumerate(net.layers):
+            h = _linear(h, layer.weight[s], layer.bias[s])
+            h = torch.relu(h) if i < 2 else torch.tanh(h)
+        torch.testing.assert_close(y[s], h)
+    critic = StackedMLP(2, 6, 1, hidden=8, n_layers=2, out_act=None)
+    assert len(critic.layers) == 2 and critic(x).shape == (2, 5, 1)
+    with pytest.raises(ValueError, match="out_act"):
+        StackedMLP(1, 2, 2, out_act="sigmoid")
+
+
+def test_clip_grad_norm_per_stack_equals_separate_networks():
+    torch.manual_seed(3)
+    net = StackedMLP(3, 4, 2, hidden=8)
+    x, target = torch.randn(3, 10, 4), torch.randn(3, 10, 2)
+    # Scale stack 2's loss down so that it stays under the threshold (unclipped).
+    scale = torch.tensor([1.0, 5.0, 1e-4]).view(3, 1, 1)
+    ((net(x) - target).square() * scale).sum().backward()
+
+    max_norm = 0.5
+    separate = []
+    for s in range(3):
+        mods = [nn.Linear(l.in_dim, l.out_dim) for l in net.layers]
+        with torch.no_grad():
+            for m, l in zip(mods, net.layers):
+                m.weight.copy_(l.weight[s].T)
+                m.bias.copy_(l.bias[s, 0])
+        h = x[s]
+        for i, m in enumerate(mods):
+            h = m(h) if i == len(mods) - 1 else torch.relu(m(h))
+        ((h - target[s]).square() * scale[s]).sum().backward()
+        params = [p for m in mods for p in m.parameters()]
+        norm = torch.nn.utils.clip_grad_norm_(params, max_norm)
+        separate.append((mods, norm))
+
+    norms = clip_grad_norm_per_stack_(net.parameters(), max_norm)
+    for s, (mods, norm) in enumerate(separate):
+        torch.testing.assert_close(norms[s], norm)
+        for m, l in zip(mods, net.layers):
+            torch.testing.assert_close(l.weight.grad[s], m.weight.grad.T)
+            torch.testing.assert_close(l.bias.grad[s, 0], m.bias.grad)
+    assert norms[0] > max_norm and norms[2] < max_norm  # both branches exercised
+    total = sum(l.weight.grad[2].square().sum() + l.bias.grad[2].square().sum() for l in net.layers)
+    torch.testing.assert_close(total.sqrt(), norms[2])  # unclipped stack untouched
+
+
+def test_clip_grad_norm_per_stack_rejects_mixed_stacks():
+    a, b = torch.zeros(2, 3, requires_grad=True), torch.zeros(3, 3, requires_grad=True)
+    a.grad, b.grad = torch.ones(2, 3), torch.ones(3, 3)
+    with pytest.raises(ValueError, match="leading stack"):
+        clip_grad_norm_per_stack_([a, b], 1.0)
