@@ -81,8 +81,10 @@ class FlockingConfig:
     """...and no later than this fraction."""
     obstacle_near_segment: float = 0.3
     """At least one obstacle lies within this distance of the segment, so the flock meets it."""
-    obstacle_min_separation: float = 0.3
-    """Minimum distance between obstacle centres."""
+    obstacle_min_separation: float = 0.9
+    """Minimum distance between obstacle centres. Above 2 * obstacle_zone an agent fits between
+    any two obstacles; at the 0.3 first specified, overlapping critical zones form walls across
+    the band that no flock can cross without hits (see docs/environment.md)."""
     obstacle_slot_clearance: float = 0.6
     """Minimum distance of an obstacle centre from every start and goal slot."""
     min_goal_distance: float = 2.0

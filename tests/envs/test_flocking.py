@@ -177,26 +177,43 @@ def test_seeding_is_deterministic() -> None:
     assert not torch.equal(a, c)
 
 
-def test_obstacle_band_constraints_default_config() -> None:
-    cfg = FlockingConfig()
+def _band_coords(env: FlockingEnv) -> tuple[torch.Tensor, torch.Tensor]:
+    """Projection fraction t along start->goal and lateral distance of every obstacle, (E, M)."""
+    s = env.state
+    length = s.goal.norm(dim=-1, keepdim=True)
+    u = s.goal / length
+    t = (s.obstacles * u[:, None]).sum(-1) / length
+    lat = (s.obstacles[..., 0] * u[:, None, 1] - s.obstacles[..., 1] * u[:, None, 0]).abs()
+    return t, lat
+
+
+def _clearances(env: FlockingEnv) -> tuple[torch.Tensor, torch.Tensor]:
+    s, e = env.state, env.num_envs
+    slots = torch.cat([env.offsets.expand(e, -1, -1), s.goal[:, None] + env.offsets], 1)
+    clear = torch.cdist(s.obstacles, slots).amin((1, 2))
+    sep = (torch.cdist(s.obstacles, s.obstacles) + torch.eye(env.n_obstacles) * 9).amin((1, 2))
+    return clear, sep
+
+
+@pytest.mark.parametrize("min_sep", [0.3, 0.9])
+def test_obstacle_band_constraints(min_sep: float) -> None:
+    cfg = FlockingConfig(obstacle_min_separation=min_sep)
     env = FlockingEnv(cfg, num_envs=512)
     env.reset(seed=0)
-    s = env.state
-    goal = s.goal
-    assert (goal.norm(dim=-1) >= cfg.min_goal_distance - 1e-5).all()
-    L = goal.norm(dim=-1, keepdim=True)
-    u = goal / L
-    t = (s.obstacles * u[:, None]).sum(-1) / L
-    lat = (s.obstacles[..., 0] * u[:, None, 1] - s.obstacles[..., 1] * u[:, None, 0]).abs()
-    assert (t >= cfg.obstacle_band_start - 1e-4).all() and (t <= cfg.obstacle_band_end + 1e-4).all()
-    assert (lat <= cfg.obstacle_band + 1e-4).all()
-    assert (lat.min(1).values <= cfg.obstacle_near_segment + 1e-4).all(), "flock meets an obstacle"
-    slots = torch.cat([env.offsets.expand(512, -1, -1), goal[:, None] + env.offsets], 1)
-    clear = torch.cdist(s.obstacles, slots).amin((1, 2))
-    sep = torch.cdist(s.obstacles, s.obstacles) + torch.eye(10) * 9
-    # the greedy sampler meets the clearances in (nearly) every world
-    assert (clear >= cfg.obstacle_slot_clearance - 1e-4).float().mean() > 0.99
-    assert (sep.amin((1, 2)) >= cfg.obstacle_min_separation - 1e-4).float().mean() > 0.99
+    assert (env.state.goal.norm(dim=-1) >= cfg.min_goal_distance - 1e-5).all()
+    t, lat = _band_coords(env)
+    in_band = (t >= cfg.obstacle_band_start - 1e-4) & (t <= cfg.obstacle_band_end + 1e-4) & (
+        lat <= cfg.obstacle_band + 1e-4)
+    # the first obstacle always lies on the flock's path
+    assert in_band[:, 0].all() and (lat[:, 0] <= cfg.obstacle_near_segment + 1e-4).all()
+    clear, sep = _clearances(env)
+    assert (clear >= cfg.obstacle_slot_clearance - 1e-4).float().mean() > 0.97
+    if min_sep == 0.3:  # dense: the band holds all ten
+        assert in_band.float().mean() > 0.99
+        assert (sep >= min_sep - 1e-4).float().mean() > 0.99
+    else:  # default: the band fills up to its capacity, the rest spill over the arena
+        assert 3.0 < in_band.float().sum(1).mean() < 9.0
+        assert (sep >= min_sep - 1e-4).float().mean() > 0.85
 
 
 def test_uniform_layout_spreads_obstacles() -> None:

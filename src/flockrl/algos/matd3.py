@@ -315,7 +315,7 @@ class MATD3:
             "actor_loss": self._last_actor_loss,
             "q_mean": q[0].mean(1),
             "target_mean": y.mean(1),
-            "td_abs": (q - y).abs_()[0],
+            "td_abs": (q - y).abs_().amax(0),
             "actor_updated": actor_updated,
         }
 

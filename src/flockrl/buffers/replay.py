@@ -249,19 +249,28 @@ class ReplayBuffer:
             mass = (strata + u) * (total / b)  # one uniform draw per segment of [0, total)
             # Round-off guard (belt and braces: find() never enters empty subtrees).
             idx = self.tree.find(mass).clamp_(max=self.size - 1)
-            prob = self.tree.leaves().gather(1, idx) / total  # P_i(j), (N, B)
+            prob = self.tree.leaf_values(idx) / total  # P_i(j), (N, B)
             weights = (prob * self.size).pow(-beta)
             weights = (weights / weights.amax(dim=1, keepdim=True)).to(torch.float32)
 
-        # Agent i's joint transitions: advanced indexing over the slot axis.
+        # Agent i's joint transitions. index_select on the flattened slot index is
+        # several times faster than advanced indexing `self.obs[idx]`.
+        flat_idx = idx.reshape(-1)
+        joint = (n, b, n)
+
+        def rows(storage: torch.Tensor) -> torch.Tensor:
+            return storage.index_select(0, flat_idx).view(*joint, storage.shape[-1])
+
+        # Own reward / flag of agent i: element (idx[i, b], i) of the (capacity, N) table.
+        own = idx * n + self._agent_ids
         return ReplaySample(
             indices=idx,
             weights=weights,
-            obs=self.obs[idx],  # (N, B, N, obs_dim)
-            actions=self.actions[idx],
-            rewards=self.rewards[idx, self._agent_ids],  # own reward: rewards[idx[i], i]
-            next_obs=self.next_obs[idx],
-            terminated=self.terminated[idx, self._agent_ids],
+            obs=rows(self.obs),  # (N, B, N, obs_dim)
+            actions=rows(self.actions),
+            rewards=self.rewards.take(own),  # (N, B)
+            next_obs=rows(self.next_obs),
+            terminated=self.terminated.take(own),
         )
 
     # ------------------------------------------------------------- priorities

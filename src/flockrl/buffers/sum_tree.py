@@ -80,8 +80,8 @@ class SumTree:
         self.padded = 1 << (self.capacity - 1).bit_length()  # P
         self.depth = self.padded.bit_length() - 1  # log2(P)
         self.tree = torch.zeros(self.n_trees, 2 * self.padded, dtype=torch.float64, device=self.device)
-        # Row offsets into the flattened tree: 1-D indexing is cheaper than
-        # 2-D advanced indexing and lets children be read as (left, right) pairs.
+        # Row offsets into the flattened tree: 1-D take()/index_put_() on flat
+        # positions is several times cheaper than 2-D advanced indexing.
         self._row_offset = (
             torch.arange(self.n_trees, device=self.device, dtype=torch.long) * 2 * self.padded
         ).unsqueeze(1)
@@ -94,6 +94,10 @@ class SumTree:
     def leaves(self) -> torch.Tensor:
         """Leaf values, ``(n_trees, capacity)`` float64 (a view, do not write to it)."""
         return self.tree[:, self.padded : self.padded + self.capacity]
+
+    def leaf_values(self, indices: torch.Tensor) -> torch.Tensor:
+        """Values of leaves ``indices`` (``(n_trees, B)`` long) per tree, ``(n_trees, B)`` float64."""
+        return self.tree.view(-1).take(indices + (self.padded + self._row_offset))
 
     # ---------------------------------------------------------------- updates
     def _check_batch(self, name: str, t: torch.Tensor) -> None:
@@ -128,17 +132,17 @@ class SumTree:
         indices, priorities = _dedupe_keep_last(indices, priorities)
 
         flat = self.tree.view(-1)
-        pairs = self.tree.view(-1, 2)  # row r*P + i holds the children (2i, 2i+1) of node i of tree r
         off = self._row_offset
-        node = indices + self.padded
-        flat[node + off] = priorities
+        pos = indices + (self.padded + off)  # flat positions of the leaves
+        flat.index_put_((pos,), priorities)
         # Walk up one level at a time, recomputing each touched parent from
         # its two children. Duplicate parents all receive the same value, and
         # recomputation (instead of adding deltas) means no accumulated error.
-        half_off = off // 2
+        node = indices + self.padded
         for _ in range(self.depth):
             node = node >> 1
-            flat[node + off] = pairs[node + half_off].sum(dim=-1)
+            left = 2 * node + off  # flat position of the left child
+            flat.index_put_((node + off,), flat.take(left) + flat.take(left + 1))
 
     # ----------------------------------------------------------------- search
     @torch.no_grad()
@@ -160,13 +164,14 @@ class SumTree:
         """
         self._check_batch("mass", mass)
         mass = mass.to(device=self.device, dtype=torch.float64).clamp(min=0.0)
-        pairs = self.tree.view(-1, 2)
-        half_off = self._row_offset // 2
+        flat = self.tree.view(-1)
+        off = self._row_offset
         node = torch.ones_like(mass, dtype=torch.long)
         for _ in range(self.depth):
-            children = pairs[node + half_off]  # (n_trees, B, 2)
-            left, right = children[..., 0], children[..., 1]
-            go_right = (mass >= left) & (right > 0)
+            # 1-D take() on precomputed flat positions is the cheapest gather in torch.
+            left_pos = 2 * node + off
+            left = flat.take(left_pos)
+            go_right = (mass >= left) & (flat.take(left_pos + 1) > 0)
             mass = torch.where(go_right, mass - left, mass)
             node = 2 * node + go_right
         return node - self.padded

@@ -123,14 +123,21 @@ class FlockingEnv:
         first = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         return cand[torch.arange(n, device=self.device), first]
 
-    def _sample_obstacles(self, goal: torch.Tensor, k: int = 128) -> torch.Tensor:
-        """(n, M, 2) obstacle centres: k candidates per obstacle, accepted greedily in order."""
+    def _sample_obstacles(self, goal: torch.Tensor, k: int = 64, k_spill: int = 64) -> torch.Tensor:
+        """(n, M, 2) obstacle centres: candidates per obstacle, accepted greedily in order.
+
+        With the band layout the first ``k`` candidates of each obstacle lie in the band and the
+        last ``k_spill`` anywhere in the arena: an obstacle goes into the band while the band has
+        room for it at the minimum separation, and spills over the arena otherwise.
+        """
         c = self.config
         n, m = goal.shape[0], c.n_obstacles
         if m == 0:
             return torch.zeros(n, 0, 2, device=self.device)
+        lim = self._half - c.obstacle_radius
+        spill = (self._uniform(n, m, k_spill, 2) * 2 - 1) * lim
         if c.obstacle_layout == "uniform":
-            cand = (self._uniform(n, m, k, 2) * 2 - 1) * (self._half - c.obstacle_radius)
+            cand = torch.cat([(self._uniform(n, m, k, 2) * 2 - 1) * lim, spill], dim=2)
         else:
             seg = goal  # start is the origin
             length = seg.norm(dim=-1, keepdim=True).clamp_min(1e-6)
@@ -138,10 +145,13 @@ class FlockingEnv:
             nrm = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
             t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * self._uniform(n, m, k)
             lat = (self._uniform(n, m, k) * 2 - 1) * c.obstacle_band
+            # the first obstacle sits close to the path, so the flock meets at least one
             lat[:, 0] = lat[:, 0] * (c.obstacle_near_segment / max(c.obstacle_band, 1e-9))
-            cand = (t * length[:, :, None])[..., None] * u[:, None, None] + lat[..., None] * nrm[:, None, None]
-            cand = torch.maximum(torch.minimum(cand, self._half - c.obstacle_radius),
-                                 -(self._half - c.obstacle_radius))
+            band = (t * length[:, :, None])[..., None] * u[:, None, None] + lat[..., None] * nrm[:, None, None]
+            band = torch.maximum(torch.minimum(band, lim), -lim)
+            cand = torch.cat([band, spill], dim=2)
+            cand[:, 0, k:] = band[:, 0, :k_spill]  # the path obstacle never spills
+        k = cand.shape[2]
         slots = torch.cat([self.offsets.expand(n, -1, -1), goal[:, None] + self.offsets], dim=1)  # (n, 2N, 2)
         clear = torch.cdist(cand.reshape(n, m * k, 2), slots).amin(-1).reshape(n, m, k)
         deficit = (c.obstacle_slot_clearance - clear).clamp_min(0)  # violation of the slot clearance
@@ -208,6 +218,25 @@ class FlockingEnv:
         self.state = WorldState(**new).clone()
         self._init_tracking(torch.ones(e, dtype=torch.bool, device=self.device))
         return self._observe(self.state)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        """Everything needed to continue exactly where the worlds are (tensors only)."""
+        out = {f"state.{f.name}": getattr(self.state, f.name).clone() for f in fields(WorldState)}
+        out.update(ep_parts=self._ep_parts.clone(), ep_events=self._ep_events.clone(),
+                   in_sep=self._in_sep.clone(), in_obs=self._in_obs.clone(),
+                   broken=self._broken.clone(), generator=self.generator.get_state())
+        return out
+
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
+        """Restore a :meth:`state_dict` of an env with the same config and num_envs."""
+        if tuple(d["ep_parts"].shape) != tuple(self._ep_parts.shape):
+            raise ValueError(f"env state is for shape {tuple(d['ep_parts'].shape)} "
+                             f"(num_envs, n_agents, 4), this env has {tuple(self._ep_parts.shape)}")
+        self.state = WorldState(**{f.name: d[f"state.{f.name}"].to(self.device).clone()
+                                   for f in fields(WorldState)})
+        for name in ("ep_parts", "ep_events", "in_sep", "in_obs", "broken"):
+            setattr(self, f"_{name}", d[name].to(self.device).clone())
+        self.generator.set_state(d["generator"])
 
     @property
     def goal_slots(self) -> torch.Tensor:

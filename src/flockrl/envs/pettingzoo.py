@@ -83,19 +83,32 @@ class FlockingParallelEnv(ParallelEnv):
         return dict(zip(self.agents, obs)), {a: {} for a in self.agents}
 
     def _fill_actions(self, actions: dict[str, Any]) -> None:
-        if len(actions) != len(self.agents) or not all(a in actions for a in self.agents):
-            missing = [a for a in self.agents if a not in actions]
-            extra = [a for a in actions if a not in self._index]
-            raise ValueError(f"actions must have one entry per live agent: missing {missing}, "
-                             f"unknown {extra}")
-        for agent, act in actions.items():
-            a = np.asarray(act, dtype=np.float32)
-            if a.shape != (2,):
-                raise ValueError(f"action of {agent} must have shape (2,), got {a.shape}")
-            self._actions[0, self._index[agent]] = a
-        if not np.isfinite(self._actions).all():
-            bad = [ag for ag, i in self._index.items() if not np.isfinite(self._actions[0, i]).all()]
+        """Copy the action dict into the (1, N, 2) buffer; ValueError naming a bad agent."""
+        try:
+            arr = np.asarray([actions[a] for a in self.agents], dtype=np.float32)
+        except (KeyError, ValueError, TypeError):
+            arr = None
+        if arr is None or arr.shape != self._actions.shape[1:] or len(actions) != len(self.agents):
+            self._reject(actions)
+        if not np.isfinite(arr).all():
+            bad = [a for a, row in zip(self.agents, arr) if not np.isfinite(row).all()]
             raise ValueError(f"actions of {bad} contain NaN or inf")
+        self._actions[0] = arr
+
+    def _reject(self, actions: dict[str, Any]) -> None:
+        missing = [a for a in self.agents if a not in actions]
+        unknown = [a for a in actions if a not in self.agents]
+        if missing or unknown:
+            raise ValueError(f"actions must have one entry per live agent: missing {missing}, "
+                             f"unknown {unknown}")
+        for agent, act in actions.items():
+            try:
+                shape = np.asarray(act, dtype=np.float32).shape
+            except (ValueError, TypeError) as err:
+                raise ValueError(f"action of {agent} is not a float array: {err}") from None
+            if shape != (2,):
+                raise ValueError(f"action of {agent} must have shape (2,), got {shape}")
+        raise ValueError("malformed action dict")  # unreachable in practice
 
     def step(self, actions: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, float],
                                                      dict[str, bool], dict[str, bool], dict[str, dict]]:
@@ -110,7 +123,7 @@ class FlockingParallelEnv(ParallelEnv):
         agents = self.agents
         parts = info["reward_parts"][0].tolist()  # N lists of 4
         ev = info["events"]
-        counts = {k: int(ev[k][0]) for k in EVENTS}
+        counts = {k: int(ev[k]) for k in EVENTS}  # (1,) tensors
         infos = {a: {**dict(zip(PARTS, p)), **counts} for a, p in zip(agents, parts)}
         done_t, done_u = bool(term[0]), bool(trunc[0])
         rewards = dict(zip(agents, rew[0].tolist()))

@@ -1,0 +1,64 @@
+"""Frames and GIFs: shapes, content, and the episode recorder."""
+
+from __future__ import annotations
+
+import imageio.v3 as iio
+import numpy as np
+import torch
+
+from flockrl.config import FlockingConfig
+from flockrl.envs import FlockingEnv
+from flockrl.render import Renderer, record_episode, render_frame, state_before_reset
+
+
+def test_render_frame_shape_and_content() -> None:
+    env = FlockingEnv(FlockingConfig(n_agents=5, n_obstacles=3), num_envs=2)
+    env.reset(seed=0)
+    trails = []
+    for _ in range(3):
+        env.step(torch.ones(2, 5, 2))
+        trails.append(env.state.positions[1].clone())
+    frame = render_frame(env.state, env.config, env.offsets, env.adjacency, world=1,
+                         size=(320, 208), trails=trails)
+    assert frame.shape == (208, 320, 3) and frame.dtype == np.uint8
+    assert len(np.unique(frame.reshape(-1, 3), axis=0)) > 20
+    # a reused renderer draws the new state, not the old one
+    r = Renderer(env.config, env.offsets, env.adjacency, size=(320, 208))
+    a = r.draw(env.state, world=0)
+    env.step(torch.ones(2, 5, 2))
+    assert not np.array_equal(a, r.draw(env.state, world=0))
+    r.close()
+
+
+def test_state_before_reset_is_exact() -> None:
+    env = FlockingEnv(FlockingConfig(n_agents=3, n_obstacles=2, max_steps=2), num_envs=1)
+    env.reset(seed=1)
+    env.step(torch.zeros(1, 3, 2))
+    before = env.state.clone()
+    want = before.clone()
+    _, _, _, trunc, info = env.step(torch.full((1, 3, 2), 0.5))
+    assert bool(trunc[0])  # env.state is already the next episode's
+    shown = state_before_reset(before, info["final_obs"])
+    assert int(shown.step[0]) == 2
+    torch.testing.assert_close(shown.goal, want.goal)
+    torch.testing.assert_close(shown.obstacles, want.obstacles)
+    assert not torch.equal(shown.positions, want.positions)
+
+
+def test_record_episode_writes_gif(tmp_path) -> None:
+    cfg = FlockingConfig(n_agents=3, n_obstacles=2, max_steps=5)
+    env = FlockingEnv(cfg, num_envs=2)
+    path = tmp_path / "ep.gif"
+
+    def policy(obs: torch.Tensor) -> torch.Tensor:
+        return obs[..., 4:6].clamp(-1, 1)  # towards the own slot
+
+    m = record_episode(env, policy, path, seed=3, world=1, fps=5, size=(240, 156))
+    frames = iio.imread(path, index=None)
+    assert frames.shape[0] == cfg.max_steps + 1 == m["frames"]
+    assert frames.shape[1:3] == (156, 240)
+    assert m["length"] == cfg.max_steps and m["path"] == str(path)
+    assert set(m["reward_parts"]) == {"goal", "comm", "obstacle", "separation"}
+    assert abs(sum(m["reward_parts"].values()) - m["return"]) < 1e-3
+    assert len(m["returns"]) == cfg.n_agents and isinstance(m["collisions"], int)
+    assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
