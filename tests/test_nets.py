@@ -1,4 +1,4 @@
-"""Stacked networks equal S separate nn.Linear networks; per-stack clipping equals per-net clipping."""
+"""Stacked networks equal S separate nn.Linear networks; per-stack clipping equals per-net one."""
 
 import math
 
@@ -7,7 +7,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from flockrl.nets import StackedLinear, StackedMLP, clip_grad_norm_per_stack_
+from flockrl.nets import (
+    StackedLinear,
+    StackedMLP,
+    clip_grad_norm_per_stack_,
+    mlp_forward_shared_input,
+    stacked_linear,
+)
 
 
 def _linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -68,11 +74,11 @@ def test_clip_grad_norm_per_stack_equals_separate_networks():
     max_norm = 0.5
     separate = []
     for s in range(3):
-        mods = [nn.Linear(l.in_dim, l.out_dim) for l in net.layers]
+        mods = [nn.Linear(layer.in_dim, layer.out_dim) for layer in net.layers]
         with torch.no_grad():
-            for m, l in zip(mods, net.layers):
-                m.weight.copy_(l.weight[s].T)
-                m.bias.copy_(l.bias[s, 0])
+            for m, lin in zip(mods, net.layers):
+                m.weight.copy_(lin.weight[s].T)
+                m.bias.copy_(lin.bias[s, 0])
         h = x[s]
         for i, m in enumerate(mods):
             h = m(h) if i == len(mods) - 1 else torch.relu(m(h))
@@ -84,11 +90,13 @@ def test_clip_grad_norm_per_stack_equals_separate_networks():
     norms = clip_grad_norm_per_stack_(net.parameters(), max_norm)
     for s, (mods, norm) in enumerate(separate):
         torch.testing.assert_close(norms[s], norm)
-        for m, l in zip(mods, net.layers):
-            torch.testing.assert_close(l.weight.grad[s], m.weight.grad.T)
-            torch.testing.assert_close(l.bias.grad[s, 0], m.bias.grad)
+        for m, lin in zip(mods, net.layers):
+            torch.testing.assert_close(lin.weight.grad[s], m.weight.grad.T)
+            torch.testing.assert_close(lin.bias.grad[s, 0], m.bias.grad)
     assert norms[0] > max_norm and norms[2] < max_norm  # both branches exercised
-    total = sum(l.weight.grad[2].square().sum() + l.bias.grad[2].square().sum() for l in net.layers)
+    total = sum(
+        lin.weight.grad[2].square().sum() + lin.bias.grad[2].square().sum() for lin in net.layers
+    )
     torch.testing.assert_close(total.sqrt(), norms[2])  # unclipped stack untouched
 
 
@@ -97,3 +105,29 @@ def test_clip_grad_norm_per_stack_rejects_mixed_stacks():
     a.grad, b.grad = torch.ones(2, 3), torch.ones(3, 3)
     with pytest.raises(ValueError, match="leading stack"):
         clip_grad_norm_per_stack_([a, b], 1.0)
+
+
+@pytest.mark.parametrize("out_dim", [1, 2, 9])
+def test_stacked_linear_narrow_kernels_forward_and_gradients(out_dim):
+    """The narrow-output path (custom backward) matches baddbmm's values and gradients."""
+    torch.manual_seed(4)
+    x = torch.randn(3, 5, 4, dtype=torch.double, requires_grad=True)
+    w = torch.randn(3, 4, out_dim, dtype=torch.double, requires_grad=True)
+    b = torch.randn(3, 1, out_dim, dtype=torch.double, requires_grad=True)
+    torch.testing.assert_close(stacked_linear(x, w, b), torch.baddbmm(b, x, w))
+    assert torch.autograd.gradcheck(stacked_linear, (x, w, b))
+
+
+@pytest.mark.parametrize("n_layers", [1, 3])
+def test_mlp_forward_shared_input_equals_repeated_input(n_layers):
+    torch.manual_seed(5)
+    net = StackedMLP(2 * 3, 7, 1, hidden=16, n_layers=n_layers)  # 2 copies x 3 groups
+    x = torch.randn(3, 4, 7)
+    y = mlp_forward_shared_input(x, net.layer_params(), 2)
+    torch.testing.assert_close(y, net(x.repeat(2, 1, 1)))
+    y.square().sum().backward()
+    grads = [p.grad.clone() for p in net.parameters()]
+    net.zero_grad()
+    net(x.repeat(2, 1, 1)).square().sum().backward()
+    for g, p in zip(grads, net.parameters()):
+        torch.testing.assert_close(g, p.grad)

@@ -90,11 +90,12 @@ class PotentialFieldController:
 
         if m:
             ob = obs[..., 6 + 2 * (n - 1):].unflatten(-1, (m, 2))  # (.., N, M, 2) to the obstacles
-            own = self._repulsion(ob, v_des)  # (.., N, 2)
+            heading = shared  # one heading for all, so every agent slides the same way round
+            own = self._repulsion(ob, heading)  # (.., N, 2)
             # every other agent's obstacle vectors follow from the own ones and its relative
             # position, so each agent can steer the whole diamond around what the flock faces
             ob_others = ob.unsqueeze(-3) - rel.unsqueeze(-2)  # (.., N, N-1, M, 2)
-            flock = (own + self._repulsion(ob_others, v_des.unsqueeze(-2)).sum(-2)) / n
+            flock = (own + self._repulsion(ob_others, heading.unsqueeze(-2)).sum(-2)) / n
             v_des = v_des + g.flock_gain * flock + g.own_gain * own
 
         dn = rel.norm(dim=-1, keepdim=True).clamp_min(1e-6)

@@ -20,7 +20,14 @@ from typing import Literal
 import torch
 from torch import nn
 
-__all__ = ["StackedLinear", "StackedMLP", "clip_grad_norm_per_stack_", "mlp_forward"]
+__all__ = [
+    "StackedLinear",
+    "StackedMLP",
+    "clip_grad_norm_per_stack_",
+    "mlp_forward",
+    "mlp_forward_shared_input",
+    "stacked_linear",
+]
 
 OutAct = Literal["tanh"] | None
 
@@ -59,10 +66,59 @@ class StackedLinear(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``x``: ``(n_stacks, B, in_dim)`` -> ``(n_stacks, B, out_dim)``."""
-        return torch.baddbmm(self.bias, x, self.weight)
+        return stacked_linear(x, self.weight, self.bias)
 
     def extra_repr(self) -> str:
         return f"n_stacks={self.n_stacks}, in_dim={self.in_dim}, out_dim={self.out_dim}"
+
+
+# Output widths up to this use the transposed kernels of _NarrowLinear (measured 3-14x
+# faster than baddbmm's for the critics' 64 -> 1 and the actors' 64 -> 2 layers).
+NARROW_MAX = 8
+
+
+class _NarrowLinear(torch.autograd.Function):
+    """``y = x @ W + b`` for a narrow output (``out_dim <= NARROW_MAX``), with fast kernels.
+
+    BLAS handles ``(B, in) @ (in, 1 or 2)`` -- a GEMM with a tiny ``N`` -- poorly, and
+    so do the default backward GEMMs (``x^T g`` with tiny ``N``, ``g W^T`` with ``K = 1``).
+    The same products computed with the small dimension as ``M`` (``W^T x^T``, ``g^T x``)
+    and a broadcast multiply for the rank-1 case are much faster; results are identical
+    up to float rounding.
+    """
+
+    @staticmethod
+    def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        # (S, out, in) @ (S, in, B) -> (S, out, B), returned as (S, B, out).
+        y_t = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2), x.transpose(1, 2))
+        return y_t.transpose(1, 2).contiguous()
+
+    @staticmethod
+    def setup_context(ctx, inputs, output) -> None:
+        x, w, _ = inputs
+        ctx.save_for_backward(x, w)
+
+    @staticmethod
+    def backward(ctx, g: torch.Tensor):
+        x, w = ctx.saved_tensors
+        dx = dw = db = None
+        if ctx.needs_input_grad[0]:
+            if w.shape[-1] == 1:  # rank-1 update: an outer product, not a K=1 GEMM
+                dx = g * w.transpose(1, 2)
+            else:
+                dx = torch.bmm(g, w.transpose(1, 2))
+        if ctx.needs_input_grad[1]:
+            dw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)  # (S, in, out)
+        if ctx.needs_input_grad[2]:
+            db = g.sum(1, keepdim=True)
+        return dx, dw, db
+
+
+def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels."""
+    if w.shape[-1] <= NARROW_MAX:
+        return _NarrowLinear.apply(x, w, b)
+    return torch.baddbmm(b, x, w)
 
 
 def mlp_forward(
@@ -83,16 +139,54 @@ def mlp_forward(
     """
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
-        x = torch.baddbmm(b, x, w)
+        x = stacked_linear(x, w, b)
         if i < last:
             # In place: baddbmm's backward does not need its output, relu's needs
             # only its own output, so this saves one allocation per layer.
             x = torch.relu_(x)
+    return _out_activation(x, out_act)
+
+
+def _out_activation(x: torch.Tensor, out_act: OutAct) -> torch.Tensor:
     if out_act == "tanh":
-        x = torch.tanh(x)
-    elif out_act is not None:
+        return torch.tanh(x)
+    if out_act is not None:
         raise ValueError(f"out_act must be 'tanh' or None, got {out_act!r}")
     return x
+
+
+def mlp_forward_shared_input(
+    x: torch.Tensor,
+    layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
+    n_copies: int,
+    out_act: OutAct = None,
+) -> torch.Tensor:
+    """Stacked MLP whose ``n_copies * G`` stacks read ``G`` inputs, ``n_copies`` stacks each.
+
+    Stack ``c * G + g`` (copy-major, e.g. twin critic ``c`` of agent ``g``) reads ``x[g]``.
+    Rather than copying ``x`` ``n_copies`` times, the first layers of the copies are
+    fused into one wider matmul ``(G, R, in) @ (G, in, n_copies * H)`` and only its
+    (smaller) output is rearranged; measured 10-30% faster for the twin critics.
+
+    Args:
+        x: ``(G, R, in_dim)``.
+        layers: per-layer ``(weight (n_copies*G, in, out), bias (n_copies*G, 1, out))``.
+        n_copies: stacks per input (e.g. critics per agent).
+        out_act: as in :func:`mlp_forward`.
+
+    Returns:
+        ``(n_copies * G, R, out_dim)``, identical (up to rounding) to
+        ``mlp_forward(x.repeat(n_copies, 1, 1), layers, out_act)``.
+    """
+    if n_copies == 1:
+        return mlp_forward(x, layers, out_act)
+    (w, b), rest = layers[0], layers[1:]
+    k, (g, r, d), h = n_copies, x.shape, w.shape[-1]
+    w_fused = w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
+    b_fused = b.view(k, g, 1, h).permute(1, 2, 0, 3).reshape(g, 1, k * h)
+    y = torch.baddbmm(b_fused, x, w_fused)  # (G, R, K*H)
+    y = y.view(g, r, k, h).permute(2, 0, 1, 3).reshape(k * g, r, h)
+    return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
 
 
 class StackedMLP(nn.Module):

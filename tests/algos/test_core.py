@@ -9,8 +9,10 @@ def test_td_target_twin_min_and_terminal_mask():
     rewards = torch.tensor([[1.0, 2.0], [-1.0, 0.5]])  # (N=2, B=2)
     terminated = torch.tensor([[0.0, 1.0], [0.0, 0.0]])
     next_q = torch.tensor(
-        [[[10.0, 7.0], [3.0, -2.0]],  # critic 1
-         [[4.0, 9.0], [5.0, -6.0]]]  # critic 2
+        [
+            [[10.0, 7.0], [3.0, -2.0]],  # critic 1
+            [[4.0, 9.0], [5.0, -6.0]],
+        ]  # critic 2
     )  # (K=2, N=2, B=2)
     y = td_target(rewards, terminated, next_q, gamma=0.5)
     expected = torch.tensor([[1.0 + 0.5 * 4.0, 2.0], [-1.0 + 0.5 * 3.0, 0.5 + 0.5 * -6.0]])

@@ -13,13 +13,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from flockrl.algos import MADDPG, MATD3, MATD3Config, make_learner, maddpg_config
+from flockrl.algos import MADDPG, MATD3, MATD3Config, maddpg_config, make_learner
 from flockrl.nets import clip_grad_norm_per_stack_
 
 # Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
 Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
 
-N, B, O, A = 2, 3, 3, 2
+N, B, O, A = 2, 3, 3, 2  # noqa: E741 -- agents, batch, obs, act sizes
 
 
 def make_batch(n=N, b=B, o=O, a=A, seed=0):
@@ -32,7 +32,8 @@ def make_batch(n=N, b=B, o=O, a=A, seed=0):
         rewards=torch.randn(n, b, generator=g),
         next_obs=torch.randn(n, b, n, o, generator=g),
         terminated=torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])[:n, :b]
-        if (n, b) == (N, B) else (torch.rand(n, b, generator=g) < 0.3).float(),
+        if (n, b) == (N, B)
+        else (torch.rand(n, b, generator=g) < 0.3).float(),
     )
 
 
@@ -71,19 +72,32 @@ def hand_update(learner, batch, noise=None):
     out = {k: [] for k in ("critic_loss", "target_mean", "q_mean", "td_abs")}
     for i in range(n):
         a_next = torch.stack(
-            [hand_actor(learner, learner.actor_target, j, batch.next_obs[i, :, j]) for j in range(n)],
+            [
+                hand_actor(learner, learner.actor_target, j, batch.next_obs[i, :, j])
+                for j in range(n)
+            ],
             dim=1,
         )  # (B, N, A)
         if noise is not None:  # drawn as (N_j, N_i*B, A), see MATD3._target_actions
             eps = noise.view(n, n, -1, learner.act_dim)[:, i].transpose(0, 1)
-            a_next = (a_next + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(-1, 1)
-        q_next = torch.stack(
-            [hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
-             for k in range(cfg.n_critics)]
-        ).min(0).values
+            a_next = (a_next + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(
+                -1, 1
+            )
+        q_next = (
+            torch.stack(
+                [
+                    hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
+                    for k in range(cfg.n_critics)
+                ]
+            )
+            .min(0)
+            .values
+        )
         y = batch.rewards[i] + cfg.gamma * (1 - batch.terminated[i]) * q_next
-        qs = [hand_critic(learner, learner.critic, i, k, batch.obs[i], batch.actions[i])
-              for k in range(cfg.n_critics)]
+        qs = [
+            hand_critic(learner, learner.critic, i, k, batch.obs[i], batch.actions[i])
+            for k in range(cfg.n_critics)
+        ]
         out["critic_loss"].append(sum((batch.weights[i] * (q - y) ** 2).mean() for q in qs))
         out["target_mean"].append(y.mean())
         out["q_mean"].append(qs[0].mean())
@@ -180,12 +194,31 @@ def test_critic_grads_come_from_the_critic_loss_alone():
     torch.manual_seed(3)
     fresh = MADDPG(N, O, A)  # identical twin, never updated
     learner.update(batch)
-    q = torch.stack([hand_critic(fresh, fresh.critic, i, 0, batch.obs[i], batch.actions[i])
-                     for i in range(N)])
-    y = torch.stack([batch.rewards[i] + 0.95 * (1 - batch.terminated[i]) * hand_critic(
-        fresh, fresh.critic_target, i, 0, batch.next_obs[i], torch.stack(
-            [hand_actor(fresh, fresh.actor_target, j, batch.next_obs[i, :, j]) for j in range(N)], 1))
-        for i in range(N)]).detach()
+    q = torch.stack(
+        [hand_critic(fresh, fresh.critic, i, 0, batch.obs[i], batch.actions[i]) for i in range(N)]
+    )
+    y = torch.stack(
+        [
+            batch.rewards[i]
+            + 0.95
+            * (1 - batch.terminated[i])
+            * hand_critic(
+                fresh,
+                fresh.critic_target,
+                i,
+                0,
+                batch.next_obs[i],
+                torch.stack(
+                    [
+                        hand_actor(fresh, fresh.actor_target, j, batch.next_obs[i, :, j])
+                        for j in range(N)
+                    ],
+                    1,
+                ),
+            )
+            for i in range(N)
+        ]
+    ).detach()
     (batch.weights * (q - y) ** 2).mean(-1).sum().backward()
     clip_grad_norm_per_stack_(fresh.critic.parameters(), fresh.config.grad_clip)
     for mine, ref in zip(learner.critic.parameters(), fresh.critic.parameters()):
@@ -218,9 +251,11 @@ def test_polyak_targets_after_actor_step():
     prev = snapshot(learner)
     learner.update(make_batch())
     for name in ("actor", "critic"):
-        for p, t0, t in zip(getattr(learner, name).parameters(),
-                            prev[f"{name}_target"].parameters(),
-                            getattr(learner, f"{name}_target").parameters()):
+        for p, t0, t in zip(
+            getattr(learner, name).parameters(),
+            prev[f"{name}_target"].parameters(),
+            getattr(learner, f"{name}_target").parameters(),
+        ):
             torch.testing.assert_close(t, 0.7 * t0 + 0.3 * p)
 
 
@@ -310,9 +345,16 @@ def test_batch_shape_validation():
 
 
 def test_config_validation_and_factories():
-    for field, bad in [("gamma", 1.5), ("tau", 0.0), ("policy_delay", 0), ("n_critics", 1.5),
-                       ("target_noise", -0.1), ("lr_actor", 0.0), ("grad_clip", 0.0),
-                       ("share_params", 1)]:
+    for field, bad in [
+        ("gamma", 1.5),
+        ("tau", 0.0),
+        ("policy_delay", 0),
+        ("n_critics", 1.5),
+        ("target_noise", -0.1),
+        ("lr_actor", 0.0),
+        ("grad_clip", 0.0),
+        ("share_params", 1),
+    ]:
         with pytest.raises(ValueError, match=field):
             MATD3Config(**{field: bad})
     cfg = maddpg_config(lr_actor=1e-3)

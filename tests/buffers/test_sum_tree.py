@@ -77,7 +77,9 @@ def test_find_never_returns_zero_leaf_on_round_off():
     st = SumTree(1, 10, "cpu")
     st.update(torch.tensor([[0, 1, 2]]), torch.tensor([[0.1, 0.2, 0.3]], dtype=torch.float64))
     total = float(st.total()[0])
-    mass = torch.tensor([[total, total * (1 + 1e-15), total + 1.0, 1e9, -1.0, 0.0]], dtype=torch.float64)
+    mass = torch.tensor(
+        [[total, total * (1 + 1e-15), total + 1.0, 1e9, -1.0, 0.0]], dtype=torch.float64
+    )
     got = st.find(mass)
     assert got.tolist() == [[2, 2, 2, 2, 0, 0]]
     # A zero leaf in the middle is skipped even when the mass sits on its boundary.

@@ -51,7 +51,8 @@ def test_episode_end_and_agreement_with_batched_env() -> None:
     ref = FlockingEnv(cfg, num_envs=1)
     obs, _ = env.reset(seed=7)
     ref_obs = ref.reset(seed=7)
-    np.testing.assert_array_equal(np.stack([obs[a] for a in env.possible_agents]), ref_obs[0].numpy())
+    first = np.stack([obs[a] for a in env.possible_agents])
+    np.testing.assert_array_equal(first, ref_obs[0].numpy())
     rng = np.random.default_rng(0)
     for t in range(cfg.max_steps):
         acts = rng.uniform(-1, 1, size=(cfg.n_agents, 2)).astype(np.float32)

@@ -17,6 +17,14 @@ flattened into the batch axis. Internally both cases are handled by *groups*:
 
 MADDPG is this class with ``n_critics=1, policy_delay=1, target_noise=0``
 (see :mod:`flockrl.algos.maddpg`).
+
+Speed (measured with ``benchmarks/update_throughput.py``; the update is dominated
+by batched matmuls): the K critics of an agent share one fused first-layer matmul
+(:func:`~flockrl.nets.mlp_forward_shared_input`), narrow output layers use faster
+transposed kernels (:func:`~flockrl.nets.stacked_linear`), the actor loss evaluates
+only critic 1 with detached weights and reuses the critic input, and Adam is fused.
+``torch.compile`` of the update stages was tried and was ~10% *slower* on CPU (and
+took ~40 s to compile), so the update is plain eager PyTorch.
 """
 
 from __future__ import annotations
@@ -31,7 +39,12 @@ from typing import Any, ClassVar, Protocol
 import torch
 
 from flockrl.algos.core import polyak_update, smoothed_actions, td_target, weighted_mse
-from flockrl.nets import StackedMLP, clip_grad_norm_per_stack_, mlp_forward
+from flockrl.nets import (
+    StackedMLP,
+    clip_grad_norm_per_stack_,
+    mlp_forward,
+    mlp_forward_shared_input,
+)
 
 __all__ = ["MATD3", "MATD3Config", "BatchLike"]
 
@@ -71,7 +84,8 @@ class MATD3Config:
     lr_critic: float = 1e-2
     """Adam learning rate of the critics (> 0)."""
     grad_clip: float = 0.5
-    """Max L2 gradient norm per network (> 0; ``math.inf`` disables), as in openai/maddpg."""
+    """Max L2 gradient norm of each network (each actor, each critic Q_i^k; > 0, ``math.inf``
+    disables). openai/maddpg uses 0.5, applied there to each weight tensor separately."""
     num_units: int = 64
     """Hidden width of every network (>= 1): in -> units -> units -> out."""
     share_params: bool = False
@@ -86,8 +100,11 @@ class MATD3Config:
 
         for field in ("n_critics", "policy_delay", "num_units"):
             value = getattr(self, field)
-            need(isinstance(value, int) and not isinstance(value, bool) and value >= 1,
-                 field, "an integer >= 1")
+            need(
+                isinstance(value, int) and not isinstance(value, bool) and value >= 1,
+                field,
+                "an integer >= 1",
+            )
         for field in ("target_noise", "target_noise_clip"):
             need(_is_real(getattr(self, field)) and getattr(self, field) >= 0, field, "finite >= 0")
         need(_is_real(self.gamma) and 0.0 <= self.gamma <= 1.0, "gamma", "in [0, 1]")
@@ -107,8 +124,8 @@ def _is_real(x: Any) -> bool:
     return _is_number(x) and math.isfinite(x)
 
 
-def _adam(params: Any, lr: float, device: torch.device) -> torch.optim.Adam:
-    """Adam with the fused multi-tensor kernel (fastest on CPU and CUDA; see benchmarks/).
+def _adam(params: list[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
+    """Adam with the fused kernel (measured 2.5x faster per step than foreach on CPU).
 
     One optimiser over all agents' stacked weights is exactly equivalent to one
     optimiser per agent, because Adam is elementwise.
@@ -176,8 +193,8 @@ class MATD3:
         ).to(dev)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_optim = _adam(self.actor.parameters(), cfg.lr_actor, dev)
-        self.critic_optim = _adam(self.critic.parameters(), cfg.lr_critic, dev)
+        self.actor_optim = _adam(list(self.actor.parameters()), cfg.lr_actor)
+        self.critic_optim = _adam(list(self.critic.parameters()), cfg.lr_critic)
 
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
@@ -208,7 +225,7 @@ class MATD3:
         return torch.cat([x, one_hot], dim=-1).reshape(1, n * m, -1)
 
     def _policy(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
-        """``obs``: ``(N, M, O)`` row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``."""
+        """``obs (N, M, O)``, row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``."""
         n, m, _ = obs.shape
         return net(self._grouped(obs)).reshape(n, m, self.act_dim)
 
@@ -221,12 +238,9 @@ class MATD3:
     def _critic_values(self, net: StackedMLP, z: torch.Tensor) -> torch.Tensor:
         """All ``K`` critics of every agent on its own batch: ``(G, R, D)`` -> ``(K, N, B)``."""
         k = self.config.n_critics
-        g, r, d = z.shape
-        if k > 1:
-            # The K critics of a group read the same rows; a copy is as fast as any
-            # fused-twin layout here (measured, benchmarks/update_throughput.py).
-            z = z.unsqueeze(0).expand(k, g, r, d).reshape(k * g, r, d)
-        return net(z).view(k, self.n_agents, -1)
+        # The K critics of a group read the same rows: fused first layer, no input copy.
+        q = mlp_forward_shared_input(z, net.layer_params(), k)  # (K*G, R, 1)
+        return q.view(k, self.n_agents, -1)
 
     def _target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
         """Smoothed target actions ``a'_j = mu'_j(o'_j)`` for every agent's batch.
@@ -238,7 +252,9 @@ class MATD3:
         rows = next_obs.reshape(n * b, n, self.obs_dim).transpose(0, 1)  # (N_j, N_i*B, O)
         a = self._policy(self.actor_target, rows)
         a = smoothed_actions(
-            a, self.config.target_noise, self.config.target_noise_clip,
+            a,
+            self.config.target_noise,
+            self.config.target_noise_clip,
             generator=self.noise_generator,
         )
         return a.view(n, n, b, self.act_dim).permute(1, 2, 0, 3)
@@ -261,7 +277,8 @@ class MATD3:
         obs = torch.as_tensor(obs, dtype=torch.float32, device=self.device)
         if obs.shape[-2:] != (self.n_agents, self.obs_dim):
             raise ValueError(
-                f"obs: expected shape (..., {self.n_agents}, {self.obs_dim}), got {tuple(obs.shape)}"
+                f"obs: expected shape (..., {self.n_agents}, {self.obs_dim}), "
+                f"got {tuple(obs.shape)}"
             )
         lead = obs.shape[:-2]
         rows = obs.reshape(-1, self.n_agents, self.obs_dim).transpose(0, 1)  # (N, M, O)
@@ -294,7 +311,8 @@ class MATD3:
         self.n_updates += 1
 
         y = self._td_targets(batch)  # (N, B), no grad
-        q = self._critic_values(self.critic, self._critic_input(batch.obs, batch.actions))
+        z = self._critic_input(batch.obs, batch.actions)  # (G, R, D), reused by the actor loss
+        q = self._critic_values(self.critic, z)  # (K, N, B)
         critic_loss = weighted_mse(q, y, batch.weights).sum(0)  # (N,)
         if cfg.check_finite:
             _raise_if_nonfinite("critic", critic_loss)
@@ -303,7 +321,7 @@ class MATD3:
 
         actor_updated = self.n_updates % cfg.policy_delay == 0
         if actor_updated:
-            actor_loss = self._actor_loss(batch)
+            actor_loss = self._actor_loss(batch, z)
             if cfg.check_finite:
                 _raise_if_nonfinite("actor", actor_loss)
             self._step(self.actor, self.actor_optim, actor_loss)
@@ -327,7 +345,7 @@ class MATD3:
         next_q = self._critic_values(self.critic_target, z_next)
         return td_target(batch.rewards, batch.terminated, next_q, self.config.gamma)
 
-    def _actor_loss(self, batch: BatchLike) -> torch.Tensor:
+    def _actor_loss(self, batch: BatchLike, z: torch.Tensor | None = None) -> torch.Tensor:
         """``-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N)`` per agent, ``(N,)``.
 
         Other agents' actions come from the batch (openai/maddpg, MATD3 reference).
@@ -346,16 +364,17 @@ class MATD3:
 
         layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
         (w1, b1), rest = layers[0], layers[1:]
-        z = self._critic_input(batch.obs, batch.actions)  # (G, R, D)
+        if z is None:
+            z = self._critic_input(batch.obs, batch.actions)  # (G, R, D)
         with torch.no_grad():
             h = torch.baddbmm(b1, z, w1)  # (G, R, H)
         w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
-        h = h + torch.bmm(mu - own_act, w_own).view(h.shape)
+        h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
         q = mlp_forward(torch.relu_(h), rest).view(self.n_agents, -1)  # (N, B)
         return -q.mean(1)
 
     def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-        """Backward the summed per-agent losses (agents' params are disjoint), clip per net, step."""
+        """Backward the per-agent losses' sum (agents' params are disjoint), clip per net, step."""
         optim.zero_grad(set_to_none=True)
         loss.sum().backward()
         clip_grad_norm_per_stack_(net.parameters(), self.config.grad_clip)
@@ -370,8 +389,12 @@ class MATD3:
         n, o, a = self.n_agents, self.obs_dim, self.act_dim
         b = batch.rewards.shape[-1]
         expected = {
-            "weights": (n, b), "obs": (n, b, n, o), "actions": (n, b, n, a),
-            "rewards": (n, b), "next_obs": (n, b, n, o), "terminated": (n, b),
+            "weights": (n, b),
+            "obs": (n, b, n, o),
+            "actions": (n, b, n, a),
+            "rewards": (n, b),
+            "next_obs": (n, b, n, o),
+            "terminated": (n, b),
         }
         for field, shape in expected.items():
             got = tuple(getattr(batch, field).shape)
@@ -404,12 +427,16 @@ class MATD3:
         """Restore :meth:`state_dict` output (shapes and network structure must match)."""
         shapes = [self.n_agents, self.obs_dim, self.act_dim]
         if list(state["shapes"]) != shapes:
-            raise ValueError(f"state is for (n_agents, obs_dim, act_dim)={state['shapes']}, "
-                             f"this learner has {shapes}")
+            raise ValueError(
+                f"state is for (n_agents, obs_dim, act_dim)={state['shapes']}, "
+                f"this learner has {shapes}"
+            )
         for field in self._STRUCTURE:
             if state["config"][field] != getattr(self.config, field):
-                raise ValueError(f"state has {field}={state['config'][field]!r}, "
-                                 f"this learner has {getattr(self.config, field)!r}")
+                raise ValueError(
+                    f"state has {field}={state['config'][field]!r}, "
+                    f"this learner has {getattr(self.config, field)!r}"
+                )
         for name in self._NETS + self._OPTIMS:
             getattr(self, name).load_state_dict(state[name])
         self.n_updates = int(state["n_updates"])

@@ -195,11 +195,13 @@ class ReplayBuffer:
         start = (self.cursor + drop) % self.capacity
         slots = (torch.arange(keep, device=self.device) + start) % self.capacity  # unique
         for name in _FIELDS:
-            getattr(self, name)[slots] = batch[name][drop:]
+            # index_copy_ rather than `storage[slots] = x`: see sum_tree._read.
+            getattr(self, name).index_copy_(0, slots, batch[name][drop:])
 
         if self.tree is not None:
             leaf = (self.max_priority**self.alpha).unsqueeze(1).expand(-1, keep)
-            self.tree.update(slots.unsqueeze(0).expand(self.n_agents, -1), leaf)
+            slots_per_agent = slots.unsqueeze(0).expand(self.n_agents, -1)
+            self.tree.update(slots_per_agent, leaf, assume_unique=True)
 
         self.cursor = (self.cursor + n_new) % self.capacity
         self.size = min(self.size + n_new, self.capacity)
@@ -254,7 +256,7 @@ class ReplayBuffer:
             weights = (weights / weights.amax(dim=1, keepdim=True)).to(torch.float32)
 
         # Agent i's joint transitions. index_select on the flattened slot index is
-        # several times faster than advanced indexing `self.obs[idx]`.
+        # several times faster than advanced indexing `self.obs[idx]` on CPU.
         flat_idx = idx.reshape(-1)
         joint = (n, b, n)
 
@@ -262,15 +264,19 @@ class ReplayBuffer:
             return storage.index_select(0, flat_idx).view(*joint, storage.shape[-1])
 
         # Own reward / flag of agent i: element (idx[i, b], i) of the (capacity, N) table.
-        own = idx * n + self._agent_ids
+        own = (idx * n + self._agent_ids).reshape(-1)
+
+        def own_entry(storage: torch.Tensor) -> torch.Tensor:
+            return storage.view(-1).index_select(0, own).view(n, b)
+
         return ReplaySample(
             indices=idx,
             weights=weights,
             obs=rows(self.obs),  # (N, B, N, obs_dim)
             actions=rows(self.actions),
-            rewards=self.rewards.take(own),  # (N, B)
+            rewards=own_entry(self.rewards),  # (N, B)
             next_obs=rows(self.next_obs),
-            terminated=self.terminated.take(own),
+            terminated=own_entry(self.terminated),
         )
 
     # ------------------------------------------------------------- priorities

@@ -160,7 +160,8 @@ class FlockingEnv:
         for j in range(m):  # M greedy rounds, vectorised over worlds and candidates
             d = deficit[:, j]
             if j > 0:
-                sep = torch.cdist(cand[:, j], placed[:, :j]).amin(-1)
+                # broadcasting, not cdist: cdist on these tiny shapes costs far more
+                sep = (cand[:, j, :, None] - placed[:, None, :j]).norm(dim=-1).amin(-1)
                 d = d + (c.obstacle_min_separation - sep).clamp_min(0)
             ok = d <= 0
             pick = torch.where(ok.any(1), ok.float().argmax(1), d.argmin(1))

@@ -11,7 +11,7 @@ empty and ``step`` raises until ``reset`` is called.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any
+from typing import Any, NoReturn
 
 import gymnasium
 import numpy as np
@@ -42,7 +42,8 @@ class FlockingParallelEnv(ParallelEnv):
     metadata = {"render_modes": ["rgb_array"], "name": "flocking_v0", "is_parallelizable": True,
                 "render_fps": 10}
 
-    def __init__(self, config: FlockingConfig | None = None, render_mode: str | None = None) -> None:
+    def __init__(self, config: FlockingConfig | None = None,
+                 render_mode: str | None = None) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
@@ -95,7 +96,7 @@ class FlockingParallelEnv(ParallelEnv):
             raise ValueError(f"actions of {bad} contain NaN or inf")
         self._actions[0] = arr
 
-    def _reject(self, actions: dict[str, Any]) -> None:
+    def _reject(self, actions: dict[str, Any]) -> NoReturn:
         missing = [a for a in self.agents if a not in actions]
         unknown = [a for a in actions if a not in self.agents]
         if missing or unknown:
@@ -110,8 +111,8 @@ class FlockingParallelEnv(ParallelEnv):
                 raise ValueError(f"action of {agent} must have shape (2,), got {shape}")
         raise ValueError("malformed action dict")  # unreachable in practice
 
-    def step(self, actions: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, float],
-                                                     dict[str, bool], dict[str, bool], dict[str, dict]]:
+    def step(self, actions: dict[str, Any]) -> tuple[
+            dict[str, np.ndarray], dict[str, float], dict[str, bool], dict[str, bool], dict[str, dict]]:
         """Advance the world one step with an action (2,) for every live agent."""
         if not self.agents:
             raise RuntimeError("the episode has ended (or reset was never called): call reset()")
@@ -143,8 +144,8 @@ class FlockingParallelEnv(ParallelEnv):
     def render(self) -> np.ndarray | None:
         """(H, W, 3) uint8 frame of the world (its last state once the episode ended)."""
         if self.render_mode is None:
-            gymnasium.logger.warn("You are calling render method without specifying any render mode. "
-                                  "Create the environment with render_mode='rgb_array'.")
+            gymnasium.logger.warn("You are calling render method without specifying any render "
+                                  "mode. Create the environment with render_mode='rgb_array'.")
             return None
         from flockrl.render import Renderer
 

@@ -1,0 +1,300 @@
+"""Time one full MATD3 / MADDPG update at the paper's shapes, and compare with the machine's peak.
+
+What is timed (median over ``--repeats`` after warm-up):
+
+* ``update``: one call of ``learner.update(batch)`` on a synthetic ``ReplaySample``-like
+  batch: every agent's critics, and the actors + Polyak targets on their schedule
+  (MATD3: every 2nd call), so each repeat averages an even number of calls;
+* ``per_cycle`` (if ``flockrl.buffers.ReplayBuffer`` imports): ``sample`` from a
+  prioritized buffer of capacity 1e6 holding ``--buffer-fill`` random transitions,
+  ``update`` and ``update_priorities`` -- one training step's learning work;
+* ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs);
+* ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` at the same shapes.
+
+Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
+
+Usage: ``python benchmarks/update_throughput.py [--json] [--device cpu] [--threads 2]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from collections import namedtuple
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from flockrl.algos import make_learner
+
+# Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
+Batch = namedtuple("Batch", "indices weights obs actions rewards next_obs terminated")
+
+
+# ------------------------------------------------------------------ helpers
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def median_ms(
+    fn: Callable[[], None], calls: int, repeats: int, warmup: int, device: torch.device
+) -> float:
+    """Median over ``repeats`` of the mean wall time (ms) of one of ``calls`` calls of ``fn``."""
+    for _ in range(warmup * calls):
+        fn()
+    sync(device)
+    samples = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(calls):
+            fn()
+        sync(device)
+        samples.append((time.perf_counter() - t0) / calls * 1e3)
+    return statistics.median(samples)
+
+
+def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device) -> Batch:
+    """A random batch with ReplaySample's shapes: ``obs (N, B, N, obs_dim)`` etc."""
+    g = torch.Generator().manual_seed(0)
+    batch = Batch(
+        indices=torch.randint(0, 1_000_000, (n, b), generator=g),
+        weights=torch.rand(n, b, generator=g),
+        obs=torch.randn(n, b, n, obs_dim, generator=g),
+        actions=torch.rand(n, b, n, act_dim, generator=g) * 2 - 1,
+        rewards=torch.randn(n, b, generator=g),
+        next_obs=torch.randn(n, b, n, obs_dim, generator=g),
+        terminated=(torch.rand(n, b, generator=g) < 0.02).float(),
+    )
+    return Batch(*(t.to(device) for t in batch))
+
+
+def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5) -> list[float]:
+    """FP32 GFLOP/s of ``repeats`` timed ``size x size`` matmuls (after one warm-up)."""
+    a = torch.randn(size, size, device=device)
+    b = torch.randn(size, size, device=device)
+    torch.mm(a, b)
+    out = []
+    for _ in range(repeats):
+        sync(device)
+        t0 = time.perf_counter()
+        torch.mm(a, b)
+        sync(device)
+        out.append(2 * size**3 / (time.perf_counter() - t0) / 1e9)
+    return out
+
+
+def mlp_flops(rows: int, dims: list[int]) -> int:
+    """Forward FLOPs of one MLP: ``sum 2 * in * out * rows`` over its linear layers."""
+    return sum(2 * rows * i * o for i, o in zip(dims[:-1], dims[1:]))
+
+
+def update_flops(
+    n: int, obs_dim: int, act_dim: int, b: int, units: int, n_critics: int, policy_delay: int
+) -> float:
+    """Average FLOPs of one update call (convention: backward = 2x forward).
+
+    Target passes (no grad) x1; online critics (forward + backward) x3; the actor step
+    every ``policy_delay`` calls: actors x3 and critic 1 x2 (forward + input gradient,
+    no weight gradient is needed).
+    """
+    actor = [obs_dim, units, units, act_dim]
+    critic = [n * (obs_dim + act_dim), units, units, 1]
+    per_call = (
+        n * mlp_flops(n * b, actor)  # target actors on all agents' next_obs
+        + n_critics * n * mlp_flops(b, critic)  # target critics
+        + 3 * n_critics * n * mlp_flops(b, critic)  # online critics, fwd + bwd
+    )
+    actor_step = 3 * n * mlp_flops(b, actor) + 2 * n * mlp_flops(b, critic)
+    return per_call + actor_step / policy_delay
+
+
+# ------------------------------------------------------------------ timings
+def time_update(algo: str, args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+    torch.manual_seed(0)
+    learner = make_learner(
+        algo, args.n_agents, args.obs_dim, args.act_dim, device, num_units=args.units
+    )
+    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    calls = 2 * ((args.calls + 1) // 2)  # even: MATD3's actor runs every 2nd call
+    ms = median_ms(lambda: learner.update(batch), calls, args.repeats, args.warmup, device)
+    cfg = learner.config
+    flops = update_flops(
+        args.n_agents,
+        args.obs_dim,
+        args.act_dim,
+        args.batch,
+        args.units,
+        cfg.n_critics,
+        cfg.policy_delay,
+    )
+    return {"ms": ms, "flops": flops, "gflops": flops / (ms * 1e-3) / 1e9, "learner": learner}
+
+
+def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device) -> float | None:
+    """ms of ``sample + update + update_priorities`` with a 1e6 prioritized buffer, or None."""
+    try:
+        from flockrl.buffers import ReplayBuffer
+    except ImportError:
+        return None
+    n, o, a = args.n_agents, args.obs_dim, args.act_dim
+    buf = ReplayBuffer(1_000_000, n, o, a, device=device, prioritized=True)
+    chunk = 50_000
+    for start in range(0, args.buffer_fill, chunk):
+        t = min(chunk, args.buffer_fill - start)
+        buf.add(
+            torch.randn(t, n, o),
+            torch.rand(t, n, a) * 2 - 1,
+            torch.randn(t, n),
+            torch.randn(t, n, o),
+            torch.zeros(t, n),
+        )
+    gen = torch.Generator(device).manual_seed(0)
+
+    def cycle() -> None:
+        sample = buf.sample(args.batch, beta=0.4, generator=gen)
+        out = learner.update(sample)
+        buf.update_priorities(sample.indices, out["td_abs"])
+
+    calls = 2 * ((args.calls + 1) // 2)
+    return median_ms(cycle, calls, args.repeats, args.warmup, device)
+
+
+def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float | None, str | None]:
+    """AgileRL ``MATD3.learn()`` ms at the same shapes; ``(None, reason)`` if unavailable."""
+    try:
+        import numpy as np
+        from agilerl.algorithms import MATD3 as AgileMATD3
+        from gymnasium import spaces
+    except ImportError as e:
+        return None, f"agilerl not installed ({e.name})"
+    n, o, a, b = args.n_agents, args.obs_dim, args.act_dim, args.batch
+    ids = [f"agent_{i}" for i in range(n)]
+    try:
+        agent = AgileMATD3(
+            observation_spaces=[spaces.Box(-np.inf, np.inf, (o,), np.float32)] * n,
+            action_spaces=[spaces.Box(-1.0, 1.0, (a,), np.float32)] * n,
+            agent_ids=ids,
+            net_config={"encoder_config": {"hidden_size": [args.units, args.units]}},
+            batch_size=b,
+            lr_actor=1e-2,
+            lr_critic=1e-2,
+            gamma=0.95,
+            tau=0.01,
+            policy_freq=2,
+            device=str(device),
+        )
+        g = torch.Generator().manual_seed(0)
+
+        def per_agent(*shape: int) -> dict[str, torch.Tensor]:
+            return {i: torch.randn(*shape, generator=g).to(device) for i in ids}
+
+        experiences = (
+            per_agent(b, o),
+            per_agent(b, a),
+            per_agent(b, 1),
+            per_agent(b, o),
+            {i: torch.zeros(b, 1, device=device) for i in ids},
+        )
+        calls = 2 * ((args.calls + 1) // 2)
+        return median_ms(
+            lambda: agent.learn(experiences), calls, args.repeats, args.warmup, device
+        ), None
+    except Exception as e:  # noqa: BLE001 -- any API drift: report, don't fail the benchmark
+        return None, f"agilerl failed: {type(e).__name__}: {e}"
+
+
+# --------------------------------------------------------------------- main
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    p.add_argument("--n-agents", type=int, default=5)
+    p.add_argument("--obs-dim", type=int, default=34)
+    p.add_argument("--act-dim", type=int, default=2)
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--units", type=int, default=64)
+    p.add_argument("--calls", type=int, default=10, help="update calls per repeat (even)")
+    p.add_argument("--repeats", type=int, default=7)
+    p.add_argument("--warmup", type=int, default=1, help="warm-up repeats")
+    p.add_argument("--buffer-fill", type=int, default=200_000)
+    p.add_argument("--no-buffer", action="store_true", help="skip the PER cycle timing")
+    p.add_argument("--no-agilerl", action="store_true", help="skip the AgileRL timing")
+    return p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = torch.device(args.device)
+
+    # Peak = median of samples taken before and after the updates: on a shared machine
+    # the load drifts, and this brackets the period the updates ran in.
+    peak_samples = matmul_gflops(device)
+    res: dict[str, Any] = {
+        "device": str(device),
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "shapes": {
+            "n_agents": args.n_agents,
+            "obs_dim": args.obs_dim,
+            "act_dim": args.act_dim,
+            "batch": args.batch,
+            "units": args.units,
+        },
+    }
+    timings = {algo: time_update(algo, args, device) for algo in ("matd3", "maddpg")}
+    peak_samples += matmul_gflops(device)
+    res["peak_gflops"] = peak = statistics.median(peak_samples)
+    for algo, t in timings.items():
+        res[f"{algo}_update_ms"] = t["ms"]
+        res[f"{algo}_update_mflop"] = t["flops"] / 1e6
+        res[f"{algo}_update_gflops"] = t["gflops"]
+        res[f"{algo}_peak_fraction"] = t["gflops"] / peak
+        res[f"{algo}_per_cycle_ms"] = (
+            None if args.no_buffer else time_per_cycle(t["learner"], args, device)
+        )
+    ms, why = (None, "skipped") if args.no_agilerl else time_agilerl(args, device)
+    res["agilerl_matd3_learn_ms"] = ms
+    res["agilerl_note"] = why
+    res["speedup_vs_agilerl"] = ms / res["matd3_update_ms"] if ms else None
+
+    if args.json:
+        print(json.dumps(res))
+    else:
+        print_table(res)
+    return res
+
+
+def print_table(res: dict[str, Any]) -> None:
+    s = res["shapes"]
+    print(
+        f"device={res['device']} threads={res['threads']} torch={res['torch']} "
+        f"N={s['n_agents']} obs={s['obs_dim']} act={s['act_dim']} B={s['batch']} "
+        f"units={s['units']}"
+    )
+    print(f"peak FP32 matmul: {res['peak_gflops']:.1f} GFLOP/s")
+    for algo in ("matd3", "maddpg"):
+        cyc = res[f"{algo}_per_cycle_ms"]
+        print(
+            f"{algo:7s} update {res[f'{algo}_update_ms']:7.2f} ms  "
+            f"({res[f'{algo}_update_mflop']:.0f} MFLOP, "
+            f"{res[f'{algo}_update_gflops']:.1f} GFLOP/s, "
+            f"{100 * res[f'{algo}_peak_fraction']:.0f}% of peak)  "
+            f"PER sample+update+priorities: {'n/a' if cyc is None else f'{cyc:.2f} ms'}"
+        )
+    ms = res["agilerl_matd3_learn_ms"]
+    if ms is None:
+        print(f"AgileRL MATD3.learn: n/a ({res['agilerl_note']})")
+    else:
+        print(f"AgileRL MATD3.learn: {ms:.2f} ms -> speed-up {res['speedup_vs_agilerl']:.2f}x")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

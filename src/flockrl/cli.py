@@ -1,0 +1,225 @@
+"""The ``flockrl`` command: train, evaluate, report, render, demo, run."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+import typing
+from pathlib import Path
+from typing import Any
+
+from flockrl.config import FlockingConfig
+
+# short names the paper's users type
+ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def _add_dataclass_flags(p: argparse.ArgumentParser, cls: type, dest_prefix: str,
+                         skip: set[str] = frozenset()) -> None:  # type: ignore[assignment]
+    """One ``--field-name`` per dataclass field, typed from its annotation, default None."""
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        t = hints[f.name]
+        dest = f"{dest_prefix}{f.name}"
+        flags = [_flag(f.name)] + [_flag(a) for a, full in ALIASES.items() if full == f.name]
+        if t is bool:
+            p.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=None)
+        elif t in (int, float, str):
+            p.add_argument(*flags, dest=dest, type=t, default=None, metavar=t.__name__.upper())
+        elif typing.get_origin(t) is typing.Literal:
+            p.add_argument(*flags, dest=dest, choices=typing.get_args(t), default=None)
+        else:  # dicts: JSON
+            p.add_argument(*flags, dest=dest, type=json.loads, default=None, metavar="JSON")
+
+
+def _collect(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
+    return {k[len(prefix):]: v for k, v in vars(ns).items() if k.startswith(prefix) and v is not None}
+
+
+def _train(ns: argparse.Namespace) -> int:
+    from flockrl.train import load_run_config, resolve_config, train
+
+    train_over, env_over = _collect(ns, "t_"), _collect(ns, "e_")
+    if ns.share_params_flag:
+        train_over["share_params"] = True
+    if ns.resume is not None:
+        run = Path(ns.resume)
+        cfg, env_cfg = load_run_config(run)
+        if train_over or env_over:
+            raise SystemExit("flockrl train --resume takes no other options: the run's config.yaml is used")
+        train(cfg, env_cfg, run, resume=True)
+        return 0
+    base_train: dict[str, Any] = {}
+    base_env: dict[str, Any] = {}
+    if ns.config is not None:
+        import yaml
+
+        data = yaml.safe_load(Path(ns.config).read_text())
+        base_train, base_env = dict(data.get("train", {})), dict(data.get("env", {}))
+    if ns.preset is not None:
+        from flockrl.train import PRESETS
+
+        if ns.preset not in PRESETS:
+            raise SystemExit(f"unknown preset {ns.preset!r}; choose from {sorted(PRESETS)}")
+        base_train = {**PRESETS[ns.preset], **base_train}
+    cfg, env_cfg = resolve_config(None, {**base_train, **train_over}, {**base_env, **env_over})
+    out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
+    if (out / "checkpoints" / "latest.pt").exists():
+        raise SystemExit(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")
+    print(f"training {cfg.algo} into {out}", file=sys.stderr)
+    train(cfg, env_cfg, out)
+    return 0
+
+
+def _evaluate(ns: argparse.Namespace) -> int:
+    from flockrl.evaluate import evaluate, format_table
+
+    res = evaluate(ns.run_dir, policy=ns.policy, episodes=ns.episodes, seed=ns.seed,
+                   n_agents=ns.agents, n_obstacles=ns.obstacles, device=ns.device,
+                   out=ns.out)
+    print(format_table({ns.policy: res}))
+    return 0
+
+
+def _report(ns: argparse.Namespace) -> int:
+    from flockrl.report import make_report
+
+    path = make_report([Path(r) for r in ns.runs], Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif)
+    print(f"wrote {path}")
+    return 0
+
+
+def _render(ns: argparse.Namespace) -> int:
+    from flockrl.render import record_episode
+    from flockrl.evaluate import load_learner, make_policy
+
+    if ns.run_dir is not None and ns.policy == "learned":
+        learner, env_cfg, _ = load_learner(ns.run_dir)
+    else:
+        learner, env_cfg = None, FlockingConfig(n_agents=ns.agents or 5,
+                                                n_obstacles=5 if ns.obstacles is None else ns.obstacles)
+        if ns.run_dir is not None:
+            from flockrl.train import load_run_config
+
+            env_cfg = load_run_config(Path(ns.run_dir))[1]
+    from flockrl.envs.flocking import FlockingEnv
+
+    env_cfg = env_cfg.replace(n_obstacles=env_cfg.n_obstacles) if ns.obstacles is None else env_cfg
+    policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
+    env = FlockingEnv(env_cfg, num_envs=1)
+    metrics = record_episode(env, policy, Path(ns.out), seed=ns.seed)
+    print(json.dumps({"gif": str(ns.out), **metrics}, indent=2))
+    return 0
+
+
+def _demo(ns: argparse.Namespace) -> int:
+    """A roll-out of the scripted controller: a GIF and the episode metrics."""
+    from flockrl.baselines import PotentialFieldController
+    from flockrl.envs.flocking import FlockingEnv
+    from flockrl.evaluate import format_table, summarize
+    from flockrl.render import record_episode
+    from flockrl.rollout import run_episodes
+
+    cfg = FlockingConfig(n_agents=ns.agents, n_obstacles=ns.obstacles)
+    out = Path(ns.out)
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = record_episode(FlockingEnv(cfg), PotentialFieldController(cfg), out / "demo.gif", seed=ns.seed)
+    print(f"wrote {out / 'demo.gif'}: {json.dumps(metrics)}")
+    ep = run_episodes(FlockingEnv(cfg, num_envs=250), PotentialFieldController(cfg), 500, seed=ns.seed)
+    print(format_table({"baseline (500 episodes)": summarize(ep)}))
+    return 0
+
+
+def _run(ns: argparse.Namespace) -> int:
+    from flockrl.pipeline import main_job
+
+    main_job(Path(ns.out), episodes=ns.episodes, seed=ns.seed)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from flockrl.train import TrainConfig
+
+    p = argparse.ArgumentParser(prog="flockrl", description="MATD3 / MADDPG for UAV flocking")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    t = sub.add_parser("train", help="train MATD3 or MADDPG into a run folder",
+                       description="Train. Every TrainConfig and FlockingConfig field is a flag.")
+    t.add_argument("--preset", help="paper-matd3, paper-maddpg or quick")
+    t.add_argument("--config", help="a config.yaml of an earlier run to start from")
+    t.add_argument("--out", help="run folder (default runs/ALGO-sSEED)")
+    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    t.add_argument("--no-per", dest="t_per", action="store_false", default=None,
+                   help="uniform replay instead of prioritized")
+    t.add_argument("--share-params", dest="share_params_flag", action="store_true",
+                   help="one actor and critic for all agents (one-hot agent id)")
+    _add_dataclass_flags(t, TrainConfig, "t_", skip={"per", "share_params"})
+    _add_dataclass_flags(t, FlockingConfig, "e_")
+    t.set_defaults(func=_train)
+
+    e = sub.add_parser("evaluate", help="evaluate a run (or the baseline / random) on held-out seeds")
+    e.add_argument("run_dir", nargs="?")
+    e.add_argument("--policy", default="learned", choices=["learned", "baseline", "random"])
+    e.add_argument("--episodes", type=int, default=1000)
+    e.add_argument("--seed", type=int, default=10_000)
+    e.add_argument("--agents", type=int)
+    e.add_argument("--obstacles", type=int)
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json)")
+    e.set_defaults(func=_evaluate)
+
+    r = sub.add_parser("report", help="figures and report.md from run folders")
+    r.add_argument("runs", nargs="+")
+    r.add_argument("--out", default="report")
+    r.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per run")
+    r.add_argument("--no-gif", action="store_true")
+    r.set_defaults(func=_report)
+
+    g = sub.add_parser("render", help="write a GIF of one evaluation episode")
+    g.add_argument("run_dir", nargs="?")
+    g.add_argument("--policy", default="learned", choices=["learned", "baseline", "random"])
+    g.add_argument("--out", default="flock.gif")
+    g.add_argument("--seed", type=int, default=10_000)
+    g.add_argument("--agents", type=int)
+    g.add_argument("--obstacles", type=int)
+    g.set_defaults(func=_render)
+
+    d = sub.add_parser("demo", help="scripted-controller roll-out: GIF + metrics")
+    d.add_argument("--out", default="runs/demo")
+    d.add_argument("--agents", type=int, default=5)
+    d.add_argument("--obstacles", type=int, default=10)
+    d.add_argument("--seed", type=int, default=0)
+    d.set_defaults(func=_demo)
+
+    m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")
+    m.add_argument("--out", default="runs/main")
+    m.add_argument("--episodes", type=int, default=None, help="episodes per algorithm (default: the quick preset)")
+    m.add_argument("--seed", type=int, default=0)
+    m.set_defaults(func=_run)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    ns = build_parser().parse_args(argv)
+    if ns.command == "render" and ns.run_dir is None and ns.policy == "learned":
+        ns.policy = "baseline"
+    try:
+        return int(ns.func(ns))
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"flockrl {ns.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt as exc:
+        print(f"flockrl {ns.command}: {exc}", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,121 @@
+"""Run any PettingZoo ``ParallelEnv`` with Box spaces through the batched trainer.
+
+``PettingZooVecEnv`` holds ``num_envs`` instances (one world each) and speaks the
+:class:`flockrl.envs.FlockingEnv` protocol: tensors (num_envs, n_agents, ...), automatic
+reset with ``info["final_obs"]``, and per-episode totals in ``info["episode"]``. Actions from
+the learner are in [-1, 1] and are mapped affinely onto each agent's Box.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+
+def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Callable[[], Any]:
+    """'module:attr' -> a zero-argument constructor of the ParallelEnv.
+
+    ``attr`` may be a module with a ``parallel_env`` function (``mpe2:simple_spread_v3``) or
+    the function itself (``flockrl.envs:parallel_env``).
+    """
+    if ":" not in spec:
+        raise ValueError(f"env must be 'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v3), got {spec!r}")
+    mod_name, attr = spec.split(":", 1)
+    try:
+        mod = importlib.import_module(mod_name)
+    except ImportError as exc:
+        raise ValueError(f"env {spec!r}: cannot import {mod_name!r} ({exc})") from exc
+    obj = getattr(mod, attr, None)
+    if obj is None:
+        try:
+            obj = importlib.import_module(f"{mod_name}.{attr}")
+        except ImportError as exc:
+            raise ValueError(f"env {spec!r}: {mod_name!r} has no {attr!r}") from exc
+    fn = getattr(obj, "parallel_env", obj)
+    if not callable(fn):
+        raise ValueError(f"env {spec!r} is not a ParallelEnv factory")
+    kw = dict(kwargs or {})
+    return lambda: fn(**kw)
+
+
+class PettingZooVecEnv:
+    """``num_envs`` copies of a ParallelEnv stepped in turn, as batched tensors."""
+
+    def __init__(self, make: Callable[[], Any], num_envs: int = 1, device: str | torch.device = "cpu") -> None:
+        self.envs = [make() for _ in range(num_envs)]
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        e0 = self.envs[0]
+        self.agents = list(e0.possible_agents)
+        self.n_agents = len(self.agents)
+        obs_sp = [e0.observation_space(a) for a in self.agents]
+        act_sp = [e0.action_space(a) for a in self.agents]
+        for a, sp in zip(self.agents, act_sp, strict=True):
+            if not isinstance(sp, spaces.Box):
+                raise ValueError(f"agent {a!r} has action space {sp}: the trainer needs Box actions "
+                                 "(for MPE pass env_kwargs {\"continuous_actions\": true})")
+        dims = {int(np.prod(sp.shape)) for sp in obs_sp}
+        adims = {int(np.prod(sp.shape)) for sp in act_sp}
+        if len(dims) != 1 or len(adims) != 1:
+            raise ValueError(f"all agents need the same observation and action sizes, got {dims} and {adims}")
+        self.obs_dim, self.act_dim = dims.pop(), adims.pop()
+        self._low = torch.tensor(np.stack([sp.low.ravel() for sp in act_sp]), dtype=torch.float32)
+        self._high = torch.tensor(np.stack([sp.high.ravel() for sp in act_sp]), dtype=torch.float32)
+        self.max_steps = int(getattr(getattr(e0, "unwrapped", e0), "max_cycles", 25))
+        self._ret = torch.zeros(num_envs, self.n_agents)
+        self._len = torch.zeros(num_envs, dtype=torch.long)
+        self._seed = 0
+
+    def _obs(self, obs: dict[str, Any]) -> torch.Tensor:
+        return torch.as_tensor(np.stack([np.asarray(obs[a], dtype=np.float32).ravel() for a in self.agents]))
+
+    def reset(self, seed: int | None = None) -> torch.Tensor:
+        if seed is not None:
+            self._seed = seed
+        out = []
+        for k, env in enumerate(self.envs):
+            obs, _ = env.reset(seed=self._seed + k)
+            out.append(self._obs(obs))
+        self._seed += self.num_envs
+        self._ret.zero_()
+        self._len.zero_()
+        return torch.stack(out).to(self.device)
+
+    def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        a = torch.as_tensor(actions, dtype=torch.float32).detach().cpu()
+        if tuple(a.shape) != (self.num_envs, self.n_agents, self.act_dim):
+            raise ValueError(f"actions must have shape {(self.num_envs, self.n_agents, self.act_dim)}, "
+                             f"got {tuple(a.shape)}")
+        a = self._low + (a.clamp(-1, 1) + 1) * 0.5 * (self._high - self._low)
+        obs_l, final_l, rew_l, term_l, trunc_l = [], [], [], [], []
+        for k, env in enumerate(self.envs):
+            act = {ag: a[k, i].numpy() for i, ag in enumerate(self.agents)}
+            obs, rew, term, trunc, _ = env.step(act)
+            o = self._obs(obs)
+            t = any(bool(term[ag]) for ag in self.agents)
+            tr = (not t) and (any(bool(trunc[ag]) for ag in self.agents) or not env.agents)
+            final_l.append(o)
+            if t or tr:
+                o = self._obs(env.reset(seed=self._seed)[0])
+                self._seed += 1
+            obs_l.append(o)
+            rew_l.append(torch.tensor([float(rew[ag]) for ag in self.agents]))
+            term_l.append(t)
+            trunc_l.append(tr)
+        rewards = torch.stack(rew_l)
+        terminated, truncated = torch.tensor(term_l), torch.tensor(trunc_l)
+        self._ret += rewards
+        self._len += 1
+        info: dict[str, Any] = {"final_obs": torch.stack(final_l).to(self.device)}
+        done = terminated | truncated
+        if done.any():
+            info["episode"] = {"reward": self._ret.clone().to(self.device), "length": self._len.clone()}
+            self._ret[done] = 0
+            self._len[done] = 0
+        dev = self.device
+        return torch.stack(obs_l).to(dev), rewards.to(dev), terminated.to(dev), truncated.to(dev), info

@@ -1,0 +1,156 @@
+"""Evaluation of a trained policy, the scripted baseline or random actions on held-out seeds.
+
+Every metric is reported as a mean with a 95% percentile-bootstrap confidence interval over
+episodes. Event rates are per 1000 episodes, counted as the paper counts them: an agent pair
+or agent-obstacle pair entering its critical zone, a formation link breaking.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from flockrl.algos import MATD3, make_learner
+from flockrl.baselines import PotentialFieldController, RandomController
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import FlockingEnv
+from flockrl.rollout import Policy, run_episodes
+from flockrl.runlog import atomic_write_bytes, load_checkpoint
+from flockrl.train import learner_overrides, load_run_config
+
+EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
+             "obstacle_hits_per_1000", "lost_links_per_1000", "episodes_with_collision",
+             "episodes_with_obstacle_hit", "return", "reward_goal", "reward_comm",
+             "reward_obstacle", "reward_separation")
+
+
+def bootstrap_ci(x: torch.Tensor, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+                 ) -> tuple[float, float]:
+    """Percentile bootstrap interval of the mean of ``x`` (1-D)."""
+    x = x.double().flatten().cpu()
+    if x.numel() < 2:
+        v = float(x.mean()) if x.numel() else float("nan")
+        return v, v
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randint(0, x.numel(), (n_boot, x.numel()), generator=g)
+    means = x[idx].mean(1)
+    lo, hi = torch.quantile(means, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64))
+    return float(lo), float(hi)
+
+
+def summarize(ep: dict[str, torch.Tensor], seed: int = 0) -> dict[str, dict[str, Any]]:
+    """Per-episode metrics (from :func:`flockrl.rollout.run_episodes`) -> eval.json entries."""
+    per_ep = {
+        "success_rate": ep["success"],
+        "in_formation_rate": ep["in_formation"],
+        "final_slot_distance": ep["final_slot_distance"],
+        "collisions_per_1000": ep["collisions"] * 1000,
+        "obstacle_hits_per_1000": ep["obstacle_hits"] * 1000,
+        "lost_links_per_1000": ep["lost_links"] * 1000,
+        "episodes_with_collision": (ep["collisions"] > 0).float(),
+        "episodes_with_obstacle_hit": (ep["obstacle_hits"] > 0).float(),
+        "return": ep["return"],
+        "reward_goal": ep["reward_goal"],
+        "reward_comm": ep["reward_comm"],
+        "reward_obstacle": ep["reward_obstacle"],
+        "reward_separation": ep["reward_separation"],
+    }
+    out = {}
+    for k in EVAL_KEYS:
+        v = per_ep[k].double()
+        lo, hi = bootstrap_ci(v, seed=seed)
+        out[k] = {"mean": float(v.mean()), "ci95": [lo, hi]}
+    return out
+
+
+def load_learner(run_dir: Path | str, checkpoint: str | None = None, device: str = "cpu"
+                 ) -> tuple[MATD3, FlockingConfig, Path]:
+    """The learner of a run folder, from ``checkpoints/final.pt`` (else ``latest.pt``)."""
+    run_dir = Path(run_dir)
+    cfg, env_cfg = load_run_config(run_dir)
+    if checkpoint is None:
+        final = run_dir / "checkpoints" / "final.pt"
+        path = final if final.exists() else run_dir / "checkpoints" / "latest.pt"
+    else:
+        path = Path(checkpoint)
+    ck = load_checkpoint(path, map_location=device)
+    if cfg.env != "flocking":
+        raise ValueError(f"{run_dir} was trained on {cfg.env!r}; flockrl evaluate measures the flocking env")
+    learner = make_learner(cfg.algo, env_cfg.n_agents, env_cfg.obs_dim, 2, device, **learner_overrides(cfg))
+    try:
+        learner.load_state_dict(ck["learner"])
+    except (KeyError, RuntimeError, ValueError) as exc:
+        raise ValueError(f"checkpoint {path} does not match the run's config: {exc}") from exc
+    return learner, env_cfg, path
+
+
+def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None, seed: int = 0,
+                device: str = "cpu") -> Policy:
+    if kind == "learned":
+        assert learner is not None
+        return learner.act
+    if kind == "baseline":
+        return PotentialFieldController(env_cfg, device=device)
+    if kind == "random":
+        return RandomController(seed=seed, device=device)
+    raise ValueError(f"policy must be 'learned', 'baseline' or 'random', got {kind!r}")
+
+
+def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episodes: int = 1000,
+             seed: int = 10_000, n_agents: int | None = None, n_obstacles: int | None = None,
+             env_cfg: FlockingConfig | None = None, num_envs: int = 500, device: str = "cpu",
+             out: Path | str | None = None) -> dict[str, Any]:
+    """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
+
+    ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
+    run's env config). Evaluation seeds start at ``seed`` (training uses small seeds).
+    """
+    learner = None
+    if run_dir is not None:
+        if policy == "learned":
+            learner, run_env, _ = load_learner(run_dir, device=device)
+        else:
+            _, run_env = load_run_config(Path(run_dir))
+        env_cfg = env_cfg or run_env
+    env_cfg = env_cfg or FlockingConfig()
+    changes = {k: v for k, v in (("n_agents", n_agents), ("n_obstacles", n_obstacles)) if v is not None}
+    if changes:
+        new_cfg = env_cfg.replace(**changes)
+        if learner is not None and new_cfg.obs_dim != env_cfg.obs_dim:
+            raise ValueError(
+                f"cannot evaluate this policy with {changes}: it was trained with "
+                f"n_agents={env_cfg.n_agents}, n_obstacles={env_cfg.n_obstacles}, and the "
+                f"observation size depends on both ({env_cfg.obs_dim} -> {new_cfg.obs_dim}); "
+                "parameter sharing shares weights across agents but not across observation sizes")
+        env_cfg = new_cfg
+    if policy == "learned" and learner is None:
+        raise ValueError("policy 'learned' needs a run folder")
+    pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
+    env = FlockingEnv(env_cfg, num_envs=min(num_envs, episodes), device=device)
+    ep = run_episodes(env, pol, episodes, seed=seed)
+    result: dict[str, Any] = summarize(ep, seed=seed)
+    result.update(episodes=episodes, seed=seed, policy=policy,
+                  run=str(run_dir) if run_dir is not None else None, env=dataclasses.asdict(env_cfg))
+    if out is None and run_dir is not None:
+        name = "eval.json" if policy == "learned" else f"eval_{policy}.json"
+        out = Path(run_dir) / name
+    if out is not None:
+        atomic_write_bytes(Path(out), json.dumps(result, indent=2).encode())
+    return result
+
+
+def format_table(results: dict[str, dict[str, Any]]) -> str:
+    """A Markdown table: one column per named result, one row per metric."""
+    names = list(results)
+    lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
+    for k in EVAL_KEYS:
+        cells = []
+        for n in names:
+            v = results[n][k]
+            cells.append(f"{v['mean']:.3g} [{v['ci95'][0]:.3g}, {v['ci95'][1]:.3g}]")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)

@@ -1,0 +1,775 @@
+"""``flockrl report``: training curves, overestimation bias, evaluation table and GIFs of run folders.
+
+:func:`make_report` reads the run folders written by :mod:`flockrl.train`, groups the runs that
+differ only in their seed, draws the paper's section VI figures (per-reward-part training
+curves, collision / obstacle-hit / lost-link rates per 1000 episodes, success) plus the measured
+overestimation bias and the critic losses, evaluates every run and the two reference policies
+(scripted baseline, random actions) on the same held-out seeds, and writes ``report.md``.
+
+Curves are means over non-overlapping windows of episodes; a group with several seeds is drawn
+as the mean over seeds with a 95% Student-t interval of that mean (shaded).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import os
+import re
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from flockrl.envs.flocking import PARTS
+from flockrl.runlog import atomic_write_bytes, read_csv
+
+# fields of config.yaml that do not make two runs different experiments
+IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
+                  ("train", "tensorboard")}
+ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
+PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
+           "tab:cyan", "tab:gray"]
+DPI = 120
+BASELINE_STYLE = {"color": "black", "linestyle": "--", "linewidth": 1.0, "alpha": 0.7}
+
+# two-sided 95% Student-t quantiles t_{0.975, df} for df <= 30 (scipy is not a runtime dependency)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def t975(df: int) -> float:
+    """t_{0.975, df}: tabulated up to df = 30, Cornish-Fisher expansion beyond (error < 1e-4)."""
+    if df < 1:
+        return math.nan
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+# ---------------------------------------------------------------------------------- helpers
+def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means of ``x`` over consecutive, non-overlapping windows of ``window`` items.
+
+    ``x[k]`` is taken to be episode ``k + 1``. Returns ``(centers, means)``: the mean episode
+    number and the mean value (NaNs ignored; NaN where a window is all NaN) of every complete
+    window. An incomplete last window is dropped, unless there is no complete one: then the
+    single window holds all of ``x``. Empty ``x`` gives two empty arrays.
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size == 0:
+        return np.empty(0), np.empty(0)
+    n = a.size // window
+    if n == 0:
+        blocks = a[None, :]
+        idx = np.arange(1, a.size + 1, dtype=float)[None, :]
+    else:
+        blocks = a[: n * window].reshape(n, window)
+        idx = np.arange(1, n * window + 1, dtype=float).reshape(n, window)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
+        means = np.nanmean(blocks, axis=1)
+    return idx.mean(1), means
+
+
+def seed_band(curves: Sequence[Sequence[float]] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and its 95% Student-t interval, point by point.
+
+    Args:
+        curves: (S, T) values of S seeds (equal lengths; NaN = missing).
+
+    Returns:
+        ``(mean, lo, hi)``, each (T,): mean +- t_{0.975, n-1} * sd / sqrt(n) with n the seeds
+        that have a value there (sd with ddof=1); lo = hi = mean where n < 2.
+    """
+    c = np.asarray(curves, dtype=float)
+    if c.ndim == 1:
+        c = c[None, :]
+    if c.ndim != 2:
+        raise ValueError(f"curves must be (seeds, points), got shape {c.shape}")
+    n = np.sum(~np.isnan(c), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(c, axis=0)
+        sd = np.where(n >= 2, np.nanstd(c, axis=0, ddof=1) if c.shape[0] >= 2 else 0.0, 0.0)
+    t = np.array([t975(int(k) - 1) if k >= 2 else 0.0 for k in n])
+    half = np.where(n >= 2, t * sd / np.sqrt(np.maximum(n, 1)), 0.0)
+    return mean, mean - half, mean + half
+
+
+def _load_config(run: Path) -> dict[str, Any]:
+    path = Path(run) / "config.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"run folder {run} has no config.yaml (is it a flockrl run folder?)")
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+        raise ValueError(f"{path}: expected a mapping with 'train' (and 'env')")
+    data.setdefault("env", {})
+    return data
+
+
+def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
+    out = {}
+    for section in ("train", "env"):
+        for k, v in (cfg.get(section) or {}).items():
+            out[(section, k)] = v
+    return out
+
+
+def _group_key(cfg: dict[str, Any]) -> str:
+    flat = {f"{s}.{k}": v for (s, k), v in _flatten(cfg).items() if (s, k) not in IGNORED_FIELDS}
+    return json.dumps(flat, sort_keys=True, default=str)
+
+
+def _short(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
+    """Runs whose config.yaml agree except for seed, device, progress and tensorboard.
+
+    Labels are the algorithm in upper case ("MATD3"); when several groups share an algorithm,
+    the fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)". Groups keep
+    the order of their first run; runs inside a group are sorted by seed.
+
+    Raises:
+        FileNotFoundError naming the folder when a run has no config.yaml.
+    """
+    groups: dict[str, list[tuple[Path, dict[str, Any]]]] = {}
+    seen: set[Path] = set()
+    for r in run_dirs:
+        run = Path(r)
+        if run.resolve() in seen:
+            continue
+        seen.add(run.resolve())
+        cfg = _load_config(run)
+        groups.setdefault(_group_key(cfg), []).append((run, cfg))
+
+    by_algo: dict[str, list[str]] = {}
+    for key, members in groups.items():
+        by_algo.setdefault(str(members[0][1]["train"].get("algo", "?")), []).append(key)
+    labels: dict[str, str] = {}
+    for algo, keys in by_algo.items():
+        if len(keys) == 1:
+            labels[keys[0]] = algo.upper()
+            continue
+        flats = {k: _flatten(groups[k][0][1]) for k in keys}
+        fields = sorted({f for fl in flats.values() for f in fl} - IGNORED_FIELDS)
+        differing = [f for f in fields if len({json.dumps(fl.get(f), default=str)
+                                                for fl in flats.values()}) > 1]
+        names = {f: f[1] if sum(g[1] == f[1] for g in differing) == 1 else f"{f[0]}.{f[1]}"
+                 for f in differing}
+        for k in keys:
+            desc = ", ".join(f"{names[f]}={_short(flats[k].get(f))}" for f in differing)
+            labels[k] = f"{algo.upper()} ({desc})"
+
+    def seed_of(item: tuple[Path, dict[str, Any]]) -> tuple[Any, str]:
+        s = item[1]["train"].get("seed", 0)
+        return (s if isinstance(s, (int, float)) else 0, str(item[0]))
+
+    return {labels[k]: [p for p, _ in sorted(m, key=seed_of)] for k, m in groups.items()}
+
+
+def training_window(n_episodes: int) -> int:
+    """Episodes per averaging window: 1000, fewer for short runs (about 20 points at least)."""
+    return min(1000, max(1, n_episodes // 20))
+
+
+# ---------------------------------------------------------------------------------- data
+@dataclasses.dataclass
+class Run:
+    path: Path
+    config: dict[str, Any]
+    label: str
+    metrics: dict[str, np.ndarray] | None
+    updates: dict[str, np.ndarray] | None
+    bias: dict[str, np.ndarray] | None
+    eval: dict[str, Any] | None = None
+    eval_note: str | None = None
+
+    @property
+    def algo(self) -> str:
+        return str(self.config["train"].get("algo", "?"))
+
+    @property
+    def seed(self) -> Any:
+        return self.config["train"].get("seed", "?")
+
+    @property
+    def name(self) -> str:
+        return f"{self.label} s{self.seed}"
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.config["env"].get("n_agents", 0))
+
+    def agent_mean(self, table: dict[str, np.ndarray] | None, prefix: str) -> np.ndarray | None:
+        """Mean over agents of the columns ``<prefix>_<i>``."""
+        if table is None:
+            return None
+        cols = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in table.items()
+                      if k.startswith(prefix + "_") and k[len(prefix) + 1:].isdigit())
+        if not cols:
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmean(np.stack([v for _, v in cols]), axis=0)
+
+
+def _read_table(path: Path) -> dict[str, np.ndarray] | None:
+    """A run's CSV as arrays, or None when missing, unreadable or without rows."""
+    if not path.is_file():
+        return None
+    try:
+        cols = read_csv(path)
+    except (StopIteration, ValueError, OSError):
+        return None
+    if not cols or not next(iter(cols.values())):
+        return None
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+
+
+def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
+    runs = []
+    for label, paths in groups.items():
+        for p in paths:
+            runs.append(Run(p, _load_config(p), label, _read_table(p / "metrics.csv"),
+                            _read_table(p / "updates.csv"), _read_table(p / "bias.csv")))
+    return runs
+
+
+def _colors(labels: Sequence[str], algos: dict[str, str]) -> dict[str, str]:
+    """matd3 tab:blue, maddpg tab:orange (first group of each); the rest from PALETTE."""
+    out: dict[str, str] = {}
+    used: set[str] = set()
+    spare = iter(PALETTE * (1 + len(labels) // len(PALETTE)))
+    for lab in labels:
+        c = ALGO_COLORS.get(algos[lab])
+        if c is None or c in used:
+            c = next(spare)
+        out[lab] = c
+        used.add(c)
+    return out
+
+
+# ---------------------------------------------------------------------------------- evaluation
+def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int) -> bool:
+    from flockrl.evaluate import EVAL_KEYS
+
+    if not isinstance(res, dict):
+        return False
+    return (res.get("episodes") == episodes and res.get("seed", seed) == seed
+            and all(k in res for k in EVAL_KEYS))
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _run_eval(run: Run, episodes: int, seed: int) -> None:
+    from flockrl.evaluate import evaluate
+
+    path = run.path / "eval.json"
+    res = _read_json(path) if path.is_file() else None
+    if _eval_ok(res, episodes, seed):
+        ck = [run.path / "checkpoints" / n for n in ("final.pt", "latest.pt")]
+        newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
+        if newest <= path.stat().st_mtime:  # not trained further since
+            run.eval = res
+            return
+    if run.config["train"].get("env", "flocking") != "flocking":
+        run.eval_note = f"trained on {run.config['train']['env']!r}: not evaluated on the flocking env"
+        return
+    try:
+        run.eval = evaluate(run.path, episodes=episodes, seed=seed)
+    except (FileNotFoundError, ValueError) as exc:
+        run.eval_note = f"not evaluated: {exc}"
+
+
+# ---------------------------------------------------------------------------------- figures
+def _new_figure(nrows: int, size: tuple[float, float]) -> tuple[Any, Any]:
+    """A figure of ``nrows`` stacked axes sharing x, with fixed margins in inches (drawn once
+    on save: a layout engine would draw every figure twice)."""
+    from matplotlib.figure import Figure
+
+    w, h = size
+    fig = Figure(figsize=size, dpi=DPI)
+    left, right, top, bottom, gap = 1.05, 0.2, 0.35, 0.55, 0.5  # inches
+    axes_h = (h - top - bottom - gap * (nrows - 1)) / nrows
+    fig.subplots_adjust(left=left / w, right=1 - right / w, top=1 - top / h, bottom=bottom / h,
+                        hspace=gap / axes_h)
+    axes = fig.subplots(nrows, 1, squeeze=False, sharex=True)
+    return fig, axes.ravel()
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Atomic write (temporary file + rename), then the usual permissions: the temporary
+    file of ``atomic_write_bytes`` is private (0600), a report is meant to be shared."""
+    atomic_write_bytes(path, data)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(path, 0o666 & ~umask)
+
+
+def _save(fig: Any, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=DPI)
+    _write(path, buf.getvalue())
+    fig.clear()
+
+
+def _stack(curves: list[np.ndarray]) -> np.ndarray:
+    """(S, T) of curves truncated to the shortest (runs still in progress are shorter)."""
+    t = min(len(c) for c in curves)
+    return np.stack([c[:t] for c in curves])
+
+
+def _draw_band(ax: Any, x: np.ndarray, curves: list[np.ndarray], color: str, label: str,
+               linestyle: str = "-", marker: str | None = None,
+               clip: tuple[float, float] = (-math.inf, math.inf)) -> bool:
+    """Mean line (and 95% band with >= 2 seeds, cut to the quantity's possible range ``clip``);
+    False when there is nothing finite to draw."""
+    if not curves:
+        return False
+    ys = _stack(curves)
+    x = x[: ys.shape[1]]
+    if not np.isfinite(ys).any():
+        return False
+    mean, lo, hi = seed_band(ys)
+    n = ys.shape[0]
+    lab = f"{label} (mean of {n} seeds)" if n > 1 else label
+    ax.plot(x, mean, color=color, linestyle=linestyle, marker=marker, markersize=3,
+            linewidth=1.5, label=lab)
+    if n > 1:
+        ax.fill_between(x, np.clip(lo, *clip), np.clip(hi, *clip), color=color, alpha=0.2,
+                        linewidth=0)
+    return True
+
+
+def _band_text(n_seeds: int) -> str:
+    if n_seeds > 1:
+        return "Lines: mean over seeds; shaded: 95% t-interval of that mean over seeds."
+    return "One seed per group: no interval over seeds."
+
+
+BAND_EXPLAINED = (
+    "How to read the curves: one line per group of runs that differ only in their seed. With "
+    "several seeds the line is the mean over seeds and the shaded band its 95% Student-t "
+    "interval, mean +- t_{0.975, n-1} * sd / sqrt(n) over the n seeds at each point (counts and "
+    "fractions cut to their possible range); with 2 seeds t = 12.7, so the band is wide by "
+    "construction. Training curves average non-overlapping windows of episodes; the window is "
+    "in the x-axis label.")
+PART_TITLES = {"goal": "destination (goal) reward", "comm": "connection (comm) reward",
+               "obstacle": "obstacle-avoidance reward", "separation": "collision-avoidance "
+               "(separation) reward", "total": "cumulative (total) reward"}
+
+
+@dataclasses.dataclass
+class FigureEntry:
+    file: str
+    caption: str
+    note: str | None = None  # set when skipped
+
+
+def _training_figures(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path,
+                      baseline: dict[str, Any] | None, notes: list[str]) -> list[FigureEntry]:
+    figs: list[FigureEntry] = []
+    with_metrics = [r for r in runs if r.metrics is not None and "episode" in r.metrics]
+    for r in runs:
+        if r not in with_metrics:
+            notes.append(f"`{r.path}` has no rows in metrics.csv: left out of the training curves.")
+    max_seeds = max((sum(r.label == lab for r in with_metrics) for lab in labels), default=0)
+    band = _band_text(max_seeds)
+    if not with_metrics:
+        for f in [*(f"reward_{p}.png" for p in PARTS), "reward_total.png", "rates.png", "success.png"]:
+            figs.append(FigureEntry(f, "", "skipped: no run has rows in metrics.csv"))
+        return figs
+    n_min = min(len(r.metrics["episode"]) for r in with_metrics)  # type: ignore[index]
+    window = training_window(n_min)
+    wtxt = f"mean over windows of {window} episode{'s' if window > 1 else ''}"
+
+    def curves(lab: str, col: str, scale: float = 1.0) -> tuple[np.ndarray, list[np.ndarray]]:
+        rs = [r for r in with_metrics if r.label == lab and col in r.metrics]  # type: ignore[operator]
+        ys, x = [], np.empty(0)
+        for r in rs:
+            _, ep = windowed(r.metrics["episode"], window)  # type: ignore[index]
+            _, y = windowed(r.metrics[col], window)  # type: ignore[index]
+            ys.append(y * scale)
+            if len(ep) > len(x):
+                x = ep
+        return x, ys
+
+    def panel(ax: Any, col: str, ylabel: str, title: str, scale: float = 1.0,
+              ref: float | None = None, clip: tuple[float, float] = (-math.inf, math.inf)) -> bool:
+        drew = False
+        for lab in labels:
+            x, ys = curves(lab, col, scale)
+            drew |= _draw_band(ax, x, ys, colors[lab], lab, clip=clip)
+        if drew and ref is not None and math.isfinite(ref):
+            ax.axhline(ref, **BASELINE_STYLE, label="scripted baseline (evaluation mean)")
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        if drew:
+            ax.legend(fontsize=8, loc="best")
+        return drew
+
+    def ref(key: str) -> float | None:
+        return None if baseline is None else float(baseline[key]["mean"])
+
+    for part in [*PARTS, "total"]:
+        file = f"reward_{part}.png"
+        fig, (ax,) = _new_figure(1, (7.5, 4.0))
+        name = PART_TITLES[part]
+        ok = panel(ax, f"reward_{part}", "reward per episode\n(sum over steps, mean over agents)",
+                   f"Training: {name}", ref=ref("return" if part == "total" else f"reward_{part}"))
+        ax.set_xlabel(f"episode ({wtxt})")
+        cap = (f"{name[0].upper() + name[1:]} per training episode "
+               f"(summed over the episode's steps, averaged over agents; {wtxt}). {band}"
+               + (" Dashed black: the scripted baseline's mean on the evaluation seeds."
+                  if baseline else ""))
+        if ok:
+            _save(fig, out / file)
+            figs.append(FigureEntry(file, cap))
+        else:
+            figs.append(FigureEntry(file, cap, f"skipped: no finite reward_{part} values in metrics.csv"))
+
+    fig, axes = _new_figure(3, (7.5, 8.5))
+    ok = False
+    for ax, (col, title, key) in zip(axes, [
+            ("collisions", "Agent-agent collisions", "collisions_per_1000"),
+            ("obstacle_hits", "Agent-obstacle hits", "obstacle_hits_per_1000"),
+            ("lost_links", "Lost formation links", "lost_links_per_1000")], strict=True):
+        ok |= panel(ax, col, "events per 1000 episodes", title, scale=1000.0, ref=ref(key),
+                    clip=(0.0, math.inf))
+    axes[-1].set_xlabel(f"episode ({wtxt})")
+    cap = (f"Collisions, obstacle hits and lost links per 1000 training episodes (window mean of the "
+           f"per-episode count x 1000; {wtxt}). {band}"
+           + (" Dashed black: scripted baseline on the evaluation seeds." if baseline else ""))
+    if ok:
+        _save(fig, out / "rates.png")
+        figs.append(FigureEntry("rates.png", cap))
+    else:
+        figs.append(FigureEntry("rates.png", cap, "skipped: no event counts in metrics.csv"))
+
+    fig, axes = _new_figure(2, (7.5, 6.2))
+    ok = panel(axes[0], "success", "fraction of episodes", "Success (in formation, no collision, no hit)",
+               ref=ref("success_rate"), clip=(0.0, 1.0))
+    ok |= panel(axes[1], "in_formation", "fraction of episodes", "In formation at the last step",
+                ref=ref("in_formation_rate"), clip=(0.0, 1.0))
+    for ax in axes:
+        ax.set_ylim(-0.03, 1.03)
+    axes[-1].set_xlabel(f"episode ({wtxt})")
+    cap = (f"Fraction of training episodes ending with every agent in its slot and no collision or "
+           f"obstacle hit (success), and with every agent in its slot (in formation); {wtxt}. {band}")
+    if ok:
+        _save(fig, out / "success.png")
+        figs.append(FigureEntry("success.png", cap))
+    else:
+        figs.append(FigureEntry("success.png", cap, "skipped: no success / in_formation values in metrics.csv"))
+    return figs
+
+
+def _aligned(rs: list[Run], table: Callable[[Run], dict[str, np.ndarray] | None], xcol: str,
+             prefix: str) -> tuple[np.ndarray, list[np.ndarray]]:
+    """x values common to all runs of a group and each run's agent-mean of ``prefix`` there."""
+    rows = [(table(r)[xcol], r.agent_mean(table(r), prefix)) for r in rs  # type: ignore[index]
+            if table(r) is not None and xcol in table(r)]  # type: ignore[operator]
+    rows = [(x, y) for x, y in rows if y is not None]
+    if not rows:
+        return np.empty(0), []
+    common = rows[0][0]
+    for x, _ in rows[1:]:
+        common = np.intersect1d(common, x)
+    if common.size == 0:  # different schedules: fall back on position
+        return rows[0][0], [y for _, y in rows]
+    ys = []
+    for x, y in rows:
+        _, first = np.unique(x, return_index=True)
+        lookup = dict(zip(x[first], y[first], strict=True))
+        ys.append(np.array([lookup[v] for v in common]))
+    return common, ys
+
+
+def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path,
+                 summary: list[str]) -> FigureEntry:
+    file = "overestimation.png"
+    algos = {r.label: r.algo for r in runs}
+    nseeds = max((sum(r.label == lab and r.bias is not None for r in runs) for lab in labels), default=0)
+    cap = ("Overestimation, measured: the critic's estimate Q_i(x, mu(x)) (solid; MATD3's min over its "
+           "two critics dashed) against the discounted Monte Carlo return actually obtained from the "
+           "same states by the deterministic policy (dotted), both averaged over agents and visited "
+           "states; lower panel: bias = Q - MC return (above zero = overestimation; MATD3's "
+           f"min-critic bias dashed). {_band_text(nseeds)}")
+    fig, (ax, bx) = _new_figure(2, (7.5, 7.0))
+    drew = False
+    for lab in labels:
+        rs = [r for r in runs if r.label == lab]
+        tb = lambda r: r.bias  # noqa: E731
+        x, q = _aligned(rs, tb, "episode", "q")
+        _, qmin = _aligned(rs, tb, "episode", "q_min")
+        _, mc = _aligned(rs, tb, "episode", "mc_return")
+        if not q or not mc:
+            continue
+        c = colors[lab]
+        drew |= _draw_band(ax, x, q, c, f"{lab}: Q", marker="o")
+        twin = algos[lab] == "matd3" or (qmin and not np.allclose(_stack(qmin), _stack(q), equal_nan=True))
+        if twin and qmin:
+            _draw_band(ax, x, qmin, c, f"{lab}: min-critic Q", linestyle="--")
+        _draw_band(ax, x, mc, c, f"{lab}: MC return", linestyle=":", marker="s")
+        qs, ms = _stack(q), _stack(mc)
+        t = min(qs.shape[1], ms.shape[1])
+        bias = [b for b in qs[:, :t] - ms[:, :t]]
+        _draw_band(bx, x, bias, c, f"{lab}: Q - MC", marker="o")
+        if twin and qmin:
+            qm = _stack(qmin)
+            t2 = min(t, qm.shape[1])
+            _draw_band(bx, x, [b for b in qm[:, :t2] - ms[:, :t2]], c, f"{lab}: min-critic Q - MC",
+                       linestyle="--")
+        # headline: mean bias over the last quarter of the measurements
+        b = np.nanmean(np.stack(bias), axis=0)
+        tail = b[-max(1, len(b) // 4):]
+        summary.append(f"{lab}: mean bias (Q - MC return) over the last {len(tail)} of {len(b)} "
+                       f"measurements = {np.nanmean(tail):+.3g}")
+    if not drew:
+        fig.clear()
+        return FigureEntry(file, cap, "skipped: no rows in any run's bias.csv")
+    for a in (ax, bx):
+        a.axhline(0.0, color="gray", linewidth=0.8)
+        a.grid(alpha=0.3)
+        a.legend(fontsize=7, loc="best", ncol=2)
+    ax.set_title("Critic estimate vs Monte Carlo return")
+    ax.set_ylabel("discounted return\n(mean over agents and states)")
+    bx.set_title("Bias = Q - MC return (> 0: overestimation)")
+    bx.set_ylabel("bias (return units)")
+    bx.set_xlabel("training episode at measurement")
+    _save(fig, out / file)
+    return FigureEntry(file, cap)
+
+
+def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path) -> FigureEntry:
+    file = "losses.png"
+    nseeds = max((sum(r.label == lab and r.updates is not None for r in runs) for lab in labels), default=0)
+    cap = ("Critic loss (TD error, importance-weighted, mean over agents; log scale when positive) and "
+           "the critic's mean Q on the sampled minibatch, against the number of updates. "
+           + _band_text(nseeds))
+    fig, (ax, bx) = _new_figure(2, (7.5, 6.5))
+    drew = False
+    positive = True
+    for lab in labels:
+        rs = [r for r in runs if r.label == lab]
+        tu = lambda r: r.updates  # noqa: E731
+        x, loss = _aligned(rs, tu, "update", "critic_loss")
+        if loss:
+            drew |= _draw_band(ax, x, loss, colors[lab], lab)
+            positive &= bool(np.nanmin(_stack(loss)) > 0)
+        x, q = _aligned(rs, tu, "update", "q_mean")
+        if q:
+            drew |= _draw_band(bx, x, q, colors[lab], lab)
+    if not drew:
+        fig.clear()
+        return FigureEntry(file, cap, "skipped: no rows in any run's updates.csv")
+    if positive:
+        ax.set_yscale("log")
+    ax.set_title("Critic loss")
+    ax.set_ylabel("critic loss (squared return units)")
+    bx.set_title("Mean Q on the minibatch")
+    bx.set_ylabel("Q (return units)")
+    bx.set_xlabel("update (gradient steps per agent)")
+    for a in (ax, bx):
+        a.grid(alpha=0.3)
+        a.legend(fontsize=8, loc="best")
+    _save(fig, out / file)
+    return FigureEntry(file, cap)
+
+
+# ---------------------------------------------------------------------------------- GIFs
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", name).strip("_")
+
+
+def _gifs(runs: list[Run], env_cfgs: list[Any], out: Path, seed: int, notes: list[str]
+          ) -> list[tuple[str, str]]:
+    from flockrl.envs.flocking import FlockingEnv
+    from flockrl.evaluate import load_learner, make_policy
+    from flockrl.render import record_episode
+
+    gifs: list[tuple[str, str]] = []
+    for r in runs:
+        if r.config["train"].get("env", "flocking") != "flocking":
+            continue
+        name = f"{_safe(r.label)}-s{r.seed}.gif"
+        try:
+            learner, env_cfg, _ = load_learner(r.path)
+            m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
+                               out / name, seed=seed)
+        except (FileNotFoundError, ValueError) as exc:
+            notes.append(f"no GIF for `{r.path}`: {exc}")
+            continue
+        gifs.append((name, f"{r.name}: one deterministic evaluation episode (seed {seed}); "
+                           f"return {m['return']:.1f}, {m['collisions']} collisions, "
+                           f"{m['obstacle_hits']} obstacle hits, {m['agents_in_slot']}/"
+                           f"{env_cfg.n_agents} agents in their slot at the end."))
+    for k, env_cfg in enumerate(env_cfgs):
+        name = "baseline.gif" if len(env_cfgs) == 1 else f"baseline-{k + 1}.gif"
+        m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
+                           out / name, seed=seed)
+        gifs.append((name, f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
+                           f"{env_cfg.n_obstacles}), same seed {seed}; return {m['return']:.1f}, "
+                           f"{m['collisions']} collisions, {m['obstacle_hits']} obstacle hits."))
+    return gifs
+
+
+# ---------------------------------------------------------------------------------- report
+def _wall_time(run: Path) -> str:
+    p = run / "wall_time.txt"
+    try:
+        s = float(p.read_text().strip())
+    except (OSError, ValueError):
+        return "-"
+    return f"{s:.0f} s ({s / 60:.1f} min)" if s >= 60 else f"{s:.1f} s"
+
+
+def _episodes_trained(r: Run) -> str:
+    want = r.config["train"].get("episodes", "?")
+    got = 0
+    if r.metrics is not None and "episode" in r.metrics and len(r.metrics["episode"]):
+        got = int(np.nanmax(r.metrics["episode"]))
+    return f"{got} / {want}"
+
+
+def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 1000, gifs: bool = True,
+                eval_seed: int = 10_000) -> Path:
+    """Figures, evaluation table and GIFs of ``runs`` in ``out``; returns ``out/report.md``.
+
+    Args:
+        runs: run folders of :func:`flockrl.train.train`.
+        out: the report folder (created).
+        episodes: evaluation episodes per policy; a run's eval.json is recomputed when it was
+            made with another number of episodes or seed, or before the run's last checkpoint.
+        gifs: also write one GIF per run and one of the scripted baseline.
+        eval_seed: first evaluation seed (training uses small seeds).
+
+    Raises:
+        FileNotFoundError naming the folder when a run has no config.yaml.
+    """
+    from flockrl.evaluate import evaluate, format_table
+    from flockrl.train import load_run_config
+
+    if not runs:
+        raise ValueError("make_report needs at least one run folder")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = group_runs(runs)
+    labels = list(groups)
+    loaded = _load_runs(groups)
+    algos = {r.label: r.algo for r in loaded}
+    colors = _colors(labels, algos)
+    notes: list[str] = []
+
+    # ---- evaluation: every run, and the references once per distinct env config
+    for r in loaded:
+        _run_eval(r, episodes, eval_seed)
+        if r.eval_note:
+            notes.append(f"`{r.path}`: {r.eval_note}")
+    env_cfgs: list[Any] = []
+    run_env: dict[int, int] = {}
+    for i, r in enumerate(loaded):
+        if r.config["train"].get("env", "flocking") != "flocking":
+            continue
+        cfg = load_run_config(r.path)[1]
+        if cfg not in env_cfgs:
+            env_cfgs.append(cfg)
+        run_env[i] = env_cfgs.index(cfg)
+    refs: list[dict[str, dict[str, Any]]] = []
+    for k, cfg in enumerate(env_cfgs):
+        suffix = "" if len(env_cfgs) == 1 else f"_{k + 1}"
+        refs.append({p: evaluate(None, policy=p, env_cfg=cfg, episodes=episodes, seed=eval_seed,
+                                 out=out / f"eval_{p}{suffix}.json") for p in ("baseline", "random")})
+    baseline_ref = refs[0]["baseline"] if len(refs) == 1 else None
+
+    # ---- figures
+    figures = _training_figures(loaded, labels, colors, out, baseline_ref, notes)
+    bias_summary: list[str] = []
+    figures.append(_bias_figure(loaded, labels, colors, out, bias_summary))
+    figures.append(_loss_figure(loaded, labels, colors, out))
+    gif_list = _gifs(loaded, env_cfgs, out, eval_seed, notes) if gifs else []
+
+    # ---- report.md
+    md: list[str] = ["# flockrl report: MATD3 vs MADDPG flocking", ""]
+    md += ["## Runs", "", "| group | algo | seed | path | episodes trained / configured | wall time |",
+           "|---|---|---|---|---|---|"]
+    for r in loaded:
+        md.append(f"| {r.label} | {r.algo} | {r.seed} | `{r.path}` | {_episodes_trained(r)} | "
+                  f"{_wall_time(r.path)} |")
+    md.append("")
+    if len(labels) > 1 or any(len(v) > 1 for v in groups.values()):
+        md.append("Runs with equal config.yaml except for `train.seed` (and device, progress, "
+                  "tensorboard) form one group; the figures show one line per group.")
+        md.append("")
+
+    md += ["## Training curves", "", BAND_EXPLAINED, ""]
+    sections = {"overestimation.png": "## Overestimation bias", "losses.png": "## Critic training"}
+    for f in figures:
+        if f.file in sections:
+            md += [sections[f.file], ""]
+            if f.file == "overestimation.png" and bias_summary and f.note is None:
+                md += [f"- {s}" for s in bias_summary] + [""]
+        if f.note is None:
+            md += [f"![{f.file[:-4]}]({f.file})", "", f"*{f.caption}*", ""]
+        else:
+            md += [f"*{f.file}: {f.note}.* {f.caption}", ""]
+
+    md += ["## Evaluation", ""]
+    md.append(f"Every policy is run for {episodes} episodes on the same held-out seeds (from "
+              f"{eval_seed}); learned policies act without exploration noise. Columns: each run (group label and training "
+              "seed), the scripted potential-field baseline, and uniformly random actions. Cells: mean "
+              "over evaluation episodes [95% percentile-bootstrap confidence interval over evaluation "
+              "episodes]. Rates are per 1000 episodes; rewards are summed over an episode and averaged "
+              "over agents; success = every agent in its slot at the end with no collision and no "
+              "obstacle hit.")
+    md.append("")
+    for k, cfg in enumerate(env_cfgs):
+        cols = {loaded[i].name: loaded[i].eval for i, e in run_env.items()
+                if e == k and loaded[i].eval is not None}
+        cols.update(refs[k])
+        if len(env_cfgs) > 1:
+            md += [f"### N = {cfg.n_agents} agents, M = {cfg.n_obstacles} obstacles", ""]
+        md += [format_table(cols), ""]  # type: ignore[arg-type]
+    if not env_cfgs:
+        md += ["*No flocking-env run: nothing evaluated.*", ""]
+
+    if gif_list:
+        md += ["## Episodes", ""]
+        for name, cap in gif_list:
+            md += [f"![{name[:-4]}]({name})", "", f"*{cap}*", ""]
+
+    if notes:
+        md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+
+    md += ["## Configuration", ""]
+    for k, cfg in enumerate(env_cfgs):
+        title = "Environment" if len(env_cfgs) == 1 else f"Environment {k + 1}"
+        md += [f"{title} (also of the baseline and random evaluations):", "", "```yaml",
+               yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False).rstrip(), "```", ""]
+    for lab, paths in groups.items():
+        train_cfg = {k: v for k, v in _load_config(paths[0])["train"].items()
+                     if ("train", k) not in IGNORED_FIELDS}
+        md += [f"Training config of {lab} (seeds: "
+               f"{', '.join(str(_load_config(p)['train'].get('seed')) for p in paths)}):", "",
+               "```yaml", yaml.safe_dump(train_cfg, sort_keys=False).rstrip(), "```", ""]
+
+    path = out / "report.md"
+    _write(path, "\n".join(md).encode())
+    return path

@@ -1,0 +1,116 @@
+"""Files of a run folder: atomic writes, CSV logs that survive a kill, checkpoints.
+
+A run folder holds ``config.yaml``, ``metrics.csv`` (one row per episode), ``updates.csv``,
+``bias.csv``, ``tb/`` and ``checkpoints/{latest,final}.pt``. CSV rows are flushed when a
+checkpoint is written; on resume every log is cut back to the rows the checkpoint knew of,
+so after any kill each episode number appears exactly once.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename (never half a file)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
+    """``torch.save`` atomically; the payload must hold only tensors and plain containers."""
+    buf = io.BytesIO()
+    torch.save(payload, buf)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling).
+
+    Raises:
+        FileNotFoundError / ValueError naming the file when it is missing or unreadable.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {path}")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # corrupt, truncated, or not a torch file
+        raise ValueError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from exc
+
+
+class CsvLog:
+    """Append-only CSV with a fixed header; ``flush()`` makes the rows durable.
+
+    Args:
+        path: the CSV file.
+        columns: header, in order.
+        resume_key, resume_limit: on resume keep only rows whose ``resume_key`` column is
+            ``<= resume_limit`` (the rest were written after the last checkpoint).
+    """
+
+    def __init__(self, path: Path, columns: list[str], resume_key: str | None = None,
+                 resume_limit: float | None = None) -> None:
+        self.path = Path(path)
+        self.columns = columns
+        kept: list[list[str]] = []
+        if resume_key is not None and self.path.exists():
+            with self.path.open(newline="") as f:
+                reader = csv.reader(f)
+                header = next(reader, None)
+                if header is not None and resume_key in header:
+                    k = header.index(resume_key)
+                    for row in reader:
+                        if len(row) == len(header) and row[k] and float(row[k]) <= (resume_limit or 0):
+                            kept.append(row)
+                    if header != columns:
+                        raise ValueError(f"{self.path}: header {header} differs from {columns}")
+        text = io.StringIO()
+        w = csv.writer(text)
+        w.writerow(columns)
+        w.writerows(kept)
+        atomic_write_bytes(self.path, text.getvalue().encode())
+        self._file = self.path.open("a", newline="")
+        self._writer = csv.writer(self._file)
+
+    def write(self, rows: list[list[Any]]) -> None:
+        self._writer.writerows(rows)
+
+    def flush(self) -> None:
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        if not self._file.closed:
+            self.flush()
+            self._file.close()
+
+
+def read_csv(path: Path) -> dict[str, list[float]]:
+    """Columns of a numeric CSV as lists of floats (empty cells become NaN)."""
+    with Path(path).open(newline="") as f:
+        reader = csv.reader(f)
+        header = next(reader)
+        cols: dict[str, list[float]] = {h: [] for h in header}
+        for row in reader:
+            if len(row) != len(header):
+                continue
+            for h, v in zip(header, row, strict=True):
+                cols[h].append(float(v) if v != "" else float("nan"))
+    return cols

@@ -1,0 +1,478 @@
+"""Training loop: batched collection, per-agent prioritized replay, MATD3/MADDPG updates.
+
+``train(config, out_dir)`` runs one experiment into a run folder (see :mod:`flockrl.runlog`);
+``train(..., resume=True)`` continues it from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from flockrl.algos import MATD3, make_learner
+from flockrl.buffers import ReplayBuffer
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import PARTS, FlockingEnv
+from flockrl.rollout import episode_metrics
+from flockrl.runlog import CsvLog, load_checkpoint, save_checkpoint
+
+METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p in PARTS),
+                  "collisions", "obstacle_hits", "lost_links", "agents_in_slot",
+                  "final_slot_distance", "in_formation", "success"]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Every field can be set on the command line as ``--field-name``."""
+
+    algo: str = "matd3"
+    """'matd3' or 'maddpg'."""
+    env: str = "flocking"
+    """'flocking' (the batched world) or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v3'."""
+    env_kwargs: dict[str, Any] = field(default_factory=dict)
+    """Keyword arguments of a PettingZoo factory (e.g. {continuous_actions: true})."""
+    episodes: int = 300_000
+    """Episodes to train (summed over all parallel worlds)."""
+    num_envs: int = 16
+    """Parallel worlds collecting experience."""
+    seed: int = 0
+    """Seed of networks, exploration, replay sampling and the worlds."""
+    device: str = "cpu"
+    """Torch device of everything ('cpu', 'cuda', 'cuda:1')."""
+
+    batch_size: int = 1024
+    """Minibatch per agent and update."""
+    buffer_size: int = 1_000_000
+    """Replay capacity in joint transitions."""
+    learning_starts: int = 0
+    """Transitions collected (with uniform random actions) before the first update;
+    0 means batch_size * episode length."""
+    train_every: int = 100
+    """Environment transitions collected per update of every agent (openai/maddpg: 100)."""
+    noise_std: float = 0.1
+    """Gaussian exploration noise added to the actor's actions."""
+
+    per: bool = True
+    """Per-agent TD-error prioritized replay (False: uniform, for ablation)."""
+    per_alpha: float = 0.6
+    """Priority exponent alpha."""
+    per_beta0: float = 0.4
+    """Importance-weight exponent at the start; annealed linearly to 1 over training."""
+    per_eps: float = 1e-6
+    """Added to |TD error| so no transition gets zero priority."""
+
+    lr_actor: float = 1e-2
+    lr_critic: float = 1e-2
+    gamma: float = 0.95
+    tau: float = 0.01
+    grad_clip: float = 0.5
+    num_units: int = 64
+    share_params: bool = False
+    """One actor and one critic (pair) for all agents, with a one-hot agent id appended."""
+    n_critics: int = 0
+    """Critics per agent; 0 = the algorithm's default (MATD3 2, MADDPG 1)."""
+    policy_delay: int = 0
+    """Critic updates per actor update; 0 = the algorithm's default (MATD3 2, MADDPG 1)."""
+    target_noise: float = -1.0
+    """Target policy smoothing std; < 0 = the algorithm's default (MATD3 0.2, MADDPG 0)."""
+    target_noise_clip: float = 0.5
+
+    checkpoint_every: int = 5000
+    """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
+    checkpoint_buffer: bool = False
+    """Include the replay buffer (large) in checkpoints, for an exact resume."""
+    log_updates_every: int = 100
+    """Updates between rows of updates.csv."""
+    bias_every: int = 0
+    """Episodes between overestimation-bias measurements; 0 = 20 times per run."""
+    bias_worlds: int = 32
+    """Worlds (episodes) per bias measurement."""
+    tensorboard: bool = True
+    progress: bool = True
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper-matd3": {"algo": "matd3"},
+    "paper-maddpg": {"algo": "maddpg"},
+    # same algorithms and update schedule, a budget that finishes in a few minutes on 2 cores
+    "quick": {"episodes": 3000, "buffer_size": 200_000, "batch_size": 512,
+              "learning_starts": 10_000, "checkpoint_every": 1000, "bias_worlds": 16},
+}
+
+
+def _field_names(cls: type) -> set[str]:
+    return {f.name for f in dataclasses.fields(cls)}
+
+
+def resolve_config(preset: str | None = None, train: dict[str, Any] | None = None,
+                   env: dict[str, Any] | None = None) -> tuple[TrainConfig, FlockingConfig]:
+    """Preset, then explicit overrides; unknown names raise ValueError naming them."""
+    values: dict[str, Any] = {}
+    if preset is not None:
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+        values.update(PRESETS[preset])
+    values.update(train or {})
+    unknown = set(values) - _field_names(TrainConfig)
+    if unknown:
+        raise ValueError(f"unknown training option(s): {sorted(unknown)}")
+    cfg = TrainConfig(**values)
+    validate_train_config(cfg)
+    env_cfg = FlockingConfig(**(env or {}))
+    return cfg, env_cfg
+
+
+def validate_train_config(c: TrainConfig) -> None:
+    def need(ok: bool, name: str, rule: str) -> None:
+        if not ok:
+            raise ValueError(f"TrainConfig.{name}: {rule} (got {getattr(c, name)!r})")
+
+    need(c.algo in ("matd3", "maddpg"), "algo", "must be 'matd3' or 'maddpg'")
+    for name in ("episodes", "num_envs", "batch_size", "buffer_size", "train_every",
+                 "checkpoint_every", "log_updates_every", "bias_worlds"):
+        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
+    need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
+    need(c.noise_std >= 0, "noise_std", "must be >= 0")
+    need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
+    need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
+
+
+def learner_overrides(c: TrainConfig) -> dict[str, Any]:
+    """The learner's config fields taken from a TrainConfig (algorithm defaults where unset)."""
+    out: dict[str, Any] = {"gamma": c.gamma, "tau": c.tau, "lr_actor": c.lr_actor,
+                           "lr_critic": c.lr_critic, "grad_clip": c.grad_clip,
+                           "num_units": c.num_units, "share_params": c.share_params,
+                           "target_noise_clip": c.target_noise_clip}
+    if c.n_critics > 0:
+        out["n_critics"] = c.n_critics
+    if c.policy_delay > 0:
+        out["policy_delay"] = c.policy_delay
+    if c.target_noise >= 0:
+        out["target_noise"] = c.target_noise
+    return out
+
+
+def config_to_dict(cfg: TrainConfig, env_cfg: FlockingConfig) -> dict[str, Any]:
+    return {"train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
+
+
+def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
+    """The resolved config saved in a run folder."""
+    path = Path(run_dir) / "config.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"no config.yaml in run folder {run_dir}")
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, dict) or "train" not in data:
+        raise ValueError(f"{path}: expected mappings 'train' and 'env'")
+    return resolve_config(None, data["train"], data.get("env", {}))
+
+
+def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
+    """The batched env a run collects with (a FlockingEnv or a vectorised PettingZoo env)."""
+    if cfg.env == "flocking":
+        return FlockingEnv(env_cfg, num_envs=cfg.num_envs, device=cfg.device)
+    from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
+
+    return PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), cfg.num_envs, cfg.device)
+
+
+class _StopFlag:
+    """SIGINT/SIGTERM set a flag; the loop saves a checkpoint and returns."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    def __enter__(self) -> _StopFlag:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            try:
+                self._old[s] = signal.signal(s, self._handle)
+            except ValueError:  # not the main thread (e.g. a Ray worker thread)
+                pass
+        return self
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        self.signum = signum
+
+    def __exit__(self, *exc: Any) -> None:
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+class Trainer:
+    """Owns the env, learner, buffer and logs of one run folder."""
+
+    def __init__(self, cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path,
+                 resume: bool = False) -> None:
+        self.cfg, self.env_cfg, self.out = cfg, env_cfg, Path(out_dir)
+        self.device = torch.device(cfg.device)
+        if self.device.type == "cuda" and not torch.cuda.is_available():
+            raise ValueError(f"TrainConfig.device: {cfg.device!r} requested but CUDA is not available")
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False))
+        torch.manual_seed(cfg.seed)
+        self.env = make_env(cfg, env_cfg)
+        self.is_flocking = isinstance(self.env, FlockingEnv)
+        self.n_agents, self.obs_dim, self.act_dim = self.env.n_agents, self.env.obs_dim, self.env.act_dim
+        self.learner: MATD3 = make_learner(cfg.algo, self.n_agents, self.obs_dim, self.act_dim,
+                                           self.device, **learner_overrides(cfg))
+        self.buffer = ReplayBuffer(cfg.buffer_size, self.n_agents, self.obs_dim, self.act_dim,
+                                   self.device, prioritized=cfg.per, alpha=cfg.per_alpha, eps=cfg.per_eps)
+        self.explore_gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
+        self.sample_gen = torch.Generator(self.device).manual_seed(cfg.seed + 2)
+        steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
+        self.learning_starts = cfg.learning_starts or cfg.batch_size * steps
+        self.bias_every = cfg.bias_every or max(1, cfg.episodes // 20)
+        self.episodes = self.env_steps = self.updates = self.pending = 0
+        self.next_bias = self.bias_every
+        self.obs = self.env.reset(seed=cfg.seed)
+        if resume:
+            self._restore()
+        self._open_logs(resume)
+
+    # ------------------------------------------------------------------ logs and checkpoints
+    def _open_logs(self, resume: bool) -> None:
+        lim = self.episodes if resume else None
+        key = "episode" if resume else None
+        self.metrics = CsvLog(self.out / "metrics.csv", METRIC_COLUMNS, key, lim)
+        n = self.n_agents
+        ucols = ["update", "env_steps", "episode"] + [
+            f"{k}_{i}" for k in ("critic_loss", "actor_loss", "q_mean", "target_mean") for i in range(n)]
+        self.update_log = CsvLog(self.out / "updates.csv", ucols, "episode" if resume else None, lim)
+        bcols = ["episode", "env_steps"] + [f"{k}_{i}" for k in ("q", "q_min", "mc_return", "bias")
+                                            for i in range(n)]
+        self.bias_log = CsvLog(self.out / "bias.csv", bcols, key, lim)
+        self.tb = None
+        if self.cfg.tensorboard:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.episodes if resume else None)
+
+    def _payload(self) -> dict[str, Any]:
+        payload: dict[str, Any] = {
+            "format": 1,
+            "algo": self.cfg.algo,
+            "learner": self.learner.state_dict(),
+            "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
+                         "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias},
+            "rng": {"torch": torch.get_rng_state(), "explore": self.explore_gen.get_state(),
+                    "sample": self.sample_gen.get_state()},
+            "obs": self.obs,
+        }
+        if self.is_flocking:
+            payload["env"] = self.env.state_dict()
+        if self.cfg.checkpoint_buffer:
+            payload["buffer"] = self.buffer.state_dict()
+        return payload
+
+    def save(self, name: str = "latest") -> Path:
+        """Flush the logs, then write ``checkpoints/<name>.pt`` atomically."""
+        for log in (self.metrics, self.update_log, self.bias_log):
+            log.flush()
+        if self.tb is not None:
+            self.tb.flush()
+        path = self.out / "checkpoints" / f"{name}.pt"
+        save_checkpoint(path, self._payload())
+        return path
+
+    def _restore(self) -> None:
+        ck = load_checkpoint(self.out / "checkpoints" / "latest.pt", map_location=self.device)
+        if ck.get("algo") != self.cfg.algo:
+            raise ValueError(f"checkpoint is for algo {ck.get('algo')!r}, config says {self.cfg.algo!r}")
+        self.learner.load_state_dict(ck["learner"])
+        c = ck["counters"]
+        self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
+        self.pending, self.next_bias = c["pending"], c["next_bias"]
+        torch.set_rng_state(ck["rng"]["torch"])
+        self.explore_gen.set_state(ck["rng"]["explore"])
+        self.sample_gen.set_state(ck["rng"]["sample"])
+        if self.is_flocking and "env" in ck:
+            self.env.load_state_dict(ck["env"])
+            self.obs = ck["obs"].to(self.device)
+        if "buffer" in ck:
+            self.buffer.load_state_dict(ck["buffer"])
+        else:  # refill before learning again
+            self.learning_starts = self.buffer.size + self.learning_starts
+
+    # ------------------------------------------------------------------ the loop
+    def _actions(self) -> torch.Tensor:
+        if self.buffer.size < self.learning_starts and self.updates == 0:
+            shape = (self.env.num_envs, self.n_agents, self.act_dim)
+            return torch.rand(shape, generator=self.explore_gen, device=self.device) * 2 - 1
+        return self.learner.act(self.obs, self.cfg.noise_std, self.explore_gen)
+
+    def _beta(self) -> float:
+        frac = min(1.0, self.episodes / self.cfg.episodes)
+        return self.cfg.per_beta0 + (1.0 - self.cfg.per_beta0) * frac
+
+    def _update(self) -> None:
+        batch = self.buffer.sample(self.cfg.batch_size, self._beta(), self.sample_gen)
+        stats = self.learner.update(batch)
+        self.buffer.update_priorities(batch.indices, stats["td_abs"])
+        self.updates += 1
+        if self.updates % self.cfg.log_updates_every == 0:
+            vals = torch.stack([stats[k] for k in ("critic_loss", "actor_loss", "q_mean", "target_mean")])
+            row = vals.cpu().tolist()
+            self.update_log.write([[self.updates, self.env_steps, self.episodes, *sum(row, [])]])
+            if self.tb is not None:
+                for k, v in zip(("critic_loss", "actor_loss", "q_mean", "target_mean"), row, strict=True):
+                    self.tb.add_scalar(f"train/{k}", sum(v) / len(v), self.updates)
+
+    def _log_episodes(self, info: dict[str, Any], done: torch.Tensor) -> None:
+        if self.is_flocking:
+            m = episode_metrics(info["episode"], self.n_agents)
+            m["reward_total"] = m.pop("return")
+        else:
+            m = {"reward_total": info["episode"]["reward"].mean(1)}
+        idx = done.nonzero().squeeze(1)
+        cols = [c for c in METRIC_COLUMNS[2:]]
+        table = torch.stack([m[c][idx].float() if c in m else torch.full((len(idx),), math.nan,
+                                                                      device=idx.device) for c in cols], 1)
+        rows = table.cpu().tolist()
+        out = []
+        for r in rows:
+            if self.episodes >= self.cfg.episodes:
+                break
+            self.episodes += 1
+            out.append([self.episodes, self.env_steps, *r])
+        self.metrics.write(out)
+        if self.tb is not None and out:
+            means = table[: len(out)].mean(0).cpu().tolist()
+            for c, v in zip(cols, means, strict=True):
+                if not math.isnan(v):
+                    self.tb.add_scalar(f"charts/{c}", v, self.episodes)
+        self.last_reward = float(table[: len(out), 0].mean()) if out else math.nan
+
+    def step(self) -> None:
+        """Collect one step of every world, store it, and run the updates it pays for."""
+        actions = self._actions()
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        term = terminated[:, None].expand(-1, self.n_agents).float()
+        self.buffer.add(self.obs, actions, rewards, info["final_obs"], term)
+        self.obs = obs
+        self.env_steps += self.env.num_envs
+        done = terminated | truncated
+        if "episode" in info:
+            self._log_episodes(info, done)
+        if self.buffer.size >= self.learning_starts:
+            self.pending += self.env.num_envs
+            while self.pending >= self.cfg.train_every:
+                self.pending -= self.cfg.train_every
+                self._update()
+
+    def run(self) -> Path:
+        """Train until ``episodes``; returns the final checkpoint's path."""
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        self.last_reward = math.nan
+        bar = tqdm(total=cfg.episodes, initial=self.episodes, unit="ep", disable=not cfg.progress,
+                   dynamic_ncols=True, smoothing=0.05)
+        next_ckpt = (self.episodes // cfg.checkpoint_every + 1) * cfg.checkpoint_every
+        try:
+            with _StopFlag() as stop:
+                while self.episodes < cfg.episodes:
+                    before = self.episodes
+                    try:
+                        self.step()
+                    except FloatingPointError as exc:
+                        raise FloatingPointError(
+                            f"{exc} at update {self.updates}, episode {self.episodes}; the last good "
+                            f"checkpoint is kept in {self.out / 'checkpoints' / 'latest.pt'}") from exc
+                    if self.episodes != before:
+                        bar.update(self.episodes - before)
+                        bar.set_postfix(reward=f"{self.last_reward:.1f}", updates=self.updates, refresh=False)
+                        if self.is_flocking and self.episodes >= self.next_bias:
+                            self.measure_bias()
+                            self.next_bias += self.bias_every
+                        if self.episodes >= next_ckpt:
+                            self.save("latest")
+                            next_ckpt += cfg.checkpoint_every
+                    if stop.signum is not None:
+                        self.save("latest")
+                        raise KeyboardInterrupt(f"stopped by signal {stop.signum} at episode "
+                                                f"{self.episodes}; resume with --resume {self.out}")
+            self.save("latest")
+            return self.save("final")
+        finally:
+            bar.close()
+            for log in (self.metrics, self.update_log, self.bias_log):
+                log.close()
+            if self.tb is not None:
+                self.tb.close()
+
+    # ------------------------------------------------------------------ overestimation bias
+    @torch.no_grad()
+    def measure_bias(self) -> dict[str, list[float]]:
+        """Critic estimates against the Monte Carlo discounted return of the greedy policy."""
+        row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds,
+                           seed=1_000_003 + self.episodes, device=self.device)
+        vals = [row[k] for k in ("q", "q_min", "mc_return", "bias")]
+        self.bias_log.write([[self.episodes, self.env_steps, *sum(vals, [])]])
+        if self.tb is not None:
+            for k in ("q", "mc_return", "bias"):
+                self.tb.add_scalar(f"bias/{k}", sum(row[k]) / len(row[k]), self.episodes)
+        return row
+
+
+@torch.no_grad()
+def critic_estimates(learner: MATD3, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """Every critic of every agent on the same joint states: obs (E, N, O), actions (E, N, A)
+    -> (K, N, E) values Q_i^k(x_e, a_e)."""
+    n = learner.n_agents
+    obs_rep = obs.unsqueeze(0).expand(n, *obs.shape)  # (N, E, N, O): agent i reads every state
+    act_rep = actions.unsqueeze(0).expand(n, *actions.shape)
+    return learner._critic_values(learner.critic, learner._critic_input(obs_rep, act_rep))
+
+
+@torch.no_grad()
+def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
+                 device: str | torch.device = "cpu", tail: int = 100) -> dict[str, list[float]]:
+    """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and the min over critics) at the
+    states the deterministic policy visits in an episode, against the discounted return
+    actually obtained from those states. The episode is run ``tail`` steps longer so the
+    Monte Carlo return of every visited state is complete up to gamma**tail.
+
+    Returns lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
+    """
+    gamma = learner.config.gamma
+    env = FlockingEnv(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
+    obs = env.reset(seed=seed)
+    t_eval = env_cfg.max_steps
+    qs, qmins, rewards = [], [], []
+    for t in range(t_eval + tail):
+        act = learner.act(obs)
+        if t < t_eval:
+            q = critic_estimates(learner, obs, act)  # (K, N, E)
+            qs.append(q[0])
+            qmins.append(q.amin(0))
+        obs, r, _, _, _ = env.step(act)
+        rewards.append(r)
+    r = torch.stack(rewards)  # (T, E, N)
+    ret = torch.zeros_like(r[0])
+    returns = []
+    for t in range(r.shape[0] - 1, -1, -1):
+        ret = r[t] + gamma * ret
+        if t < t_eval:
+            returns.append(ret)
+    mc = torch.stack(returns[::-1]).mean((0, 1))  # (N,)
+    q = torch.stack(qs).mean((0, 2))
+    qmin = torch.stack(qmins).mean((0, 2))
+    return {"q": q.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (q - mc).tolist()}
+
+
+def train(cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path | str, resume: bool = False) -> Path:
+    """Run (or resume) one training run; returns the final checkpoint path."""
+    t0 = time.perf_counter()
+    trainer = Trainer(cfg, env_cfg, Path(out_dir), resume=resume)
+    path = trainer.run()
+    (Path(out_dir) / "wall_time.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+    return path

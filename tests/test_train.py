@@ -1,0 +1,120 @@
+"""Training loop: logs, checkpoints, resume after a kill, determinism, the generic env path."""
+
+import csv
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+
+from flockrl.runlog import load_checkpoint, read_csv
+from flockrl.train import METRIC_COLUMNS, Trainer, resolve_config, train
+
+TINY = {"episodes": 24, "num_envs": 4, "batch_size": 32, "buffer_size": 2000, "learning_starts": 200,
+        "train_every": 20, "checkpoint_every": 8, "log_updates_every": 2, "bias_every": 12,
+        "bias_worlds": 2, "progress": False, "tensorboard": False, "num_units": 16}
+TINY_ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
+
+
+def _cfg(**over):
+    return resolve_config(None, {**TINY, **over}, TINY_ENV)
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    with path.open() as f:
+        return list(csv.DictReader(f))
+
+
+def test_run_folder_layout_and_logs(tmp_path: Path) -> None:
+    cfg, env = _cfg(tensorboard=True)
+    train(cfg, env, tmp_path)
+    for name in ("config.yaml", "metrics.csv", "updates.csv", "bias.csv", "checkpoints/final.pt",
+                 "checkpoints/latest.pt"):
+        assert (tmp_path / name).exists(), name
+    assert any((tmp_path / "tb").iterdir())
+    rows = _rows(tmp_path / "metrics.csv")
+    assert list(rows[0]) == METRIC_COLUMNS
+    assert [int(r["episode"]) for r in rows] == list(range(1, 25))
+    # rewards are summed over the episode: parts add up to the total
+    for r in rows:
+        parts = sum(float(r[f"reward_{p}"]) for p in ("goal", "comm", "obstacle", "separation"))
+        assert parts == pytest.approx(float(r["reward_total"]), rel=1e-4, abs=1e-3)
+    upd = read_csv(tmp_path / "updates.csv")
+    assert len(upd["update"]) > 0 and "q_mean_2" in upd
+    bias = read_csv(tmp_path / "bias.csv")
+    assert bias["episode"] == [12.0, 24.0]
+    assert all(math.isfinite(v) for v in bias["bias_0"])
+    ck = load_checkpoint(tmp_path / "checkpoints" / "final.pt")
+    assert ck["counters"]["episodes"] == 24
+
+
+def test_resume_gives_the_same_next_update(tmp_path: Path) -> None:
+    cfg, env = _cfg(checkpoint_buffer=True, episodes=40)
+    a = Trainer(cfg, env, tmp_path / "a")
+    while a.episodes < 24:
+        a.step()
+    a.save("latest")
+    shutil.copytree(tmp_path / "a", tmp_path / "b")  # what a fresh process finds on disk
+    b = Trainer(cfg, env, tmp_path / "b", resume=True)
+    start = a.updates
+    assert b.updates == start and start > 0
+    while a.updates < start + 3:
+        a.step()
+    while b.updates < start + 3:
+        b.step()
+    sa, sb = a.learner.state_dict(), b.learner.state_dict()
+    for k in ("actor", "critic"):
+        for (n1, p1), (n2, p2) in zip(sa[k].items(), sb[k].items(), strict=True):
+            assert torch.equal(p1, p2), (k, n1)
+    assert torch.equal(a.obs, b.obs)
+
+
+def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    t = Trainer(cfg, env, tmp_path)
+    while t.episodes < 12:
+        t.step()
+    t.save("latest")  # checkpoint at 12 episodes
+    while t.episodes < 20:  # rows 13..20 reach the file, then a SIGKILL
+        t.step()
+    t.metrics.flush()
+    del t
+    assert len(_rows(tmp_path / "metrics.csv")) == 20
+    train(cfg, env, tmp_path, resume=True)
+    eps = [int(r["episode"]) for r in _rows(tmp_path / "metrics.csv")]
+    assert eps == list(range(1, 25)), "every episode exactly once"
+
+
+def test_determinism_under_seed(tmp_path: Path) -> None:
+    cfg, env = _cfg(episodes=12)
+    train(cfg, env, tmp_path / "x")
+    train(cfg, env, tmp_path / "y")
+    assert (tmp_path / "x" / "metrics.csv").read_text() == (tmp_path / "y" / "metrics.csv").read_text()
+    cfg2, _ = _cfg(episodes=12, seed=1)
+    train(cfg2, env, tmp_path / "z")
+    assert (tmp_path / "x" / "metrics.csv").read_text() != (tmp_path / "z" / "metrics.csv").read_text()
+
+
+def test_nonfinite_loss_stops_with_clear_message(tmp_path: Path) -> None:
+    cfg, env = _cfg(lr_critic=1e30, lr_actor=1e30, grad_clip=1e30, episodes=200)
+    with pytest.raises(FloatingPointError, match="last good checkpoint"):
+        train(cfg, env, tmp_path)
+
+
+def test_bad_options_name_the_field() -> None:
+    with pytest.raises(ValueError, match="batch_size"):
+        _cfg(batch_size=0)
+    with pytest.raises(ValueError, match="bogus"):
+        resolve_config(None, {"bogus": 1})
+    with pytest.raises(ValueError, match="preset"):
+        resolve_config("nope")
+
+
+def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
+    cfg, env = _cfg(env="flockrl.envs:parallel_env", env_kwargs={"n_agents": 2, "n_obstacles": 0,
+                                                                   "max_steps": 10}, episodes=12)
+    train(cfg, env, tmp_path)
+    rows = _rows(tmp_path / "metrics.csv")
+    assert len(rows) == 12 and rows[0]["collisions"] == "nan"
+    assert math.isfinite(float(rows[-1]["reward_total"]))
