@@ -45,17 +45,30 @@ def median_ms(
     fn: Callable[[], None], calls: int, repeats: int, warmup: int, device: torch.device
 ) -> float:
     """Median over ``repeats`` of the mean wall time (ms) of one of ``calls`` calls of ``fn``."""
+    return timed(fn, calls, repeats, warmup, device)[0]
+
+
+def timed(
+    fn: Callable[[], None], calls: int, repeats: int, warmup: int, device: torch.device
+) -> tuple[float, float]:
+    """Median (wall ms, process-CPU ms) per call of ``fn`` over ``repeats`` of ``calls`` calls.
+
+    The CPU time of this process excludes the time it was descheduled, so with one
+    thread it estimates the wall time on an idle machine (with more threads it also
+    counts every thread's busy-waiting and so overstates).
+    """
     for _ in range(warmup * calls):
         fn()
     sync(device)
-    samples = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(calls):
             fn()
         sync(device)
-        samples.append((time.perf_counter() - t0) / calls * 1e3)
-    return statistics.median(samples)
+        wall.append((time.perf_counter() - t0) / calls * 1e3)
+        cpu.append((time.process_time() - c0) / calls * 1e3)
+    return statistics.median(wall), statistics.median(cpu)
 
 
 def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device) -> Batch:
@@ -121,7 +134,7 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device) -> di
     )
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     calls = 2 * ((args.calls + 1) // 2)  # even: MATD3's actor runs every 2nd call
-    ms = median_ms(lambda: learner.update(batch), calls, args.repeats, args.warmup, device)
+    ms, cpu_ms = timed(lambda: learner.update(batch), calls, args.repeats, args.warmup, device)
     cfg = learner.config
     flops = update_flops(
         args.n_agents,
@@ -132,7 +145,13 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device) -> di
         cfg.n_critics,
         cfg.policy_delay,
     )
-    return {"ms": ms, "flops": flops, "gflops": flops / (ms * 1e-3) / 1e9, "learner": learner}
+    return {
+        "ms": ms,
+        "cpu_ms": cpu_ms,
+        "flops": flops,
+        "gflops": flops / (ms * 1e-3) / 1e9,
+        "learner": learner,
+    }
 
 
 def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device) -> float | None:
@@ -254,6 +273,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["peak_gflops"] = peak = statistics.median(peak_samples)
     for algo, t in timings.items():
         res[f"{algo}_update_ms"] = t["ms"]
+        res[f"{algo}_update_cpu_ms"] = t["cpu_ms"]
         res[f"{algo}_update_mflop"] = t["flops"] / 1e6
         res[f"{algo}_update_gflops"] = t["gflops"]
         res[f"{algo}_peak_fraction"] = t["gflops"] / peak
@@ -286,7 +306,8 @@ def print_table(res: dict[str, Any]) -> None:
             f"{algo:7s} update {res[f'{algo}_update_ms']:7.2f} ms  "
             f"({res[f'{algo}_update_mflop']:.0f} MFLOP, "
             f"{res[f'{algo}_update_gflops']:.1f} GFLOP/s, "
-            f"{100 * res[f'{algo}_peak_fraction']:.0f}% of peak)  "
+            f"{100 * res[f'{algo}_peak_fraction']:.0f}% of peak; "
+            f"process CPU {res[f'{algo}_update_cpu_ms']:.2f} ms)  "
             f"PER sample+update+priorities: {'n/a' if cyc is None else f'{cyc:.2f} ms'}"
         )
     ms = res["agilerl_matd3_learn_ms"]

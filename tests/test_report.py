@@ -74,6 +74,17 @@ def fake_run(root: Path, algo: str, seed: int, episodes: int = 200, n_agents: in
     return run
 
 
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: torch's thread pool only costs time on a shared 2-core machine (10x here)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # ---------------------------------------------------------------------------------- helpers
 def test_windowed_hand_computed() -> None:
     c, m = windowed([1, 2, 3, 4, 5, 6, 7], 3)  # last incomplete window dropped
@@ -189,16 +200,16 @@ def _checkpoint(run: Path) -> None:
                     {"format": 1, "algo": cfg.algo, "learner": learner.state_dict()})
 
 
-def test_make_report_missing_logs_stale_eval_and_gifs(tmp_path: Path) -> None:
+def test_make_report_missing_logs_and_stale_eval(tmp_path: Path) -> None:
     """Missing / empty CSVs skip their figures with a note; a stale eval.json is recomputed; a
-    run without a checkpoint becomes a note, not a crash; GIFs of the runs and the baseline."""
+    run without a checkpoint becomes a note, not a crash (GIFs: see test_make_report_real_runs)."""
     a = fake_run(tmp_path, "matd3", 0, eval_episodes=999)  # stale eval.json
     (a / "bias.csv").unlink()
     (a / "updates.csv").write_text("update,env_steps,episode\n")
     _checkpoint(a)
     c = fake_run(tmp_path, "maddpg", 1, logs=False)  # no logs, no eval.json, no checkpoint
     out = tmp_path / "rep"
-    md = make_report([a, c], out, episodes=8, gifs=True).read_text()
+    md = make_report([a, c], out, episodes=8, gifs=False).read_text()
     assert "overestimation.png: skipped" in md and "losses.png: skipped" in md
     assert not (out / "overestimation.png").exists() and not (out / "losses.png").exists()
     _check_png(out / "reward_total.png")  # MATD3 still has metrics
@@ -208,9 +219,7 @@ def test_make_report_missing_logs_stale_eval_and_gifs(tmp_path: Path) -> None:
     assert not (c / "eval.json").exists()
     assert f"`{c}`: not evaluated" in md and "checkpoint not found" in md
     assert "| metric | MATD3 s0 | baseline | random |" in md
-    for g in ("MATD3-s0.gif", "baseline.gif"):
-        assert (out / g).stat().st_size > 1000 and f"]({g})" in md, g
-    assert not (out / "MADDPG-s1.gif").exists() and f"no GIF for `{c}`" in md
+    assert not list(out.glob("*.gif"))
     umask = os.umask(0)
     os.umask(umask)
     for f in ("report.md", "reward_total.png"):  # not the private 0600 of a temporary file

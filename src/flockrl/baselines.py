@@ -28,28 +28,32 @@ from flockrl.envs.formation import diamond_offsets
 
 @dataclass(frozen=True)
 class PotentialFieldGains:
-    """Gains of the potential-field controller (arena units per second)."""
+    """Gains of the potential-field controller (arena units per second).
 
-    cruise_speed: float = 0.9
+    Defaults from a random search on training seeds (success rate on the default config).
+    """
+
+    cruise_speed: float = 0.42
     """Speed of the formation along its path."""
     approach_gain: float = 2.0
     """Formation speed near the goal: min(cruise_speed, approach_gain * remaining distance)."""
-    slot_gain: float = 2.5
+    slot_gain: float = 0.96
     """Pull onto the own place in the moving formation."""
-    obstacle_gain: float = 1.0
+    obstacle_gain: float = 3.45
     """Strength of the obstacle repulsion at the critical zone."""
-    own_gain: float = 1.0
+    own_gain: float = 0.25
     """Weight of the agent's own obstacle repulsion."""
-    flock_gain: float = 1.0
+    flock_gain: float = 0.0
     """Weight of the flock's mean obstacle repulsion, which steers the whole diamond."""
-    obstacle_influence: float = 0.75
+    obstacle_influence: float = 0.69
     """Obstacles closer than this (centre to centre) repel."""
-    tangential: float = 1.0
+    tangential: float = 1.66
     """Tangential (sliding) part of the obstacle repulsion, relative to the radial part."""
-    separation_gain: float = 2.0
+    separation_gain: float = 4.0
     """Strength of the push apart inside the separation radius."""
-    separation_radius: float = 0.43
-    """Neighbours closer than this repel (just above the 0.4 critical zone)."""
+    separation_radius: float = 0.5
+    """Neighbours closer than this repel (a little above the 0.45 spacing, so a squeezed
+    formation opens up before the 0.4 critical zone is reached)."""
     max_speed: float = 1.0
     """Cap on the desired speed."""
 

@@ -313,13 +313,18 @@ def _new_figure(nrows: int, size: tuple[float, float]) -> tuple[Any, Any]:
     return fig, axes.ravel()
 
 
-def _write(path: Path, data: bytes) -> None:
-    """Atomic write (temporary file + rename), then the usual permissions: the temporary
-    file of ``atomic_write_bytes`` is private (0600), a report is meant to be shared."""
-    atomic_write_bytes(path, data)
+def _shareable(path: Path) -> None:
+    """The usual permissions (0666 & ~umask): ``atomic_write_bytes`` leaves its temporary
+    file's private 0600, but a report is meant to be shared."""
     umask = os.umask(0)
     os.umask(umask)
     os.chmod(path, 0o666 & ~umask)
+
+
+def _write(path: Path, data: bytes) -> None:
+    """Atomic write (temporary file + rename) with shareable permissions."""
+    atomic_write_bytes(path, data)
+    _shareable(path)
 
 
 def _save(fig: Any, path: Path) -> None:
@@ -697,6 +702,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         suffix = "" if len(env_cfgs) == 1 else f"_{k + 1}"
         refs.append({p: evaluate(None, policy=p, env_cfg=cfg, episodes=episodes, seed=eval_seed,
                                  out=out / f"eval_{p}{suffix}.json") for p in ("baseline", "random")})
+        for p in ("baseline", "random"):
+            _shareable(out / f"eval_{p}{suffix}.json")
     baseline_ref = refs[0]["baseline"] if len(refs) == 1 else None
 
     # ---- figures
@@ -733,16 +740,19 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
 
     md += ["## Evaluation", ""]
     md.append(f"Every policy is run for {episodes} episodes on the same held-out seeds (from "
-              f"{eval_seed}); learned policies act without exploration noise. Columns: each run (group label and training "
-              "seed), the scripted potential-field baseline, and uniformly random actions. Cells: mean "
-              "over evaluation episodes [95% percentile-bootstrap confidence interval over evaluation "
-              "episodes]. Rates are per 1000 episodes; rewards are summed over an episode and averaged "
-              "over agents; success = every agent in its slot at the end with no collision and no "
-              "obstacle hit.")
+              f"{eval_seed}); learned policies act without exploration noise. Columns: each run "
+              "(group label and training seed), the scripted potential-field baseline, and "
+              "uniformly random actions. Cells: mean over evaluation episodes [95% percentile-"
+              "bootstrap confidence interval over evaluation episodes]. Rates are per 1000 "
+              "episodes; rewards are summed over an episode and averaged over agents; success = "
+              "every agent in its slot at the end with no collision and no obstacle hit.")
     md.append("")
     for k, cfg in enumerate(env_cfgs):
-        cols = {loaded[i].name: loaded[i].eval for i, e in run_env.items()
-                if e == k and loaded[i].eval is not None}
+        cols: dict[str, Any] = {}
+        for i, e in run_env.items():
+            if e == k and loaded[i].eval is not None:
+                name = loaded[i].name
+                cols[name if name not in cols else f"{name} ({loaded[i].path.name})"] = loaded[i].eval
         cols.update(refs[k])
         if len(env_cfgs) > 1:
             md += [f"### N = {cfg.n_agents} agents, M = {cfg.n_obstacles} obstacles", ""]

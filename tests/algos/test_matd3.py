@@ -23,7 +23,10 @@ N, B, O, A = 2, 3, 3, 2  # noqa: E741 -- agents, batch, obs, act sizes
 
 
 def make_batch(n=N, b=B, o=O, a=A, seed=0):
+    """Random batch with ReplaySample's shapes; a few terminals so the mask matters."""
     g = torch.Generator().manual_seed(seed)
+    terminated = torch.zeros(n, b)
+    terminated[0, 1] = terminated[-1, -1] = 1.0
     return Sample(
         indices=torch.randint(0, 100, (n, b), generator=g),
         weights=torch.rand(n, b, generator=g) + 0.5,
@@ -31,9 +34,7 @@ def make_batch(n=N, b=B, o=O, a=A, seed=0):
         actions=torch.rand(n, b, n, a, generator=g) * 2 - 1,
         rewards=torch.randn(n, b, generator=g),
         next_obs=torch.randn(n, b, n, o, generator=g),
-        terminated=torch.tensor([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])[:n, :b]
-        if (n, b) == (N, B)
-        else (torch.rand(n, b, generator=g) < 0.3).float(),
+        terminated=terminated,
     )
 
 
