@@ -33,23 +33,23 @@ class PotentialFieldGains:
     Defaults from a random search on training seeds (success rate on the default config).
     """
 
-    cruise_speed: float = 0.42
+    cruise_speed: float = 0.5
     """Speed of the formation along its path."""
     approach_gain: float = 2.0
     """Formation speed near the goal: min(cruise_speed, approach_gain * remaining distance)."""
-    slot_gain: float = 0.96
+    slot_gain: float = 0.94
     """Pull onto the own place in the moving formation."""
-    obstacle_gain: float = 3.45
+    obstacle_gain: float = 3.97
     """Strength of the obstacle repulsion at the critical zone."""
-    own_gain: float = 0.25
+    own_gain: float = 0.21
     """Weight of the agent's own obstacle repulsion."""
     flock_gain: float = 0.0
     """Weight of the flock's mean obstacle repulsion, which steers the whole diamond."""
     obstacle_influence: float = 0.69
     """Obstacles closer than this (centre to centre) repel."""
-    tangential: float = 1.66
+    tangential: float = 1.2
     """Tangential (sliding) part of the obstacle repulsion, relative to the radial part."""
-    separation_gain: float = 4.0
+    separation_gain: float = 3.4
     """Strength of the push apart inside the separation radius."""
     separation_radius: float = 0.5
     """Neighbours closer than this repel (a little above the 0.45 spacing, so a squeezed

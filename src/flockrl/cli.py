@@ -54,7 +54,7 @@ def _train(ns: argparse.Namespace) -> int:
         run = Path(ns.resume)
         cfg, env_cfg = load_run_config(run)
         if train_over or env_over:
-            raise SystemExit("flockrl train --resume takes no other options: the run's config.yaml is used")
+            raise ValueError("--resume takes no other options: the run's config.yaml is used")
         train(cfg, env_cfg, run, resume=True)
         return 0
     base_train: dict[str, Any] = {}
@@ -68,12 +68,12 @@ def _train(ns: argparse.Namespace) -> int:
         from flockrl.train import PRESETS
 
         if ns.preset not in PRESETS:
-            raise SystemExit(f"unknown preset {ns.preset!r}; choose from {sorted(PRESETS)}")
+            raise ValueError(f"unknown preset {ns.preset!r}; choose from {sorted(PRESETS)}")
         base_train = {**PRESETS[ns.preset], **base_train}
     cfg, env_cfg = resolve_config(None, {**base_train, **train_over}, {**base_env, **env_over})
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
     if (out / "checkpoints" / "latest.pt").exists():
-        raise SystemExit(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")
+        raise ValueError(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
     return 0
@@ -98,25 +98,29 @@ def _report(ns: argparse.Namespace) -> int:
 
 
 def _render(ns: argparse.Namespace) -> int:
-    from flockrl.render import record_episode
+    from flockrl.envs.flocking import FlockingEnv
     from flockrl.evaluate import load_learner, make_policy
+    from flockrl.render import record_episode
+    from flockrl.train import load_run_config
 
-    if ns.run_dir is not None and ns.policy == "learned":
+    learner = None
+    if ns.policy == "learned":
+        if ns.run_dir is None:
+            raise ValueError("render --policy learned needs a RUN_DIR")
         learner, env_cfg, _ = load_learner(ns.run_dir)
     else:
-        learner, env_cfg = None, FlockingConfig(n_agents=ns.agents or 5,
-                                                n_obstacles=5 if ns.obstacles is None else ns.obstacles)
-        if ns.run_dir is not None:
-            from flockrl.train import load_run_config
-
-            env_cfg = load_run_config(Path(ns.run_dir))[1]
-    from flockrl.envs.flocking import FlockingEnv
-
-    env_cfg = env_cfg.replace(n_obstacles=env_cfg.n_obstacles) if ns.obstacles is None else env_cfg
+        env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
+    changes = {k: v for k, v in (("n_agents", ns.agents), ("n_obstacles", ns.obstacles)) if v is not None}
+    if changes:
+        new = env_cfg.replace(**changes)
+        if learner is not None and new.obs_dim != env_cfg.obs_dim:
+            raise ValueError(f"the policy was trained for observation size {env_cfg.obs_dim}; "
+                             f"{changes} gives {new.obs_dim}")
+        env_cfg = new
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
-    env = FlockingEnv(env_cfg, num_envs=1)
-    metrics = record_episode(env, policy, Path(ns.out), seed=ns.seed)
-    print(json.dumps({"gif": str(ns.out), **metrics}, indent=2))
+    metrics = record_episode(FlockingEnv(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
+    print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},
+                     indent=2, default=str))
     return 0
 
 

@@ -1,0 +1,60 @@
+"""The flockrl command line: train with overrides, resume, evaluate, render, demo, errors."""
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from flockrl.cli import main
+
+TINY = ["--episodes", "8", "--num-envs", "4", "--batch-size", "16", "--buffer-size", "500",
+        "--learning-starts", "40", "--train-every", "10", "--no-progress", "--no-tensorboard",
+        "--bias-every", "8", "--bias-worlds", "2", "--num-units", "16",
+        "--agents", "3", "--obstacles", "2", "--max-steps", "10"]
+
+
+def test_train_saves_resolved_config_and_resumes(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["train", "--algo", "maddpg", "--preset", "quick", *TINY, "--lr-actor", "0.003",
+                 "--penalty", "linear", "--no-per", "--out", str(out)]) == 0
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    assert cfg["train"]["algo"] == "maddpg" and cfg["train"]["lr_actor"] == 0.003
+    assert cfg["train"]["per"] is False and cfg["train"]["buffer_size"] == 500
+    assert cfg["env"]["n_agents"] == 3 and cfg["env"]["penalty"] == "linear"
+    # a finished run refuses a second start into the same folder, and resumes cleanly
+    assert main(["train", *TINY, "--out", str(out)]) == 2
+    assert main(["train", "--resume", str(out)]) == 0
+    # the saved config restarts a new run
+    assert main(["train", "--config", str(out / "config.yaml"), "--out", str(tmp_path / "again")]) == 0
+    assert (tmp_path / "again" / "metrics.csv").read_text() == (out / "metrics.csv").read_text()
+
+
+def test_bad_option_values_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    assert main(["train", *TINY, "--comm-range", "-1", "--out", str(tmp_path / "x")]) == 2
+    assert "comm_range" in capsys.readouterr().err
+    assert main(["train", *TINY, "--batch-size", "0", "--out", str(tmp_path / "y")]) == 2
+    assert "batch_size" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train", "--penalty", "quadratic"])
+
+
+def test_evaluate_baseline_and_missing_run(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "eval.json"
+    assert main(["evaluate", "--policy", "baseline", "--episodes", "20", "--obstacles", "3",
+                 "--out", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["policy"] == "baseline" and res["env"]["n_obstacles"] == 3
+    assert "success_rate" in capsys.readouterr().out
+    assert main(["evaluate", str(tmp_path / "nope")]) == 2
+    assert "config.yaml" in capsys.readouterr().err
+
+
+def test_render_and_demo_write_gifs(tmp_path: Path) -> None:
+    import imageio.v3 as iio
+
+    gif = tmp_path / "b.gif"
+    assert main(["render", "--policy", "baseline", "--out", str(gif), "--obstacles", "2"]) == 0
+    assert iio.imread(gif, index=None).shape[0] == 51
+    assert main(["demo", "--out", str(tmp_path / "demo"), "--obstacles", "4"]) == 0
+    assert (tmp_path / "demo" / "demo.gif").stat().st_size > 1000

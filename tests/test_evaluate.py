@@ -1,0 +1,139 @@
+"""Evaluation metrics against hand-built episodes, bootstrap intervals, determinism, errors."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import FlockingEnv, WorldState
+from flockrl.evaluate import EVAL_KEYS, bootstrap_ci, evaluate, summarize
+from flockrl.rollout import episode_metrics, run_episodes
+from flockrl.train import resolve_config, train
+
+
+def test_metrics_of_hand_built_episodes() -> None:
+    """Two worlds, 3 agents, 4 steps. World 0 ends in formation with no event; in world 1
+    agent 2 dives into agent 0 (one collision, its link lost) and never reaches its slot."""
+    cfg = FlockingConfig(n_agents=3, n_obstacles=1, max_steps=4)
+    env = FlockingEnv(cfg, num_envs=2)
+    goal = torch.tensor([[1.5, 0.0], [1.5, 0.0]])
+    slots = goal[:, None] + env.offsets
+    pos = slots.clone()
+    pos[1, 2] = slots[1, 0] + torch.tensor([-0.55, 0.0])  # outside every zone, link 0-2 lost
+    env.set_state(WorldState(pos, torch.zeros(2, 3, 2), torch.tensor([[[-2.0, 1.2]], [[-2.0, 1.2]]]),
+                             goal, torch.zeros(2, dtype=torch.long)))
+    info = {}
+    for t in range(4):
+        a = torch.zeros(2, 3, 2)
+        if t < 2:
+            a[1, 2] = torch.tensor([1.0, 0.0])  # 0.55 -> 0.5 -> 0.4125 -> 0.347: inside 0.4
+        _, _, _, trunc, info = env.step(a)
+    assert trunc.all()
+    m = episode_metrics(info["episode"], 3)
+    assert m["in_formation"].tolist() == [1.0, 0.0]
+    assert m["success"].tolist() == [1.0, 0.0]
+    assert m["collisions"].tolist() == [0.0, 1.0]
+    assert m["obstacle_hits"].tolist() == [0.0, 0.0]
+    assert m["lost_links"].tolist() == [0.0, 0.0]  # broken at placement, repaired, not re-broken
+    s = summarize({k: v for k, v in m.items()})
+    assert s["collisions_per_1000"]["mean"] == pytest.approx(500.0)
+    assert s["success_rate"]["mean"] == pytest.approx(0.5)
+    assert s["episodes_with_collision"]["mean"] == pytest.approx(0.5)
+    assert set(EVAL_KEYS) <= set(s)
+
+
+def test_lost_link_and_obstacle_hit_are_counted() -> None:
+    cfg = FlockingConfig(n_agents=2, n_obstacles=1, max_steps=3)
+    env = FlockingEnv(cfg)
+    goal = torch.tensor([[1.5, 0.0]])
+    slots = goal[:, None] + env.offsets
+    # agent 1 flies away from agent 0 (link breaks) and into an obstacle
+    env.set_state(WorldState(slots.clone(), torch.zeros(1, 2, 2), slots[:, 1:2] + torch.tensor([0.5, 0.0]),
+                             goal, torch.zeros(1, dtype=torch.long)))
+    for _ in range(3):
+        _, _, _, _, info = env.step(torch.tensor([[[0.0, 0.0], [1.0, 0.0]]]))
+    m = episode_metrics(info["episode"], 2)
+    assert m["lost_links"].item() == 1 and m["obstacle_hits"].item() == 1
+    assert m["success"].item() == 0
+
+
+def test_bootstrap_interval_covers_the_mean() -> None:
+    g = torch.Generator().manual_seed(0)
+    x = torch.randn(400, generator=g) + 3.0
+    lo, hi = bootstrap_ci(x)
+    assert lo < x.mean().item() < hi
+    assert 0.1 < hi - lo < 0.4  # about 2 * 1.96 / sqrt(400)
+    # over many samples of the true distribution, the interval covers 3.0 about 95% of the time
+    cover = 0
+    for s in range(60):
+        y = torch.randn(100, generator=g) + 3.0
+        lo, hi = bootstrap_ci(y, n_boot=500, seed=s)
+        cover += lo <= 3.0 <= hi
+    assert cover >= 50
+
+
+def test_evaluation_is_deterministic_under_a_seed() -> None:
+    cfg = FlockingConfig(max_steps=20)
+    a = evaluate(None, policy="baseline", episodes=40, seed=123, env_cfg=cfg)
+    b = evaluate(None, policy="baseline", episodes=40, seed=123, env_cfg=cfg)
+    c = evaluate(None, policy="baseline", episodes=40, seed=124, env_cfg=cfg)
+    assert a == b
+    assert a["return"] != c["return"]
+
+
+def test_run_episodes_counts_and_baseline_beats_random() -> None:
+    cfg = FlockingConfig()
+    from flockrl.baselines import PotentialFieldController, RandomController
+
+    base = run_episodes(FlockingEnv(cfg, num_envs=100), PotentialFieldController(cfg), 200, seed=10_000)
+    rand = run_episodes(FlockingEnv(cfg, num_envs=100), RandomController(0), 200, seed=10_000)
+    assert base["return"].shape == (200,)
+    assert base["return"].mean() > rand["return"].mean() + 300
+    assert base["success"].mean() > 0.3 and rand["success"].mean() == 0
+
+
+def test_baseline_reaches_formation_without_obstacles() -> None:
+    cfg = FlockingConfig(n_obstacles=0)
+    from flockrl.baselines import PotentialFieldController
+
+    ep = run_episodes(FlockingEnv(cfg, num_envs=250), PotentialFieldController(cfg), 500, seed=10_000)
+    assert ep["in_formation"].mean() >= 0.95
+    assert ep["success"].mean() >= 0.95
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("run")
+    cfg, env = resolve_config(None, {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+                                     "learning_starts": 40, "train_every": 10, "progress": False,
+                                     "tensorboard": False, "bias_every": 8, "bias_worlds": 2,
+                                     "num_units": 16}, {"n_agents": 3, "n_obstacles": 2, "max_steps": 10})
+    train(cfg, env, path)
+    return path
+
+
+def test_learned_policy_evaluation_writes_eval_json(tiny_run: Path) -> None:
+    res = evaluate(tiny_run, episodes=12, seed=10_000)
+    assert (tiny_run / "eval.json").exists()
+    assert res["episodes"] == 12 and res["policy"] == "learned"
+    assert res["env"]["n_agents"] == 3
+
+
+def test_other_agent_count_is_refused_with_a_reason(tiny_run: Path) -> None:
+    with pytest.raises(ValueError, match="observation size"):
+        evaluate(tiny_run, episodes=4, n_agents=5)
+
+
+def test_corrupt_or_missing_checkpoint_names_the_file(tiny_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(tiny_run, bad)
+    (bad / "checkpoints" / "final.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ValueError, match="final.pt"):
+        evaluate(bad, episodes=4)
+    for f in (bad / "checkpoints").iterdir():
+        f.unlink()
+    with pytest.raises(FileNotFoundError, match="latest.pt"):
+        evaluate(bad, episodes=4)
