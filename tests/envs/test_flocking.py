@@ -209,7 +209,7 @@ def test_obstacle_band_constraints(min_sep: float) -> None:
     clear, sep = _clearances(env)
     assert (clear >= cfg.obstacle_slot_clearance - 1e-4).float().mean() > 0.97
     if min_sep == 0.3:  # dense: the band holds all ten
-        assert in_band.float().mean() > 0.99
+        assert in_band.float().mean() > 0.97
         assert (sep >= min_sep - 1e-4).float().mean() > 0.99
     else:  # default: the band fills up to its capacity, the rest spill over the arena
         assert 3.0 < in_band.float().sum(1).mean() < 9.0

@@ -123,49 +123,60 @@ class FlockingEnv:
         first = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         return cand[torch.arange(n, device=self.device), first]
 
-    def _sample_obstacles(self, goal: torch.Tensor, k: int = 64, k_spill: int = 64) -> torch.Tensor:
-        """(n, M, 2) obstacle centres: candidates per obstacle, accepted greedily in order.
+    def _sample_obstacles(self, goal: torch.Tensor, k_near: int = 32, k_band: int = 96,
+                          k_spill: int = 128) -> torch.Tensor:
+        """(n, M, 2) obstacle centres, placed greedily from one candidate pool per world.
 
-        With the band layout the first ``k`` candidates of each obstacle lie in the band and the
-        last ``k_spill`` anywhere in the arena: an obstacle goes into the band while the band has
-        room for it at the minimum separation, and spills over the arena otherwise.
+        The pool holds ``k_near`` candidates close to the start->goal segment (the first
+        obstacle is taken from these, so the flock meets it), ``k_band`` in the band and
+        ``k_spill`` anywhere in the arena, in that order. Each obstacle takes the first unused
+        candidate that keeps the slot clearance and the minimum separation: the band fills up
+        to its capacity and later obstacles spill over the arena. Where no candidate fits,
+        the one that breaks the rules least is taken. The pool's order is random, so "first fit"
+        is a uniform draw among the candidates that fit.
         """
         c = self.config
         n, m = goal.shape[0], c.n_obstacles
         if m == 0:
             return torch.zeros(n, 0, 2, device=self.device)
         lim = self._half - c.obstacle_radius
-        spill = (self._uniform(n, m, k_spill, 2) * 2 - 1) * lim
+        spill = (self._uniform(n, k_spill, 2) * 2 - 1) * lim
         if c.obstacle_layout == "uniform":
-            cand = torch.cat([(self._uniform(n, m, k, 2) * 2 - 1) * lim, spill], dim=2)
+            cand = torch.cat([(self._uniform(n, k_near + k_band, 2) * 2 - 1) * lim, spill], dim=1)
         else:
-            seg = goal  # start is the origin
-            length = seg.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-            u = seg / length
+            length = goal.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # the start is the origin
+            u = goal / length  # (n, 2)
             nrm = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
-            t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * self._uniform(n, m, k)
-            lat = (self._uniform(n, m, k) * 2 - 1) * c.obstacle_band
-            # the first obstacle sits close to the path, so the flock meets at least one
-            lat[:, 0] = lat[:, 0] * (c.obstacle_near_segment / max(c.obstacle_band, 1e-9))
-            band = (t * length[:, :, None])[..., None] * u[:, None, None] + lat[..., None] * nrm[:, None, None]
-            band = torch.maximum(torch.minimum(band, lim), -lim)
-            cand = torch.cat([band, spill], dim=2)
-            cand[:, 0, k:] = band[:, 0, :k_spill]  # the path obstacle never spills
-        k = cand.shape[2]
-        slots = torch.cat([self.offsets.expand(n, -1, -1), goal[:, None] + self.offsets], dim=1)  # (n, 2N, 2)
-        clear = torch.cdist(cand.reshape(n, m * k, 2), slots).amin(-1).reshape(n, m, k)
-        deficit = (c.obstacle_slot_clearance - clear).clamp_min(0)  # violation of the slot clearance
+            t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * self._uniform(
+                n, k_near + k_band)
+            lat = (self._uniform(n, k_near + k_band) * 2 - 1) * c.obstacle_band
+            lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
+            band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
+            cand = torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
+        # (n, K) distance of every candidate to the nearest start or goal slot
+        slots = torch.cat([self.offsets.expand(n, -1, -1), goal[:, None] + self.offsets], dim=1)
+        clear = torch.hypot(cand[:, :, None, 0] - slots[:, None, :, 0],
+                            cand[:, :, None, 1] - slots[:, None, :, 1]).amin(-1)
+        base = (c.obstacle_slot_clearance - clear).clamp_min(0)
+        big = 1e6
+        not_near = torch.zeros_like(base)
+        not_near[:, k_near:] = big
+        nearest = torch.full_like(base, float("inf"))  # distance to the closest placed obstacle
         rows = torch.arange(n, device=self.device)
-        placed = torch.zeros(n, m, 2, device=self.device)
+        k_all = cand.shape[1]
+        order = torch.arange(k_all, device=self.device, dtype=base.dtype).expand(n, -1)
+        placed = torch.empty(n, m, 2, device=self.device)
         for j in range(m):  # M greedy rounds, vectorised over worlds and candidates
-            d = deficit[:, j]
-            if j > 0:
-                # broadcasting, not cdist: cdist on these tiny shapes costs far more
-                sep = (cand[:, j, :, None] - placed[:, None, :j]).norm(dim=-1).amin(-1)
-                d = d + (c.obstacle_min_separation - sep).clamp_min(0)
-            ok = d <= 0
-            pick = torch.where(ok.any(1), ok.float().argmax(1), d.argmin(1))
-            placed[:, j] = cand[rows, j, pick]
+            deficit = base + (c.obstacle_min_separation - nearest).clamp_min(0)
+            if j == 0:
+                deficit = deficit + not_near
+            # the first candidate that fits, else the least violating one, in one argmin
+            pick = torch.where(deficit <= 0, order, k_all + deficit).argmin(1)
+            p = cand[rows, pick]  # (n, 2)
+            placed[:, j] = p
+            base[rows, pick] = big  # used
+            nearest = torch.minimum(nearest, torch.hypot(cand[..., 0] - p[:, None, 0],
+                                                         cand[..., 1] - p[:, None, 1]))
         return placed
 
     def _new_state(self, mask: torch.Tensor) -> WorldState:
@@ -286,7 +297,7 @@ class FlockingEnv:
         all_in = geo["in_slot"].all(1)
         terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
         truncated = (s.step >= c.max_steps) & ~terminated
-        obs = self._observe(s, geo)
+        obs = self._observe(s, geo, order=self._nearest_first(geo["d_obs"]))
         info: dict[str, Any] = {"reward_parts": parts, "events": events, "final_obs": obs}
         done = terminated | truncated
         if bool(done.any()):
@@ -354,7 +365,27 @@ class FlockingEnv:
         w = (c.w_goal, c.w_comm, c.w_obstacle, c.w_separation)
         return torch.stack([w[0] * r_goal, w[1] * r_comm, w[2] * r_obs, w[3] * r_sep], dim=-1)
 
-    def _observe(self, s: WorldState, g: dict[str, torch.Tensor] | None = None) -> torch.Tensor:
+    def _nearest_first(self, d_obs: torch.Tensor) -> torch.Tensor:
+        """Obstacle order (E, N, M), nearest first, re-sorting only the rows that changed.
+
+        Obstacles are static and agents move at most max_speed * dt per step, so from one step
+        to the next most rows keep their order: the last order is checked, and only rows that
+        are no longer sorted are sorted again (argsort of small rows dominates the step).
+        """
+        order = getattr(self, "_order", None)
+        if order is None or order.shape != d_obs.shape:
+            order = d_obs.argsort(dim=-1)
+        else:
+            d = d_obs.gather(-1, order)
+            stale = (d[..., 1:] < d[..., :-1]).any(-1).flatten().nonzero().squeeze(1)
+            if stale.numel():
+                flat = order.view(-1, order.shape[-1])
+                flat.index_copy_(0, stale, d_obs.view(-1, order.shape[-1]).index_select(0, stale).argsort(-1))
+        self._order = order
+        return order
+
+    def _observe(self, s: WorldState, g: dict[str, torch.Tensor] | None = None,
+                 order: torch.Tensor | None = None) -> torch.Tensor:
         """(E, N, obs_dim): own velocity, own position, vector to own slot, vectors to the
         other agents (increasing index), vectors to the obstacles (nearest first)."""
         if g is None:
@@ -366,7 +397,8 @@ class FlockingEnv:
         parts = [s.velocities, s.positions, torch.stack([g["sx"], g["sy"]], -1),
                  torch.stack([ox, oy], -1).view(e, n, 2 * (n - 1))]
         if m:
-            order = g["d_obs"].argsort(dim=-1)
+            if order is None:
+                order = g["d_obs"].argsort(dim=-1)
             near = torch.stack([g["bx"].gather(2, order), g["by"].gather(2, order)], -1)
             parts.append(near.view(e, n, 2 * m))
         return torch.cat(parts, dim=-1)
