@@ -13,13 +13,23 @@ What is timed (median over ``--repeats`` after warm-up):
 
 Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
 
-Usage: ``python benchmarks/update_throughput.py [--json] [--device cpu] [--threads 2]``
+Threads: on the 2-vCPU VM this was developed on, torch's OpenMP workers go to sleep
+between the update's many short parallel regions and take milliseconds to wake, so
+with 2 threads the update ran *10x slower* (~400 ms) than with 1 (~35 ms CPU) unless
+``OMP_WAIT_POLICY=ACTIVE`` is set in the environment before Python starts (it must
+be set before torch loads): then 2 threads gave ~22-29 ms on a partly loaded machine.
+With other processes busy on the same cores, ``--threads 1`` is the robust choice.
+The JSON records ``omp_wait_policy``, and ``*_update_cpu_ms`` (process CPU time,
+which with one thread estimates the wall time on an idle machine).
+
+Usage: ``OMP_WAIT_POLICY=ACTIVE python benchmarks/update_throughput.py [--json] [--threads 2]``
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -259,6 +269,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res: dict[str, Any] = {
         "device": str(device),
         "threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "torch": torch.__version__,
         "shapes": {
             "n_agents": args.n_agents,
@@ -295,7 +306,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 def print_table(res: dict[str, Any]) -> None:
     s = res["shapes"]
     print(
-        f"device={res['device']} threads={res['threads']} torch={res['torch']} "
+        f"device={res['device']} threads={res['threads']} "
+        f"OMP_WAIT_POLICY={res['omp_wait_policy']} torch={res['torch']} "
         f"N={s['n_agents']} obs={s['obs_dim']} act={s['act_dim']} B={s['batch']} "
         f"units={s['units']}"
     )
