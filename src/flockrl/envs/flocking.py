@@ -153,30 +153,37 @@ class FlockingEnv:
             lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
             band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
             cand = torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
-        # (n, K) distance of every candidate to the nearest start or goal slot
-        slots = torch.cat([self.offsets.expand(n, -1, -1), goal[:, None] + self.offsets], dim=1)
-        clear = torch.hypot(cand[:, :, None, 0] - slots[:, None, :, 0],
-                            cand[:, :, None, 1] - slots[:, None, :, 1]).amin(-1)
-        base = (c.obstacle_slot_clearance - clear).clamp_min(0)
+        # planar, contiguous coordinates and squared distances: this loop is the reset's cost
+        cx, cy = cand[..., 0].contiguous(), cand[..., 1].contiguous()  # (n, K)
+        # squared distance to the nearest start slot (offsets o_i around the origin) and goal
+        # slot (g + o_i): |q - o_i|^2 = |q|^2 - 2 q.o_i + |o_i|^2, a small matmul, no (n, K, 2N)
+        ox, oy = self.offsets[:, 0], self.offsets[:, 1]  # (N,)
+
+        def nearest_slot_sq(qx: torch.Tensor, qy: torch.Tensor) -> torch.Tensor:
+            return ((qx[..., None] - ox).square_() + (qy[..., None] - oy).square_()).amin(-1)
+
+        clear_sq = torch.minimum(nearest_slot_sq(cx, cy),
+                                 nearest_slot_sq(cx - goal[:, 0:1], cy - goal[:, 1:2]))
+        # violations in squared units: only their sign and order matter
+        base = (c.obstacle_slot_clearance ** 2 - clear_sq).clamp_min_(0)
         big = 1e6
-        not_near = torch.zeros_like(base)
-        not_near[:, k_near:] = big
-        nearest = torch.full_like(base, float("inf"))  # distance to the closest placed obstacle
+        base_near = base.clone()
+        base_near[:, k_near:] = big
+        nearest_sq = torch.full_like(base, float("inf"))  # to the closest placed obstacle
         rows = torch.arange(n, device=self.device)
         k_all = cand.shape[1]
         order = torch.arange(k_all, device=self.device, dtype=base.dtype).expand(n, -1)
+        sep_sq = c.obstacle_min_separation ** 2
         placed = torch.empty(n, m, 2, device=self.device)
         for j in range(m):  # M greedy rounds, vectorised over worlds and candidates
-            deficit = base + (c.obstacle_min_separation - nearest).clamp_min(0)
-            if j == 0:
-                deficit = deficit + not_near
+            deficit = (base_near if j == 0 else base) + (sep_sq - nearest_sq).clamp_min_(0)
             # the first candidate that fits, else the least violating one, in one argmin
             pick = torch.where(deficit <= 0, order, k_all + deficit).argmin(1)
-            p = cand[rows, pick]  # (n, 2)
-            placed[:, j] = p
+            px, py = cx[rows, pick], cy[rows, pick]  # (n,)
+            placed[:, j, 0], placed[:, j, 1] = px, py
             base[rows, pick] = big  # used
-            nearest = torch.minimum(nearest, torch.hypot(cand[..., 0] - p[:, None, 0],
-                                                         cand[..., 1] - p[:, None, 1]))
+            torch.minimum(nearest_sq, (cx - px[:, None]).square_() + (cy - py[:, None]).square_(),
+                          out=nearest_sq)
         return placed
 
     def _new_state(self, mask: torch.Tensor) -> WorldState:
