@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 import os
 import statistics
 import sys
@@ -238,6 +239,33 @@ def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float 
 
 
 # --------------------------------------------------------------------- main
+def time_training(algo: str, args: argparse.Namespace, transitions: int) -> float:
+    """Env steps per second of the real training loop at the paper's settings, measured after
+    learning has started: collection, buffer writes, PER sampling, updates, priority updates."""
+    import tempfile
+
+    from flockrl.train import Trainer, resolve_config
+
+    cfg, env_cfg = resolve_config(f"paper-{algo}", {
+        "device": args.device, "num_envs": args.num_envs, "progress": False, "tensorboard": False,
+        "bias_every": 10**9, "checkpoint_every": 10**9})
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(cfg, env_cfg, Path(tmp))
+        while tr.buffer.size < tr.learning_starts:  # random-action warm-up, not timed
+            tr.step()
+        for _ in range(20):
+            tr.step()
+        sync(torch.device(args.device))
+        start_steps, t0 = tr.env_steps, time.perf_counter()
+        while tr.env_steps - start_steps < transitions:
+            tr.step()
+        sync(torch.device(args.device))
+        rate = (tr.env_steps - start_steps) / (time.perf_counter() - t0)
+        for log in (tr.metrics, tr.update_log, tr.bias_log):
+            log.close()
+    return rate
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -254,6 +282,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--buffer-fill", type=int, default=200_000)
     p.add_argument("--no-buffer", action="store_true", help="skip the PER cycle timing")
     p.add_argument("--no-agilerl", action="store_true", help="skip the AgileRL timing")
+    p.add_argument("--train-transitions", type=int, default=30_000,
+                   help="env transitions timed in the training loop (0: skip)")
+    p.add_argument("--num-envs", type=int, default=16, help="parallel worlds of the training loop")
     return p.parse_args(argv)
 
 
@@ -296,6 +327,14 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["agilerl_note"] = why
     res["speedup_vs_agilerl"] = ms / res["matd3_update_ms"] if ms else None
 
+    paper_transitions = 300_000 * 50
+    for algo in ("matd3", "maddpg"):
+        rate = time_training(algo, args, args.train_transitions) if args.train_transitions else None
+        res[f"{algo}_train_env_steps_per_s"] = rate
+        res[f"{algo}_projected_paper_run_min"] = paper_transitions / rate / 60 if rate else None
+    res["train_env_steps_per_s"] = res["matd3_train_env_steps_per_s"]
+    res["projected_paper_run_min"] = {a: res[f"{a}_projected_paper_run_min"] for a in ("matd3", "maddpg")}
+
     if args.json:
         print(json.dumps(res))
     else:
@@ -322,6 +361,12 @@ def print_table(res: dict[str, Any]) -> None:
             f"process CPU {res[f'{algo}_update_cpu_ms']:.2f} ms)  "
             f"PER sample+update+priorities: {'n/a' if cyc is None else f'{cyc:.2f} ms'}"
         )
+    for algo in ("matd3", "maddpg"):
+        rate = res[f"{algo}_train_env_steps_per_s"]
+        if rate:
+            print(f"{algo:7s} training loop (paper preset, {res.get('num_envs', 16)} worlds): "
+                  f"{rate:,.0f} env steps/s -> 300k episodes in "
+                  f"{res[f'{algo}_projected_paper_run_min']:.0f} min")
     ms = res["agilerl_matd3_learn_ms"]
     if ms is None:
         print(f"AgileRL MATD3.learn: n/a ({res['agilerl_note']})")
