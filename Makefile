@@ -23,8 +23,9 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 bench: $(STAMP)
-	$(BIN)/pip install -e '.[bench]'
-	$(BIN)/python benchmarks/env_throughput.py
+	# the peers (mpe2, vmas, agilerl), with torch held at the pinned release
+	$(BIN)/pip install -e '.[bench]' 'torch==2.13.0'
+	$(BIN)/python benchmarks/suite.py
 
 clean:
 	rm -rf $(VENV) runs report

@@ -30,17 +30,17 @@ def _timed(fn: Callable[[], int], repeats: int) -> dict[str, float]:
     return {"median": statistics.median(rates), "min": min(rates), "max": max(rates)}
 
 
-def flockrl_batched(num_envs: int, steps: int, device: str) -> Callable[[], int]:
+def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5) -> Callable[[], int]:
     from flockrl.envs import FlockingConfig, FlockingEnv
 
-    env = FlockingEnv(FlockingConfig(), num_envs=num_envs, device=device)
+    env = FlockingEnv(FlockingConfig(n_agents=n_agents), num_envs=num_envs, device=device)
     env.reset(seed=0)
     g = torch.Generator(device=device).manual_seed(0)
 
     def run() -> int:
         for _ in range(steps):
-            env.step(torch.rand(num_envs, 5, 2, generator=g, device=device) * 2 - 1)
-        return steps * num_envs * 5
+            env.step(torch.rand(num_envs, n_agents, 2, generator=g, device=device) * 2 - 1)
+        return steps * num_envs * n_agents
 
     return run
 
@@ -113,15 +113,17 @@ def main() -> None:
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-peers", action="store_true", help="skip MPE and VMAS")
+    p.add_argument("--agents", type=int, default=5, help="agents per flockrl world (peers keep 5)")
     p.add_argument("--json", action="store_true", help="print one JSON object of agent-steps/s")
     a = p.parse_args()
 
     results: dict[str, dict[str, float]] = {}
     for e in a.num_envs:
         steps = max(20, a.steps if e >= 64 else a.steps * 5)
-        results[f"flockrl/num_envs={e}"] = _timed(flockrl_batched(e, steps, a.device), a.repeats)
-    results["flockrl-pettingzoo"] = _timed(flockrl_pettingzoo(a.steps * 5), a.repeats)
-    if not a.no_peers:
+        results[f"flockrl/num_envs={e}"] = _timed(flockrl_batched(e, steps, a.device, a.agents), a.repeats)
+    if a.agents == 5:
+        results["flockrl-pettingzoo"] = _timed(flockrl_pettingzoo(a.steps * 5), a.repeats)
+    if not a.no_peers and a.agents == 5:
         mpe = mpe_simple_spread(a.steps * 5)
         if mpe is not None:
             results["mpe2-simple_spread"] = _timed(mpe, a.repeats)

@@ -141,7 +141,8 @@ def update_flops(
 def time_update(algo: str, args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
     torch.manual_seed(0)
     learner = make_learner(
-        algo, args.n_agents, args.obs_dim, args.act_dim, device, num_units=args.units
+        algo, args.n_agents, args.obs_dim, args.act_dim, device, num_units=args.units,
+        share_params=args.share_params,
     )
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     calls = 2 * ((args.calls + 1) // 2)  # even: MATD3's actor runs every 2nd call
@@ -285,6 +286,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--train-transitions", type=int, default=30_000,
                    help="env transitions timed in the training loop (0: skip)")
     p.add_argument("--num-envs", type=int, default=16, help="parallel worlds of the training loop")
+    p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
     return p.parse_args(argv)
 
 

@@ -1,0 +1,73 @@
+"""Smoke tests of the benchmark scripts: one tiny repeat each, so they cannot rot.
+
+Timings are never asserted; only that every script runs and reports what it promises.
+"""
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+def _load(name: str):
+    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_env_throughput_runs(capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    mod = _load("env_throughput")
+    monkeypatch.setattr(sys, "argv", ["x", "--num-envs", "1", "8", "--steps", "4", "--repeats", "1",
+                                      "--no-peers", "--json"])
+    mod.main()
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(res) == {"flockrl/num_envs=1", "flockrl/num_envs=8", "flockrl-pettingzoo"}
+    assert all(v > 0 for v in res.values())
+
+
+def test_update_throughput_runs() -> None:
+    mod = _load("update_throughput")
+    res = mod.main(["--json", "--batch", "32", "--calls", "2", "--repeats", "1", "--warmup", "0",
+                    "--no-buffer", "--no-agilerl", "--train-transitions", "0"])
+    for key in ("matd3_update_ms", "maddpg_update_ms", "peak_gflops", "matd3_update_gflops",
+                "agilerl_matd3_learn_ms", "train_env_steps_per_s", "projected_paper_run_min"):
+        assert key in res
+    assert res["matd3_update_ms"] > 0 and res["agilerl_matd3_learn_ms"] is None
+
+
+def test_buffer_throughput_runs(capsys: pytest.CaptureFixture) -> None:
+    mod = _load("buffer_throughput")
+    mod.main(["--json", "--capacity", "2000", "--batch", "64", "--steps", "2", "--repeats", "1",
+              "--warmup", "1", "--chunk", "500", "--device", "cpu"])
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["prioritized"]["steps_per_s_median"] > 0 and res["uniform"]["steps_per_s_median"] > 0
+
+
+def test_suite_table_fit_and_plots(tmp_path: Path) -> None:
+    mod = _load("suite")
+    assert mod.fit_power([1, 2, 4, 8], [3, 12, 48, 192]) == pytest.approx(2.0)
+    results = {
+        "machine": {"device": "cpu", "description": "test"},
+        "env": {"flockrl/num_envs=1": 1e4, "flockrl/num_envs=4096": 1e7, "mpe2-simple_spread": 5e3},
+        "update": {"shapes": {"n_agents": 5, "batch": 1024}, "matd3_update_ms": 20.0,
+                   "maddpg_update_ms": 15.0, "matd3_update_gflops": 90.0, "maddpg_update_gflops": 99.0,
+                   "matd3_peak_fraction": 0.55, "maddpg_peak_fraction": 0.6, "peak_gflops": 160.0,
+                   "agilerl_matd3_learn_ms": 50.0},
+        "buffer": {"batch": 1024, "capacity": 10**6, "prioritized": {"steps_per_s_median": 80.0},
+                   "uniform": {"steps_per_s_median": 200.0}},
+        "scaling": {"n_agents": [3, 5], "batch": [64, 128], "update_ms_vs_n": [1.0, 2.0],
+                    "update_ms_vs_n_exponent": 1.36, "update_ms_vs_n_shared": [1.0, 1.5],
+                    "update_ms_vs_n_shared_exponent": 0.8, "update_ms_vs_batch": [1.0, 2.0],
+                    "update_ms_vs_batch_exponent": 1.0, "env_step_ms_vs_n": [1.0, 1.2],
+                    "env_step_ms_vs_n_exponent": 0.36},
+    }
+    text = mod.table(results)
+    assert "2,000x" in text and "2.5x" in text  # ratios to MPE and AgileRL
+    paths = mod.plots(results, tmp_path / "m")
+    assert all(p.exists() and p.stat().st_size > 1000 for p in paths)
