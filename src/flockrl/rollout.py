@@ -49,7 +49,7 @@ def run_episodes(env: FlockingEnv, policy: Policy, n_episodes: int, seed: int | 
     rows: list[dict[str, torch.Tensor]] = []
     done_eps = 0
     while done_eps < n_episodes:
-        _, _, _, _, info = None, None, None, None, {}
+        info: dict = {}
         for _ in range(env.config.max_steps):
             obs, _, _, _, info = env.step(policy(obs))
         rows.append(episode_metrics(info["episode"], env.n_agents))

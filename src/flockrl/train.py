@@ -424,16 +424,6 @@ class Trainer:
 
 
 @torch.no_grad()
-def critic_estimates(learner: MATD3, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """Every critic of every agent on the same joint states: obs (E, N, O), actions (E, N, A)
-    -> (K, N, E) values Q_i^k(x_e, a_e)."""
-    n = learner.n_agents
-    obs_rep = obs.unsqueeze(0).expand(n, *obs.shape)  # (N, E, N, O): agent i reads every state
-    act_rep = actions.unsqueeze(0).expand(n, *actions.shape)
-    return learner._critic_values(learner.critic, learner._critic_input(obs_rep, act_rep))
-
-
-@torch.no_grad()
 def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
                  device: str | torch.device = "cpu", tail: int = 100) -> dict[str, list[float]]:
     """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and the min over critics) at the
@@ -451,7 +441,7 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
     for t in range(t_eval + tail):
         act = learner.act(obs)
         if t < t_eval:
-            q = critic_estimates(learner, obs, act)  # (K, N, E)
+            q = learner.q_values(obs, act)  # (K, N, E)
             qs.append(q[0])
             qmins.append(q.amin(0))
         obs, r, _, _, _ = env.step(act)

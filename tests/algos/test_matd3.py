@@ -370,3 +370,23 @@ def test_config_validation_and_factories():
         make_learner("sac", N, O, A)
     with pytest.raises(TypeError):
         make_learner("matd3", N, O, A, no_such_field=1)
+
+
+def test_q_values_match_the_update_critic_on_the_same_states() -> None:
+    from flockrl.algos import make_learner
+
+    torch.manual_seed(0)
+    learner = make_learner("matd3", 3, 4, 2, num_units=8)
+    obs, act = torch.randn(6, 3, 4), torch.rand(6, 3, 2) * 2 - 1
+    q = learner.q_values(obs, act)
+    assert q.shape == (2, 3, 6)
+    # agent i's first critic by hand: one stack of the stacked MLP on concat(all obs, all actions)
+    z = torch.cat([obs.reshape(6, -1), act.reshape(6, -1)], -1)
+    i = 1
+    h = z
+    layers = learner.critic.layer_params()
+    for j, (w, b) in enumerate(layers):
+        h = h @ w[i] + b[i]
+        if j < len(layers) - 1:
+            h = torch.relu(h)
+    assert torch.allclose(q[0, i], h.squeeze(-1), atol=1e-5)

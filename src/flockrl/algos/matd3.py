@@ -406,6 +406,21 @@ class MATD3:
     _OPTIMS: ClassVar[tuple[str, ...]] = ("actor_optim", "critic_optim")
     _STRUCTURE: ClassVar[tuple[str, ...]] = ("n_critics", "num_units", "share_params")
 
+    @torch.no_grad()
+    def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """Every critic of every agent on the same joint states (for diagnostics).
+
+        Args:
+            obs: ``(M, N, O)`` joint observations; actions: ``(M, N, A)`` joint actions.
+
+        Returns:
+            ``(K, N, M)``: ``Q_i^k(x_m, a_m)``.
+        """
+        n = self.n_agents
+        obs_rep = obs.unsqueeze(0).expand(n, *obs.shape)  # agent i reads every state
+        act_rep = actions.unsqueeze(0).expand(n, *actions.shape)
+        return self._critic_values(self.critic, self._critic_input(obs_rep, act_rep))
+
     def state_dict(self) -> dict[str, Any]:
         """Networks, targets, optimiser states, counter and RNG state.
 
