@@ -33,7 +33,15 @@ def _timed(fn: Callable[[], int], repeats: int) -> dict[str, float]:
 def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5) -> Callable[[], int]:
     from flockrl.envs import FlockingConfig, FlockingEnv
 
-    env = FlockingEnv(FlockingConfig(n_agents=n_agents), num_envs=num_envs, device=device)
+    from flockrl.envs.formation import diamond_offsets, formation_extent
+
+    cfg = FlockingConfig()
+    # large flocks need a larger arena: scale it until the diamond fits with room to travel
+    ext = formation_extent(diamond_offsets(n_agents, cfg.formation_spacing)) + cfg.agent_radius
+    scale = max(1.0, 2.5 * ext / cfg.arena_height)
+    cfg = cfg.replace(n_agents=n_agents, arena_width=cfg.arena_width * scale,
+                      arena_height=cfg.arena_height * scale)
+    env = FlockingEnv(cfg, num_envs=num_envs, device=device)
     env.reset(seed=0)
     g = torch.Generator(device=device).manual_seed(0)
 

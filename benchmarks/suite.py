@@ -187,19 +187,25 @@ def main() -> None:
         env_args = ["--num-envs", "1", "16", "--steps", "20", "--repeats", "1", "--no-peers", "--device", dev]
     else:
         env_args += ["--repeats", "5"]
-    results["env"] = run_json("env_throughput.py", *env_args)
-    upd_args = ["--device", dev] + (["--repeats", "1", "--calls", "2", "--no-buffer", "--no-agilerl",
-                                     "--train-transitions", "0", "--batch", "128"] if q else ["--repeats", "5"])
-    results["update"] = run_json("update_throughput.py", *upd_args)
-    buf_args = ["--device", dev] + (["--capacity", "20000", "--steps", "5", "--repeats", "1", "--warmup", "1"]
-                                    if q else ["--repeats", "5"])
-    results["buffer"] = run_json("buffer_throughput.py", *buf_args)
-    results["scaling"] = scaling(args)
-
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"{platform.node() or 'machine'}-{dev.replace(':', '')}-{results['date']}"
-    stem.with_suffix(".json").write_text(json.dumps(results, indent=2))
+
+    def save() -> None:  # after every stage, so a late failure keeps what was measured
+        stem.with_suffix(".json").write_text(json.dumps(results, indent=2))
+
+    results["env"] = run_json("env_throughput.py", *env_args)
+    save()
+    upd_args = ["--device", dev] + (["--repeats", "1", "--calls", "2", "--no-buffer", "--no-agilerl",
+                                     "--train-transitions", "0", "--batch", "128"] if q else ["--repeats", "5"])
+    results["update"] = run_json("update_throughput.py", *upd_args)
+    save()
+    buf_args = ["--device", dev] + (["--capacity", "20000", "--steps", "5", "--repeats", "1", "--warmup", "1"]
+                                    if q else ["--repeats", "5"])
+    results["buffer"] = run_json("buffer_throughput.py", *buf_args)
+    save()
+    results["scaling"] = scaling(args)
+    save()
     pngs = plots(results, stem)
     print(table(results))
     print(f"\nwrote {stem.with_suffix('.json')} and {', '.join(str(x) for x in pngs)}")
