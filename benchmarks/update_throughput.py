@@ -224,13 +224,19 @@ def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float 
         def per_agent(*shape: int) -> dict[str, torch.Tensor]:
             return {i: torch.randn(*shape, generator=g).to(device) for i in ids}
 
-        experiences = (
-            per_agent(b, o),
-            per_agent(b, a),
-            per_agent(b, 1),
-            per_agent(b, o),
-            {i: torch.zeros(b, 1, device=device) for i in ids},
-        )
+        fields = {
+            "obs": per_agent(b, o),
+            "action": per_agent(b, a),
+            "reward": per_agent(b, 1),
+            "next_obs": per_agent(b, o),
+            "done": {i: torch.zeros(b, 1, device=device) for i in ids},
+        }
+        try:  # AgileRL >= 2.5x: a nested TensorDict (field -> agent id -> tensor)
+            from tensordict import TensorDict
+
+            experiences: Any = TensorDict(fields, batch_size=[b], device=device)
+        except ImportError:  # older AgileRL: a tuple of per-agent dicts
+            experiences = tuple(fields.values())
         calls = 2 * ((args.calls + 1) // 2)
         return median_ms(
             lambda: agent.learn(experiences), calls, args.repeats, args.warmup, device
