@@ -65,7 +65,7 @@ def test_resume_gives_the_same_next_update(tmp_path: Path) -> None:
         b.step()
     sa, sb = a.learner.state_dict(), b.learner.state_dict()
     for k in ("actor", "critic"):
-        for (n1, p1), (n2, p2) in zip(sa[k].items(), sb[k].items(), strict=True):
+        for (n1, p1), (_, p2) in zip(sa[k].items(), sb[k].items(), strict=True):
             assert torch.equal(p1, p2), (k, n1)
     assert torch.equal(a.obs, b.obs)
 

@@ -102,9 +102,10 @@ class TrainConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "paper-matd3": {"algo": "matd3"},
     "paper-maddpg": {"algo": "maddpg"},
-    # same algorithms and update schedule, a budget that finishes in a few minutes on 2 cores
-    "quick": {"episodes": 3000, "buffer_size": 200_000, "batch_size": 512,
-              "learning_starts": 10_000, "checkpoint_every": 1000, "bias_worlds": 16},
+    # the paper's hyper-parameters and schedule with a budget of minutes on 2 cores: 5000
+    # episodes (about 2000 updates). Measured: MATD3 goes from -816 to -677 mean return
+    # (random actions: about -820) in 80 s. A smaller batch or earlier start learned nothing.
+    "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
 }
 
 
