@@ -99,7 +99,7 @@ def _report(ns: argparse.Namespace) -> int:
 
 def _render(ns: argparse.Namespace) -> int:
     from flockrl.envs.flocking import FlockingEnv
-    from flockrl.evaluate import load_learner, make_policy
+    from flockrl.evaluate import load_learner, make_policy, with_counts
     from flockrl.render import record_episode
     from flockrl.train import load_run_config
 
@@ -110,13 +110,7 @@ def _render(ns: argparse.Namespace) -> int:
         learner, env_cfg, _ = load_learner(ns.run_dir)
     else:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
-    changes = {k: v for k, v in (("n_agents", ns.agents), ("n_obstacles", ns.obstacles)) if v is not None}
-    if changes:
-        new = env_cfg.replace(**changes)
-        if learner is not None and new.obs_dim != env_cfg.obs_dim:
-            raise ValueError(f"the policy was trained for observation size {env_cfg.obs_dim}; "
-                             f"{changes} gives {new.obs_dim}")
-        env_cfg = new
+    env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
     metrics = record_episode(FlockingEnv(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},

@@ -88,6 +88,23 @@ def load_learner(run_dir: Path | str, checkpoint: str | None = None, device: str
     return learner, env_cfg, path
 
 
+def with_counts(env_cfg: FlockingConfig, n_agents: int | None, n_obstacles: int | None,
+                learned: bool) -> FlockingConfig:
+    """``env_cfg`` with other agent / obstacle counts; refused for a learned policy whose
+    observation size would change (it depends on both N and M, shared parameters or not)."""
+    changes = {k: v for k, v in (("n_agents", n_agents), ("n_obstacles", n_obstacles)) if v is not None}
+    if not changes:
+        return env_cfg
+    new_cfg = env_cfg.replace(**changes)
+    if learned and new_cfg.obs_dim != env_cfg.obs_dim:
+        raise ValueError(
+            f"cannot run this policy with {changes}: it was trained with "
+            f"n_agents={env_cfg.n_agents}, n_obstacles={env_cfg.n_obstacles}, and the "
+            f"observation size depends on both ({env_cfg.obs_dim} -> {new_cfg.obs_dim}); "
+            "parameter sharing shares weights across agents but not across observation sizes")
+    return new_cfg
+
+
 def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None, seed: int = 0,
                 device: str = "cpu") -> Policy:
     if kind == "learned":
@@ -116,17 +133,7 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         else:
             _, run_env = load_run_config(Path(run_dir))
         env_cfg = env_cfg or run_env
-    env_cfg = env_cfg or FlockingConfig()
-    changes = {k: v for k, v in (("n_agents", n_agents), ("n_obstacles", n_obstacles)) if v is not None}
-    if changes:
-        new_cfg = env_cfg.replace(**changes)
-        if learner is not None and new_cfg.obs_dim != env_cfg.obs_dim:
-            raise ValueError(
-                f"cannot evaluate this policy with {changes}: it was trained with "
-                f"n_agents={env_cfg.n_agents}, n_obstacles={env_cfg.n_obstacles}, and the "
-                f"observation size depends on both ({env_cfg.obs_dim} -> {new_cfg.obs_dim}); "
-                "parameter sharing shares weights across agents but not across observation sizes")
-        env_cfg = new_cfg
+    env_cfg = with_counts(env_cfg or FlockingConfig(), n_agents, n_obstacles, learned=learner is not None)
     if policy == "learned" and learner is None:
         raise ValueError("policy 'learned' needs a run folder")
     pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
