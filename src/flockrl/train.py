@@ -70,11 +70,17 @@ class TrainConfig:
     """Added to |TD error| so no transition gets zero priority."""
 
     lr_actor: float = 1e-2
+    """Adam learning rate of the actors (the paper: 1e-2)."""
     lr_critic: float = 1e-2
+    """Adam learning rate of the critics (the paper: 1e-2)."""
     gamma: float = 0.95
+    """Discount factor."""
     tau: float = 0.01
+    """Polyak rate of the target networks."""
     grad_clip: float = 0.5
+    """Max gradient norm per network."""
     num_units: int = 64
+    """Hidden width of every network (in -> units -> units -> out)."""
     share_params: bool = False
     """One actor and one critic (pair) for all agents, with a one-hot agent id appended."""
     n_critics: int = 0
@@ -84,6 +90,7 @@ class TrainConfig:
     target_noise: float = -1.0
     """Target policy smoothing std; < 0 = the algorithm's default (MATD3 0.2, MADDPG 0)."""
     target_noise_clip: float = 0.5
+    """Clip c of the smoothing noise (the paper's 'epsilon = 0.5')."""
 
     checkpoint_every: int = 5000
     """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
@@ -96,7 +103,9 @@ class TrainConfig:
     bias_worlds: int = 32
     """Worlds (episodes) per bias measurement."""
     tensorboard: bool = True
+    """Write TensorBoard logs to tb/."""
     progress: bool = True
+    """Show a progress bar."""
 
 
 PRESETS: dict[str, dict[str, Any]] = {
