@@ -15,7 +15,7 @@ Algo = Literal["matd3", "maddpg"]
 
 
 def make_learner(
-    algo: Algo,
+    algo: Algo | str,
     n_agents: int,
     obs_dim: int,
     act_dim: int,

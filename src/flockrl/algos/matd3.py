@@ -55,12 +55,30 @@ class BatchLike(Protocol):
     Row ``i`` of every field is agent ``i``'s own sampled minibatch (``N`` agents, ``B`` rows).
     """
 
-    weights: torch.Tensor  # (N, B) importance-sampling weights
-    obs: torch.Tensor  # (N, B, N, obs_dim) joint observations
-    actions: torch.Tensor  # (N, B, N, act_dim) joint actions
-    rewards: torch.Tensor  # (N, B) agent i's own reward
-    next_obs: torch.Tensor  # (N, B, N, obs_dim)
-    terminated: torch.Tensor  # (N, B) 1.0 = terminal (no bootstrap)
+    @property
+    def weights(self) -> torch.Tensor:  # (N, B) importance-sampling weights
+        ...
+
+    @property
+    def obs(self) -> torch.Tensor:  # (N, B, N, obs_dim) joint observations
+        ...
+
+    @property
+    def actions(self) -> torch.Tensor:  # (N, B, N, act_dim) joint actions
+        ...
+
+    @property
+    def rewards(self) -> torch.Tensor:  # (N, B) agent i's own reward
+        ...
+
+    @property
+    def next_obs(self) -> torch.Tensor:  # (N, B, N, obs_dim)
+        ...
+
+    @property
+    def terminated(self) -> torch.Tensor:  # (N, B) 1.0 = terminal (no bootstrap)
+        ...
+
 
 
 @dataclass(frozen=True)
