@@ -92,7 +92,23 @@ def _evaluate(ns: argparse.Namespace) -> int:
 def _report(ns: argparse.Namespace) -> int:
     from flockrl.report import make_report
 
-    path = make_report([Path(r) for r in ns.runs], Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif)
+    runs: list[Path] = []
+    sweeps = []
+    for r in map(Path, ns.runs):
+        if (r / "sweep.yaml").exists():  # a sweep folder: its trials, plus the seed aggregate
+            from flockrl.sweep import trial_dirs
+
+            runs.extend(trial_dirs(r))
+            sweeps.append(r)
+        else:
+            runs.append(r)
+    path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif)
+    if sweeps:
+        from flockrl.runlog import atomic_write_bytes
+        from flockrl.sweep import summary
+
+        text = path.read_text() + "".join("\n" + summary(s) for s in sweeps)
+        atomic_write_bytes(path, text.encode())
     print(f"wrote {path}")
     return 0
 
@@ -133,6 +149,19 @@ def _demo(ns: argparse.Namespace) -> int:
     print(f"wrote {out / 'demo.gif'}: {json.dumps(metrics)}")
     ep = run_episodes(FlockingEnv(cfg, num_envs=250), PotentialFieldController(cfg), 500, seed=ns.seed)
     print(format_table({"baseline (500 episodes)": summarize(ep)}))
+    return 0
+
+
+def _sweep(ns: argparse.Namespace) -> int:
+    from flockrl.sweep import run_sweep
+
+    if ns.resume is None and (ns.spec is None or ns.out is None):
+        raise ValueError("flockrl sweep needs SWEEP.yaml and --out DIR, or --resume DIR")
+    out = ns.resume if ns.resume is not None else ns.out
+    dirs = run_sweep(ns.spec, out, max_concurrent=ns.max_concurrent, address=ns.address,
+                     resume=ns.resume is not None)
+    print((Path(out) / "summary.md").read_text())
+    print(f"{len(dirs)} trials in {Path(out) / 'trials'}")
     return 0
 
 
@@ -196,6 +225,14 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--obstacles", type=int, default=10)
     d.add_argument("--seed", type=int, default=0)
     d.set_defaults(func=_demo)
+
+    w = sub.add_parser("sweep", help="multi-seed / hyper-parameter sweep on Ray Tune")
+    w.add_argument("spec", nargs="?", help="sweep YAML (see sweeps/)")
+    w.add_argument("--out", help="sweep folder, e.g. sweeps/NAME")
+    w.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep")
+    w.add_argument("--max-concurrent", type=int, help="trials at once (default: CPU count)")
+    w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS or local)")
+    w.set_defaults(func=_sweep)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")
     m.add_argument("--out", default="runs/main")

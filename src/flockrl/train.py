@@ -378,8 +378,11 @@ class Trainer:
                 self.pending -= self.cfg.train_every
                 self._update()
 
-    def run(self) -> Path:
-        """Train until ``episodes``; returns the final checkpoint's path."""
+    def run(self, callback: Any = None) -> Path:
+        """Train until ``episodes``; returns the final checkpoint's path.
+
+        ``callback(metrics: dict)`` is called after every checkpoint (e.g. ``ray.tune.report``).
+        """
         from tqdm import tqdm
 
         cfg = self.cfg
@@ -406,6 +409,9 @@ class Trainer:
                         if self.episodes >= next_ckpt:
                             self.save("latest")
                             next_ckpt += cfg.checkpoint_every
+                            if callback is not None:
+                                callback({"episodes": self.episodes, "env_steps": self.env_steps,
+                                          "reward_total": self.last_reward})
                     if stop.signum is not None:
                         self.save("latest")
                         raise KeyboardInterrupt(f"stopped by signal {stop.signum} at episode "
@@ -469,10 +475,11 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
     return {"q": q.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (q - mc).tolist()}
 
 
-def train(cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path | str, resume: bool = False) -> Path:
+def train(cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path | str, resume: bool = False,
+          callback: Any = None) -> Path:
     """Run (or resume) one training run; returns the final checkpoint path."""
     t0 = time.perf_counter()
     trainer = Trainer(cfg, env_cfg, Path(out_dir), resume=resume)
-    path = trainer.run()
+    path = trainer.run(callback)
     (Path(out_dir) / "wall_time.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
     return path

@@ -1,0 +1,240 @@
+"""Multi-seed and hyper-parameter sweeps on Ray Tune (``flockrl sweep``).
+
+A sweep file names a preset, the algorithms, the seeds and a grid of any TrainConfig or
+FlockingConfig fields::
+
+    name: quick
+    preset: quick
+    algos: [matd3, maddpg]
+    seeds: [0, 1, 2]
+    grid: {lr_actor: [0.01, 0.001], per: [true, false]}
+    train: {episodes: 2000}        # fixed overrides
+    env: {n_obstacles: 10}
+    evaluate: {episodes: 1000}
+
+Every grid point × algorithm × seed is one trial: an ordinary ``flockrl train`` run folder
+under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials, locally by
+default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRESS``. Resuming a
+sweep skips finished trials and continues the others from their own checkpoints, so nothing
+already computed is repeated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import os
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from flockrl.config import FlockingConfig
+from flockrl.runlog import atomic_write_bytes
+
+ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
+SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "train", "env", "evaluate"}
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One run of a sweep."""
+
+    name: str
+    config_name: str
+    """The trial's name without its seed: trials sharing it are seeds of one config."""
+    train: dict[str, Any] = field(default_factory=dict)
+    env: dict[str, Any] = field(default_factory=dict)
+
+
+def _route(key: str) -> tuple[str, str]:
+    from flockrl.train import TrainConfig
+
+    key = ALIASES.get(key, key)
+    if key in {f.name for f in dataclasses.fields(TrainConfig)}:
+        return "train", key
+    if key in {f.name for f in dataclasses.fields(FlockingConfig)}:
+        return "env", key
+    raise ValueError(f"sweep grid key {key!r} is neither a TrainConfig nor a FlockingConfig field")
+
+
+def _slug(v: Any) -> str:
+    return re.sub(r"[^A-Za-z0-9.+-]", "_", str(v))
+
+
+def load_spec(path: Path | str) -> dict[str, Any]:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"sweep file not found: {path}")
+    spec = yaml.safe_load(path.read_text()) or {}
+    if not isinstance(spec, dict):
+        raise ValueError(f"{path}: a sweep file is a mapping")
+    unknown = set(spec) - SPEC_KEYS
+    if unknown:
+        raise ValueError(f"{path}: unknown sweep key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    return spec
+
+
+def expand(spec: dict[str, Any]) -> list[Trial]:
+    """All trials of a sweep spec: algorithms × grid points × seeds, in a stable order."""
+    from flockrl.train import PRESETS
+
+    preset = spec.get("preset")
+    if preset is not None and preset not in PRESETS:
+        raise ValueError(f"sweep preset {preset!r} unknown; choose from {sorted(PRESETS)}")
+    base_train = {**(PRESETS[preset] if preset else {}), **spec.get("train", {})}
+    base_env = {ALIASES.get(k, k): v for k, v in spec.get("env", {}).items()}
+    algos = spec.get("algos") or [base_train.get("algo", "matd3")]
+    seeds = spec.get("seeds") or [0]
+    grid = spec.get("grid") or {}
+    for k, v in grid.items():
+        if not isinstance(v, list) or not v:
+            raise ValueError(f"sweep grid key {k!r} needs a non-empty list of values")
+    keys = list(grid)
+    trials = []
+    for algo in algos:
+        for values in itertools.product(*(grid[k] for k in keys)):
+            train, env = {**base_train, "algo": algo}, dict(base_env)
+            parts = [algo]
+            for k, v in zip(keys, values, strict=True):
+                where, name = _route(k)
+                (train if where == "train" else env)[name] = v
+                parts.append(f"{name}={_slug(v)}")
+            cfg_name = "-".join(parts)
+            for seed in seeds:
+                trials.append(Trial(f"{cfg_name}-s{seed}", cfg_name, {**train, "seed": int(seed)}, env))
+    names = [t.name for t in trials]
+    if len(set(names)) != len(names):
+        raise ValueError("sweep has duplicate trials (repeated algos, seeds or grid values)")
+    return trials
+
+
+def _trial_done(run_dir: Path) -> bool:
+    return (run_dir / "checkpoints" / "final.pt").exists() and (run_dir / "eval.json").exists()
+
+
+def run_trial(config: dict[str, Any]) -> dict[str, Any]:
+    """Train (or resume) and evaluate one trial; the Ray Tune function trainable."""
+    import torch
+
+    from flockrl.evaluate import evaluate
+    from flockrl.train import load_run_config, resolve_config, train
+
+    torch.set_num_threads(config.get("threads", 1))
+    t = config["trial"]
+    run_dir = Path(t["dir"])
+    report = _tune_report()
+    if not (run_dir / "checkpoints" / "final.pt").exists():
+        if (run_dir / "checkpoints" / "latest.pt").exists():
+            cfg, env_cfg = load_run_config(run_dir)
+            train(cfg, env_cfg, run_dir, resume=True, callback=report)
+        else:
+            cfg, env_cfg = resolve_config(None, {**t["train"], "progress": False}, t["env"])
+            train(cfg, env_cfg, run_dir, callback=report)
+    ev = config.get("evaluate", {})
+    res = evaluate(run_dir, episodes=int(ev.get("episodes", 1000)), seed=int(ev.get("seed", 10_000)))
+    final = {k: v["mean"] for k, v in res.items() if isinstance(v, dict) and "mean" in v}
+    if report is not None:
+        report({"done": 1, **final})
+    return final
+
+
+def _tune_report() -> Any:
+    """``ray.tune.report`` inside a Tune trial, else None (e.g. when run_trial is called directly)."""
+    try:
+        from ray import tune
+        from ray.tune import get_context
+
+        if get_context().get_trial_name() is None:
+            return None
+    except Exception:  # noqa: BLE001 -- not inside Ray Tune
+        return None
+    return tune.report
+
+
+def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int | None = None,
+              address: str | None = None, resume: bool = False) -> list[Path]:
+    """Run (or resume) a sweep into ``out``; returns the trial run folders."""
+    import ray
+    from ray import tune
+
+    out = Path(out).resolve()
+    saved = out / "sweep.yaml"
+    if resume:
+        spec = load_spec(saved)
+    else:
+        spec = load_spec(spec_path) if spec_path is not None else {}
+        if saved.exists() and yaml.safe_load(saved.read_text()) != spec:
+            raise ValueError(f"{out} holds a different sweep: resume it with --resume {out}, or pick another --out")
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_write_bytes(saved, yaml.safe_dump(spec, sort_keys=False).encode())
+    trials = expand(spec)
+    dirs = [out / "trials" / t.name for t in trials]
+    todo = [{"name": t.name, "dir": str(d), "train": t.train, "env": t.env}
+            for t, d in zip(trials, dirs, strict=True) if not _trial_done(d)]
+    if todo:
+        address = address or os.environ.get("RAY_ADDRESS")
+        if not ray.is_initialized():
+            ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
+                     log_to_driver=False, configure_logging=False)
+        tuner = tune.Tuner(
+            tune.with_resources(run_trial, {"cpu": 1}),
+            param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate", {})},
+            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or os.cpu_count() or 1),
+            run_config=tune.RunConfig(name="tune", storage_path=str(out / "ray"), verbose=0),
+        )
+        results = tuner.fit()
+        errors = [r.error for r in results if r.error is not None]
+        if errors:
+            raise RuntimeError(f"{len(errors)} sweep trial(s) failed; first: {errors[0]}")
+    missing = [d for d in dirs if not _trial_done(d)]
+    if missing:
+        raise RuntimeError(f"sweep trials not finished: {[d.name for d in missing]}")
+    summary(out)
+    return dirs
+
+
+def summary(out: Path | str, n_boot: int = 2000) -> str:
+    """Per config: mean, 95% stratified-bootstrap CI and IQM over seeds of every evaluation
+    metric, configs ranked by mean return. Writes ``summary.md`` and ``summary.json``."""
+    from flockrl.evaluate import EVAL_KEYS
+    from flockrl.stats import iqm, stratified_bootstrap_ci
+
+    out = Path(out)
+    trials = expand(load_spec(out / "sweep.yaml"))
+    by_cfg: dict[str, list[dict[str, Any]]] = {}
+    for t in trials:
+        ev = out / "trials" / t.name / "eval.json"
+        if ev.exists():
+            by_cfg.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
+    rows: dict[str, dict[str, Any]] = {}
+    for cfg, evals in by_cfg.items():
+        rows[cfg] = {"seeds": len(evals)}
+        for k in EVAL_KEYS:
+            v = np.array([e[k]["mean"] for e in evals])
+            lo, hi = stratified_bootstrap_ci({"flocking": v}, np.mean, n_boot=n_boot)
+            rows[cfg][k] = {"mean": float(v.mean()), "ci95": [lo, hi], "iqm": iqm(v)}
+    ranked = sorted(rows, key=lambda c: -rows[c]["return"]["mean"])
+    show = ("return", "success_rate", "in_formation_rate", "collisions_per_1000", "obstacle_hits_per_1000")
+    lines = ["## Sweep summary", "",
+             "Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
+             "configs ranked by mean return. All metrics are in `summary.json`.", "",
+             "| rank | config | seeds | " + " | ".join(show) + " |", "|---|---|---|" + "---|" * len(show)]
+    for i, c in enumerate(ranked, 1):
+        cells = [f"{rows[c][k]['mean']:.3g} [{rows[c][k]['ci95'][0]:.3g}, {rows[c][k]['ci95'][1]:.3g}] "
+                 f"({rows[c][k]['iqm']:.3g})" for k in show]
+        lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    atomic_write_bytes(out / "summary.md", text.encode())
+    atomic_write_bytes(out / "summary.json", json.dumps({"ranked": ranked, "configs": rows}, indent=2).encode())
+    return text
+
+
+def trial_dirs(out: Path | str) -> list[Path]:
+    """The run folders of a sweep folder (those that exist)."""
+    out = Path(out)
+    return [d for t in expand(load_spec(out / "sweep.yaml")) if (d := out / "trials" / t.name).exists()]

@@ -1,0 +1,158 @@
+"""Sweeps: grid expansion, the seed statistics, a local Ray Tune sweep end to end, resume."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from flockrl.stats import iqm, stratified_bootstrap_ci
+from flockrl.sweep import expand, load_spec, summary
+
+
+def test_grid_expansion_routes_fields_and_names_trials() -> None:
+    spec = {"preset": "quick", "algos": ["matd3", "maddpg"], "seeds": [0, 1, 2],
+            "grid": {"lr_actor": [0.01, 0.001], "agents": [5, 9], "per": [True, False]},
+            "train": {"episodes": 10}, "env": {"obstacles": 3}}
+    trials = expand(spec)
+    assert len(trials) == 2 * 2 * 2 * 2 * 3
+    t = trials[0]
+    assert t.name == "matd3-lr_actor=0.01-n_agents=5-per=True-s0"
+    assert t.config_name == "matd3-lr_actor=0.01-n_agents=5-per=True"
+    assert t.train["lr_actor"] == 0.01 and t.train["per"] is True and t.train["seed"] == 0
+    assert t.train["episodes"] == 10 and t.train["algo"] == "matd3"
+    assert t.env == {"n_agents": 5, "n_obstacles": 3}
+    assert len({x.config_name for x in trials}) == 16  # seeds share a config name
+    assert {x.train["algo"] for x in trials} == {"matd3", "maddpg"}
+
+
+def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="bogus"):
+        expand({"grid": {"bogus": [1]}})
+    with pytest.raises(ValueError, match="non-empty list"):
+        expand({"grid": {"lr_actor": 0.1}})
+    with pytest.raises(ValueError, match="duplicate"):
+        expand({"seeds": [0, 0]})
+    p = tmp_path / "s.yaml"
+    p.write_text("algoz: [matd3]\n")
+    with pytest.raises(ValueError, match="algoz"):
+        load_spec(p)
+
+
+def test_shipped_sweep_files_expand() -> None:
+    root = Path(__file__).resolve().parents[1] / "sweeps"
+    sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "quick")}
+    assert sizes == {"paper": 10, "ablation": 24, "quick": 4}
+
+
+def test_iqm_and_stratified_bootstrap_against_hand_values() -> None:
+    assert iqm([1, 2, 3, 4]) == pytest.approx(2.5)  # middle two of four
+    assert iqm([5, 1, 100, 2, 3, 4, -50, 6]) == pytest.approx(3.5)  # (2+3+4+5)/4
+    assert iqm([1, 2, 30]) == pytest.approx(11.0)  # 3 values: int(0.75) = 0 trimmed
+    lo, hi = stratified_bootstrap_ci({"a": [2.0, 2.0, 2.0]}, np.mean)
+    assert lo == hi == 2.0
+    # strata keep their sizes: task b's single run is in every resample, so the pooled mean
+    # of a={0,0,0,1} and b={10} lies in [10/5, 14/5]
+    lo, hi = stratified_bootstrap_ci({"a": [0, 0, 0, 1], "b": [10]}, np.mean, n_boot=500)
+    assert 2.0 <= lo <= hi <= 2.8
+    rng = np.random.default_rng(0)
+    x = rng.normal(5.0, 1.0, 200)
+    lo, hi = stratified_bootstrap_ci({"t": x}, np.mean)
+    assert lo < x.mean() < hi and hi - lo < 0.5
+
+
+def test_summary_aggregates_seeds(tmp_path: Path) -> None:
+    spec = {"algos": ["matd3"], "seeds": [0, 1, 2], "grid": {"lr_actor": [0.01, 0.001]}}
+    (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    import json
+
+    from flockrl.evaluate import EVAL_KEYS
+
+    for t in expand(spec):
+        d = tmp_path / "trials" / t.name
+        d.mkdir(parents=True)
+        base = 1.0 if t.train["lr_actor"] == 0.01 else -1.0
+        ev = {k: {"mean": base + t.train["seed"], "ci95": [0, 0]} for k in EVAL_KEYS}
+        (d / "eval.json").write_text(json.dumps(ev))
+    text = summary(tmp_path, n_boot=200)
+    agg = json.loads((tmp_path / "summary.json").read_text())
+    assert agg["ranked"] == ["matd3-lr_actor=0.01", "matd3-lr_actor=0.001"]
+    r = agg["configs"]["matd3-lr_actor=0.01"]["return"]
+    assert r["mean"] == pytest.approx(2.0) and r["iqm"] == pytest.approx(2.0)
+    assert 1.0 <= r["ci95"][0] <= 2.0 <= r["ci95"][1] <= 3.0
+    assert "| 1 | matd3-lr_actor=0.01 | 3 |" in text
+
+
+TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,
+        "train_every": 10, "tensorboard": False, "bias_every": 8, "bias_worlds": 2, "num_units": 16,
+        "checkpoint_every": 4}
+
+
+@pytest.fixture(scope="module")
+def ray_local():
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield ray
+    ray.shutdown()
+
+
+def test_local_sweep_end_to_end_and_resume(tmp_path: Path, ray_local) -> None:
+    from flockrl.sweep import run_sweep
+    from flockrl.train import Trainer, resolve_config
+
+    env = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
+    spec = {"algos": ["matd3"], "seeds": [0, 1], "train": TINY, "env": env, "evaluate": {"episodes": 8}}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "sweep"
+    # trial s1 was interrupted earlier: checkpoint at episode 4, rows up to 6 written after it
+    cfg, env_cfg = resolve_config(None, {**TINY, "seed": 1, "progress": False}, env)
+    t = Trainer(cfg, env_cfg, out / "trials" / "matd3-s1")
+    while t.episodes < 4:
+        t.step()
+    t.save("latest")
+    while t.episodes < 6:
+        t.step()
+    t.metrics.flush()
+    out.mkdir(exist_ok=True)
+    (out / "sweep.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+
+    dirs = run_sweep(None, out, max_concurrent=2, resume=True)
+    assert [d.name for d in dirs] == ["matd3-s0", "matd3-s1"]
+    for d in dirs:
+        assert (d / "checkpoints" / "final.pt").exists() and (d / "eval.json").exists()
+        eps = [int(line.split(",")[0]) for line in (d / "metrics.csv").read_text().splitlines()[1:]]
+        assert eps == list(range(1, 9)), d.name  # every episode once, the resumed trial too
+    assert "matd3" in (out / "summary.md").read_text()
+
+    # a finished sweep resumes to nothing: no trial is recomputed
+    stamps = [(d / "metrics.csv").stat().st_mtime_ns for d in dirs]
+    run_sweep(None, out, resume=True)
+    assert [(d / "metrics.csv").stat().st_mtime_ns for d in dirs] == stamps
+
+
+def test_fresh_sweep_refuses_a_different_sweep_folder(tmp_path: Path) -> None:
+    from flockrl.sweep import run_sweep
+
+    out = tmp_path / "sw"
+    out.mkdir()
+    (out / "sweep.yaml").write_text(yaml.safe_dump({"seeds": [0]}))
+    p = tmp_path / "other.yaml"
+    p.write_text(yaml.safe_dump({"seeds": [1]}))
+    with pytest.raises(ValueError, match="different sweep"):
+        run_sweep(p, out)
+
+
+def test_sweep_and_report_from_the_command_line(tmp_path: Path, ray_local) -> None:
+    from flockrl.cli import main
+
+    spec = {"algos": ["matd3", "maddpg"], "seeds": [0], "train": TINY,
+            "env": {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}, "evaluate": {"episodes": 8}}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "sweep"
+    assert main(["sweep", str(path), "--out", str(out), "--max-concurrent", "2"]) == 0
+    assert main(["report", str(out), "--out", str(tmp_path / "rep"), "--episodes", "8", "--no-gif"]) == 0
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "Sweep summary" in text and "maddpg" in text and "reward_total.png" in text
+    assert main(["sweep"]) == 2  # neither a sweep file nor --resume
