@@ -10,10 +10,7 @@ import typing
 from pathlib import Path
 from typing import Any
 
-from flockrl.config import FlockingConfig
-
-# short names the paper's users type
-ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
+from flockrl.config import FIELD_ALIASES, FlockingConfig
 
 
 def _flag(name: str) -> str:
@@ -29,7 +26,7 @@ def _add_dataclass_flags(p: argparse.ArgumentParser, cls: type, dest_prefix: str
             continue
         t = hints[f.name]
         dest = f"{dest_prefix}{f.name}"
-        flags = [_flag(f.name)] + [_flag(a) for a, full in ALIASES.items() if full == f.name]
+        flags = [_flag(f.name)] + [_flag(a) for a, full in FIELD_ALIASES.items() if full == f.name]
         if t is bool:
             p.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=None)
         elif t in (int, float, str):
@@ -64,13 +61,7 @@ def _train(ns: argparse.Namespace) -> int:
 
         data = yaml.safe_load(Path(ns.config).read_text())
         base_train, base_env = dict(data.get("train", {})), dict(data.get("env", {}))
-    if ns.preset is not None:
-        from flockrl.train import PRESETS
-
-        if ns.preset not in PRESETS:
-            raise ValueError(f"unknown preset {ns.preset!r}; choose from {sorted(PRESETS)}")
-        base_train = {**PRESETS[ns.preset], **base_train}
-    cfg, env_cfg = resolve_config(None, {**base_train, **train_over}, {**base_env, **env_over})
+    cfg, env_cfg = resolve_config(ns.preset, {**base_train, **train_over}, {**base_env, **env_over})
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
     if (out / "checkpoints" / "latest.pt").exists():
         raise ValueError(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")

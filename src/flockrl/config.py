@@ -11,6 +11,9 @@ import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
+FIELD_ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
+"""Short names of FlockingConfig fields accepted by the CLI and sweep files."""
+
 PenaltyMode = Literal["constant", "linear"]
 ObstacleLayout = Literal["band", "uniform"]
 

@@ -8,9 +8,9 @@ successive frames of one configuration are cheap. :func:`render_frame` is the on
 from __future__ import annotations
 
 import os
-import tempfile
 from collections import deque
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -254,7 +254,7 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
     Args:
         env: the batched env; it is reset with ``seed``.
         policy: obs (E, N, obs_dim) tensor -> actions (E, N, 2); called under ``no_grad``.
-        path: the GIF's path, written atomically (temporary file, then ``os.replace``).
+        path: the GIF's path, written atomically (``flockrl.runlog.atomic_write_bytes``).
 
     The GIF has ``length + 1`` frames: the first observation's state, then the state after
     every step (the last one taken before the env's auto-reset), so ``max_steps + 1`` frames
@@ -288,21 +288,13 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         renderer.close()
     assert ep is not None, "episode did not end within max_steps"
 
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".gif", dir=folder)
-    os.close(fd)
-    try:
-        import imageio.v3 as iio
+    import imageio.v3 as iio
 
-        os.chmod(tmp, 0o644)
-        iio.imwrite(tmp, np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    from flockrl.runlog import atomic_write_bytes
+
+    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    path = os.fspath(path)
+    atomic_write_bytes(Path(path), gif)
 
     parts = ep["reward_parts"]  # (N, 4) summed over the episode
     returns = parts.sum(-1)

@@ -16,7 +16,6 @@ import dataclasses
 import io
 import json
 import math
-import os
 import re
 import warnings
 from collections.abc import Callable, Sequence
@@ -313,24 +312,10 @@ def _new_figure(nrows: int, size: tuple[float, float]) -> tuple[Any, Any]:
     return fig, axes.ravel()
 
 
-def _shareable(path: Path) -> None:
-    """The usual permissions (0666 & ~umask): ``atomic_write_bytes`` leaves its temporary
-    file's private 0600, but a report is meant to be shared."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(path, 0o666 & ~umask)
-
-
-def _write(path: Path, data: bytes) -> None:
-    """Atomic write (temporary file + rename) with shareable permissions."""
-    atomic_write_bytes(path, data)
-    _shareable(path)
-
-
 def _save(fig: Any, path: Path) -> None:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=DPI)
-    _write(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())
     fig.clear()
 
 
@@ -702,8 +687,6 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         suffix = "" if len(env_cfgs) == 1 else f"_{k + 1}"
         refs.append({p: evaluate(None, policy=p, env_cfg=cfg, episodes=episodes, seed=eval_seed,
                                  out=out / f"eval_{p}{suffix}.json") for p in ("baseline", "random")})
-        for p in ("baseline", "random"):
-            _shareable(out / f"eval_{p}{suffix}.json")
     baseline_ref = refs[0]["baseline"] if len(refs) == 1 else None
 
     # ---- figures
@@ -781,5 +764,5 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                "```yaml", yaml.safe_dump(train_cfg, sort_keys=False).rstrip(), "```", ""]
 
     path = out / "report.md"
-    _write(path, "\n".join(md).encode())
+    atomic_write_bytes(path, "\n".join(md).encode())
     return path

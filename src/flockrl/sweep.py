@@ -33,10 +33,9 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flockrl.config import FlockingConfig
+from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
 
-ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
 SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "train", "env", "evaluate"}
 
 
@@ -54,7 +53,7 @@ class Trial:
 def _route(key: str) -> tuple[str, str]:
     from flockrl.train import TrainConfig
 
-    key = ALIASES.get(key, key)
+    key = FIELD_ALIASES.get(key, key)
     if key in {f.name for f in dataclasses.fields(TrainConfig)}:
         return "train", key
     if key in {f.name for f in dataclasses.fields(FlockingConfig)}:
@@ -81,13 +80,10 @@ def load_spec(path: Path | str) -> dict[str, Any]:
 
 def expand(spec: dict[str, Any]) -> list[Trial]:
     """All trials of a sweep spec: algorithms × grid points × seeds, in a stable order."""
-    from flockrl.train import PRESETS
+    from flockrl.train import preset_values
 
-    preset = spec.get("preset")
-    if preset is not None and preset not in PRESETS:
-        raise ValueError(f"sweep preset {preset!r} unknown; choose from {sorted(PRESETS)}")
-    base_train = {**(PRESETS[preset] if preset else {}), **spec.get("train", {})}
-    base_env = {ALIASES.get(k, k): v for k, v in spec.get("env", {}).items()}
+    base_train = {**preset_values(spec.get("preset")), **spec.get("train", {})}
+    base_env = {FIELD_ALIASES.get(k, k): v for k, v in spec.get("env", {}).items()}
     algos = spec.get("algos") or [base_train.get("algo", "matd3")]
     seeds = spec.get("seeds") or [0]
     grid = spec.get("grid") or {}

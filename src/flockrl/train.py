@@ -122,15 +122,19 @@ def _field_names(cls: type) -> set[str]:
     return {f.name for f in dataclasses.fields(cls)}
 
 
+def preset_values(preset: str | None) -> dict[str, Any]:
+    """The overrides of a named preset ({} for None); an unknown name raises ValueError."""
+    if preset is None:
+        return {}
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
+    return dict(PRESETS[preset])
+
+
 def resolve_config(preset: str | None = None, train: dict[str, Any] | None = None,
                    env: dict[str, Any] | None = None) -> tuple[TrainConfig, FlockingConfig]:
     """Preset, then explicit overrides; unknown names raise ValueError naming them."""
-    values: dict[str, Any] = {}
-    if preset is not None:
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-        values.update(PRESETS[preset])
-    values.update(train or {})
+    values = {**preset_values(preset), **(train or {})}
     unknown = set(values) - _field_names(TrainConfig)
     if unknown:
         raise ValueError(f"unknown training option(s): {sorted(unknown)}")
@@ -343,7 +347,7 @@ class Trainer:
         else:
             m = {"reward_total": info["episode"]["reward"].mean(1)}
         idx = done.nonzero().squeeze(1)
-        cols = [c for c in METRIC_COLUMNS[2:]]
+        cols = METRIC_COLUMNS[2:]
         table = torch.stack([m[c][idx].float() if c in m else torch.full((len(idx),), math.nan,
                                                                       device=idx.device) for c in cols], 1)
         rows = table.cpu().tolist()
