@@ -58,7 +58,8 @@ def scaling(args: argparse.Namespace) -> dict[str, Any]:
     ns = [3, 5] if args.quick else [3, 5, 9, 17, 33]
     batches = [64, 128] if args.quick else [256, 512, 1024, 2048]
     rep = ["--repeats", "3" if args.quick else "5", "--calls", "2" if args.quick else "4",
-           "--no-buffer", "--no-agilerl", "--train-transitions", "0", "--device", args.device]
+           "--no-buffer", "--no-agilerl", "--train-transitions", "0", "--device", args.device,
+           "--precisions", "fp32"]
     res: dict[str, Any] = {"n_agents": ns, "batch": batches}
     for share in (False, True):
         key = "update_ms_vs_n" + ("_shared" if share else "")
@@ -143,18 +144,25 @@ def table(results: dict[str, Any]) -> str:
         if k.startswith("vmas-flocking") and "flockrl/num_envs=4096" in env:
             lines.append(f"| flockrl / VMAS flocking at 4096 worlds | {env['flockrl/num_envs=4096'] / v:.1f}x |")
     sh = upd["shapes"]
-    for algo in ("matd3", "maddpg"):
-        lines.append(f"| {algo} update (N={sh['n_agents']}, B={sh['batch']}) | {upd[f'{algo}_update_ms']:.1f} ms, "
-                     f"{upd[f'{algo}_update_gflops']:.0f} GFLOP/s = "
-                     f"{100 * upd[f'{algo}_peak_fraction']:.0f}% of peak |")
-        if upd.get(f"{algo}_train_env_steps_per_s"):
-            lines.append(f"| {algo} training loop | {upd[f'{algo}_train_env_steps_per_s']:,.0f} env steps/s, "
-                         f"paper run {upd[f'{algo}_projected_paper_run_min']:.0f} min |")
+    precisions = upd.get("precisions", ["fp32"])
+    for prec in precisions:
+        for algo in ("matd3", "maddpg"):
+            key = algo if prec == "fp32" else f"{algo}_{prec}"
+            lines.append(f"| {algo} {prec} update (N={sh['n_agents']}, B={sh['batch']}) | "
+                         f"{upd[f'{key}_update_ms']:.1f} ms, {upd[f'{key}_update_gflops']:.0f} GFLOP/s = "
+                         f"{100 * upd[f'{key}_peak_fraction']:.0f}% of FP32 peak |")
+            if upd.get(f"{key}_train_env_steps_per_s"):
+                lines.append(f"| {algo} {prec} training loop | {upd[f'{key}_train_env_steps_per_s']:,.0f} "
+                             f"env steps/s, paper run {upd[f'{key}_projected_paper_run_min']:.0f} min |")
     lines.append(f"| peak FP32 matmul | {upd['peak_gflops']:.0f} GFLOP/s |")
+    if "peak_bf16_gflops" in upd:
+        lines.append(f"| peak BF16 matmul | {upd['peak_bf16_gflops']:.0f} GFLOP/s |")
     ag = upd.get("agilerl_matd3_learn_ms")
     lines.append(f"| AgileRL MATD3.learn | {'n/a (' + str(upd.get('agilerl_note')) + ')' if ag is None else f'{ag:.1f} ms'} |")
     if ag:
-        lines.append(f"| flockrl MATD3 / AgileRL speed-up | {ag / upd['matd3_update_ms']:.1f}x |")
+        for prec in precisions:
+            key = "matd3" if prec == "fp32" else f"matd3_{prec}"
+            lines.append(f"| flockrl MATD3 {prec} / AgileRL speed-up | {ag / upd[f'{key}_update_ms']:.1f}x |")
     for mode in ("prioritized", "uniform"):
         m = buf.get(mode) or {}
         if "steps_per_s_median" in m:

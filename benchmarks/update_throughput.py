@@ -97,10 +97,11 @@ def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device
     return Batch(*(t.to(device) for t in batch))
 
 
-def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5) -> list[float]:
-    """FP32 GFLOP/s of ``repeats`` timed ``size x size`` matmuls (after one warm-up)."""
-    a = torch.randn(size, size, device=device)
-    b = torch.randn(size, size, device=device)
+def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5,
+                  dtype: torch.dtype = torch.float32) -> list[float]:
+    """GFLOP/s (FP32 by default) of ``repeats`` timed ``size x size`` matmuls (after one warm-up)."""
+    a = torch.randn(size, size, device=device, dtype=dtype)
+    b = torch.randn(size, size, device=device, dtype=dtype)
     torch.mm(a, b)
     out = []
     for _ in range(repeats):
@@ -138,11 +139,12 @@ def update_flops(
 
 
 # ------------------------------------------------------------------ timings
-def time_update(algo: str, args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
+def time_update(algo: str, args: argparse.Namespace, device: torch.device,
+                precision: str = "fp32") -> dict[str, Any]:
     torch.manual_seed(0)
     learner = make_learner(
         algo, args.n_agents, args.obs_dim, args.act_dim, device, num_units=args.units,
-        share_params=args.share_params,
+        share_params=args.share_params, precision=precision,
     )
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     calls = 2 * ((args.calls + 1) // 2)  # even: MATD3's actor runs every 2nd call
@@ -246,7 +248,8 @@ def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float 
 
 
 # --------------------------------------------------------------------- main
-def time_training(algo: str, args: argparse.Namespace, transitions: int) -> float:
+def time_training(algo: str, args: argparse.Namespace, transitions: int,
+                  precision: str = "fp32") -> float:
     """Env steps per second of the real training loop at the paper's settings, measured after
     learning has started: collection, buffer writes, PER sampling, updates, priority updates."""
     import tempfile
@@ -255,6 +258,7 @@ def time_training(algo: str, args: argparse.Namespace, transitions: int) -> floa
 
     cfg, env_cfg = resolve_config(f"paper-{algo}", {
         "device": args.device, "num_envs": args.num_envs, "progress": False, "tensorboard": False,
+        "precision": precision,
         "bias_every": 10**9, "checkpoint_every": 10**9})
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, env_cfg, Path(tmp))
@@ -293,6 +297,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                    help="env transitions timed in the training loop (0: skip)")
     p.add_argument("--num-envs", type=int, default=16, help="parallel worlds of the training loop")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
+    p.add_argument("--precisions", default="fp32,bf16",
+                   help="comma-separated update precisions to time (fp32 first is the reference)")
     return p.parse_args(argv)
 
 
@@ -318,30 +324,44 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "units": args.units,
         },
     }
-    timings = {algo: time_update(algo, args, device) for algo in ("matd3", "maddpg")}
+    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
+    res["precisions"] = precisions
+    timings = {(algo, prec): time_update(algo, args, device, prec)
+               for prec in precisions for algo in ("matd3", "maddpg")}
     peak_samples += matmul_gflops(device)
     res["peak_gflops"] = peak = statistics.median(peak_samples)
-    for algo, t in timings.items():
-        res[f"{algo}_update_ms"] = t["ms"]
-        res[f"{algo}_update_cpu_ms"] = t["cpu_ms"]
-        res[f"{algo}_update_mflop"] = t["flops"] / 1e6
-        res[f"{algo}_update_gflops"] = t["gflops"]
-        res[f"{algo}_peak_fraction"] = t["gflops"] / peak
-        res[f"{algo}_per_cycle_ms"] = (
+    if "bf16" in precisions:
+        res["peak_bf16_gflops"] = statistics.median(matmul_gflops(device, dtype=torch.bfloat16))
+    for (algo, prec), t in timings.items():
+        key = algo if prec == "fp32" else f"{algo}_{prec}"  # fp32 keys keep their old names
+        res[f"{key}_update_ms"] = t["ms"]
+        res[f"{key}_update_cpu_ms"] = t["cpu_ms"]
+        res[f"{key}_update_mflop"] = t["flops"] / 1e6
+        res[f"{key}_update_gflops"] = t["gflops"]
+        res[f"{key}_peak_fraction"] = t["gflops"] / peak  # against the FP32 peak, always
+        res[f"{key}_per_cycle_ms"] = (
             None if args.no_buffer else time_per_cycle(t["learner"], args, device)
         )
     ms, why = (None, "skipped") if args.no_agilerl else time_agilerl(args, device)
     res["agilerl_matd3_learn_ms"] = ms
     res["agilerl_note"] = why
-    res["speedup_vs_agilerl"] = ms / res["matd3_update_ms"] if ms else None
+    for prec in precisions:
+        key = "matd3" if prec == "fp32" else f"matd3_{prec}"
+        suffix = "" if prec == "fp32" else f"_{prec}"
+        res[f"speedup_vs_agilerl{suffix}"] = ms / res[f"{key}_update_ms"] if ms else None
 
     paper_transitions = 300_000 * 50
-    for algo in ("matd3", "maddpg"):
-        rate = time_training(algo, args, args.train_transitions) if args.train_transitions else None
-        res[f"{algo}_train_env_steps_per_s"] = rate
-        res[f"{algo}_projected_paper_run_min"] = paper_transitions / rate / 60 if rate else None
-    res["train_env_steps_per_s"] = res["matd3_train_env_steps_per_s"]
-    res["projected_paper_run_min"] = {a: res[f"{a}_projected_paper_run_min"] for a in ("matd3", "maddpg")}
+    for prec in precisions:
+        for algo in ("matd3", "maddpg"):
+            key = algo if prec == "fp32" else f"{algo}_{prec}"
+            rate = (time_training(algo, args, args.train_transitions, prec)
+                    if args.train_transitions else None)
+            res[f"{key}_train_env_steps_per_s"] = rate
+            res[f"{key}_projected_paper_run_min"] = paper_transitions / rate / 60 if rate else None
+    first = "" if precisions[0] == "fp32" else f"_{precisions[0]}"
+    res["train_env_steps_per_s"] = res[f"matd3{first}_train_env_steps_per_s"]
+    res["projected_paper_run_min"] = {
+        a: res[f"{a}{first}_projected_paper_run_min"] for a in ("matd3", "maddpg")}
 
     if args.json:
         print(json.dumps(res))
@@ -358,29 +378,33 @@ def print_table(res: dict[str, Any]) -> None:
         f"N={s['n_agents']} obs={s['obs_dim']} act={s['act_dim']} B={s['batch']} "
         f"units={s['units']}"
     )
-    print(f"peak FP32 matmul: {res['peak_gflops']:.1f} GFLOP/s")
-    for algo in ("matd3", "maddpg"):
-        cyc = res[f"{algo}_per_cycle_ms"]
+    print(f"peak FP32 matmul: {res['peak_gflops']:.1f} GFLOP/s"
+          + (f", BF16: {res['peak_bf16_gflops']:.1f} GFLOP/s" if "peak_bf16_gflops" in res else ""))
+    keys = [(a if p == "fp32" else f"{a}_{p}", a, p) for p in res["precisions"] for a in ("matd3", "maddpg")]
+    for key, algo, prec in keys:
+        cyc = res[f"{key}_per_cycle_ms"]
         print(
-            f"{algo:7s} update {res[f'{algo}_update_ms']:7.2f} ms  "
-            f"({res[f'{algo}_update_mflop']:.0f} MFLOP, "
-            f"{res[f'{algo}_update_gflops']:.1f} GFLOP/s, "
-            f"{100 * res[f'{algo}_peak_fraction']:.0f}% of peak; "
-            f"process CPU {res[f'{algo}_update_cpu_ms']:.2f} ms)  "
+            f"{algo:7s} {prec} update {res[f'{key}_update_ms']:7.2f} ms  "
+            f"({res[f'{key}_update_mflop']:.0f} MFLOP, "
+            f"{res[f'{key}_update_gflops']:.1f} GFLOP/s, "
+            f"{100 * res[f'{key}_peak_fraction']:.0f}% of FP32 peak; "
+            f"process CPU {res[f'{key}_update_cpu_ms']:.2f} ms)  "
             f"PER sample+update+priorities: {'n/a' if cyc is None else f'{cyc:.2f} ms'}"
         )
-    for algo in ("matd3", "maddpg"):
-        rate = res[f"{algo}_train_env_steps_per_s"]
+    for key, algo, prec in keys:
+        rate = res[f"{key}_train_env_steps_per_s"]
         if rate:
-            print(f"{algo:7s} training loop (paper preset, {res.get('num_envs', 16)} worlds): "
+            print(f"{algo:7s} {prec} training loop (paper preset, {res.get('num_envs', 16)} worlds): "
                   f"{rate:,.0f} env steps/s -> 300k episodes in "
-                  f"{res[f'{algo}_projected_paper_run_min']:.0f} min")
+                  f"{res[f'{key}_projected_paper_run_min']:.0f} min")
     ms = res["agilerl_matd3_learn_ms"]
     if ms is None:
         print(f"AgileRL MATD3.learn: n/a ({res['agilerl_note']})")
     else:
-        print(f"AgileRL MATD3.learn: {ms:.2f} ms -> speed-up {res['speedup_vs_agilerl']:.2f}x")
-
+        for prec in res["precisions"]:
+            suffix = "" if prec == "fp32" else f"_{prec}"
+            print(f"AgileRL MATD3.learn: {ms:.2f} ms -> flockrl MATD3 {prec} speed-up "
+                  f"{res[f'speedup_vs_agilerl{suffix}']:.2f}x")
 
 if __name__ == "__main__":
     main(sys.argv[1:])

@@ -39,6 +39,7 @@ def test_update_throughput_runs() -> None:
                 "agilerl_matd3_learn_ms", "train_env_steps_per_s", "projected_paper_run_min"):
         assert key in res
     assert res["matd3_update_ms"] > 0 and res["agilerl_matd3_learn_ms"] is None
+    assert res["matd3_bf16_update_ms"] > 0 and res["peak_bf16_gflops"] > 0  # both precisions by default
 
 
 def test_buffer_throughput_runs(capsys: pytest.CaptureFixture) -> None:

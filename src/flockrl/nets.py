@@ -115,8 +115,17 @@ class _NarrowLinear(torch.autograd.Function):
 
 
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels."""
+    """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels.
+
+    Under ``torch.autocast`` (e.g. bf16 matmuls, see ``MATD3Config.precision``) the wide
+    hidden layers run in the lower precision, while narrow output layers (Q-values,
+    actions) are always computed in float32: they cost little, and Q-values of a few
+    hundred would otherwise be rounded to bf16's 3 significant digits.
+    """
     if w.shape[-1] <= NARROW_MAX:
+        if torch.is_autocast_enabled(x.device.type):
+            with torch.autocast(x.device.type, enabled=False):
+                return _NarrowLinear.apply(x.float(), w.float(), b.float())
         return _NarrowLinear.apply(x, w, b)
     return torch.baddbmm(b, x, w)
 

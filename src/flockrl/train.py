@@ -91,6 +91,9 @@ class TrainConfig:
     """Target policy smoothing std; < 0 = the algorithm's default (MATD3 0.2, MADDPG 0)."""
     target_noise_clip: float = 0.5
     """Clip c of the smoothing noise (the paper's 'epsilon = 0.5')."""
+    precision: str = "fp32"
+    """Matmul precision of the updates: 'fp32' or 'bf16' (autocast; ~1.8x faster updates on
+    CPUs with AVX-512 BF16; see docs/benchmarks.md for its effect on learning)."""
 
     checkpoint_every: int = 5000
     """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
@@ -157,6 +160,7 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.noise_std >= 0, "noise_std", "must be >= 0")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
+    need(c.precision in ("fp32", "bf16"), "precision", "must be 'fp32' or 'bf16'")
 
 
 def learner_overrides(c: TrainConfig) -> dict[str, Any]:
@@ -164,7 +168,7 @@ def learner_overrides(c: TrainConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"gamma": c.gamma, "tau": c.tau, "lr_actor": c.lr_actor,
                            "lr_critic": c.lr_critic, "grad_clip": c.grad_clip,
                            "num_units": c.num_units, "share_params": c.share_params,
-                           "target_noise_clip": c.target_noise_clip}
+                           "target_noise_clip": c.target_noise_clip, "precision": c.precision}
     if c.n_critics > 0:
         out["n_critics"] = c.n_critics
     if c.policy_delay > 0:

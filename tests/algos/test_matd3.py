@@ -355,6 +355,7 @@ def test_config_validation_and_factories():
         ("lr_actor", 0.0),
         ("grad_clip", 0.0),
         ("share_params", 1),
+        ("precision", "fp16"),
     ]:
         with pytest.raises(ValueError, match=field):
             MATD3Config(**{field: bad})
@@ -390,3 +391,31 @@ def test_q_values_match_the_update_critic_on_the_same_states() -> None:
         if j < len(layers) - 1:
             h = torch.relu(h)
     assert torch.allclose(q[0, i], h.squeeze(-1), atol=1e-5)
+
+
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+@pytest.mark.parametrize("share", [False, True])
+def test_bf16_update_matches_fp32_closely(algo, share):
+    """bf16 autocast changes only the hidden layers' matmul rounding: the losses, Q-values,
+    targets and priorities of the same update agree with fp32 to bf16's precision, the
+    outputs stay float32, and the weights (master copies) stay float32 after the step."""
+    batch = make_batch(n=3, b=64, o=5, seed=3)
+    out, learners = {}, {}
+    for prec in ("fp32", "bf16"):
+        torch.manual_seed(5)
+        learner = make_learner(algo, 3, 5, A, share_params=share, policy_delay=1, precision=prec)
+        out[prec], learners[prec] = learner.update(batch), learner
+    for key in ("critic_loss", "actor_loss", "q_mean", "target_mean", "td_abs"):
+        a, b = out["fp32"][key], out["bf16"][key]
+        assert b.dtype == torch.float32, key
+        assert torch.allclose(a, b, rtol=0.05, atol=0.02), (key, a, b)
+        if key != "actor_loss":  # bf16 must actually have been used for something
+            assert not torch.equal(a, b), key
+    for net in ("critic", "actor"):  # the (clipped) gradients of the step point the same way
+        params = [getattr(learners[p], net).parameters() for p in ("fp32", "bf16")]
+        g32, g16 = (torch.cat([q.grad.flatten() for q in ps]) for ps in params)
+        assert all(q.dtype == torch.float32 for q in getattr(learners["bf16"], net).parameters())
+        assert F.cosine_similarity(g32, g16, dim=0) > 0.99, net
+    # acting never autocasts
+    obs = torch.randn(4, 3, 5)
+    assert learners["bf16"].act(obs).dtype == torch.float32
