@@ -26,6 +26,28 @@ def test_grid_expansion_routes_fields_and_names_trials() -> None:
     assert {x.train["algo"] for x in trials} == {"matd3", "maddpg"}
 
 
+def test_variants_are_one_factor_at_a_time_and_combine_with_the_grid() -> None:
+    spec = {"preset": "quick", "algos": ["matd3"], "seeds": [0, 1],
+            "variants": [{}, {"per": False}, {"target_noise": 0.0, "obstacles": 2}],
+            "grid": {"lr_actor": [0.01, 0.001]}}
+    trials = expand(spec)
+    assert len(trials) == 3 * 2 * 2
+    names = sorted({t.config_name for t in trials})
+    assert names == sorted(["matd3-lr_actor=0.01", "matd3-lr_actor=0.001",
+                            "matd3-per=False-lr_actor=0.01", "matd3-per=False-lr_actor=0.001",
+                            "matd3-target_noise=0.0-n_obstacles=2-lr_actor=0.01",
+                            "matd3-target_noise=0.0-n_obstacles=2-lr_actor=0.001"])
+    by_name = {t.name: t for t in trials}
+    base = by_name["matd3-lr_actor=0.01-s0"]
+    assert "per" not in base.train and base.env == {}  # the unchanged configuration
+    assert by_name["matd3-per=False-lr_actor=0.01-s1"].train["per"] is False
+    assert by_name["matd3-target_noise=0.0-n_obstacles=2-lr_actor=0.001-s0"].env == {"n_obstacles": 2}
+    with pytest.raises(ValueError, match="variants"):
+        expand({"variants": {"per": False}})
+    with pytest.raises(ValueError, match="bogus"):
+        expand({"variants": [{"bogus": 1}]})
+
+
 def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="bogus"):
         expand({"grid": {"bogus": [1]}})
@@ -41,8 +63,8 @@ def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
 
 def test_shipped_sweep_files_expand() -> None:
     root = Path(__file__).resolve().parents[1] / "sweeps"
-    sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "quick")}
-    assert sizes == {"paper": 10, "ablation": 24, "quick": 4}
+    sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "ablation-quick", "quick")}
+    assert sizes == {"paper": 10, "ablation": 24, "ablation-quick": 15, "quick": 4}
 
 
 def test_iqm_and_stratified_bootstrap_against_hand_values() -> None:

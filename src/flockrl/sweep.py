@@ -8,11 +8,12 @@ FlockingConfig fields::
     algos: [matd3, maddpg]
     seeds: [0, 1, 2]
     grid: {lr_actor: [0.01, 0.001], per: [true, false]}
+    variants: [{}, {per: false}]   # optional: one-factor-at-a-time settings, x grid
     train: {episodes: 2000}        # fixed overrides
     env: {n_obstacles: 10}
     evaluate: {episodes: 1000}
 
-Every grid point × algorithm × seed is one trial: an ordinary ``flockrl train`` run folder
+Every algorithm × variant × grid point × seed is one trial: an ordinary ``flockrl train`` run folder
 under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials, locally by
 default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRESS``. Resuming a
 sweep skips finished trials and continues the others from their own checkpoints, so nothing
@@ -36,7 +37,7 @@ import yaml
 from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
 
-SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "train", "env", "evaluate"}
+SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "train", "env", "evaluate"}
 
 
 @dataclass(frozen=True)
@@ -79,7 +80,12 @@ def load_spec(path: Path | str) -> dict[str, Any]:
 
 
 def expand(spec: dict[str, Any]) -> list[Trial]:
-    """All trials of a sweep spec: algorithms × grid points × seeds, in a stable order."""
+    """All trials of a sweep spec: algorithms × variants × grid points × seeds, in a stable order.
+
+    ``variants`` (optional) is a list of override mappings tried one at a time (an ablation
+    changes one thing per variant, unlike the grid's full product); ``{}`` is the unchanged
+    configuration. Each variant's keys are TrainConfig or FlockingConfig fields, like the grid's.
+    """
     from flockrl.train import preset_values
 
     base_train = {**preset_values(spec.get("preset")), **spec.get("train", {})}
@@ -90,19 +96,23 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ValueError(f"sweep grid key {k!r} needs a non-empty list of values")
+    variants = spec.get("variants") or [{}]
+    if not isinstance(variants, list) or not all(isinstance(v, dict) for v in variants):
+        raise ValueError("sweep key 'variants' needs a list of mappings, e.g. [{}, {per: false}]")
     keys = list(grid)
     trials = []
-    for algo in algos:
-        for values in itertools.product(*(grid[k] for k in keys)):
-            train, env = {**base_train, "algo": algo}, dict(base_env)
-            parts = [algo]
-            for k, v in zip(keys, values, strict=True):
-                where, name = _route(k)
-                (train if where == "train" else env)[name] = v
-                parts.append(f"{name}={_slug(v)}")
-            cfg_name = "-".join(parts)
-            for seed in seeds:
-                trials.append(Trial(f"{cfg_name}-s{seed}", cfg_name, {**train, "seed": int(seed)}, env))
+    for algo, variant, values in itertools.product(
+            algos, variants, itertools.product(*(grid[k] for k in keys))):
+        # one configuration: the variant's overrides, then the grid point's
+        train, env = {**base_train, "algo": algo}, dict(base_env)
+        parts = [algo]
+        for k, v in [*variant.items(), *zip(keys, values, strict=True)]:
+            where, name = _route(k)
+            (train if where == "train" else env)[name] = v
+            parts.append(f"{name}={_slug(v)}")
+        cfg_name = "-".join(parts)
+        for seed in seeds:
+            trials.append(Trial(f"{cfg_name}-s{seed}", cfg_name, {**train, "seed": int(seed)}, env))
     names = [t.name for t in trials]
     if len(set(names)) != len(names):
         raise ValueError("sweep has duplicate trials (repeated algos, seeds or grid values)")
