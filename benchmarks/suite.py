@@ -157,12 +157,17 @@ def table(results: dict[str, Any]) -> str:
     lines.append(f"| peak FP32 matmul | {upd['peak_gflops']:.0f} GFLOP/s |")
     if "peak_bf16_gflops" in upd:
         lines.append(f"| peak BF16 matmul | {upd['peak_bf16_gflops']:.0f} GFLOP/s |")
-    ag = upd.get("agilerl_matd3_learn_ms")
-    lines.append(f"| AgileRL MATD3.learn | {'n/a (' + str(upd.get('agilerl_note')) + ')' if ag is None else f'{ag:.1f} ms'} |")
-    if ag:
-        for prec in precisions:
-            key = "matd3" if prec == "fp32" else f"matd3_{prec}"
-            lines.append(f"| flockrl MATD3 {prec} / AgileRL speed-up | {ag / upd[f'{key}_update_ms']:.1f}x |")
+    for algo, label in (("matd3", "MATD3"), ("maddpg", "MADDPG")):
+        ag = upd.get(f"agilerl_{algo}_learn_ms")
+        if ag is None and algo == "maddpg" and f"agilerl_{algo}_learn_ms" not in upd:
+            continue  # results from before the MADDPG comparison existed
+        lines.append(f"| AgileRL {label}.learn | "
+                     f"{'n/a (' + str(upd.get('agilerl_note')) + ')' if ag is None else f'{ag:.1f} ms'} |")
+        if ag:
+            for prec in precisions:
+                key = algo if prec == "fp32" else f"{algo}_{prec}"
+                lines.append(f"| flockrl {label} {prec} / AgileRL speed-up | "
+                             f"{ag / upd[f'{key}_update_ms']:.1f}x |")
     for mode in ("prioritized", "uniform"):
         m = buf.get(mode) or {}
         if "steps_per_s_median" in m:

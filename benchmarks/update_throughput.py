@@ -9,7 +9,9 @@ What is timed (median over ``--repeats`` after warm-up):
   prioritized buffer of capacity 1e6 holding ``--buffer-fill`` random transitions,
   ``update`` and ``update_priorities`` -- one training step's learning work;
 * ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs);
-* ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` at the same shapes.
+* ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` and ``MADDPG.learn()``
+  at the same shapes;
+* every update is timed in each of ``--precisions`` (default fp32 and bf16).
 
 Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
 
@@ -197,10 +199,13 @@ def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device)
     return median_ms(cycle, calls, args.repeats, args.warmup, device)
 
 
-def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float | None, str | None]:
-    """AgileRL ``MATD3.learn()`` ms at the same shapes; ``(None, reason)`` if unavailable."""
+def time_agilerl(args: argparse.Namespace, device: torch.device,
+                 algo: str = "matd3") -> tuple[float | None, str | None]:
+    """AgileRL ``MATD3.learn()`` / ``MADDPG.learn()`` ms at the same shapes; ``(None, reason)``
+    if unavailable."""
     try:
         import numpy as np
+        from agilerl.algorithms import MADDPG as AgileMADDPG
         from agilerl.algorithms import MATD3 as AgileMATD3
         from gymnasium import spaces
     except ImportError as e:
@@ -208,7 +213,7 @@ def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float 
     n, o, a, b = args.n_agents, args.obs_dim, args.act_dim, args.batch
     ids = [f"agent_{i}" for i in range(n)]
     try:
-        agent = AgileMATD3(
+        kwargs: dict[str, Any] = dict(
             observation_spaces=[spaces.Box(-np.inf, np.inf, (o,), np.float32)] * n,
             action_spaces=[spaces.Box(-1.0, 1.0, (a,), np.float32)] * n,
             agent_ids=ids,
@@ -218,9 +223,9 @@ def time_agilerl(args: argparse.Namespace, device: torch.device) -> tuple[float 
             lr_critic=1e-2,
             gamma=0.95,
             tau=0.01,
-            policy_freq=2,
             device=str(device),
         )
+        agent = AgileMATD3(**kwargs, policy_freq=2) if algo == "matd3" else AgileMADDPG(**kwargs)
         g = torch.Generator().manual_seed(0)
 
         def per_agent(*shape: int) -> dict[str, torch.Tensor]:
@@ -342,13 +347,16 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res[f"{key}_per_cycle_ms"] = (
             None if args.no_buffer else time_per_cycle(t["learner"], args, device)
         )
-    ms, why = (None, "skipped") if args.no_agilerl else time_agilerl(args, device)
-    res["agilerl_matd3_learn_ms"] = ms
-    res["agilerl_note"] = why
-    for prec in precisions:
-        key = "matd3" if prec == "fp32" else f"matd3_{prec}"
-        suffix = "" if prec == "fp32" else f"_{prec}"
-        res[f"speedup_vs_agilerl{suffix}"] = ms / res[f"{key}_update_ms"] if ms else None
+    for algo in ("matd3", "maddpg"):
+        ms, why = (None, "skipped") if args.no_agilerl else time_agilerl(args, device, algo)
+        res[f"agilerl_{algo}_learn_ms"] = ms
+        res["agilerl_note"] = res.get("agilerl_note") or why
+        for prec in precisions:
+            key = algo if prec == "fp32" else f"{algo}_{prec}"
+            # matd3 keeps its historical key names: speedup_vs_agilerl[_bf16]
+            name = "speedup_vs_agilerl" + ("" if algo == "matd3" else "_maddpg")
+            name += "" if prec == "fp32" else f"_{prec}"
+            res[name] = ms / res[f"{key}_update_ms"] if ms else None
 
     paper_transitions = 300_000 * 50
     for prec in precisions:
@@ -397,14 +405,16 @@ def print_table(res: dict[str, Any]) -> None:
             print(f"{algo:7s} {prec} training loop (paper preset, {res.get('num_envs', 16)} worlds): "
                   f"{rate:,.0f} env steps/s -> 300k episodes in "
                   f"{res[f'{key}_projected_paper_run_min']:.0f} min")
-    ms = res["agilerl_matd3_learn_ms"]
-    if ms is None:
-        print(f"AgileRL MATD3.learn: n/a ({res['agilerl_note']})")
-    else:
+    for algo, label in (("matd3", "MATD3"), ("maddpg", "MADDPG")):
+        ms = res.get(f"agilerl_{algo}_learn_ms")
+        if ms is None:
+            print(f"AgileRL {label}.learn: n/a ({res['agilerl_note']})")
+            continue
         for prec in res["precisions"]:
-            suffix = "" if prec == "fp32" else f"_{prec}"
-            print(f"AgileRL MATD3.learn: {ms:.2f} ms -> flockrl MATD3 {prec} speed-up "
-                  f"{res[f'speedup_vs_agilerl{suffix}']:.2f}x")
+            name = "speedup_vs_agilerl" + ("" if algo == "matd3" else "_maddpg")
+            name += "" if prec == "fp32" else f"_{prec}"
+            print(f"AgileRL {label}.learn: {ms:.2f} ms -> flockrl {label} {prec} speed-up "
+                  f"{res[name]:.2f}x")
 
 if __name__ == "__main__":
     main(sys.argv[1:])
