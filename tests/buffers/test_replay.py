@@ -255,3 +255,46 @@ def test_add_accepts_numpy_and_casts():
     buf.add(**b)
     assert buf.size == 2 and buf.obs.dtype == torch.float32
     assert torch.equal(buf.terminated[:2], torch.as_tensor(b["terminated"]).float())
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("capacity", [1, 3, 7, 64])
+def test_add_ring_matches_naive_model(device, capacity):
+    # Random add sizes (0, partial, exactly wrapping, > capacity) interleaved with
+    # priority updates: storage and tree leaves follow a one-by-one ring model, and
+    # the tree stays consistent (add writes leaves as contiguous wrapping ranges).
+    alpha = 0.7
+    buf = ReplayBuffer(capacity, N, OBS, ACT, device=device, alpha=alpha)
+    g = torch.Generator().manual_seed(capacity)
+    slot_item = [-1] * capacity
+    leaf = torch.zeros(N, capacity, dtype=torch.float64)
+    max_p = torch.ones(N, dtype=torch.float64)
+    k = 0
+    for step in range(40):
+        t = int(torch.randint(0, 2 * capacity + 2, (1,), generator=g))
+        buf.add(**{name: v.to(device) for name, v in make_batch(k, t).items()})
+        for j in range(t):
+            slot = (k + j) % capacity
+            slot_item[slot] = k + j
+            leaf[:, slot] = max_p**alpha
+        k += t
+        assert (buf.size, buf.cursor) == (min(k, capacity), k % capacity)
+        if step % 3 == 0 and buf.size > 0:
+            idx = torch.randint(0, buf.size, (N, 5), generator=g)
+            td = torch.rand(N, 5, generator=g, dtype=torch.float64) * 4
+            buf.update_priorities(idx.to(device), td.to(device))
+            for i in range(N):
+                for j in range(5):
+                    leaf[i, idx[i, j]] = (td[i, j] + buf.eps) ** alpha
+            max_p = torch.maximum(max_p, td.amax(1) + buf.eps)
+        filled_slots = [s for s in range(capacity) if slot_item[s] >= 0]
+        items = torch.tensor([slot_item[s] for s in filled_slots], dtype=torch.float32)
+        assert torch.equal(buf.rewards[filled_slots, 0].cpu(), 100.0 * items)
+        assert torch.equal(buf.next_obs[filled_slots, 1, 0].cpu(), 100.0 * items + 1.5)
+        tree = buf.tree
+        torch.testing.assert_close(tree.leaves().cpu(), leaf, rtol=1e-12, atol=0)
+        p = tree.padded
+        parents = torch.arange(1, p, device=tree.tree.device)
+        assert torch.equal(
+            tree.tree[:, parents], tree.tree[:, 2 * parents] + tree.tree[:, 2 * parents + 1]
+        )

@@ -113,3 +113,195 @@ def test_bad_arguments():
         st.update(torch.zeros(2, 2, dtype=torch.long), torch.zeros(2, 3))
     with pytest.raises(ValueError, match="mass"):
         st.find(torch.zeros(5))
+
+
+# ------------------------------------------------------------------------------
+# find(): k-ary descent vs the cumsum + searchsorted oracle, update_range() vs update()
+
+
+def _dyadic_tree(capacity: int, n_trees: int, zero_frac: float, seed: int) -> torch.Tensor:
+    """(n_trees, capacity) priorities k / 8 (exact sums) with many zeros.
+
+    Row 0: scattered zeros; row 1: also a zero run in the middle and a zero tail
+    (whole zero subtrees, masses >= total must stop before the tail); row 2
+    (if any): a single positive leaf in the middle.
+    """
+    g = torch.Generator().manual_seed(seed)
+    pri = torch.randint(1, 40, (n_trees, capacity), generator=g).double() / 8
+    pri[torch.rand(n_trees, capacity, generator=g) < zero_frac] = 0.0
+    if n_trees > 1:
+        pri[1, capacity // 3 : capacity // 2] = 0.0
+        pri[1, capacity - capacity // 4 :] = 0.0
+    if n_trees > 2:
+        pri[2] = 0.0
+        pri[2, capacity // 2] = 0.75
+    for t in range(n_trees):  # every tree has a positive total
+        if pri[t].sum() == 0:
+            pri[t, capacity // 2] = 1.0
+    return pri
+
+
+def _expected_find(pri: torch.Tensor, mass: torch.Tensor) -> torch.Tensor:
+    """Oracle: searchsorted into the exact cumsum, masses outside [0, total) clamped
+    to the first / last positive leaf (the documented round-off guard)."""
+    cs = pri.cumsum(1)
+    total = cs[:, -1:]
+    m = torch.where(torch.isnan(mass), 0.0, mass).clamp(min=0.0)
+    got = torch.searchsorted(cs, m, right=True)
+    last_pos = torch.searchsorted(cs, total.contiguous())  # first index reaching the total
+    return torch.minimum(got, last_pos)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize(
+    # depth 0, 1, 2, 3 (one stage), 12 (one stage, full), 13, 14, 17, 19 (block stages)
+    "capacity",
+    [1, 2, 3, 5, 8, 4096, 4097, 9000, 70_000, 300_001],
+)
+@pytest.mark.parametrize("zero_frac", [0.0, 0.5, 0.97])
+def test_find_matches_searchsorted_oracle(device, capacity, zero_frac):
+    n_trees = 3
+    pri = _dyadic_tree(capacity, n_trees, zero_frac, seed=capacity + int(100 * zero_frac))
+    st = SumTree(n_trees, capacity, device)
+    st.update(torch.arange(capacity).expand(n_trees, -1).to(device), pri.to(device))
+    total = pri.sum(1, keepdim=True)
+    torch.testing.assert_close(st.total().cpu(), total[:, 0], rtol=0, atol=0)  # exact sums
+    g = torch.Generator().manual_seed(7)
+    b = 3000
+    uniform = torch.rand(n_trees, b, generator=g, dtype=torch.float64) * total
+    stratified = (torch.arange(b, dtype=torch.float64) + torch.rand(n_trees, b, generator=g)) * (
+        total / b
+    )
+    # Exact prefix boundaries (a mass equal to a prefix sum goes to the NEXT positive
+    # leaf, and past runs of zeros), plus the guard cases at/beyond both ends.
+    cs = pri.cumsum(1)
+    bounds = cs.gather(1, torch.randint(0, capacity, (n_trees, 500), generator=g))
+    special = torch.tensor(
+        [0.0, -1.0, -1e300, float("nan"), float("-inf"), float("inf"), 1e300], dtype=torch.float64
+    ).expand(n_trees, -1)
+    edges = torch.cat([total, total * (1 + 1e-15), total + 1.0, total * 0.999999999], dim=1)
+    mass = torch.cat([uniform, stratified, bounds, special, edges], dim=1)
+    got = st.find(mass.to(device)).cpu()
+    assert got.dtype == torch.long and got.shape == mass.shape
+    torch.testing.assert_close(got, _expected_find(pri, mass), rtol=0, atol=0)
+    assert torch.all(pri.gather(1, got) > 0)  # never a zero leaf
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_find_random_float_tree_round_off(device):
+    # Non-dyadic values: the stage cumsums and the pairwise tree sums differ in the
+    # last bits. Masses are put exactly on (and next to) the oracle's boundaries so
+    # that residuals at or just above a block's sum occur; the result must still be
+    # a positive leaf whose interval contains the mass up to round-off.
+    capacity, n_trees = 70_000, 2
+    g = torch.Generator().manual_seed(3)
+    pri = torch.rand(n_trees, capacity, generator=g, dtype=torch.float64) ** 4 * 1e3
+    pri[torch.rand(n_trees, capacity, generator=g) < 0.6] = 0.0
+    pri[:, -5000:] = 0.0
+    st = SumTree(n_trees, capacity, device)
+    st.update(torch.arange(capacity).expand(n_trees, -1).to(device), pri.to(device))
+    cs = pri.cumsum(1)
+    b = cs.gather(1, torch.randint(0, capacity, (n_trees, 4000), generator=g))
+    inf = torch.tensor(float("inf"), dtype=torch.float64)
+    total = st.total().cpu().unsqueeze(1)
+    mass = torch.cat(
+        [b, torch.nextafter(b, inf), torch.nextafter(b, -inf), total, torch.nextafter(total, -inf)],
+        dim=1,
+    )
+    got = st.find(mass.to(device)).cpu()
+    assert torch.all((got >= 0) & (got < capacity))
+    assert torch.all(pri.gather(1, got) > 0)
+    tol = 1e-9 * total
+    lo = cs.gather(1, got) - pri.gather(1, got)
+    hi = cs.gather(1, got)
+    m = mass.clamp(max=torch.nextafter(total, -inf))
+    assert torch.all((lo - tol <= m) & (m < hi + tol))
+
+
+def test_find_guard_inside_a_block():
+    # Leaves [1, d, d, d] with d = 0.4 ulp(1): their pairwise parent sum is 1 + ulp,
+    # but the left-to-right cumsum of the four is exactly 1. A mass of 1.0 is inside
+    # the parent's interval [0, 1 + ulp), yet >= the cumsum of its children: it must
+    # land on the last positive child, not run past the block into the zero leaves
+    # that follow. (capacity 2**14 -> top stage over 4096 nodes of 4 leaves each.)
+    capacity = 1 << 14
+    d = 0.4 * 2.0**-52
+    pri = torch.zeros(1, capacity, dtype=torch.float64)
+    pri[0, :4] = torch.tensor([1.0, d, d, d], dtype=torch.float64)
+    pri[0, 8:100] = 1.0  # positive leaves further on, after a zero run [4, 8)
+    st = SumTree(1, capacity)
+    st.update(torch.arange(capacity).unsqueeze(0), pri)
+    assert st.tree[0, (capacity >> 2)] == 1.0 + 2.0**-52  # the parent of leaves 0..3
+    mass = torch.tensor([[1.0, 1.0 + 2.0**-52, 0.0, 1.5, 1e9]], dtype=torch.float64)
+    got = st.find(mass)
+    assert torch.all(pri.gather(1, got) > 0), got
+    assert got[0, 0] < 4 and got[0, 2] == 0 and got[0, 4] == 99
+
+
+def test_find_empty_batch_and_all_zero_tree():
+    st = SumTree(2, 5000)
+    assert st.find(torch.zeros(2, 0, dtype=torch.float64)).shape == (2, 0)
+    # Total 0: nothing can be sampled, but the result stays in range (leaf 0).
+    assert st.find(torch.tensor([[0.0, 1.0], [5.0, -1.0]])).tolist() == [[0, 0], [0, 0]]
+
+
+@pytest.mark.parametrize("device", DEVICES)
+@pytest.mark.parametrize("capacity", [1, 2, 3, 5, 8, 13, 100, 1000, 4097])
+def test_update_range_matches_update(device, capacity):
+    g = torch.Generator().manual_seed(capacity)
+    n_trees = 3
+    a = SumTree(n_trees, capacity, device)  # update_range
+    b = SumTree(n_trees, capacity, device)  # one batched update()
+    c = SumTree(n_trees, capacity, device)  # per-element update()
+    for step in range(25):
+        k = int(torch.randint(0, capacity + 1, (1,), generator=g))
+        if step % 5 == 0:
+            k = capacity  # full circle
+        start = int(torch.randint(0, 3 * capacity, (1,), generator=g))  # taken mod capacity
+        if step % 4 == 1:  # wrap-around: the range runs past the last leaf
+            start = capacity - 1 - int(torch.randint(0, max(1, k), (1,), generator=g)) % capacity
+        val = torch.rand(n_trees, k, generator=g, dtype=torch.float64) * 10
+        val[torch.rand(n_trees, k, generator=g) < 0.2] = 0.0
+        if step % 3 == 2:  # float32 and an expanded (stride-0) view, as ReplayBuffer.add
+            val = val[:, :1].float().expand(-1, k)
+        a.update_range(start, val.to(device))
+        idx = ((torch.arange(k) + start) % capacity).expand(n_trees, -1)
+        b.update(idx.to(device), val.to(device))
+        if k <= 40:
+            for j in range(k):
+                c.update(idx[:, j : j + 1].to(device), val[:, j : j + 1].to(device))
+        else:
+            c.tree.copy_(b.tree)
+        assert torch.equal(a.tree, b.tree), (step, start, k)
+        assert torch.equal(a.tree, c.tree), (step, start, k)
+        assert_consistent(a)
+
+
+def test_update_range_bad_arguments():
+    st = SumTree(2, 5)
+    with pytest.raises(ValueError, match="values"):
+        st.update_range(0, torch.zeros(3, 2))
+    with pytest.raises(ValueError, match="capacity"):
+        st.update_range(0, torch.zeros(2, 6))
+    st.update_range(3, torch.zeros(2, 0))  # no-op
+    assert torch.all(st.tree == 0)
+
+
+@pytest.mark.parametrize("capacity", [5000, 70_000])
+def test_sparse_and_dense_levels_of_update(capacity):
+    # Batches small and large relative to the tree, so both the index walk over the
+    # lower levels and the whole-level refresh of the top ones are used.
+    g = torch.Generator().manual_seed(capacity)
+    n_trees = 2
+    st = SumTree(n_trees, capacity)
+    naive = torch.zeros(n_trees, capacity, dtype=torch.float64)
+    for b in (1, 3, 17, 300, 4000, 1, 64):
+        idx = torch.randint(0, capacity, (n_trees, b), generator=g)
+        idx[:, -1] = idx[:, 0]  # a duplicate: the last occurrence wins
+        val = torch.rand(n_trees, b, generator=g, dtype=torch.float64)
+        st.update(idx, val)
+        for t in range(n_trees):
+            for j in range(b):
+                naive[t, idx[t, j]] = val[t, j]
+        assert torch.equal(st.leaves(), naive)
+        assert_consistent(st)

@@ -193,15 +193,18 @@ class ReplayBuffer:
         keep = min(n_new, self.capacity)
         drop = n_new - keep
         start = (self.cursor + drop) % self.capacity
-        slots = (torch.arange(keep, device=self.device) + start) % self.capacity  # unique
+        # The slots are the contiguous range [start, start + keep) mod capacity: at
+        # most two slice copies per field (plain copies, no index ops).
+        first = min(keep, self.capacity - start)  # slots before the wrap
         for name in _FIELDS:
-            # index_copy_ rather than `storage[slots] = x`: see sum_tree._read.
-            getattr(self, name).index_copy_(0, slots, batch[name][drop:])
+            src, dst = batch[name][drop:], getattr(self, name)
+            dst[start : start + first] = src[:first]
+            if first < keep:
+                dst[: keep - first] = src[first:]
 
         if self.tree is not None:
             leaf = (self.max_priority**self.alpha).unsqueeze(1).expand(-1, keep)
-            slots_per_agent = slots.unsqueeze(0).expand(self.n_agents, -1)
-            self.tree.update(slots_per_agent, leaf, assume_unique=True)
+            self.tree.update_range(start, leaf)
 
         self.cursor = (self.cursor + n_new) % self.capacity
         self.size = min(self.size + n_new, self.capacity)

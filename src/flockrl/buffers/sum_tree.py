@@ -9,13 +9,42 @@ The ``n_trees`` trees are stacked into one ``(n_trees, 2P)`` tensor so that an
 update or a search for every agent is a single batched tensor op per tree
 level (``log2 P`` levels, ~20 for a million leaves): no per-sample Python loop
 and no host/device synchronisation.
+
+Hot paths (all keep parents exactly ``left + right`` in float64):
+
+* :meth:`SumTree.update_range` (used by the replay buffer's ``add``) writes a
+  contiguous, wrapping range of leaves and refreshes the ancestors with one
+  strided-slice add per level.
+* :meth:`SumTree.update` walks the scattered leaves up with index ops only while
+  a level is large; the small top levels are recomputed whole with slice adds.
+* :meth:`SumTree.find` descends in a few k-ary stages (one ``searchsorted`` into
+  the cumulative sums of an upper level, then 16-ary block stages) instead of one
+  binary step per level.
 """
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 __all__ = ["SumTree"]
+
+# find(): the first stage resolves this many levels at once with one batched
+# searchsorted into the cumsum of the level's nodes (4096 per tree); each later
+# stage resolves at most _FIND_CHUNK levels by gathering the node's 2**k
+# descendants k levels down (one contiguous block) and searching their cumsum.
+# Measured on CPU (torch 2.13, 1 thread) at 1e6 leaves, 5 trees, 1024 masses:
+# 12 + (4, 4), 8 + (4, 4, 4) and 14 + (3, 3) were about equally fast (~1.7x less
+# CPU time than the binary descent, which does ~11 ops per level); 5-level
+# (32-wide) blocks were slower, and the cost is mostly the random block gathers.
+_FIND_FIRST = 12
+_FIND_CHUNK = 4
+# update(): levels with at most this many nodes per tree, or at most
+# _DENSE_PER_ITEM nodes per updated leaf, are recomputed whole (one slice add per
+# level) instead of walked with index ops (~6 small ops per level).
+_DENSE_NODES = 64
+_DENSE_PER_ITEM = 4
 
 
 # Reads and writes go through 1-D index_select / scatter_: on CPU these stay
@@ -67,6 +96,33 @@ def _dedupe_keep_last(
     return sorted_idx, sorted_val.gather(1, run_end)
 
 
+def _pick(cs: torch.Tensor, mass: torch.Tensor, neg_inf: torch.Tensor):
+    """One k-ary search step over rows of nonnegative values given as their cumsum.
+
+    Args:
+        cs: ``(R, W)`` row-wise inclusive cumulative sums of nonnegative values.
+        mass: ``(R, V)`` masses, >= 0.
+        neg_inf: 0-dim float64 ``-inf`` on the device.
+
+    Returns:
+        ``(residual, i)``, both ``(R, V)``: ``i`` is the smallest column with
+        ``cs[:, i] > mass`` (i.e. ``searchsorted(right=True)``), except that
+        masses >= the row total (float round-off) get the LAST POSITIVE column
+        instead of ``W``; ``residual = mass - cs[:, i - 1]`` (``mass`` for
+        ``i = 0``), in ``[0, value_i)`` up to that guard.
+
+    Chosen columns always hold a positive value when the row total is > 0:
+    ``cs[i] > mass >= cs[i - 1]`` implies ``value_i > 0``. Capping the mass just
+    below the total keeps that true for masses at or above it (and for an
+    all-zero row it gives column 0, like the binary descent).
+    """
+    mass = torch.minimum(mass, torch.nextafter(cs[:, -1:], neg_inf))
+    i = torch.searchsorted(cs, mass, right=True)
+    # Padding cs with a leading 0 instead costs a full copy of it; this is cheaper.
+    prev = cs.gather(1, (i - 1).clamp_(min=0)).masked_fill_(i == 0, 0.0)
+    return mass.sub_(prev), i
+
+
 class SumTree:
     """``n_trees`` stacked proportional sum-trees of ``capacity`` leaves each.
 
@@ -101,6 +157,17 @@ class SumTree:
         self._row_offset = (
             torch.arange(self.n_trees, device=self.device, dtype=torch.long) * 2 * self.padded
         ).unsqueeze(1)
+        # update(): flat parent of flat position `pos` is (pos >> 1) + row * P.
+        self._half_offset = self._row_offset >> 1
+        # find(): levels of the first stage, then the block stages as
+        # (k, (n_trees, 1) row offsets into tree.view(-1, 2**k)).
+        self._find_first = min(self.depth, _FIND_FIRST)
+        rest = self.depth - self._find_first
+        n_chunks = math.ceil(rest / _FIND_CHUNK)
+        sizes = [rest // n_chunks + (j < rest % n_chunks) for j in range(n_chunks)]
+        rows = torch.arange(self.n_trees, device=self.device, dtype=torch.long).unsqueeze(1)
+        self._find_stages = [(k, rows * (2 * self.padded >> k)) for k in sizes]
+        self._neg_inf = torch.tensor(-math.inf, dtype=torch.float64, device=self.device)
 
     # ------------------------------------------------------------------ views
     def total(self) -> torch.Tensor:
@@ -153,20 +220,83 @@ class SumTree:
             indices, priorities = _dedupe_keep_last(indices, priorities)
 
         flat = self.tree.view(-1)
-        off = self._row_offset  # even, so `pos ^ 1` is the sibling within the same tree
-        node = indices + self.padded
+        pos = indices + (self.padded + self._row_offset)  # flat positions of the leaves
         value = priorities
-        _write(flat, node + off, value)
-        # Walk up one level at a time: parent = child + sibling, i.e. each touched
-        # parent is recomputed from its two children's current values (the level
-        # below is fully written first). Float addition is commutative, so two
-        # children of one parent in the batch yield bit-identical parent values,
-        # and duplicates (equal values after dedupe) do too; recomputing instead
-        # of adding deltas means no accumulated drift.
-        for _ in range(self.depth):
-            value = value + _read(flat, (node + off) ^ 1)
-            node = node >> 1
-            _write(flat, node + off, value)
+        _write(flat, pos, value)
+        # The top `n_dense` levels (small, or dense in touched nodes) are recomputed
+        # whole afterwards; below them, walk up one level at a time: parent =
+        # child + sibling, i.e. each touched parent is recomputed from its two
+        # children's current values (the level below is fully written first).
+        # Float addition is commutative, so two children of one parent in the batch
+        # yield bit-identical parent values, and duplicates (equal values after
+        # dedupe) do too; recomputing instead of adding deltas means no drift.
+        # Row offsets are even, so `pos ^ 1` is the sibling within the same tree,
+        # and (pos >> 1) + row * P is the parent's flat position.
+        dense_nodes = max(_DENSE_NODES, _DENSE_PER_ITEM * indices.shape[1])
+        n_dense = min(self.depth, dense_nodes.bit_length())  # levels 0 .. n_dense - 1
+        half = self._half_offset
+        for _ in range(self.depth - n_dense):
+            value = value + _read(flat, pos ^ 1)
+            pos = (pos >> 1) + half
+            _write(flat, pos, value)
+        top = 1 << n_dense  # level n_dense is final: refresh everything above it
+        self._pull_up([(top, 2 * top)], n_dense)
+
+    @torch.no_grad()
+    def update_range(self, start: int, values: torch.Tensor) -> None:
+        """Set ``K`` consecutive leaves ``start, start + 1, ...`` (mod capacity).
+
+        Bit-identical to ``update`` with those (distinct) indices, but the leaves
+        are written as at most two contiguous slices and their ancestors are
+        refreshed with one strided-slice add per level (the parents of nodes
+        ``[lo, hi)`` are ``[lo >> 1, ((hi - 1) >> 1) + 1)``), no index ops.
+
+        Args:
+            start: first leaf, a python int (taken mod ``capacity``).
+            values: ``(n_trees, K)`` new leaf values (>= 0), any float dtype, with
+                ``K <= capacity``; leaf ``(start + j) % capacity`` gets column ``j``.
+        """
+        self._check_batch("values", values)
+        k = values.shape[1]
+        if k > self.capacity:
+            raise ValueError(f"values: at most capacity={self.capacity} columns, got {k}")
+        if k == 0:
+            return
+        start = int(start) % self.capacity
+        values = values.to(device=self.device, dtype=torch.float64)
+        p = self.padded
+        first = min(k, self.capacity - start)  # leaves before the wrap
+        segments = [(start, start + first, values[:, :first])]
+        if first < k:  # wrapped part [0, k - first), it comes first in leaf order
+            segments.insert(0, (0, k - first, values[:, first:]))
+        for lo, hi, v in segments:
+            self.tree[:, p + lo : p + hi] = v
+        self._pull_up([(p + lo, p + hi) for lo, hi, _ in segments], self.depth)
+
+    def _pull_up(self, ranges: list[tuple[int, int]], n_levels: int) -> None:
+        """Recompute ``n_levels`` levels of ancestors of the node ranges ``[lo, hi)``.
+
+        ``ranges`` (python ints, sorted, disjoint, all on one level) are final;
+        each level above is refreshed as ``tree[:, p] = tree[:, 2p] + tree[:, 2p + 1]``
+        over whole parent ranges with strided slices (ranges that meet are merged).
+        """
+        tree = self.tree
+        for _ in range(n_levels):
+            parents: list[tuple[int, int]] = []
+            for lo, hi in ranges:
+                lo, hi = lo >> 1, ((hi - 1) >> 1) + 1
+                if parents and lo <= parents[-1][1]:
+                    parents[-1] = (parents[-1][0], max(hi, parents[-1][1]))
+                else:
+                    parents.append((lo, hi))
+            for lo, hi in parents:
+                # Children [2lo, 2hi) and parents [lo, hi) never overlap (hi <= 2lo).
+                torch.add(
+                    tree[:, 2 * lo : 2 * hi : 2],
+                    tree[:, 2 * lo + 1 : 2 * hi : 2],
+                    out=tree[:, lo:hi],
+                )
+            ranges = parents
 
     # ----------------------------------------------------------------- search
     @torch.no_grad()
@@ -184,19 +314,35 @@ class SumTree:
 
         Round-off guard: the descent only enters a child whose sum is > 0, so as
         long as a tree's total is > 0 the result is always a positive leaf
-        (masses >= total, e.g. from float error, land on the last positive leaf).
+        (masses >= total, e.g. from float error, land on the last positive leaf;
+        at every stage a residual >= the sum of the node's block, from round-off,
+        lands on the block's last positive entry). Negative and NaN masses count as 0.
+
+        The descent is k-ary: one ``searchsorted`` resolves the top ``min(depth,
+        12)`` levels, then each stage of k <= 4 levels gathers the current node's
+        block of 2**k descendants, takes its cumsum and searches it. Sums inside a
+        stage are left-to-right cumsums of the nodes, which can differ from the
+        tree's pairwise sums in the last bit: the result is exact for exactly
+        representable sums and otherwise off only for masses within round-off of
+        a boundary (as is any float search).
         """
         self._check_batch("mass", mass)
-        mass = mass.to(device=self.device, dtype=torch.float64).clamp(min=0.0)
-        flat = self.tree.view(-1)
-        off = self._row_offset
-        node = torch.ones_like(mass, dtype=torch.long)
-        for _ in range(self.depth):
-            left_pos = 2 * node + off
-            left = _read(flat, left_pos)
-            go_right = (mass >= left) & (_read(flat, left_pos + 1) > 0)
-            mass = torch.where(go_right, mass - left, mass)
-            node = 2 * node + go_right
+        # NaN -> 0 keeps the result in range (searchsorted puts NaN past the end).
+        mass = mass.to(device=self.device, dtype=torch.float64).nan_to_num(0.0).clamp_(min=0.0)
+        n, b = mass.shape
+        # Stage 1: the level with 2**first nodes per tree, searched directly in its
+        # cumsum (batched over trees). `mass` becomes the residual within the node.
+        lo = 1 << self._find_first
+        mass, i = _pick(self.tree[:, lo : 2 * lo].cumsum(1), mass, self._neg_inf)
+        node = i + lo
+        # Block stages: the 2**k descendants of `node` k levels down are the
+        # contiguous, aligned nodes [node << k, (node + 1) << k), i.e. row
+        # `row * (2P >> k) + node` of tree.view(-1, 2**k).
+        for k, row_off in self._find_stages:
+            blocks = self.tree.view(-1, 1 << k).index_select(0, (node + row_off).view(-1))
+            mass, i = _pick(blocks.cumsum_(1), mass.view(-1, 1), self._neg_inf)
+            node = (node << k) + i.view(n, b)
+            mass = mass.view(n, b)
         return node - self.padded
 
     # ------------------------------------------------------------ persistence
