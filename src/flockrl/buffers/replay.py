@@ -19,6 +19,7 @@ from typing import NamedTuple
 
 import torch
 
+from flockrl.buffers import memory
 from flockrl.buffers.sum_tree import SumTree
 
 __all__ = ["ReplayBuffer", "ReplaySample"]
@@ -129,7 +130,7 @@ class ReplayBuffer:
             setattr(
                 self,
                 name,
-                torch.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device),
+                memory.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device),
             )
         self.size = 0
         self.cursor = 0

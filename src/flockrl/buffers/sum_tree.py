@@ -28,6 +28,8 @@ import math
 
 import torch
 
+from flockrl.buffers import memory
+
 __all__ = ["SumTree"]
 
 # find(): the first stage resolves this many levels at once with one batched
@@ -149,8 +151,8 @@ class SumTree:
         self.device = torch.device(device)
         self.padded = 1 << (self.capacity - 1).bit_length()  # P
         self.depth = self.padded.bit_length() - 1  # log2(P)
-        self.tree = torch.zeros(
-            self.n_trees, 2 * self.padded, dtype=torch.float64, device=self.device
+        self.tree = memory.zeros(  # huge pages when large: find/update read it at random
+            (self.n_trees, 2 * self.padded), dtype=torch.float64, device=self.device
         )
         # Row offsets into the flattened tree: all reads/writes are 1-D
         # index_select/scatter_ on flat positions (see _read/_write).
