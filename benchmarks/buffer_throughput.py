@@ -31,13 +31,13 @@ def fill(buf: ReplayBuffer, chunk: int, seed: int) -> float:
     g = torch.Generator(device=buf.device).manual_seed(seed)
     n, d = buf.n_agents, buf.device
     # One random chunk reused: the contents do not matter for timing, copying does.
-    data = dict(
-        obs=torch.randn(chunk, n, buf.obs_dim, generator=g, device=d),
-        actions=torch.rand(chunk, n, buf.act_dim, generator=g, device=d) * 2 - 1,
-        rewards=torch.randn(chunk, n, generator=g, device=d),
-        next_obs=torch.randn(chunk, n, buf.obs_dim, generator=g, device=d),
-        terminated=torch.zeros(chunk, n, device=d),
-    )
+    data = {
+        "obs": torch.randn(chunk, n, buf.obs_dim, generator=g, device=d),
+        "actions": torch.rand(chunk, n, buf.act_dim, generator=g, device=d) * 2 - 1,
+        "rewards": torch.randn(chunk, n, generator=g, device=d),
+        "next_obs": torch.randn(chunk, n, buf.obs_dim, generator=g, device=d),
+        "terminated": torch.zeros(chunk, n, device=d),
+    }
     _sync(d)
     t0 = time.perf_counter()
     while buf.size < buf.capacity:

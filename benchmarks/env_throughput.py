@@ -32,7 +32,6 @@ def _timed(fn: Callable[[], int], repeats: int) -> dict[str, float]:
 
 def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5) -> Callable[[], int]:
     from flockrl.envs import FlockingConfig, FlockingEnv
-
     from flockrl.envs.formation import diamond_offsets, formation_extent
 
     cfg = FlockingConfig()

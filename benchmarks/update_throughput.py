@@ -30,14 +30,15 @@ Usage: ``OMP_WAIT_POLICY=ACTIVE python benchmarks/update_throughput.py [--json] 
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
-from pathlib import Path
 import os
 import statistics
 import sys
 import time
 from collections import namedtuple
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -117,7 +118,7 @@ def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5,
 
 def mlp_flops(rows: int, dims: list[int]) -> int:
     """Forward FLOPs of one MLP: ``sum 2 * in * out * rows`` over its linear layers."""
-    return sum(2 * rows * i * o for i, o in zip(dims[:-1], dims[1:]))
+    return sum(2 * rows * i * o for i, o in itertools.pairwise(dims))
 
 
 def update_flops(
@@ -213,18 +214,18 @@ def time_agilerl(args: argparse.Namespace, device: torch.device,
     n, o, a, b = args.n_agents, args.obs_dim, args.act_dim, args.batch
     ids = [f"agent_{i}" for i in range(n)]
     try:
-        kwargs: dict[str, Any] = dict(
-            observation_spaces=[spaces.Box(-np.inf, np.inf, (o,), np.float32)] * n,
-            action_spaces=[spaces.Box(-1.0, 1.0, (a,), np.float32)] * n,
-            agent_ids=ids,
-            net_config={"encoder_config": {"hidden_size": [args.units, args.units]}},
-            batch_size=b,
-            lr_actor=1e-2,
-            lr_critic=1e-2,
-            gamma=0.95,
-            tau=0.01,
-            device=str(device),
-        )
+        kwargs: dict[str, Any] = {
+            "observation_spaces": [spaces.Box(-np.inf, np.inf, (o,), np.float32)] * n,
+            "action_spaces": [spaces.Box(-1.0, 1.0, (a,), np.float32)] * n,
+            "agent_ids": ids,
+            "net_config": {"encoder_config": {"hidden_size": [args.units, args.units]}},
+            "batch_size": b,
+            "lr_actor": 1e-2,
+            "lr_critic": 1e-2,
+            "gamma": 0.95,
+            "tau": 0.01,
+            "device": str(device),
+        }
         agent = AgileMATD3(**kwargs, policy_freq=2) if algo == "matd3" else AgileMADDPG(**kwargs)
         g = torch.Generator().manual_seed(0)
 

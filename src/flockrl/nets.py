@@ -15,7 +15,8 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import Literal
+from itertools import pairwise
+from typing import Literal, cast
 
 import torch
 from torch import nn
@@ -231,7 +232,7 @@ class StackedMLP(nn.Module):
             raise ValueError(f"out_act must be 'tanh' or None, got {out_act!r}")
         dims = [in_dim] + [hidden] * (n_layers - 1) + [out_dim]
         self.layers = nn.ModuleList(
-            StackedLinear(n_stacks, d_in, d_out) for d_in, d_out in zip(dims[:-1], dims[1:])
+            StackedLinear(n_stacks, d_in, d_out) for d_in, d_out in pairwise(dims)
         )
         self.n_stacks, self.in_dim, self.out_dim, self.out_act = n_stacks, in_dim, out_dim, out_act
 
@@ -243,9 +244,10 @@ class StackedMLP(nn.Module):
         Detached views let a caller back-propagate *through* the network to its
         input without computing (or accumulating) gradients for its weights.
         """
-        out = []
-        for layer in self.layers:
-            w, b = layer.weight, layer.bias
+        out: list[tuple[torch.Tensor, torch.Tensor]] = []
+        for layer in cast("Iterable[StackedLinear]", self.layers):  # built only of StackedLinear
+            w: torch.Tensor = layer.weight
+            b: torch.Tensor = layer.bias
             if stacks is not None:
                 w, b = w[stacks], b[stacks]
             if detach:

@@ -11,15 +11,16 @@ import os
 from collections import deque
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch
+from matplotlib.axes import Axes
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.collections import LineCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
-from matplotlib.patches import Circle, Polygon, Rectangle
+from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv, WorldState
@@ -32,6 +33,15 @@ OBSTACLE = "#4a4a4a"
 # tab20 without its greens, reds and greys (those mean links and obstacles): dark tones first
 _TAB20 = ["#1f77b4", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#bcbd22", "#17becf",
           "#aec7e8", "#ffbb78", "#c5b0d5", "#c49c94", "#f7b6d2", "#dbdb8d", "#9edae5"]
+
+
+_PatchT = TypeVar("_PatchT", bound=Patch)
+
+
+def _add_patch(ax: Axes, patch: _PatchT) -> _PatchT:
+    """``ax.add_patch(patch)``, typed as the concrete patch (its stub only says ``Patch``)."""
+    ax.add_patch(patch)
+    return patch
 
 
 def agent_colors(n: int) -> list[str]:
@@ -133,23 +143,23 @@ class Renderer:
                                ec="black", lw=1.2, zorder=1))
         self.title = ax.set_title("", fontsize=fs * 1.1)
 
-        self.zones = [ax.add_patch(Circle((0, 0), c.obstacle_zone, fc=(0.3, 0.3, 0.3, 0.07),
-                                          ec=(0.3, 0.3, 0.3, 0.45), lw=0.8, ls=":", zorder=2))
+        self.zones = [_add_patch(ax, Circle((0, 0), c.obstacle_zone, fc=(0.3, 0.3, 0.3, 0.07),
+                                            ec=(0.3, 0.3, 0.3, 0.45), lw=0.8, ls=":", zorder=2))
                       for _ in range(m)]
-        self.obstacles = [ax.add_patch(Circle((0, 0), c.obstacle_radius, fc=OBSTACLE, ec="none",
-                                              zorder=3)) for _ in range(m)]
-        self.outline = ax.add_patch(Polygon(np.zeros((max(len(self._hull), 1), 2)), closed=True,
-                                            fill=False, ec="#7f7f7f", lw=1.0, ls="--", zorder=2))
+        self.obstacles = [_add_patch(ax, Circle((0, 0), c.obstacle_radius, fc=OBSTACLE,
+                                                ec="none", zorder=3)) for _ in range(m)]
+        self.outline = _add_patch(ax, Polygon(np.zeros((max(len(self._hull), 1), 2)), closed=True,
+                                              fill=False, ec="#7f7f7f", lw=1.0, ls="--", zorder=2))
         self.goal_mark, = ax.plot([], [], marker="+", ms=fs, color="#7f7f7f", ls="none", zorder=2)
-        self.slots = [ax.add_patch(Circle((0, 0), c.goal_radius, fill=False, ec=col, lw=1.3,
-                                          zorder=4)) for col in colors]
+        self.slots = [_add_patch(ax, Circle((0, 0), c.goal_radius, fill=False, ec=col, lw=1.3,
+                                            zorder=4)) for col in colors]
         self.trails = LineCollection([], colors=colors, lw=1.6, alpha=0.35, zorder=4,
                                      capstyle="round", joinstyle="round")
         ax.add_collection(self.trails)
         self.links = LineCollection([], lw=1.6, zorder=5)
         ax.add_collection(self.links)
-        self.agents = [ax.add_patch(Circle((0, 0), c.agent_radius, fc=col, ec="black", lw=0.6,
-                                           zorder=6)) for col in colors]
+        self.agents = [_add_patch(ax, Circle((0, 0), c.agent_radius, fc=col, ec="black", lw=0.6,
+                                             zorder=6)) for col in colors]
         self.labels = [ax.text(0, 0, str(i), ha="center", va="center", color=_ink(col),
                                fontsize=fs * 0.7, fontweight="bold", zorder=7)
                        for i, col in enumerate(colors)] if n <= 20 else []

@@ -474,9 +474,14 @@ def _training_figures(runs: list[Run], labels: list[str], colors: dict[str, str]
 def _aligned(rs: list[Run], table: Callable[[Run], dict[str, np.ndarray] | None], xcol: str,
              prefix: str) -> tuple[np.ndarray, list[np.ndarray]]:
     """x values common to all runs of a group and each run's agent-mean of ``prefix`` there."""
-    rows = [(table(r)[xcol], r.agent_mean(table(r), prefix)) for r in rs  # type: ignore[index]
-            if table(r) is not None and xcol in table(r)]  # type: ignore[operator]
-    rows = [(x, y) for x, y in rows if y is not None]
+    rows: list[tuple[np.ndarray, np.ndarray]] = []
+    for r in rs:
+        t = table(r)
+        if t is None or xcol not in t:
+            continue
+        y = r.agent_mean(t, prefix)
+        if y is not None:
+            rows.append((t[xcol], y))
     if not rows:
         return np.empty(0), []
     common = rows[0][0]
@@ -506,7 +511,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     drew = False
     for lab in labels:
         rs = [r for r in runs if r.label == lab]
-        tb = lambda r: r.bias  # noqa: E731
+        tb = lambda r: r.bias
         x, q = _aligned(rs, tb, "episode", "q")
         _, qmin = _aligned(rs, tb, "episode", "q_min")
         _, mc = _aligned(rs, tb, "episode", "mc_return")
@@ -559,7 +564,7 @@ def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     positive = True
     for lab in labels:
         rs = [r for r in runs if r.label == lab]
-        tu = lambda r: r.updates  # noqa: E731
+        tu = lambda r: r.updates
         x, loss = _aligned(rs, tu, "update", "critic_loss")
         if loss:
             drew |= _draw_band(ax, x, loss, colors[lab], lab)
@@ -607,17 +612,18 @@ def _gifs(runs: list[Run], env_cfgs: list[Any], out: Path, seed: int, notes: lis
         except (FileNotFoundError, ValueError) as exc:
             notes.append(f"no GIF for `{r.path}`: {exc}")
             continue
-        gifs.append((name, f"{r.name}: one deterministic evaluation episode (seed {seed}); "
-                           f"return {m['return']:.1f}, {m['collisions']} collisions, "
-                           f"{m['obstacle_hits']} obstacle hits, {m['agents_in_slot']}/"
-                           f"{env_cfg.n_agents} agents in their slot at the end."))
+        gifs.append((name, (f"{r.name}: one deterministic evaluation episode (seed {seed}); "
+                            f"return {m['return']:.1f}, {m['collisions']} collisions, "
+                            f"{m['obstacle_hits']} obstacle hits, {m['agents_in_slot']}/"
+                            f"{env_cfg.n_agents} agents in their slot at the end.")))
     for k, env_cfg in enumerate(env_cfgs):
         name = "baseline.gif" if len(env_cfgs) == 1 else f"baseline-{k + 1}.gif"
         m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
                            out / name, seed=seed)
-        gifs.append((name, f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
-                           f"{env_cfg.n_obstacles}), same seed {seed}; return {m['return']:.1f}, "
-                           f"{m['collisions']} collisions, {m['obstacle_hits']} obstacle hits."))
+        gifs.append((name, (f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
+                            f"{env_cfg.n_obstacles}), same seed {seed}; "
+                            f"return {m['return']:.1f}, {m['collisions']} collisions, "
+                            f"{m['obstacle_hits']} obstacle hits.")))
     return gifs
 
 
@@ -759,8 +765,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     for lab, paths in groups.items():
         train_cfg = {k: v for k, v in _load_config(paths[0])["train"].items()
                      if ("train", k) not in IGNORED_FIELDS}
-        md += [f"Training config of {lab} (seeds: "
-               f"{', '.join(str(_load_config(p)['train'].get('seed')) for p in paths)}):", "",
+        md += [(f"Training config of {lab} (seeds: "
+                f"{', '.join(str(_load_config(p)['train'].get('seed')) for p in paths)}):"), "",
                "```yaml", yaml.safe_dump(train_cfg, sort_keys=False).rstrip(), "```", ""]
 
     path = out / "report.md"

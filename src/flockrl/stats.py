@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -22,7 +22,7 @@ def iqm(x: Sequence[float] | np.ndarray) -> float:
     return float(a[cut:a.size - cut].mean())
 
 
-def stratified_bootstrap_ci(scores: dict[str, Sequence[float]], statistic: Callable[[np.ndarray], float],
+def stratified_bootstrap_ci(scores: Mapping[str, Sequence[float] | np.ndarray], statistic: Callable[[np.ndarray], float],
                             n_boot: int = 2000, level: float = 0.95, seed: int = 0) -> tuple[float, float]:
     """Percentile interval of ``statistic`` over the pooled scores, resampling runs with
     replacement *within* each stratum (task) so every task keeps its number of runs.

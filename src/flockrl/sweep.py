@@ -194,7 +194,9 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
             run_config=tune.RunConfig(name="tune", storage_path=str(out / "ray"), verbose=0),
         )
         results = tuner.fit()
-        errors = [r.error for r in results if r.error is not None]
+        # ResultGrid is a sequence by __len__/__getitem__ only (typed without __iter__)
+        trial_results = [results[i] for i in range(len(results))]
+        errors = [r.error for r in trial_results if r.error is not None]
         if errors:
             raise RuntimeError(f"{len(errors)} sweep trial(s) failed; first: {errors[0]}")
     missing = [d for d in dirs if not _trial_done(d)]
@@ -227,8 +229,8 @@ def summary(out: Path | str, n_boot: int = 2000) -> str:
     ranked = sorted(rows, key=lambda c: -rows[c]["return"]["mean"])
     show = ("return", "success_rate", "in_formation_rate", "collisions_per_1000", "obstacle_hits_per_1000")
     lines = ["## Sweep summary", "",
-             "Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
-             "configs ranked by mean return. All metrics are in `summary.json`.", "",
+             ("Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
+              "configs ranked by mean return. All metrics are in `summary.json`."), "",
              "| rank | config | seeds | " + " | ".join(show) + " |", "|---|---|---|" + "---|" * len(show)]
     for i, c in enumerate(ranked, 1):
         cells = [f"{rows[c][k]['mean']:.3g} [{rows[c][k]['ci95'][0]:.3g}, {rows[c][k]['ci95'][1]:.3g}] "

@@ -7,12 +7,13 @@
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import torch
 import yaml
@@ -209,7 +210,7 @@ class _StopFlag:
         self.signum: int | None = None
         self._old: dict[int, Any] = {}
 
-    def __enter__(self) -> _StopFlag:
+    def __enter__(self) -> Self:
         for s in (signal.SIGINT, signal.SIGTERM):
             try:
                 self._old[s] = signal.signal(s, self._handle)
@@ -220,7 +221,7 @@ class _StopFlag:
     def _handle(self, signum: int, frame: Any) -> None:
         self.signum = signum
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         for s, h in self._old.items():
             signal.signal(s, h)
 
@@ -339,7 +340,8 @@ class Trainer:
         if self.updates % self.cfg.log_updates_every == 0:
             vals = torch.stack([stats[k] for k in ("critic_loss", "actor_loss", "q_mean", "target_mean")])
             row = vals.cpu().tolist()
-            self.update_log.write([[self.updates, self.env_steps, self.episodes, *sum(row, [])]])
+            self.update_log.write([[self.updates, self.env_steps, self.episodes,
+                                     *itertools.chain.from_iterable(row)]])
             if self.tb is not None:
                 for k, v in zip(("critic_loss", "actor_loss", "q_mean", "target_mean"), row, strict=True):
                     self.tb.add_scalar(f"train/{k}", sum(v) / len(v), self.updates)
@@ -440,7 +442,7 @@ class Trainer:
         row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds,
                            seed=1_000_003 + self.episodes, device=self.device)
         vals = [row[k] for k in ("q", "q_min", "mc_return", "bias")]
-        self.bias_log.write([[self.episodes, self.env_steps, *sum(vals, [])]])
+        self.bias_log.write([[self.episodes, self.env_steps, *itertools.chain.from_iterable(vals)]])
         if self.tb is not None:
             for k in ("q", "mc_return", "bias"):
                 self.tb.add_scalar(f"bias/{k}", sum(row[k]) / len(row[k]), self.episodes)

@@ -19,7 +19,7 @@ from flockrl.nets import clip_grad_norm_per_stack_
 # Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
 Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
 
-N, B, O, A = 2, 3, 3, 2  # noqa: E741 -- agents, batch, obs, act sizes
+N, B, O, A = 2, 3, 3, 2  # agents, batch, obs, act sizes
 
 
 def make_batch(n=N, b=B, o=O, a=A, seed=0):

@@ -16,13 +16,13 @@ def make_batch(start: int, t: int, n: int = N, obs: int = OBS, act: int = ACT):
     k = torch.arange(start, start + t, dtype=torch.float32)
     i = torch.arange(n, dtype=torch.float32)
     code = 100 * k[:, None] + i[None, :]  # (T, N)
-    return dict(
-        obs=code[:, :, None].expand(t, n, obs).clone(),
-        actions=-code[:, :, None].expand(t, n, act).clone(),
-        rewards=code.clone(),
-        next_obs=code[:, :, None].expand(t, n, obs) + 0.5,
-        terminated=((k[:, None] + i[None, :]) % 3 == 0),  # bool, differs per agent
-    )
+    return {
+        "obs": code[:, :, None].expand(t, n, obs).clone(),
+        "actions": -code[:, :, None].expand(t, n, act).clone(),
+        "rewards": code.clone(),
+        "next_obs": code[:, :, None].expand(t, n, obs) + 0.5,
+        "terminated": ((k[:, None] + i[None, :]) % 3 == 0),  # bool, differs per agent
+    }
 
 
 def filled(capacity=8, n=N, device="cpu", **kw) -> ReplayBuffer:
@@ -207,14 +207,14 @@ def test_load_state_dict_mismatch_raises_naming_field():
 
 def test_bad_arguments_raise_value_error_naming_argument():
     for kwargs, name in [
-        (dict(capacity=0), "capacity"),
-        (dict(n_agents=0), "n_agents"),
-        (dict(obs_dim=0), "obs_dim"),
-        (dict(act_dim=-1), "act_dim"),
-        (dict(alpha=-0.1), "alpha"),
-        (dict(eps=0.0), "eps"),
+        ({"capacity": 0}, "capacity"),
+        ({"n_agents": 0}, "n_agents"),
+        ({"obs_dim": 0}, "obs_dim"),
+        ({"act_dim": -1}, "act_dim"),
+        ({"alpha": -0.1}, "alpha"),
+        ({"eps": 0.0}, "eps"),
     ]:
-        args = dict(capacity=8, n_agents=N, obs_dim=OBS, act_dim=ACT) | kwargs
+        args = {"capacity": 8, "n_agents": N, "obs_dim": OBS, "act_dim": ACT} | kwargs
         with pytest.raises(ValueError, match=name):
             ReplayBuffer(**args)
 
@@ -222,13 +222,13 @@ def test_bad_arguments_raise_value_error_naming_argument():
     with pytest.raises(RuntimeError, match="empty"):
         buf.sample(4, 0.4)
     good = make_batch(0, 4)
-    wrong = dict(
-        obs=torch.zeros(4, N, OBS + 1),
-        actions=torch.zeros(4, N + 1, ACT),
-        rewards=torch.zeros(4, N, 1),
-        next_obs=torch.zeros(N, OBS),
-        terminated=torch.zeros(4),
-    )
+    wrong = {
+        "obs": torch.zeros(4, N, OBS + 1),
+        "actions": torch.zeros(4, N + 1, ACT),
+        "rewards": torch.zeros(4, N, 1),
+        "next_obs": torch.zeros(N, OBS),
+        "terminated": torch.zeros(4),
+    }
     for name, value in wrong.items():
         with pytest.raises(ValueError, match=rf"{name}: expected shape \(T, ") as info:
             buf.add(**(good | {name: value}))

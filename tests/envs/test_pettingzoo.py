@@ -14,7 +14,7 @@ from flockrl.envs import FlockingEnv, parallel_env
 from flockrl.envs.flocking import EVENTS, PARTS
 from flockrl.envs.pettingzoo import FlockingParallelEnv
 
-SMALL = dict(n_agents=3, n_obstacles=4, max_steps=12)
+SMALL = {"n_agents": 3, "n_obstacles": 4, "max_steps": 12}
 
 
 def test_parallel_api() -> None:

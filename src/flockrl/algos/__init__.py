@@ -9,7 +9,7 @@ import torch
 from flockrl.algos.maddpg import MADDPG, maddpg_config
 from flockrl.algos.matd3 import MATD3, MATD3Config
 
-__all__ = ["MADDPG", "MATD3", "MATD3Config", "make_learner", "maddpg_config"]
+__all__ = ["MADDPG", "MATD3", "MATD3Config", "maddpg_config", "make_learner"]
 
 Algo = Literal["matd3", "maddpg"]
 

@@ -46,7 +46,7 @@ from flockrl.nets import (
     mlp_forward_shared_input,
 )
 
-__all__ = ["MATD3", "MATD3Config", "BatchLike"]
+__all__ = ["MATD3", "BatchLike", "MATD3Config"]
 
 
 class BatchLike(Protocol):

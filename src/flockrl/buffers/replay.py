@@ -126,12 +126,17 @@ class ReplayBuffer:
             "next_obs": (n, self.obs_dim),
             "terminated": (n,),
         }
-        for name, shape in self._shapes.items():
-            setattr(
-                self,
-                name,
-                memory.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device),
-            )
+        # Storage, one float32 (capacity, *shape) tensor per field of _FIELDS (allocated in
+        # that order); the other methods reach them generically through getattr(self, name).
+        def storage(name: str) -> torch.Tensor:
+            shape = self._shapes[name]
+            return memory.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device)
+
+        self.obs: torch.Tensor = storage("obs")
+        self.actions: torch.Tensor = storage("actions")
+        self.rewards: torch.Tensor = storage("rewards")
+        self.next_obs: torch.Tensor = storage("next_obs")
+        self.terminated: torch.Tensor = storage("terminated")
         self.size = 0
         self.cursor = 0
         # Kept as a tensor (not a python float) so update_priorities never syncs.

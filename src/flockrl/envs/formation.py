@@ -46,7 +46,7 @@ def _manhattan_shells(n: int, spacing: float) -> list[tuple[float, float]]:
             # each other keep partial shells mirror-symmetric (right, left, top, bottom, ...)
             ang = math.atan2(j, i) % math.pi
             sign = 0 if (i > 0 or (i == 0 and j > 0)) else 1
-            return (min(abs(i), abs(j)), int(round(ang * 1e6)), sign)
+            return (min(abs(i), abs(j)), round(ang * 1e6), sign)
 
         shell.sort(key=key)
         pts.extend(shell[: n - len(pts)])

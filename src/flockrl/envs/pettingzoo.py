@@ -11,7 +11,7 @@ empty and ``step`` raises until ``reset`` is called.
 from __future__ import annotations
 
 from collections import deque
-from typing import Any, NoReturn
+from typing import Any, ClassVar, NoReturn
 
 import gymnasium
 import numpy as np
@@ -39,8 +39,8 @@ class FlockingParallelEnv(ParallelEnv):
     of the step ``collisions, obstacle_hits, lost_links, agents_in_slot`` (ints).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "name": "flocking_v0", "is_parallelizable": True,
-                "render_fps": 10}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "name": "flocking_v0",
+                                          "is_parallelizable": True, "render_fps": 10}
 
     def __init__(self, config: FlockingConfig | None = None,
                  render_mode: str | None = None) -> None:
