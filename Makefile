@@ -22,8 +22,9 @@ run: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
-# static checks, not part of `make test`: needs .venv with ruff and mypy installed
-lint:
+# static checks (not part of `make test`)
+lint: $(STAMP)
+	$(BIN)/pip install -q -e '.[lint]' 'torch==2.13.0'
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/mypy src
 
