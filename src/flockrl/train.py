@@ -92,6 +92,9 @@ class TrainConfig:
     """Target policy smoothing std; < 0 = the algorithm's default (MATD3 0.2, MADDPG 0)."""
     target_noise_clip: float = 0.5
     """Clip c of the smoothing noise (the paper's 'epsilon = 0.5')."""
+    action_reg: float = 1e-3
+    """Weight of the mean squared pre-tanh actor output in the actor loss (openai/maddpg's and
+    the MATD3 authors' 1e-3; 0 disables)."""
     precision: str = "fp32"
     """Matmul precision of the updates: 'fp32' or 'bf16' (autocast; ~1.8x faster updates on
     CPUs with AVX-512 BF16; see docs/benchmarks.md for its effect on learning)."""
@@ -169,7 +172,8 @@ def learner_overrides(c: TrainConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"gamma": c.gamma, "tau": c.tau, "lr_actor": c.lr_actor,
                            "lr_critic": c.lr_critic, "grad_clip": c.grad_clip,
                            "num_units": c.num_units, "share_params": c.share_params,
-                           "target_noise_clip": c.target_noise_clip, "precision": c.precision}
+                           "target_noise_clip": c.target_noise_clip, "precision": c.precision,
+                           "action_reg": c.action_reg}
     if c.n_critics > 0:
         out["n_critics"] = c.n_critics
     if c.policy_delay > 0:

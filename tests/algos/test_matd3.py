@@ -107,10 +107,14 @@ def hand_update(learner, batch, noise=None):
 
 
 def hand_actor_loss(learner, actor, critic, batch, i):
-    """-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N) with explicit concatenation."""
+    """-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N) + action_reg * mean(pre-tanh output^2),
+    with explicit concatenation."""
     acts = batch.actions[i].clone()
-    acts[:, i] = hand_actor(learner, actor, i, batch.obs[i, :, i])
-    return -hand_critic(learner, critic, i, 0, batch.obs[i], acts).mean()
+    s = 0 if learner.config.share_params else i
+    pre = mlp(actor, s, net_in(learner, i, batch.obs[i, :, i]), None)
+    acts[:, i] = torch.tanh(pre)
+    q = hand_critic(learner, critic, i, 0, batch.obs[i], acts)
+    return -q.mean() + learner.config.action_reg * pre.pow(2).mean()
 
 
 def snapshot(learner):
@@ -134,9 +138,10 @@ def view_of(learner, nets):
 # ------------------------------------------------------------------- tests
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
-def test_update_matches_hand_computation(algo, share):
+@pytest.mark.parametrize("reg", [0.0, 0.5])  # 0.5: the action regulariser is not negligible
+def test_update_matches_hand_computation(algo, share, reg):
     torch.manual_seed(0)
-    overrides = {"share_params": share, "policy_delay": 1}
+    overrides = {"share_params": share, "policy_delay": 1, "action_reg": reg}
     if algo == "matd3":
         overrides["target_noise"] = 0.0  # noise-free exact check; noise checked below
     learner = make_learner(algo, N, O, A, **overrides)
@@ -352,6 +357,7 @@ def test_config_validation_and_factories():
         ("policy_delay", 0),
         ("n_critics", 1.5),
         ("target_noise", -0.1),
+        ("action_reg", -1e-3),
         ("lr_actor", 0.0),
         ("grad_clip", 0.0),
         ("share_params", 1),

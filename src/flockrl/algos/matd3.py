@@ -108,6 +108,10 @@ class MATD3Config:
     """Hidden width of every network (>= 1): in -> units -> units -> out."""
     share_params: bool = False
     """One actor and K critics shared by all agents, fed ``one_hot(agent)`` as extra input."""
+    action_reg: float = 1e-3
+    """Weight of ``mean(pre_tanh(mu_i(o_i))^2)`` added to each actor's loss (>= 0; 0 disables).
+    openai/maddpg and the MATD3 authors' code add ``1e-3 * mean(flatparam^2)``: without it the
+    tanh actors saturate at +-1 at the paper's learning rate of 1e-2 (measured here)."""
     check_finite: bool = True
     """Raise FloatingPointError from update() on a non-finite loss (one host sync per loss)."""
     precision: str = "fp32"
@@ -128,7 +132,7 @@ class MATD3Config:
                 field,
                 "an integer >= 1",
             )
-        for field in ("target_noise", "target_noise_clip"):
+        for field in ("target_noise", "target_noise_clip", "action_reg"):
             need(_is_real(getattr(self, field)) and getattr(self, field) >= 0, field, "finite >= 0")
         need(_is_real(self.gamma) and 0.0 <= self.gamma <= 1.0, "gamma", "in [0, 1]")
         need(_is_real(self.tau) and 0.0 < self.tau <= 1.0, "tau", "in (0, 1]")
@@ -381,7 +385,8 @@ class MATD3:
         return td_target(batch.rewards, batch.terminated, next_q, self.config.gamma)
 
     def _actor_loss(self, batch: BatchLike, z: torch.Tensor | None = None) -> torch.Tensor:
-        """``-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N)`` per agent, ``(N,)``.
+        """``-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N) + action_reg * mean(pre_i^2)`` per
+        agent, ``(N,)``, with ``pre_i`` the actor's output before its tanh.
 
         Other agents' actions come from the batch (openai/maddpg, MATD3 reference).
         The critic is evaluated with *detached* weights, so the backward pass computes
@@ -392,10 +397,12 @@ class MATD3:
         columns change, so ``h1 = [x, a] W1 + b1 + (mu_i - a_i) W1[a_i rows]``: the
         big ``[x, a] W1`` product needs no gradient at all.
         """
-        g = self.n_groups
+        g, n = self.n_groups, self.n_agents
         own_obs = torch.diagonal(batch.obs, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, O)
         own_act = torch.diagonal(batch.actions, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, A)
-        mu = self._policy(self.actor, own_obs)  # (N, B, A)
+        pre = mlp_forward(self._grouped(own_obs), self.actor.layer_params(), None)
+        pre = pre.reshape(n, own_obs.shape[1], self.act_dim)  # (N, B, A) before the tanh
+        mu = torch.tanh(pre)
 
         layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
         (w1, b1), rest = layers[0], layers[1:]
@@ -405,8 +412,11 @@ class MATD3:
             h = torch.baddbmm(b1, z, w1)  # (G, R, H)
         w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
         h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
-        q = mlp_forward(torch.relu_(h), rest).view(self.n_agents, -1)  # (N, B)
-        return -q.mean(1)
+        q = mlp_forward(torch.relu_(h), rest).view(n, -1)  # (N, B)
+        loss = -q.mean(1)
+        if self.config.action_reg > 0:
+            loss = loss + self.config.action_reg * pre.square().mean((1, 2))
+        return loss
 
     def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor) -> None:
         """Backward the per-agent losses' sum (agents' params are disjoint), clip per net, step."""
