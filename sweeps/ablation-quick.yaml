@@ -1,7 +1,7 @@
 # A quick MATD3 ablation, one factor at a time: each variant turns off one of MATD3's
-# ingredients (prioritized replay, target policy smoothing, the policy delay), and MADDPG
-# (all three off and a single critic) is the reference. Quick preset: 5000 episodes per run,
-# 3 seeds; about 25 minutes of one core here.
+# ingredients (prioritized replay, target policy smoothing, the policy delay, the actors'
+# action regulariser), and MADDPG (smoothing and delay off, a single critic) is the reference.
+# Quick preset: 5000 episodes per run, 3 seeds; about an hour of one core here.
 #   flockrl sweep sweeps/ablation-quick.yaml --out sweeps/ablation-quick --max-concurrent 1
 name: ablation-quick
 preset: quick
@@ -12,6 +12,7 @@ variants:
   - {per: false}
   - {target_noise: 0.0}
   - {policy_delay: 1}
+  - {action_reg: 0.0}
   - {n_critics: 1, target_noise: 0.0, policy_delay: 1}
 train: {tensorboard: false}
 evaluate: {episodes: 500}

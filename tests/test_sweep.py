@@ -64,7 +64,7 @@ def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
 def test_shipped_sweep_files_expand() -> None:
     root = Path(__file__).resolve().parents[1] / "sweeps"
     sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "ablation-quick", "quick")}
-    assert sizes == {"paper": 10, "ablation": 24, "ablation-quick": 15, "quick": 4}
+    assert sizes == {"paper": 10, "ablation": 24, "ablation-quick": 18, "quick": 4}
 
 
 def test_iqm_and_stratified_bootstrap_against_hand_values() -> None:
