@@ -7,6 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
+import yaml
 
 from flockrl.runlog import load_checkpoint, read_csv
 from flockrl.train import METRIC_COLUMNS, Trainer, resolve_config, train
@@ -118,3 +119,20 @@ def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
     rows = _rows(tmp_path / "metrics.csv")
     assert len(rows) == 12 and rows[0]["collisions"] == "nan"
     assert math.isfinite(float(rows[-1]["reward_total"]))
+
+
+def test_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path: Path) -> None:
+    """A run folder written before ``action_reg`` existed trained without the regulariser:
+    loading its config must give 0.0, not today's default, so a resume does not change it."""
+    from flockrl.train import TrainConfig, config_to_dict, load_run_config
+
+    cfg, env = _cfg()
+    assert TrainConfig().action_reg == 1e-3  # today's default
+    data = config_to_dict(cfg, env)
+    (tmp_path / "new").mkdir()
+    (tmp_path / "new" / "config.yaml").write_text(yaml.safe_dump(data))
+    assert load_run_config(tmp_path / "new")[0].action_reg == cfg.action_reg
+    del data["train"]["action_reg"]
+    (tmp_path / "old").mkdir()
+    (tmp_path / "old" / "config.yaml").write_text(yaml.safe_dump(data))
+    assert load_run_config(tmp_path / "old")[0].action_reg == 0.0

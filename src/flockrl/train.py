@@ -183,6 +183,12 @@ def learner_overrides(c: TrainConfig) -> dict[str, Any]:
     return out
 
 
+LEGACY_DEFAULTS: dict[str, Any] = {"action_reg": 0.0}
+"""Values of TrainConfig fields added after runs were already saved, as those runs trained:
+a config.yaml without ``action_reg`` (written before 2026-12-13) trained without the
+regulariser, so resuming or re-running it must not switch it on."""
+
+
 def config_to_dict(cfg: TrainConfig, env_cfg: FlockingConfig) -> dict[str, Any]:
     return {"train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
 
@@ -195,7 +201,8 @@ def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
     data = yaml.safe_load(path.read_text())
     if not isinstance(data, dict) or "train" not in data:
         raise ValueError(f"{path}: expected mappings 'train' and 'env'")
-    return resolve_config(None, data["train"], data.get("env", {}))
+    train_values = {**LEGACY_DEFAULTS, **data["train"]}
+    return resolve_config(None, train_values, data.get("env", {}))
 
 
 def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
