@@ -119,8 +119,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper-matd3": {"algo": "matd3"},
     "paper-maddpg": {"algo": "maddpg"},
     # the paper's hyper-parameters and schedule with a budget of minutes on 2 cores: 5000
-    # episodes (about 2000 updates). Measured: MATD3 goes from -816 to -677 mean return
-    # (random actions: about -820) in 80 s. A smaller batch or earlier start learned nothing.
+    # episodes (about 2000 updates). Measured (2026-12-13, seed 0): MATD3 reaches a held-out
+    # return of -464 (random actions: -819) in under 2 minutes. A smaller batch or an earlier
+    # start learned nothing.
     "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
 }
 
