@@ -120,8 +120,8 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper-maddpg": {"algo": "maddpg"},
     # the paper's hyper-parameters and schedule with a budget of minutes on 2 cores: 5000
     # episodes (about 2000 updates). Measured (2026-12-13, seed 0): MATD3 reaches a held-out
-    # return of -464 (random actions: -819) in under 2 minutes. A smaller batch or an earlier
-    # start learned nothing.
+    # return of -464 (random actions: -819) in 2.5 minutes on a loaded machine. A smaller
+    # batch or an earlier start learned nothing.
     "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
 }
 
