@@ -137,6 +137,13 @@ def test_group_runs_groups_seeds_and_separates_algos(tmp_path: Path) -> None:
     g = group_runs([*runs, other, lr])
     assert set(g) == {"MADDPG", "MATD3 (lr_actor=0.01)", "MATD3 (lr_actor=0.001)"}
     assert len(g["MATD3 (lr_actor=0.01)"]) == 3 and g["MATD3 (lr_actor=0.001)"] == [lr]
+    # three or more groups (an ablation): each is named only where it departs from the rest
+    no_per = fake_run(tmp_path, "matd3", 0, logs=False, per=False)
+    both = fake_run(tmp_path, "matd3", 0, logs=False, per=False, lr_actor=0.001)
+    g = group_runs([*runs, lr, no_per, both])
+    assert set(g) == {"MADDPG", "MATD3", "MATD3 (lr_actor=0.001)", "MATD3 (per=False)",
+                      "MATD3 (lr_actor=0.001, per=False)"}
+    assert g["MATD3 (per=False)"] == [no_per] and len(g["MATD3"]) == 2
 
 
 def test_missing_config_names_the_folder(tmp_path: Path) -> None:

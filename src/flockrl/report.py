@@ -135,9 +135,11 @@ def _short(v: Any) -> str:
 def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     """Runs whose config.yaml agree except for seed, device, progress and tensorboard.
 
-    Labels are the algorithm in upper case ("MATD3"); when several groups share an algorithm,
-    the fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)". Groups keep
-    the order of their first run; runs inside a group are sorted by seed.
+    Labels are the algorithm in upper case ("MATD3"); when two groups share an algorithm, the
+    fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)"; with three or
+    more, each group shows only the fields where it departs from the value most groups share,
+    e.g. "MATD3" and "MATD3 (per=False)" in an ablation. Groups keep the order of their first
+    run; runs inside a group are sorted by seed.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
@@ -166,9 +168,19 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
                                                 for fl in flats.values()}) > 1]
         names = {f: f[1] if sum(g[1] == f[1] for g in differing) == 1 else f"{f[0]}.{f[1]}"
                  for f in differing}
+        # Two groups: name both by every field they differ in. More (an ablation, a grid):
+        # name each group only by where it departs from the most common value of a field, so
+        # a one-at-a-time ablation reads "MATD3", "MATD3 (per=False)", ... (ties: first seen).
+        common: dict[tuple[str, str], str] = {}
+        if len(keys) > 2:
+            for f in differing:
+                values = [json.dumps(flats[k].get(f), default=str) for k in keys]
+                common[f] = max(values, key=values.count)
         for k in keys:
-            desc = ", ".join(f"{names[f]}={_short(flats[k].get(f))}" for f in differing)
-            labels[k] = f"{algo.upper()} ({desc})"
+            shown = [f for f in differing
+                     if common.get(f) != json.dumps(flats[k].get(f), default=str)]
+            desc = ", ".join(f"{names[f]}={_short(flats[k].get(f))}" for f in shown)
+            labels[k] = f"{algo.upper()} ({desc})" if desc else algo.upper()
 
     def seed_of(item: tuple[Path, dict[str, Any]]) -> tuple[Any, str]:
         s = item[1]["train"].get("seed", 0)
