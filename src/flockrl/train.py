@@ -13,7 +13,7 @@ import signal
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Self
+from typing import Any, Literal, Self
 
 import torch
 import yaml
@@ -95,7 +95,7 @@ class TrainConfig:
     action_reg: float = 1e-3
     """Weight of the mean squared pre-tanh actor output in the actor loss (openai/maddpg's and
     the MATD3 authors' 1e-3; 0 disables)."""
-    precision: str = "fp32"
+    precision: Literal["fp32", "bf16"] = "fp32"
     """Matmul precision of the updates: 'fp32' or 'bf16' (autocast; ~1.8x faster updates on
     CPUs with AVX-512 BF16; see docs/benchmarks.md for its effect on learning)."""
 
