@@ -1,0 +1,16 @@
+name: precision
+preset: paper-matd3
+algos:
+- matd3
+seeds:
+- 1
+- 2
+- 3
+variants:
+- {}
+- precision: bf16
+train:
+  episodes: 10000
+  tensorboard: false
+evaluate:
+  episodes: 1000
