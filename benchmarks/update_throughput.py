@@ -283,6 +283,17 @@ def time_training(algo: str, args: argparse.Namespace, transitions: int,
     return rate
 
 
+def result_key(algo: str, prec: str) -> str:
+    """Prefix of an (algorithm, precision)'s JSON keys; fp32 keeps the historical names."""
+    return algo if prec == "fp32" else f"{algo}_{prec}"
+
+
+def speedup_key(algo: str, prec: str) -> str:
+    """JSON key of the speed-up over AgileRL: ``speedup_vs_agilerl[_maddpg][_bf16]``."""
+    return ("speedup_vs_agilerl" + ("" if algo == "matd3" else f"_{algo}")
+            + ("" if prec == "fp32" else f"_{prec}"))
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -339,7 +350,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if "bf16" in precisions:
         res["peak_bf16_gflops"] = statistics.median(matmul_gflops(device, dtype=torch.bfloat16))
     for (algo, prec), t in timings.items():
-        key = algo if prec == "fp32" else f"{algo}_{prec}"  # fp32 keys keep their old names
+        key = result_key(algo, prec)
         res[f"{key}_update_ms"] = t["ms"]
         res[f"{key}_update_cpu_ms"] = t["cpu_ms"]
         res[f"{key}_update_mflop"] = t["flops"] / 1e6
@@ -353,24 +364,21 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res[f"agilerl_{algo}_learn_ms"] = ms
         res["agilerl_note"] = res.get("agilerl_note") or why
         for prec in precisions:
-            key = algo if prec == "fp32" else f"{algo}_{prec}"
-            # matd3 keeps its historical key names: speedup_vs_agilerl[_bf16]
-            name = "speedup_vs_agilerl" + ("" if algo == "matd3" else "_maddpg")
-            name += "" if prec == "fp32" else f"_{prec}"
-            res[name] = ms / res[f"{key}_update_ms"] if ms else None
+            ms_ours = res[f"{result_key(algo, prec)}_update_ms"]
+            res[speedup_key(algo, prec)] = ms / ms_ours if ms else None
 
     paper_transitions = 300_000 * 50
     for prec in precisions:
         for algo in ("matd3", "maddpg"):
-            key = algo if prec == "fp32" else f"{algo}_{prec}"
+            key = result_key(algo, prec)
             rate = (time_training(algo, args, args.train_transitions, prec)
                     if args.train_transitions else None)
             res[f"{key}_train_env_steps_per_s"] = rate
             res[f"{key}_projected_paper_run_min"] = paper_transitions / rate / 60 if rate else None
-    first = "" if precisions[0] == "fp32" else f"_{precisions[0]}"
-    res["train_env_steps_per_s"] = res[f"matd3{first}_train_env_steps_per_s"]
+    first = precisions[0]
+    res["train_env_steps_per_s"] = res[f"{result_key('matd3', first)}_train_env_steps_per_s"]
     res["projected_paper_run_min"] = {
-        a: res[f"{a}{first}_projected_paper_run_min"] for a in ("matd3", "maddpg")}
+        a: res[f"{result_key(a, first)}_projected_paper_run_min"] for a in ("matd3", "maddpg")}
 
     if args.json:
         print(json.dumps(res))
@@ -412,10 +420,8 @@ def print_table(res: dict[str, Any]) -> None:
             print(f"AgileRL {label}.learn: n/a ({res['agilerl_note']})")
             continue
         for prec in res["precisions"]:
-            name = "speedup_vs_agilerl" + ("" if algo == "matd3" else "_maddpg")
-            name += "" if prec == "fp32" else f"_{prec}"
             print(f"AgileRL {label}.learn: {ms:.2f} ms -> flockrl {label} {prec} speed-up "
-                  f"{res[name]:.2f}x")
+                  f"{res[speedup_key(algo, prec)]:.2f}x")
 
 if __name__ == "__main__":
     main(sys.argv[1:])

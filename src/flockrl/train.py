@@ -19,6 +19,7 @@ import torch
 import yaml
 
 from flockrl.algos import MATD3, make_learner
+from flockrl.algos.matd3 import PRECISIONS
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
@@ -165,7 +166,7 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.noise_std >= 0, "noise_std", "must be >= 0")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
-    need(c.precision in ("fp32", "bf16"), "precision", "must be 'fp32' or 'bf16'")
+    need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
 
 
 def learner_overrides(c: TrainConfig) -> dict[str, Any]:

@@ -256,10 +256,12 @@ class MATD3:
         one_hot = self._eye[:, None, :].expand(n, m, n)
         return torch.cat([x, one_hot], dim=-1).reshape(1, n * m, -1)
 
-    def _policy(self, net: StackedMLP, obs: torch.Tensor) -> torch.Tensor:
-        """``obs (N, M, O)``, row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``."""
+    def _policy(self, net: StackedMLP, obs: torch.Tensor, pre_tanh: bool = False) -> torch.Tensor:
+        """``obs (N, M, O)``, row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``
+        (or, with ``pre_tanh``, the actor's outputs before its tanh)."""
         n, m, _ = obs.shape
-        return net(self._grouped(obs)).reshape(n, m, self.act_dim)
+        out_act = None if pre_tanh else net.out_act
+        return mlp_forward(self._grouped(obs), net.layer_params(), out_act).reshape(n, m, self.act_dim)
 
     def _critic_input(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> ``(G, R, critic_in_dim)``."""
@@ -400,8 +402,7 @@ class MATD3:
         g, n = self.n_groups, self.n_agents
         own_obs = torch.diagonal(batch.obs, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, O)
         own_act = torch.diagonal(batch.actions, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, A)
-        pre = mlp_forward(self._grouped(own_obs), self.actor.layer_params(), None)
-        pre = pre.reshape(n, own_obs.shape[1], self.act_dim)  # (N, B, A) before the tanh
+        pre = self._policy(self.actor, own_obs, pre_tanh=True)  # (N, B, A)
         mu = torch.tanh(pre)
 
         layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
