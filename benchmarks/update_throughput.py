@@ -43,6 +43,7 @@ from typing import Any
 
 import torch
 
+import flockrl
 from flockrl.algos import make_learner
 
 # Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
@@ -332,6 +333,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "device": str(device),
         "threads": torch.get_num_threads(),
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "malloc_tuned": flockrl.MALLOC_TUNED,  # process-wide: AgileRL's timing gets it too
         "torch": torch.__version__,
         "shapes": {
             "n_agents": args.n_agents,
@@ -391,7 +393,8 @@ def print_table(res: dict[str, Any]) -> None:
     s = res["shapes"]
     print(
         f"device={res['device']} threads={res['threads']} "
-        f"OMP_WAIT_POLICY={res['omp_wait_policy']} torch={res['torch']} "
+        f"OMP_WAIT_POLICY={res['omp_wait_policy']} malloc_tuned={res.get('malloc_tuned')} "
+        f"torch={res['torch']} "
         f"N={s['n_agents']} obs={s['obs_dim']} act={s['act_dim']} B={s['batch']} "
         f"units={s['units']}"
     )

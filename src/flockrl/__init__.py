@@ -8,4 +8,9 @@ import os as _os
 # takes effect when flockrl is imported before torch; set OMP_WAIT_POLICY yourself to override.
 _os.environ.setdefault("OMP_WAIT_POLICY", "ACTIVE")
 
+from flockrl._malloc import tune_malloc as _tune_malloc
+
+# freed update temporaries stay in the heap: no page faults on every update (flockrl._malloc)
+MALLOC_TUNED = _tune_malloc()
+
 __version__ = "0.1.0"
