@@ -137,3 +137,22 @@ def test_corrupt_or_missing_checkpoint_names_the_file(tiny_run: Path, tmp_path: 
         f.unlink()
     with pytest.raises(FileNotFoundError, match="latest.pt"):
         evaluate(bad, episodes=4)
+
+
+def test_an_earlier_checkpoint_is_evaluated_and_named(tiny_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    earlier = tmp_path / "earlier.pt"
+    shutil.copy(tiny_run / "checkpoints" / "final.pt", earlier)
+    res = evaluate(tiny_run, episodes=6, seed=10_000, checkpoint=earlier)
+    assert res["checkpoint"] == str(earlier)
+    assert res["trained"]["episodes"] == 8 and res["trained"]["updates"] > 0
+    # the same weights as the final checkpoint give the same numbers
+    final = evaluate(tiny_run, episodes=6, seed=10_000)
+    assert res["return"] == final["return"]
+    # evaluating another checkpoint does not overwrite the run's own eval.json
+    own = (tiny_run / "eval.json").read_bytes()
+    evaluate(tiny_run, episodes=4, seed=10_000, checkpoint=earlier)
+    assert (tiny_run / "eval.json").read_bytes() == own
+    with pytest.raises(ValueError, match="policy 'learned'"):
+        evaluate(tiny_run, policy="baseline", episodes=4, checkpoint=earlier)

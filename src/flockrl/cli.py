@@ -75,7 +75,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
 
     res = evaluate(ns.run_dir, policy=ns.policy, episodes=ns.episodes, seed=ns.seed,
                    n_agents=ns.agents, n_obstacles=ns.obstacles, device=ns.device,
-                   out=ns.out)
+                   out=ns.out, checkpoint=ns.checkpoint)
     print(format_table({ns.policy: res}))
     return 0
 
@@ -114,7 +114,7 @@ def _render(ns: argparse.Namespace) -> int:
     if ns.policy == "learned":
         if ns.run_dir is None:
             raise ValueError("render --policy learned needs a RUN_DIR")
-        learner, env_cfg, _ = load_learner(ns.run_dir)
+        learner, env_cfg, _, _ = load_learner(ns.run_dir)
     else:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
@@ -191,7 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--agents", type=int)
     e.add_argument("--obstacles", type=int)
     e.add_argument("--device", default="cpu")
-    e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json)")
+    e.add_argument("--checkpoint", help="evaluate this checkpoint of the run instead of its final one")
+    e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json; with "
+                   "--checkpoint, written only where --out says)")
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("report", help="figures and report.md from run folders")

@@ -67,9 +67,10 @@ def summarize(ep: dict[str, torch.Tensor], seed: int = 0) -> dict[str, dict[str,
     return out
 
 
-def load_learner(run_dir: Path | str, checkpoint: str | None = None, device: str = "cpu"
-                 ) -> tuple[MATD3, FlockingConfig, Path]:
-    """The learner of a run folder, from ``checkpoints/final.pt`` (else ``latest.pt``)."""
+def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, device: str = "cpu"
+                 ) -> tuple[MATD3, FlockingConfig, Path, dict[str, Any]]:
+    """The learner of a run folder, from ``checkpoint`` or else ``checkpoints/final.pt`` (else
+    ``latest.pt``); also the checkpoint's path and its counters (episodes, env_steps, updates)."""
     run_dir = Path(run_dir)
     cfg, env_cfg = load_run_config(run_dir)
     if checkpoint is None:
@@ -85,7 +86,9 @@ def load_learner(run_dir: Path | str, checkpoint: str | None = None, device: str
         learner.load_state_dict(ck["learner"])
     except (KeyError, RuntimeError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} does not match the run's config: {exc}") from exc
-    return learner, env_cfg, path
+    counters = {k: int(v) for k, v in ck.get("counters", {}).items()
+                if k in ("episodes", "env_steps", "updates")}
+    return learner, env_cfg, path, counters
 
 
 def with_counts(env_cfg: FlockingConfig, n_agents: int | None, n_obstacles: int | None,
@@ -120,16 +123,24 @@ def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None
 def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episodes: int = 1000,
              seed: int = 10_000, n_agents: int | None = None, n_obstacles: int | None = None,
              env_cfg: FlockingConfig | None = None, num_envs: int = 500, device: str = "cpu",
-             out: Path | str | None = None) -> dict[str, Any]:
+             out: Path | str | None = None, checkpoint: Path | str | None = None
+             ) -> dict[str, Any]:
     """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
     run's env config). Evaluation seeds start at ``seed`` (training uses small seeds).
+    ``checkpoint`` picks another checkpoint of the run (e.g. a copy of an earlier
+    ``latest.pt``); the result then records its path and training counters, and is not
+    written into the run folder unless ``out`` says so.
     """
     learner = None
+    trained: dict[str, Any] = {}
+    if checkpoint is not None and (run_dir is None or policy != "learned"):
+        raise ValueError("a checkpoint is evaluated with policy 'learned' and its run folder")
     if run_dir is not None:
         if policy == "learned":
-            learner, run_env, _ = load_learner(run_dir, device=device)
+            learner, run_env, ck_path, counters = load_learner(run_dir, checkpoint, device=device)
+            trained = {"checkpoint": str(ck_path), "trained": counters}
         else:
             _, run_env = load_run_config(Path(run_dir))
         env_cfg = env_cfg or run_env
@@ -141,8 +152,9 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     ep = run_episodes(env, pol, episodes, seed=seed)
     result: dict[str, Any] = summarize(ep, seed=seed)
     result.update(episodes=episodes, seed=seed, policy=policy,
-                  run=str(run_dir) if run_dir is not None else None, env=dataclasses.asdict(env_cfg))
-    if out is None and run_dir is not None:
+                  run=str(run_dir) if run_dir is not None else None, env=dataclasses.asdict(env_cfg),
+                  **trained)
+    if out is None and run_dir is not None and checkpoint is None:
         name = "eval.json" if policy == "learned" else f"eval_{policy}.json"
         out = Path(run_dir) / name
     if out is not None:

@@ -618,7 +618,7 @@ def _gifs(runs: list[Run], env_cfgs: list[Any], out: Path, seed: int, notes: lis
             continue
         name = f"{_safe(r.label)}-s{r.seed}.gif"
         try:
-            learner, env_cfg, _ = load_learner(r.path)
+            learner, env_cfg, _, _ = load_learner(r.path)
             m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
                                out / name, seed=seed)
         except (FileNotFoundError, ValueError) as exc:
