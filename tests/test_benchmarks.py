@@ -72,3 +72,27 @@ def test_suite_table_fit_and_plots(tmp_path: Path) -> None:
     assert "2,000x" in text and "2.5x" in text  # ratios to MPE and AgileRL
     paths = mod.plots(results, tmp_path / "m")
     assert all(p.exists() and p.stat().st_size > 1000 for p in paths)
+
+
+def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import shutil
+
+    from flockrl.train import resolve_config, train
+
+    run = tmp_path / "run"
+    cfg, env = resolve_config(None, {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+                                     "learning_starts": 40, "train_every": 10, "progress": False,
+                                     "tensorboard": False, "bias_every": 8, "bias_worlds": 2,
+                                     "num_units": 16, "checkpoint_every": 4},
+                              {"n_agents": 3, "n_obstacles": 2, "max_steps": 10})
+    train(cfg, env, run)
+    (run / "snapshots").mkdir()
+    shutil.copy(run / "checkpoints" / "latest.pt", run / "snapshots" / "a.pt")
+    mod = _load("checkpoint_curve")
+    monkeypatch.setattr(sys, "argv", ["x", str(run), "--out", str(tmp_path / "out"), "--episodes", "4"])
+    mod.main()
+    rows = json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"][str(run)]
+    # latest.pt and final.pt hold the same 8 episodes: one row, keyed by episodes trained
+    assert [r["episodes_trained"] for r in rows] == [8]
+    assert (tmp_path / "out" / "checkpoints.png").stat().st_size > 0

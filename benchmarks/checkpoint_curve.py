@@ -1,0 +1,83 @@
+"""Held-out evaluation of many checkpoints of one or more runs: a JSON table and a figure.
+
+One checkpoint is a noisy estimate of where a run stands (avoidance swings from one to the
+next), so this evaluates every saved copy of a run's checkpoints on the same held-out
+episodes and plots the metrics against the episodes trained.
+
+    python benchmarks/checkpoint_curve.py RUN_DIR [RUN_DIR ...] --out DIR [--episodes 1000]
+
+Checkpoints are taken from RUN_DIR/snapshots/*.pt (copies of ``latest.pt`` made while the run
+trained) and RUN_DIR/checkpoints/final.pt. Writes DIR/checkpoints.json and
+DIR/checkpoints.png.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import torch
+
+from flockrl.evaluate import evaluate
+from flockrl.runlog import atomic_write_bytes
+
+PANELS = (("return", "return per episode"), ("collisions_per_1000", "collisions / 1000 episodes"),
+          ("obstacle_hits_per_1000", "obstacle hits / 1000 episodes"),
+          ("final_slot_distance", "final distance to own slot (km)"))
+
+
+def checkpoints(run: Path) -> list[Path]:
+    paths = sorted((run / "snapshots").glob("*.pt"))
+    final = run / "checkpoints" / "final.pt"
+    return paths + ([final] if final.exists() else [])
+
+
+def curve(run: Path, episodes: int, seed: int) -> list[dict]:
+    rows: dict[int, dict] = {}
+    for ck in checkpoints(run):
+        res = evaluate(run, episodes=episodes, seed=seed, checkpoint=ck)
+        trained = res["trained"]["episodes"]
+        rows[trained] = {"episodes_trained": trained, "checkpoint": ck.name,
+                         **{k: res[k]["mean"] for k, _ in PANELS},
+                         "in_formation_rate": res["in_formation_rate"]["mean"],
+                         "success_rate": res["success_rate"]["mean"]}
+        print(f"{run.name} {trained:>7} " + " ".join(f"{k}={rows[trained][k]:.4g}" for k, _ in PANELS),
+              flush=True)
+    return [rows[k] for k in sorted(rows)]
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--episodes", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=10_000)
+    a = p.parse_args()
+    torch.set_num_threads(1)
+    a.out.mkdir(parents=True, exist_ok=True)
+    table = {str(r): curve(r, a.episodes, a.seed) for r in a.runs}
+    atomic_write_bytes(a.out / "checkpoints.json", json.dumps(
+        {"episodes": a.episodes, "seed": a.seed, "runs": table}, indent=1).encode())
+    fig, axes = plt.subplots(1, len(PANELS), figsize=(4 * len(PANELS), 3.2))
+    for run, rows in table.items():
+        x = [r["episodes_trained"] / 1000 for r in rows]
+        for ax, (k, _) in zip(axes, PANELS, strict=True):
+            ax.plot(x, [r[k] for r in rows], marker=".", label=Path(run).name)
+    for ax, (_, title) in zip(axes, PANELS, strict=True):
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("episodes trained (thousands)")
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"each checkpoint on the same {a.episodes} held-out episodes (seed {a.seed})", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(a.out / "checkpoints.png", dpi=110)
+    print(f"wrote {a.out / 'checkpoints.json'} and {a.out / 'checkpoints.png'}")
+
+
+if __name__ == "__main__":
+    main()
