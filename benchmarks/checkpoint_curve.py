@@ -6,8 +6,9 @@ episodes and plots the metrics against the episodes trained.
 
     python benchmarks/checkpoint_curve.py RUN_DIR [RUN_DIR ...] --out DIR [--episodes 1000]
 
-Checkpoints are taken from RUN_DIR/snapshots/*.pt (copies of ``latest.pt`` made while the run
-trained) and RUN_DIR/checkpoints/final.pt. Writes DIR/checkpoints.json and
+Checkpoints are taken from RUN_DIR/checkpoints/ep*.pt (kept by ``flockrl train
+--keep-checkpoints``), RUN_DIR/snapshots/*.pt (copies of ``latest.pt`` made by hand while the
+run trained) and RUN_DIR/checkpoints/final.pt; rows are keyed by the episodes each was trained. Writes DIR/checkpoints.json and
 DIR/checkpoints.png.
 """
 
@@ -32,7 +33,7 @@ PANELS = (("return", "return per episode"), ("collisions_per_1000", "collisions 
 
 
 def checkpoints(run: Path) -> list[Path]:
-    paths = sorted((run / "snapshots").glob("*.pt"))
+    paths = sorted((run / "checkpoints").glob("ep*.pt")) + sorted((run / "snapshots").glob("*.pt"))
     final = run / "checkpoints" / "final.pt"
     return paths + ([final] if final.exists() else [])
 

@@ -84,15 +84,17 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     cfg, env = resolve_config(None, {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
                                      "learning_starts": 40, "train_every": 10, "progress": False,
                                      "tensorboard": False, "bias_every": 8, "bias_worlds": 2,
-                                     "num_units": 16, "checkpoint_every": 4},
+                                     "num_units": 16, "checkpoint_every": 4, "keep_checkpoints": True},
                               {"n_agents": 3, "n_obstacles": 2, "max_steps": 10})
     train(cfg, env, run)
-    (run / "snapshots").mkdir()
+    kept = sorted(p.name for p in (run / "checkpoints").glob("ep*.pt"))
+    assert kept == ["ep0000004.pt", "ep0000008.pt"]
+    (run / "snapshots").mkdir()  # a hand-made copy of latest.pt: the same 8 episodes as final.pt
     shutil.copy(run / "checkpoints" / "latest.pt", run / "snapshots" / "a.pt")
     mod = _load("checkpoint_curve")
     monkeypatch.setattr(sys, "argv", ["x", str(run), "--out", str(tmp_path / "out"), "--episodes", "4"])
     mod.main()
     rows = json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"][str(run)]
-    # latest.pt and final.pt hold the same 8 episodes: one row, keyed by episodes trained
-    assert [r["episodes_trained"] for r in rows] == [8]
+    # the kept checkpoint at 4 episodes still holds its own weights after latest.pt moved on
+    assert [r["episodes_trained"] for r in rows] == [4, 8]
     assert (tmp_path / "out" / "checkpoints.png").stat().st_size > 0

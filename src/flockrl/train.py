@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -104,6 +105,10 @@ class TrainConfig:
     """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
     checkpoint_buffer: bool = False
     """Include the replay buffer (large) in checkpoints, for an exact resume."""
+    keep_checkpoints: bool = False
+    """Also keep every periodic checkpoint as ``checkpoints/ep<episodes>.pt`` (a hard link to
+    that moment's ``latest.pt``, so no extra write), e.g. to evaluate a run's progress on
+    held-out episodes (``benchmarks/checkpoint_curve.py``)."""
     log_updates_every: int = 100
     """Updates between rows of updates.csv."""
     bias_every: int = 0
@@ -125,6 +130,20 @@ PRESETS: dict[str, dict[str, Any]] = {
     # batch or an earlier start learned nothing.
     "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
 }
+
+
+def keep_copy(src: Path, dst: Path) -> None:
+    """Keep ``src``'s current content at ``dst``: a hard link (``src`` is later replaced by an
+    atomic rename, which leaves the link alone), or a copy where links are not supported."""
+    import shutil
+
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        tmp = dst.with_name(dst.name + ".tmp")
+        shutil.copyfile(src, tmp)
+        os.replace(tmp, dst)
 
 
 def _field_names(cls: type) -> set[str]:
@@ -430,7 +449,9 @@ class Trainer:
                             self.measure_bias()
                             self.next_bias += self.bias_every
                         if self.episodes >= next_ckpt:
-                            self.save("latest")
+                            latest = self.save("latest")
+                            if cfg.keep_checkpoints:
+                                keep_copy(latest, latest.with_name(f"ep{self.episodes:07d}.pt"))
                             next_ckpt += cfg.checkpoint_every
                             if callback is not None:
                                 callback({"episodes": self.episodes, "env_steps": self.env_steps,
