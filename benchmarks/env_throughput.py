@@ -73,11 +73,18 @@ def flockrl_pettingzoo(steps: int) -> Callable[[], int]:
 
 
 def mpe_simple_spread(steps: int) -> Callable[[], int] | None:
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError:
+    import importlib
+
+    module = None
+    for version in ("v4", "v3"):  # mpe2 1.2 renamed simple_spread_v3 to simple_spread_v4
+        try:
+            module = importlib.import_module(f"mpe2.simple_spread_{version}")
+            break
+        except ImportError:
+            continue
+    if module is None:
         return None
-    env = simple_spread_v3.parallel_env(N=5, continuous_actions=True, max_cycles=50)
+    env = module.parallel_env(N=5, continuous_actions=True, max_cycles=50)
     env.reset(seed=0)
 
     def run() -> int:

@@ -3,6 +3,6 @@
 name: paper
 algos: [matd3, maddpg]
 seeds: [0, 1, 2, 3, 4]
-train: {episodes: 300000, num_envs: 16}
+train: {episodes: 300000, num_envs: 100, keep_checkpoints: true, checkpoint_every: 10000}
 env: {n_agents: 5, n_obstacles: 10}
 evaluate: {episodes: 1000}

@@ -9,5 +9,5 @@ seeds: [1, 2, 3]
 variants:
   - {}
   - {precision: bf16}
-train: {episodes: 10000, tensorboard: false}
+train: {episodes: 10000, num_envs: 16, tensorboard: false}  # 16 worlds, as published
 evaluate: {episodes: 1000}

@@ -20,13 +20,15 @@ learner = make_learner("maddpg", n, o, a, torch.device("cpu"))
 batch = ReplaySample(indices=torch.zeros(n, b, dtype=torch.long), weights=torch.ones(n, b), obs=torch.randn(n, b, n, o),
               actions=torch.rand(n, b, n, a) * 2 - 1, rewards=torch.randn(n, b),
               next_obs=torch.randn(n, b, n, o), terminated=torch.zeros(n, b))
-for _ in range(3):
+for _ in range(12):  # the heap grows to its working size
     learner.update(batch)
-before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-for _ in range(5):
+faults = []
+for _ in range(11):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
     learner.update(batch)
-faults = (resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before) / 5
-print(json.dumps({"tuned": flockrl.MALLOC_TUNED, "faults": faults}))
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+# the median update: an occasional update that grows the heap further is not the steady state
+print(json.dumps({"tuned": flockrl.MALLOC_TUNED, "faults": sorted(faults)[5]}))
 """
 
 

@@ -39,7 +39,7 @@ class TrainConfig:
     algo: str = "matd3"
     """'matd3' or 'maddpg'."""
     env: str = "flocking"
-    """'flocking' (the batched world) or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v3'."""
+    """'flocking' (the batched world) or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v4'."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments of a PettingZoo factory (e.g. {continuous_actions: true})."""
     episodes: int = 300_000
@@ -122,8 +122,13 @@ class TrainConfig:
 
 
 PRESETS: dict[str, dict[str, Any]] = {
-    "paper-matd3": {"algo": "matd3"},
-    "paper-maddpg": {"algo": "maddpg"},
+    # The paper's Tables I/II (every TrainConfig default), collected with 100 worlds: one
+    # vector step is then exactly one update at 100 transitions per update. On three seeds
+    # this learned as well as 16 worlds at 10k episodes (docs/results.md) and ran 1.4-1.8x
+    # faster; the published 300k reproduction used it. Results made before 2026-12-14 used
+    # 16 worlds (their config.yaml says so).
+    "paper-matd3": {"algo": "matd3", "num_envs": 100},
+    "paper-maddpg": {"algo": "maddpg", "num_envs": 100},
     # the paper's hyper-parameters and schedule with a budget of minutes on 2 cores: 5000
     # episodes (about 2000 updates). Measured (2026-12-13, seed 0): MATD3 reaches a held-out
     # return of -464 (random actions: -819) in 2.5 minutes on a loaded machine. A smaller

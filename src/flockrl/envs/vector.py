@@ -20,11 +20,11 @@ from gymnasium import spaces
 def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Callable[[], Any]:
     """'module:attr' -> a zero-argument constructor of the ParallelEnv.
 
-    ``attr`` may be a module with a ``parallel_env`` function (``mpe2:simple_spread_v3``) or
+    ``attr`` may be a module with a ``parallel_env`` function (``mpe2:simple_spread_v4``) or
     the function itself (``flockrl.envs:parallel_env``).
     """
     if ":" not in spec:
-        raise ValueError(f"env must be 'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v3), got {spec!r}")
+        raise ValueError(f"env must be 'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4), got {spec!r}")
     mod_name, attr = spec.split(":", 1)
     try:
         mod = importlib.import_module(mod_name)
