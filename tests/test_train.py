@@ -1,6 +1,7 @@
 """Training loop: logs, checkpoints, resume after a kill, determinism, the generic env path."""
 
 import csv
+import dataclasses
 import math
 import shutil
 from pathlib import Path
@@ -10,7 +11,7 @@ import torch
 import yaml
 
 from flockrl.runlog import load_checkpoint, read_csv
-from flockrl.train import METRIC_COLUMNS, Trainer, resolve_config, train
+from flockrl.train import METRIC_COLUMNS, TrainConfig, Trainer, resolve_config, train
 
 TINY = {"episodes": 24, "num_envs": 4, "batch_size": 32, "buffer_size": 2000, "learning_starts": 200,
         "train_every": 20, "checkpoint_every": 8, "log_updates_every": 2, "bias_every": 12,
@@ -136,3 +137,18 @@ def test_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path: P
     (tmp_path / "old").mkdir()
     (tmp_path / "old" / "config.yaml").write_text(yaml.safe_dump(data))
     assert load_run_config(tmp_path / "old")[0].action_reg == 0.0
+
+
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+def test_paper_presets_hold_the_papers_hyper_parameters(algo: str) -> None:
+    """Tables I/II of the paper, the schedule of openai/maddpg, and 100 collecting worlds."""
+    cfg, env = resolve_config(f"paper-{algo}")
+    assert cfg.algo == algo and cfg.num_envs == 100
+    assert (cfg.episodes, cfg.batch_size, cfg.buffer_size, cfg.train_every) == (300_000, 1024, 1_000_000, 100)
+    assert (cfg.lr_actor, cfg.lr_critic, cfg.gamma, cfg.tau, cfg.grad_clip) == (1e-2, 1e-2, 0.95, 0.01, 0.5)
+    assert (cfg.per, cfg.per_alpha, cfg.per_beta0, cfg.num_units) == (True, 0.6, 0.4, 64)
+    assert (env.n_agents, env.n_obstacles, env.max_steps) == (5, 10, 50)
+    # nothing else differs from the defaults, so a flag overrides the preset as documented
+    others = {f.name for f in dataclasses.fields(TrainConfig)} - {"algo", "num_envs"}
+    assert all(getattr(cfg, k) == getattr(TrainConfig(), k) for k in others)
+    assert resolve_config(f"paper-{algo}", {"num_envs": 16})[0].num_envs == 16
