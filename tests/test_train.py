@@ -152,3 +152,20 @@ def test_paper_presets_hold_the_papers_hyper_parameters(algo: str) -> None:
     others = {f.name for f in dataclasses.fields(TrainConfig)} - {"algo", "num_envs"}
     assert all(getattr(cfg, k) == getattr(TrainConfig(), k) for k in others)
     assert resolve_config(f"paper-{algo}", {"num_envs": 16})[0].num_envs == 16
+
+
+@pytest.mark.parametrize("links", [True, False])
+def test_a_kept_checkpoint_survives_the_next_save(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                  links: bool) -> None:
+    from flockrl.runlog import atomic_write_bytes, keep_copy
+
+    if not links:  # a file system without hard links: the atomic copy is used instead
+        def no_link(*_: object) -> None:
+            raise OSError("hard links not supported")
+
+        monkeypatch.setattr("os.link", no_link)
+    latest, kept = tmp_path / "latest.pt", tmp_path / "ep0000004.pt"
+    atomic_write_bytes(latest, b"episode 4")
+    keep_copy(latest, kept)
+    atomic_write_bytes(latest, b"episode 8")
+    assert kept.read_bytes() == b"episode 4" and latest.read_bytes() == b"episode 8"

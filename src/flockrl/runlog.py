@@ -43,6 +43,17 @@ def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def keep_copy(src: Path, dst: Path) -> None:
+    """Keep ``src``'s current content at ``dst``: a hard link (``src`` is later replaced by an
+    atomic rename, which leaves the link alone), or an atomic copy where links are not
+    supported."""
+    dst.unlink(missing_ok=True)
+    try:
+        os.link(src, dst)
+    except OSError:
+        atomic_write_bytes(dst, src.read_bytes())
+
+
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling).
 

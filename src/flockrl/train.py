@@ -9,7 +9,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import os
 import signal
 import time
 from dataclasses import dataclass, field
@@ -25,7 +24,7 @@ from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.rollout import episode_metrics
-from flockrl.runlog import CsvLog, load_checkpoint, save_checkpoint
+from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, save_checkpoint
 
 METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p in PARTS),
                   "collisions", "obstacle_hits", "lost_links", "agents_in_slot",
@@ -135,20 +134,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     # batch or an earlier start learned nothing.
     "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
 }
-
-
-def keep_copy(src: Path, dst: Path) -> None:
-    """Keep ``src``'s current content at ``dst``: a hard link (``src`` is later replaced by an
-    atomic rename, which leaves the link alone), or a copy where links are not supported."""
-    import shutil
-
-    dst.unlink(missing_ok=True)
-    try:
-        os.link(src, dst)
-    except OSError:
-        tmp = dst.with_name(dst.name + ".tmp")
-        shutil.copyfile(src, tmp)
-        os.replace(tmp, dst)
 
 
 def _field_names(cls: type) -> set[str]:
