@@ -108,8 +108,8 @@ def test_clip_grad_norm_per_stack_rejects_mixed_stacks():
 
 
 @pytest.mark.parametrize("out_dim", [1, 2, 9])
-def test_stacked_linear_narrow_kernels_forward_and_gradients(out_dim):
-    """The narrow-output path (custom backward) matches baddbmm's values and gradients."""
+def test_stacked_linear_forward_and_gradients(out_dim):
+    """bmm + in-place bias add matches baddbmm's values and passes gradcheck."""
     torch.manual_seed(4)
     x = torch.randn(3, 5, 4, dtype=torch.double, requires_grad=True)
     w = torch.randn(3, 4, out_dim, dtype=torch.double, requires_grad=True)
@@ -131,3 +131,16 @@ def test_mlp_forward_shared_input_equals_repeated_input(n_layers):
     net(x.repeat(2, 1, 1)).square().sum().backward()
     for g, p in zip(grads, net.parameters()):
         torch.testing.assert_close(g, p.grad)
+
+
+def test_stacked_linear_under_autocast_keeps_narrow_outputs_float32():
+    """bf16 autocast: wide layers run in bf16, narrow ones (Q-values, actions) in float32."""
+    torch.manual_seed(6)
+    x, b = torch.randn(2, 8, 16), torch.randn(2, 1, 16)
+    w_wide, w_narrow = torch.randn(2, 16, 16), torch.randn(2, 16, 1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        wide = stacked_linear(x, w_wide, b)
+        narrow = stacked_linear(x, w_narrow, b[..., :1])
+    assert wide.dtype == torch.bfloat16 and narrow.dtype == torch.float32
+    torch.testing.assert_close(narrow, torch.baddbmm(b[..., :1], x, w_narrow))
+    torch.testing.assert_close(wide.float(), torch.baddbmm(b, x, w_wide), atol=0.3, rtol=0.02)

@@ -3,9 +3,9 @@
 Every agent (and every twin critic) of MADDPG / MATD3 owns a small, separate
 network. Instead of ``S`` ``nn.Module`` objects and a Python loop, the weights of
 all ``S`` networks live in one tensor with a leading *stack* axis and each layer
-is a single :func:`torch.baddbmm`. Mathematically this is exactly ``S`` separate
-``nn.Linear`` stacks; the equivalence is what :func:`clip_grad_norm_per_stack_`
-and the tests rely on.
+is a single batched matmul (:func:`stacked_linear`). Mathematically this is exactly
+``S`` separate ``nn.Linear`` stacks; the equivalence is what
+:func:`clip_grad_norm_per_stack_` and the tests rely on.
 
 Shape convention: activations are ``(S, B, features)`` -- stack ``s`` sees its own
 batch ``B`` of rows.
@@ -39,7 +39,7 @@ class StackedLinear(nn.Module):
     Attributes:
         weight: ``(n_stacks, in_dim, out_dim)``; note ``weight[s]`` is the *transpose*
             of the equivalent ``nn.Linear(in_dim, out_dim).weight`` (so the forward
-            is a plain ``baddbmm`` without a transpose).
+            is a plain batched matmul without a transpose).
         bias: ``(n_stacks, 1, out_dim)`` (the singleton broadcasts over the batch).
     """
 
@@ -73,61 +73,32 @@ class StackedLinear(nn.Module):
         return f"n_stacks={self.n_stacks}, in_dim={self.in_dim}, out_dim={self.out_dim}"
 
 
-# Output widths up to this use the transposed kernels of _NarrowLinear (measured 3-14x
-# faster than baddbmm's for the critics' 64 -> 1 and the actors' 64 -> 2 layers).
+# Output widths up to this (Q-values, actions) stay float32 under autocast.
 NARROW_MAX = 8
-
-
-class _NarrowLinear(torch.autograd.Function):
-    """``y = x @ W + b`` for a narrow output (``out_dim <= NARROW_MAX``), with fast kernels.
-
-    BLAS handles ``(B, in) @ (in, 1 or 2)`` -- a GEMM with a tiny ``N`` -- poorly, and
-    so do the default backward GEMMs (``x^T g`` with tiny ``N``, ``g W^T`` with ``K = 1``).
-    The same products computed with the small dimension as ``M`` (``W^T x^T``, ``g^T x``)
-    and a broadcast multiply for the rank-1 case are much faster; results are identical
-    up to float rounding.
-    """
-
-    @staticmethod
-    def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        # (S, out, in) @ (S, in, B) -> (S, out, B), returned as (S, B, out).
-        y_t = torch.baddbmm(b.transpose(1, 2), w.transpose(1, 2), x.transpose(1, 2))
-        return y_t.transpose(1, 2).contiguous()
-
-    @staticmethod
-    def setup_context(ctx, inputs, output) -> None:
-        x, w, _ = inputs
-        ctx.save_for_backward(x, w)
-
-    @staticmethod
-    def backward(ctx, g: torch.Tensor):
-        x, w = ctx.saved_tensors
-        dx = dw = db = None
-        if ctx.needs_input_grad[0]:
-            if w.shape[-1] == 1:  # rank-1 update: an outer product, not a K=1 GEMM
-                dx = g * w.transpose(1, 2)
-            else:
-                dx = torch.bmm(g, w.transpose(1, 2))
-        if ctx.needs_input_grad[1]:
-            dw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)  # (S, in, out)
-        if ctx.needs_input_grad[2]:
-            db = g.sum(1, keepdim=True)
-        return dx, dw, db
 
 
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels.
 
-    Under ``torch.autocast`` (e.g. bf16 matmuls, see ``MATD3Config.precision``) the wide
-    hidden layers run in the lower precision, while narrow output layers (Q-values,
-    actions) are always computed in float32: they cost little, and Q-values of a few
-    hundred would otherwise be rounded to bf16's 3 significant digits.
+    On the CPU in float32 this is ``bmm`` followed by an in-place bias add: ``baddbmm``
+    first copies the broadcast bias into its whole output and then accumulates into it,
+    and that copy made the paper-sized MATD3 update about 10% slower (measured with
+    ``benchmarks/update_throughput.py``; the narrow 64 -> 1 and 64 -> 2 layers, which
+    once had their own transposed kernels, are also fastest this way with torch 2.13).
+    Under ``torch.autocast`` (e.g. bf16 matmuls, see ``MATD3Config.precision``) and on
+    other devices ``baddbmm`` is used: there it was the faster one (autocast), or it folds
+    the bias into the GEMM (cuBLAS). Narrow output layers (Q-values, actions) are always
+    computed in float32: they cost little, and Q-values of a few hundred would otherwise
+    be rounded to bf16's 3 significant digits.
     """
-    if w.shape[-1] <= NARROW_MAX:
-        if torch.is_autocast_enabled(x.device.type):
+    if torch.is_autocast_enabled(x.device.type):
+        if w.shape[-1] <= NARROW_MAX:
             with torch.autocast(x.device.type, enabled=False):
-                return _NarrowLinear.apply(x.float(), w.float(), b.float())
-        return _NarrowLinear.apply(x, w, b)
+                return torch.baddbmm(b.float(), x.float(), w.float())
+        return torch.baddbmm(b, x, w)
+    if x.device.type == "cpu":
+        # in place is safe: bmm's backward needs its inputs, not its output
+        return torch.bmm(x, w).add_(b)
     return torch.baddbmm(b, x, w)
 
 
@@ -151,7 +122,7 @@ def mlp_forward(
     for i, (w, b) in enumerate(layers):
         x = stacked_linear(x, w, b)
         if i < last:
-            # In place: baddbmm's backward does not need its output, relu's needs
+            # In place: the matmul's backward does not need its output, relu's needs
             # only its own output, so this saves one allocation per layer.
             x = torch.relu_(x)
     return _out_activation(x, out_act)
@@ -194,7 +165,7 @@ def mlp_forward_shared_input(
     k, (g, r, d), h = n_copies, x.shape, w.shape[-1]
     w_fused = w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
     b_fused = b.view(k, g, 1, h).permute(1, 2, 0, 3).reshape(g, 1, k * h)
-    y = torch.baddbmm(b_fused, x, w_fused)  # (G, R, K*H)
+    y = stacked_linear(x, w_fused, b_fused)  # (G, R, K*H)
     y = y.view(g, r, k, h).permute(2, 0, 1, 3).reshape(k * g, r, h)
     return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
 

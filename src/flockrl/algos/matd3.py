@@ -20,9 +20,10 @@ MADDPG is this class with ``n_critics=1, policy_delay=1, target_noise=0``
 
 Speed (measured with ``benchmarks/update_throughput.py``; the update is dominated
 by batched matmuls): the K critics of an agent share one fused first-layer matmul
-(:func:`~flockrl.nets.mlp_forward_shared_input`), narrow output layers use faster
-transposed kernels (:func:`~flockrl.nets.stacked_linear`), the actor loss evaluates
-only critic 1 with detached weights and reuses the critic input, and Adam is fused.
+(:func:`~flockrl.nets.mlp_forward_shared_input`), every layer is one batched matmul
+with the bias handled the fastest way per device (:func:`~flockrl.nets.stacked_linear`),
+the actor loss evaluates only critic 1 with detached weights and reuses the critic
+input, and Adam is fused.
 ``torch.compile`` of the update stages was tried and was ~10% *slower* on CPU (and
 took ~40 s to compile), so the update is plain eager PyTorch.
 """
@@ -44,6 +45,7 @@ from flockrl.nets import (
     clip_grad_norm_per_stack_,
     mlp_forward,
     mlp_forward_shared_input,
+    stacked_linear,
 )
 
 __all__ = ["MATD3", "BatchLike", "MATD3Config"]
@@ -410,7 +412,7 @@ class MATD3:
         if z is None:
             z = self._critic_input(batch.obs, batch.actions)  # (G, R, D)
         with torch.no_grad():
-            h = torch.baddbmm(b1, z, w1)  # (G, R, H)
+            h = stacked_linear(z, w1, b1)  # (G, R, H)
         w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
         h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
         q = mlp_forward(torch.relu_(h), rest).view(n, -1)  # (N, B)
