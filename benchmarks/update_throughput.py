@@ -313,7 +313,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--no-agilerl", action="store_true", help="skip the AgileRL timing")
     p.add_argument("--train-transitions", type=int, default=30_000,
                    help="env transitions timed in the training loop (0: skip)")
-    p.add_argument("--num-envs", type=int, default=16, help="parallel worlds of the training loop")
+    p.add_argument("--num-envs", type=int, default=100,
+                   help="parallel worlds of the training loop (the paper presets' 100)")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
     p.add_argument("--precisions", default="fp32,bf16",
                    help="comma-separated update precisions to time (fp32 first is the reference)")
@@ -335,6 +336,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
         "malloc_tuned": flockrl.MALLOC_TUNED,  # process-wide: AgileRL's timing gets it too
         "torch": torch.__version__,
+        "num_envs": args.num_envs,
         "shapes": {
             "n_agents": args.n_agents,
             "obs_dim": args.obs_dim,
@@ -414,7 +416,7 @@ def print_table(res: dict[str, Any]) -> None:
     for key, algo, prec in keys:
         rate = res[f"{key}_train_env_steps_per_s"]
         if rate:
-            print(f"{algo:7s} {prec} training loop (paper preset, {res.get('num_envs', 16)} worlds): "
+            print(f"{algo:7s} {prec} training loop (paper preset, {res['num_envs']} worlds): "
                   f"{rate:,.0f} env steps/s -> 300k episodes in "
                   f"{res[f'{key}_projected_paper_run_min']:.0f} min")
     for algo, label in (("matd3", "MATD3"), ("maddpg", "MADDPG")):
