@@ -98,3 +98,18 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     # the kept checkpoint at 4 episodes still holds its own weights after latest.pt moved on
     assert [r["episodes_trained"] for r in rows] == [4, 8]
     assert (tmp_path / "out" / "checkpoints.png").stat().st_size > 0
+
+
+def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
+    import subprocess
+
+    root = BENCH.parent
+    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, check=False)
+    if head.returncode:
+        pytest.skip("not a git checkout")
+    mod = _load("ab_revisions")
+    med = mod.main(["HEAD", "--rounds", "1", "--script", "env_throughput.py", "--keys", "flockrl",
+                    "--", "--num-envs", "1", "--steps", "2", "--repeats", "1", "--no-peers"])
+    assert set(med) == {"ref", "new"}
+    assert med["ref"]["flockrl/num_envs=1"] > 0 and med["new"]["flockrl/num_envs=1"] > 0
+    assert "new/ref" in capsys.readouterr().out
