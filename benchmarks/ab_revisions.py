@@ -1,6 +1,6 @@
 """Before/after timing of a change: one benchmark run alternately on two git revisions.
 
-    python benchmarks/ab_revisions.py REF [--new HEAD] [--rounds 4] [--script update_throughput.py]
+    python benchmarks/ab_revisions.py REF [--new REV] [--rounds 4] [--script update_throughput.py]
         [-- extra args for the script]
 
 This development VM's speed drifts by 10-15% over minutes (other tenants), so timings taken
@@ -15,13 +15,14 @@ new / ref. ``--new WORKTREE`` uses the working tree's ``src/`` (uncommitted chan
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import statistics
 import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling suite.py, also when imported
+from suite import run_json
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ARGS = ["--no-agilerl", "--no-buffer", "--train-transitions", "0", "--precisions", "fp32"]
@@ -39,13 +40,8 @@ def export_src(rev: str, dest: Path) -> Path:
 
 
 def run_once(src: Path, script: str, args: list[str]) -> dict[str, float]:
-    env = dict(os.environ, PYTHONPATH=str(src))
-    env.setdefault("OMP_WAIT_POLICY", "ACTIVE")
-    cmd = [sys.executable, str(ROOT / "benchmarks" / script), "--json", *args]
-    out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
-    if out.returncode != 0:
-        raise SystemExit(f"{' '.join(cmd)} (PYTHONPATH={src}) failed:\n{out.stderr[-2000:]}")
-    res = json.loads(out.stdout.strip().splitlines()[-1])
+    """The script's numeric JSON figures, run with ``src`` (a revision's sources) importable."""
+    res = run_json(script, *args, env_extra={"PYTHONPATH": str(src)})
     return {k: float(v) for k, v in res.items()
             if isinstance(v, (int, float)) and not isinstance(v, bool)}
 

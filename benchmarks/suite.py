@@ -30,14 +30,17 @@ from typing import Any
 HERE = Path(__file__).resolve().parent
 
 
-def run_json(script: str, *args: str) -> dict[str, Any]:
-    """Run a benchmark script with --json in a fresh process; its last stdout line is the JSON."""
-    env = dict(os.environ)
+def run_json(script: str, *args: str, env_extra: dict[str, str] | None = None) -> dict[str, Any]:
+    """Run a benchmark script with --json in a fresh process; its last stdout line is the JSON.
+
+    ``env_extra``: environment variables set for that process (e.g. ``PYTHONPATH``)."""
+    env = dict(os.environ, **(env_extra or {}))
     env.setdefault("OMP_WAIT_POLICY", "ACTIVE")
     cmd = [sys.executable, str(HERE / script), "--json", *args]
     out = subprocess.run(cmd, capture_output=True, text=True, env=env, check=False)
     if out.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{out.stderr[-2000:]}")
+        extra = f" ({' '.join(f'{k}={v}' for k, v in env_extra.items())})" if env_extra else ""
+        raise RuntimeError(f"{' '.join(cmd)}{extra} failed:\n{out.stderr[-2000:]}")
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 

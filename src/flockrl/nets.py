@@ -80,23 +80,22 @@ NARROW_MAX = 8
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels.
 
-    On the CPU in float32 this is ``bmm`` followed by an in-place bias add: ``baddbmm``
-    first copies the broadcast bias into its whole output and then accumulates into it,
-    and that copy made the paper-sized MATD3 update about 10% slower (measured with
-    ``benchmarks/update_throughput.py``; the narrow 64 -> 1 and 64 -> 2 layers, which
-    once had their own transposed kernels, are also fastest this way with torch 2.13).
+    On the CPU in float32 this is ``bmm`` followed by an in-place bias add. ``baddbmm``
+    first copies the broadcast bias into its whole output and then accumulates into it;
+    the narrow 64 -> 1 and 64 -> 2 layers once had their own transposed kernels. With
+    torch 2.13 both were slower: replacing them made the paper-sized MATD3 and MADDPG
+    updates 4% and 11% faster (``benchmarks/ab_revisions.py``, docs/benchmarks.md).
     Under ``torch.autocast`` (e.g. bf16 matmuls, see ``MATD3Config.precision``) and on
     other devices ``baddbmm`` is used: there it was the faster one (autocast), or it folds
     the bias into the GEMM (cuBLAS). Narrow output layers (Q-values, actions) are always
     computed in float32: they cost little, and Q-values of a few hundred would otherwise
     be rounded to bf16's 3 significant digits.
     """
-    if torch.is_autocast_enabled(x.device.type):
-        if w.shape[-1] <= NARROW_MAX:
-            with torch.autocast(x.device.type, enabled=False):
-                return torch.baddbmm(b.float(), x.float(), w.float())
-        return torch.baddbmm(b, x, w)
-    if x.device.type == "cpu":
+    autocast = torch.is_autocast_enabled(x.device.type)
+    if autocast and w.shape[-1] <= NARROW_MAX:
+        with torch.autocast(x.device.type, enabled=False):
+            return torch.baddbmm(b.float(), x.float(), w.float())
+    if not autocast and x.device.type == "cpu":
         # in place is safe: bmm's backward needs its inputs, not its output
         return torch.bmm(x, w).add_(b)
     return torch.baddbmm(b, x, w)
