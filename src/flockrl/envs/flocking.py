@@ -1,7 +1,13 @@
 """Batched UAV flocking world: ``num_envs`` independent worlds stepped by one call.
 
-Every tensor is shaped (num_envs, n_agents, ...) on one device; there is no Python loop
-over agents or worlds on the step path. The constants and every decision the paper
+The public tensors are shaped (num_envs, n_agents, ...) on one device; there is no Python
+loop over agents or worlds on the step path. Internally a step works worlds-last: every
+tensor has the world axis E innermost, after only the (x, y) pair of a 2-d vector:
+(N, E, 2), (N, M, E), ..., so that every elementwise op and reduction runs over long
+contiguous rows (broadcasts over a short trailing axis of size N or M are several times
+slower on CPU). A vector's (x, y) pair is moved as one 8-byte unit (an int64 view) where
+vectors are only placed, not computed: sorting the obstacles into the observation and its
+final transpose to (E, N, obs_dim). The constants and every decision the paper
 leaves open are in :class:`flockrl.config.FlockingConfig` and ``docs/environment.md``.
 """
 
@@ -9,7 +15,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -41,6 +47,56 @@ class WorldState:
 
     def clone(self) -> WorldState:
         return WorldState(**{f.name: getattr(self, f.name).clone() for f in fields(self)})
+
+
+class Frame(NamedTuple):
+    """Geometry of a batch of E worlds, worlds-last (E is the innermost axis, after only
+    the (x, y) pair of a vector).
+
+    pos, vel, slot: (N, E, 2) positions, velocities and vectors to the own goal slot;
+    slot_dist: (N, E); rel_agents: (N, N, E, 2), ``[i, j] = p_j - p_i``; d2_agents
+    (N, N, E) squared distances; rel_obs: (N, M, E, 2), ``[i, m] = o_m - p_i``;
+    d2_obs: (N, M, E).
+    Zone flags are float 0/1 (float comparisons and sums are several times faster than bool
+    ones on CPU): in_sep (N, N, E) zero on the diagonal, in_obs (N, M, E), broken (N, N, E)
+    only on formation links; in_slot (N, E) is bool.
+    """
+
+    pos: torch.Tensor
+    vel: torch.Tensor
+    slot: torch.Tensor
+    slot_dist: torch.Tensor
+    rel_agents: torch.Tensor
+    d2_agents: torch.Tensor
+    rel_obs: torch.Tensor
+    d2_obs: torch.Tensor
+    in_slot: torch.Tensor
+    in_sep: torch.Tensor
+    in_obs: torch.Tensor
+    broken: torch.Tensor
+
+
+def worlds_last(x: torch.Tensor) -> torch.Tensor:
+    """(E, K, 2) -> (K, E, 2) contiguous; its own inverse."""
+    return x.transpose(0, 1).contiguous()
+
+
+worlds_first = worlds_last
+
+
+def _sq_norm(v: torch.Tensor) -> torch.Tensor:
+    """(..., 2) -> (...): x^2 + y^2."""
+    return v[..., 0].square().add_(v[..., 1].square())
+
+
+def _pairs(x: torch.Tensor) -> torch.Tensor:
+    """(..., 2) float32 -> (...) int64: each (x, y) pair as one 8-byte unit (a bit view)."""
+    return x.view(torch.int64).squeeze(-1)
+
+
+def _flag(cond_fn: Any, x: torch.Tensor, threshold: float) -> torch.Tensor:
+    """Float 0/1 ``cond_fn(x, threshold)`` (a float output is ~4x faster than a bool one)."""
+    return cond_fn(x, threshold, out=torch.empty_like(x))
 
 
 class FlockingEnv:
@@ -76,29 +132,35 @@ class FlockingEnv:
         self.num_envs = num_envs
         self.device = torch.device(device)
         c = self.config
-        self.n_agents, self.n_obstacles = c.n_agents, c.n_obstacles
+        n = c.n_agents
+        self.n_agents, self.n_obstacles = n, c.n_obstacles
         self.obs_dim = c.obs_dim
-        self.offsets = diamond_offsets(c.n_agents, c.formation_spacing).to(self.device)  # (N, 2)
+        self.offsets = diamond_offsets(n, c.formation_spacing).to(self.device)  # (N, 2)
         self.adjacency = formation_links(self.offsets.cpu(), c.formation_spacing).to(self.device)
-        self._triu = torch.triu(torch.ones(c.n_agents, c.n_agents, dtype=torch.bool,
-                                           device=self.device), diagonal=1)
         self._half = torch.tensor([c.arena_width / 2, c.arena_height / 2], device=self.device)
         self._wall = self._half - c.agent_radius
         extent = formation_extent(self.offsets.cpu())
         self._goal_box = self._half - (extent + c.agent_radius)  # goal centre lies on this box
         box = self._goal_box.tolist()
         self._min_goal_distance = min(c.min_goal_distance, 0.95 * math.hypot(*box))
-        # index of the N-1 others of each agent, in increasing order (fixed observation order)
-        self._off_diag = ~torch.eye(c.n_agents, dtype=torch.bool, device=self.device)
-        self._others_flat = self._off_diag.flatten().nonzero().squeeze(1)  # (N (N - 1),)
+        # worlds-last constants: (N, 1, 2) offsets, (N, N, 1) float masks
+        self._offsets_wl = self.offsets[:, None].contiguous()
+        eye = torch.eye(n, dtype=torch.bool, device=self.device)
+        self._off_diag_wl = (~eye).float()[:, :, None]
+        self._adjacency_wl = self.adjacency.float()[:, :, None]
+        self._triu_wl = torch.ones(n, n, device=self.device).triu_(1)[:, :, None]
+        # the N-1 others of each agent, in increasing order (fixed observation order): the
+        # off-diagonal entries of the row-major (N, N) grid
+        self._others_flat = (~eye).flatten().nonzero().squeeze(1)  # (N (N - 1),)
+        self._wl_cache: dict[str, tuple[torch.Tensor, int, torch.Tensor]] = {}
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
 
         high = np.full(self.obs_dim, np.inf, dtype=np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.act_dim,), dtype=np.float32)
-        self.state = self._new_state(torch.ones(num_envs, dtype=torch.bool, device=self.device))
-        self._init_tracking(torch.ones(num_envs, dtype=torch.bool, device=self.device))
+        self.state = self._new_state(num_envs)
+        self._start_tracking()
 
     # ------------------------------------------------------------------ episode generation
     def _uniform(self, *shape: int) -> torch.Tensor:
@@ -153,44 +215,80 @@ class FlockingEnv:
             lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
             band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
             cand = torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
-        # planar, contiguous coordinates and squared distances: this loop is the reset's cost
-        cx, cy = cand[..., 0].contiguous(), cand[..., 1].contiguous()  # (n, K)
-        # squared distance to the nearest start slot (offsets o_i around the origin) and goal
-        # slot (g + o_i), over candidates q: min_i |q - o_i|^2
+        return self._place_obstacles(cand, goal, k_near)
+
+    def _place_obstacles(self, cand: torch.Tensor, goal: torch.Tensor, k_near: int) -> torch.Tensor:
+        """(n, M, 2) obstacles chosen greedily from candidates (n, K, 2) for goals (n, 2):
+        each takes the first unused candidate that keeps ``obstacle_slot_clearance`` from
+        every start and goal slot and ``obstacle_min_separation`` from the obstacles placed
+        before it (the first one only among the first ``k_near``); where none does, the one
+        with the smallest total violation (squared units), the first on ties."""
+        c = self.config
+        n, m = goal.shape[0], c.n_obstacles
+        # planar, contiguous (n, K) coordinates and squared distances
+        cx, cy = cand[..., 0].contiguous(), cand[..., 1].contiguous()
         ox, oy = self.offsets[:, 0], self.offsets[:, 1]  # (N,)
 
         def nearest_slot_sq(qx: torch.Tensor, qy: torch.Tensor) -> torch.Tensor:
-            # (n, N, K) with K innermost: the min over the N slots runs along contiguous
-            # rows, about 2.5x faster than a min over a trailing axis of size N
+            """(n, K) squared distance to the nearest slot o_i: min_i |q - o_i|^2, reduced
+            over an (n, N, K) tensor with candidates innermost."""
             return ((qx[:, None] - ox[:, None]).square_()
                     + (qy[:, None] - oy[:, None]).square_()).amin(1)
 
+        # clearance from the start slots (around the origin) and the goal slots (g + o_i)
         clear_sq = torch.minimum(nearest_slot_sq(cx, cy),
                                  nearest_slot_sq(cx - goal[:, 0:1], cy - goal[:, 1:2]))
         # violations in squared units: only their sign and order matter
         base = (c.obstacle_slot_clearance ** 2 - clear_sq).clamp_min_(0)
-        big = 1e6
-        base_near = base.clone()
-        base_near[:, k_near:] = big
-        nearest_sq = torch.full_like(base, float("inf"))  # to the closest placed obstacle
-        rows = torch.arange(n, device=self.device)
         k_all = cand.shape[1]
-        order = torch.arange(k_all, device=self.device, dtype=base.dtype).expand(n, -1)
         sep_sq = c.obstacle_min_separation ** 2
+        # A candidate fits when it keeps the clearance and is at least the minimum separation
+        # from every placed obstacle. key = index + k_all * (number of broken rules), so its
+        # minimum over the pool (amin, ~30x faster than argmin) is the first candidate that
+        # fits, and key >= k_all says that none does.
+        index = torch.arange(k_all, device=self.device, dtype=base.dtype)
+        key = torch.add(index, (base > 0).float(), alpha=k_all)
+        rows = torch.arange(n, device=self.device)
         placed = torch.empty(n, m, 2, device=self.device)
         for j in range(m):  # M greedy rounds, vectorised over worlds and candidates
-            deficit = (base_near if j == 0 else base) + (sep_sq - nearest_sq).clamp_min_(0)
-            # the first candidate that fits, else the least violating one, in one argmin
-            pick = torch.where(deficit <= 0, order, k_all + deficit).argmin(1)
+            if j == 0:  # the first obstacle comes from the candidates near the segment
+                best = key[:, :k_near].amin(1)
+            else:
+                best = key.amin(1)
+            pick = best.long()
+            none_fit = (best >= k_all).nonzero().squeeze(1)
+            if none_fit.numel():
+                pick[none_fit] = self._least_violating(cx[none_fit], cy[none_fit], base[none_fit],
+                                                       placed[none_fit, :j], k_near if j == 0 else k_all)
             px, py = cx[rows, pick], cy[rows, pick]  # (n,)
             placed[:, j, 0], placed[:, j, 1] = px, py
-            base[rows, pick] = big  # used
-            torch.minimum(nearest_sq, (cx - px[:, None]).square_() + (cy - py[:, None]).square_(),
-                          out=nearest_sq)
+            key[rows, pick] += k_all  # used
+            if j + 1 < m:
+                d2 = (cx - px[:, None]).square_() + (cy - py[:, None]).square_()
+                key.add_(torch.lt(d2, sep_sq, out=d2), alpha=k_all)
         return placed
 
-    def _new_state(self, mask: torch.Tensor) -> WorldState:
-        n = int(mask.sum())
+    def _least_violating(self, cx: torch.Tensor, cy: torch.Tensor, base: torch.Tensor,
+                         placed: torch.Tensor, k_pool: int) -> torch.Tensor:
+        """(w,) index of the candidate that breaks the rules least, for the w worlds where
+        none fits: the smallest clearance deficit plus separation deficit (squared units),
+        the first on ties; used candidates (already placed, hence at distance 0) never win.
+
+        cx, cy, base: (w, K); placed: (w, j, 2) obstacles placed so far; only the first
+        ``k_pool`` candidates are eligible.
+        """
+        big = 1e6
+        deficit = base.clone()
+        deficit[:, k_pool:] = big
+        if placed.shape[1]:
+            near_sq = ((cx[:, None] - placed[..., 0:1]).square_()
+                       + (cy[:, None] - placed[..., 1:2]).square_()).amin(1)  # (w, K)
+            deficit += (self.config.obstacle_min_separation ** 2 - near_sq).clamp_min_(0)
+            deficit[near_sq == 0] = big  # a placed obstacle's own candidate
+        return (deficit + base.shape[1]).argmin(1)  # the pool size added, as ties round
+
+    def _new_state(self, n: int) -> WorldState:
+        """A fresh episode for n worlds (start formation at the centre, new goal, obstacles)."""
         goal = self._sample_goals(n)
         return WorldState(
             positions=self.offsets.expand(n, -1, -1).clone(),
@@ -200,31 +298,23 @@ class FlockingEnv:
             step=torch.zeros(n, dtype=torch.long, device=self.device),
         )
 
-    def _init_tracking(self, mask: torch.Tensor) -> None:
-        """(Re)start the zone flags and episode totals of the worlds in ``mask``."""
-        e, n, m = self.num_envs, self.n_agents, self.n_obstacles
-        if not hasattr(self, "_ep_parts"):
-            self._ep_parts = torch.zeros(e, n, 4, device=self.device)
-            self._ep_events = torch.zeros(e, 3, dtype=torch.long, device=self.device)
-            self._in_sep = torch.zeros(e, n, n, dtype=torch.bool, device=self.device)
-            self._in_obs = torch.zeros(e, n, m, dtype=torch.bool, device=self.device)
-            self._broken = torch.zeros(e, n, n, dtype=torch.bool, device=self.device)
-        geo = self._geometry(self.state)
-        self._ep_parts[mask] = 0
-        self._ep_events[mask] = 0
-        self._in_sep[mask] = geo["in_sep"][mask]
-        self._in_obs[mask] = geo["in_obs"][mask]
-        self._broken[mask] = geo["broken"][mask]
+    def _start_tracking(self) -> Frame:
+        """Start the zone flags and episode totals of every world from the current state;
+        returns the state's frame."""
+        e, n = self.num_envs, self.n_agents
+        frame = self._frame(self.state)
+        self._ep_parts = torch.zeros(4, n, e, device=self.device)  # worlds-last episode sums
+        self._ep_events = torch.zeros(3, e, dtype=torch.long, device=self.device)
+        self._in_sep, self._in_obs, self._broken = frame.in_sep, frame.in_obs, frame.broken
+        return frame
 
     # ------------------------------------------------------------------ public API
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Start a new episode in every world; returns obs (E, N, obs_dim)."""
         if seed is not None:
             self.generator.manual_seed(int(seed))
-        everyone = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        self.state = self._new_state(everyone)
-        self._init_tracking(everyone)
-        return self._observe(self.state)
+        self.state = self._new_state(self.num_envs)
+        return self._observe(self._start_tracking())
 
     def set_state(self, state: WorldState) -> torch.Tensor:
         """Place every world exactly (for tests and users); returns the observation."""
@@ -238,26 +328,36 @@ class FlockingEnv:
                 raise ValueError(f"set_state: {name} must have shape {shape}, got {tuple(t.shape)}")
             new[name] = t.long() if name == "step" else t.float()
         self.state = WorldState(**new).clone()
-        self._init_tracking(torch.ones(e, dtype=torch.bool, device=self.device))
-        return self._observe(self.state)
+        return self._observe(self._start_tracking())
 
     def state_dict(self) -> dict[str, torch.Tensor]:
-        """Everything needed to continue exactly where the worlds are (tensors only)."""
+        """Everything needed to continue exactly where the worlds are (tensors only).
+
+        The zone flags and totals are stored worlds-first, (E, ...), whatever the internal
+        layout, so checkpoints stay readable across versions.
+        """
         out = {f"state.{f.name}": getattr(self.state, f.name).clone() for f in fields(WorldState)}
-        out.update(ep_parts=self._ep_parts.clone(), ep_events=self._ep_events.clone(),
-                   in_sep=self._in_sep.clone(), in_obs=self._in_obs.clone(),
-                   broken=self._broken.clone(), generator=self.generator.get_state())
+        out.update(ep_parts=self._ep_parts.permute(2, 1, 0).contiguous(),
+                   ep_events=self._ep_events.t().contiguous(),
+                   in_sep=self._in_sep.permute(2, 0, 1).bool(),
+                   in_obs=self._in_obs.permute(2, 0, 1).bool(),
+                   broken=self._broken.permute(2, 0, 1).bool(),
+                   generator=self.generator.get_state())
         return out
 
     def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
         """Restore a :meth:`state_dict` of an env with the same config and num_envs."""
-        if tuple(d["ep_parts"].shape) != tuple(self._ep_parts.shape):
+        want = (self.num_envs, self.n_agents, 4)
+        if tuple(d["ep_parts"].shape) != want:
             raise ValueError(f"env state is for shape {tuple(d['ep_parts'].shape)} "
-                             f"(num_envs, n_agents, 4), this env has {tuple(self._ep_parts.shape)}")
+                             f"(num_envs, n_agents, 4), this env has {want}")
         self.state = WorldState(**{f.name: d[f"state.{f.name}"].to(self.device).clone()
                                    for f in fields(WorldState)})
-        for name in ("ep_parts", "ep_events", "in_sep", "in_obs", "broken"):
-            setattr(self, f"_{name}", d[name].to(self.device).clone())
+        self._start_tracking()
+        self._ep_parts = d["ep_parts"].to(self.device).float().permute(2, 1, 0).contiguous()
+        self._ep_events = d["ep_events"].to(self.device).long().t().contiguous()
+        for name in ("in_sep", "in_obs", "broken"):
+            setattr(self, f"_{name}", d[name].to(self.device).float().permute(1, 2, 0).contiguous())
         self.generator.set_state(d["generator"])
 
     @property
@@ -266,149 +366,177 @@ class FlockingEnv:
         return self.state.goal[:, None] + self.offsets
 
     def _check_actions(self, actions: Any) -> torch.Tensor:
+        """Validated actions, worlds-last (N, E, 2), clipped to [-1, 1]."""
         a = torch.as_tensor(actions, device=self.device)
         want = (self.num_envs, self.n_agents, self.act_dim)
         if tuple(a.shape) != want:
             raise ValueError(f"actions must have shape (num_envs, n_agents, 2) = {want}, "
                              f"got {tuple(a.shape)}")
-        if not torch.is_floating_point(a):
-            a = a.float()
+        a = worlds_last(a.float())
         if not bool(torch.isfinite(a).all()):
             raise ValueError("actions contain NaN or inf")
-        return a.float().clamp(-1.0, 1.0)
+        return a.clamp_(-1.0, 1.0)
+
+    def _wl(self, name: str, t: torch.Tensor) -> torch.Tensor:
+        """Worlds-last copy of a state tensor, cached until the tensor is replaced or
+        modified in place (its version counter moves), so static obstacles and goals are
+        transposed once per episode, not once per step."""
+        hit = self._wl_cache.get(name)
+        if hit is not None and hit[0] is t and hit[1] == t._version:
+            return hit[2]
+        out = worlds_last(t)
+        self._wl_cache[name] = (t, t._version, out)
+        return out
 
     def step(self, actions: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Advance every world one step. See the class docstring for shapes."""
         c = self.config
-        a = self._check_actions(actions)
+        a = self._check_actions(actions)  # (N, E, 2)
         s = self.state
-        vel = s.velocities * (1.0 - c.damping) + (c.force_scale * c.dt) * a
-        speed = vel.norm(dim=-1, keepdim=True)
-        vel = vel * (c.max_speed / speed.clamp_min(c.max_speed))
-        pos = s.positions + vel * c.dt
-        clamped = pos.clamp(-self._wall, self._wall)
-        vel = torch.where(clamped != pos, torch.zeros_like(vel), vel)  # a wall stops the normal motion
-        s.positions, s.velocities, s.step = clamped, vel, s.step + 1
+        vel = self._wl("velocities", s.velocities).mul(1.0 - c.damping).add_(a, alpha=c.force_scale * c.dt)
+        speed = _sq_norm(vel).sqrt_()  # (N, E)
+        vel.mul_(speed.clamp_min_(c.max_speed).reciprocal_().mul_(c.max_speed)[..., None])
+        pos = self._wl("positions", s.positions) + vel * c.dt
+        clamped = torch.maximum(torch.minimum(pos, self._wall), -self._wall)
+        vel.masked_fill_(clamped != pos, 0.0)  # a wall stops the normal motion
+        s.positions, s.velocities, s.step = worlds_first(clamped), worlds_first(vel), s.step + 1
+        self._wl_cache["positions"] = (s.positions, s.positions._version, clamped)
+        self._wl_cache["velocities"] = (s.velocities, s.velocities._version, vel)
 
-        geo = self._geometry(s)
-        parts = self._reward_parts(geo)  # (E, N, 4), weighted
-        rewards = parts.sum(-1)
+        frame = self._frame(s, clamped, vel)
+        parts_wl = self._reward_parts(frame)  # (4, N, E), weighted
         events = {
-            "collisions": (geo["in_sep"] & ~self._in_sep & self._triu).sum((1, 2)),
-            "obstacle_hits": (geo["in_obs"] & ~self._in_obs).sum((1, 2)),
-            "lost_links": (geo["broken"] & ~self._broken & self._triu).sum((1, 2)),
-            "agents_in_slot": geo["in_slot"].sum(1),
+            "collisions": self._entries(frame.in_sep, self._in_sep, self._triu_wl),
+            "obstacle_hits": self._entries(frame.in_obs, self._in_obs),
+            "lost_links": self._entries(frame.broken, self._broken, self._triu_wl),
+            "agents_in_slot": frame.in_slot.sum(0),
         }
-        self._in_sep, self._in_obs, self._broken = geo["in_sep"], geo["in_obs"], geo["broken"]
-        self._ep_parts += parts
+        self._in_sep, self._in_obs, self._broken = frame.in_sep, frame.in_obs, frame.broken
+        self._ep_parts += parts_wl
         self._ep_events += torch.stack([events["collisions"], events["obstacle_hits"],
-                                        events["lost_links"]], dim=1)
+                                        events["lost_links"]])
+        rewards = parts_wl.sum(0).t().contiguous()  # (E, N)
+        parts = parts_wl.permute(2, 1, 0).contiguous()  # (E, N, 4)
 
-        all_in = geo["in_slot"].all(1)
+        all_in = frame.in_slot.all(0)
         terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
         truncated = (s.step >= c.max_steps) & ~terminated
-        obs = self._observe(s, geo, order=self._nearest_first(geo["d_obs"]))
+        obs = self._observe(frame)
         info: dict[str, Any] = {"reward_parts": parts, "events": events, "final_obs": obs}
         done = terminated | truncated
         if bool(done.any()):
             # totals of the finished episodes, read before their worlds are reset
             info["episode"] = {
-                "reward_parts": self._ep_parts.clone(),
-                "collisions": self._ep_events[:, 0].clone(),
-                "obstacle_hits": self._ep_events[:, 1].clone(),
-                "lost_links": self._ep_events[:, 2].clone(),
+                "reward_parts": self._ep_parts.permute(2, 1, 0).contiguous(),
+                "collisions": self._ep_events[0].clone(),
+                "obstacle_hits": self._ep_events[1].clone(),
+                "lost_links": self._ep_events[2].clone(),
                 "agents_in_slot": events["agents_in_slot"],
-                "final_slot_distance": geo["slot_dist"].mean(1),
+                "final_slot_distance": frame.slot_dist.t().mean(1),
                 "length": s.step.clone(),
             }
             obs = self._reset_done(done, obs)
         return obs, rewards, terminated, truncated, info
 
+    @staticmethod
+    def _entries(now: torch.Tensor, before: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """(E,) long count of flags that switched on (0 -> 1), over the leading axes."""
+        new = torch.gt(now, before, out=torch.empty_like(now))
+        if mask is not None:
+            new.mul_(mask)
+        return new.sum((0, 1)).long()
+
     def _reset_done(self, done: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        fresh = self._new_state(done)
+        idx = done.nonzero().squeeze(1)
+        fresh = self._new_state(int(idx.numel()))
+        if idx.numel() == self.num_envs:  # every world at once (they truncate together)
+            self.state = fresh
+            return self._observe(self._start_tracking())
         for f in fields(WorldState):
-            getattr(self.state, f.name)[done] = getattr(fresh, f.name)
-        self._init_tracking(done)
+            getattr(self.state, f.name)[idx] = getattr(fresh, f.name)
+        frame = self._frame(fresh)
+        self._ep_parts[..., idx] = 0
+        self._ep_events[:, idx] = 0
+        self._in_sep[..., idx] = frame.in_sep
+        self._in_obs[..., idx] = frame.in_obs
+        self._broken[..., idx] = frame.broken
         obs = obs.clone()
-        obs[done] = self._observe(fresh)
+        obs[idx] = self._observe(frame)
         return obs
 
     # ------------------------------------------------------------------ geometry, reward, obs
-    def _geometry(self, s: WorldState) -> dict[str, torch.Tensor]:
-        """Distances and zone flags of a state. Coordinates are split into x and y planes
-        (E, N, ...) because reductions over a trailing size-2 axis are slow on CPU."""
+    def _frame(self, s: WorldState, pos: torch.Tensor | None = None,
+               vel: torch.Tensor | None = None) -> Frame:
+        """Worlds-last geometry and zone flags of a state (see :class:`Frame`); pos and vel
+        may be passed already worlds-last."""
         c = self.config
-        px, py = s.positions.unbind(-1)  # (E, N)
-        gx = s.goal[:, 0:1] + self.offsets[:, 0]
-        gy = s.goal[:, 1:2] + self.offsets[:, 1]
-        sx, sy = gx - px, gy - py  # to own slot, (E, N)
-        slot_dist = torch.hypot(sx, sy)
-        ax = px[:, None, :] - px[:, :, None]  # (E, N, N): [e, i, j] = x_j - x_i
-        ay = py[:, None, :] - py[:, :, None]
-        d_agents = torch.hypot(ax, ay)
-        ox, oy = s.obstacles.unbind(-1)  # (E, M)
-        bx = ox[:, None, :] - px[:, :, None]  # (E, N, M)
-        by = oy[:, None, :] - py[:, :, None]
-        d_obs = torch.hypot(bx, by)
-        return {
-            "sx": sx, "sy": sy, "slot_dist": slot_dist, "ax": ax, "ay": ay, "d_agents": d_agents,
-            "bx": bx, "by": by, "d_obs": d_obs,
-            "in_slot": slot_dist <= c.goal_radius,
-            "in_sep": (d_agents < c.separation_zone) & self._off_diag,
-            "in_obs": d_obs < c.obstacle_zone,
-            "broken": (d_agents > c.comm_range) & self.adjacency,
-        }
+        # the env's own state is transposed once per episode (cached); fresh states always
+        cached = s is self.state
+        if pos is None or vel is None:
+            pos, vel = worlds_last(s.positions), worlds_last(s.velocities)
+        slot = (s.goal + self._offsets_wl).sub_(pos)  # (N, E, 2)
+        slot_dist = torch.hypot(slot[..., 0], slot[..., 1])
+        rel_agents = pos[None] - pos[:, None]  # (N, N, E, 2)
+        d2_agents = _sq_norm(rel_agents)
+        obstacles = self._wl("obstacles", s.obstacles) if cached else worlds_last(s.obstacles)
+        rel_obs = obstacles[None] - pos[:, None]  # (N, M, E, 2)
+        d2_obs = _sq_norm(rel_obs)
+        return Frame(
+            pos=pos, vel=vel, slot=slot, slot_dist=slot_dist, rel_agents=rel_agents,
+            d2_agents=d2_agents, rel_obs=rel_obs, d2_obs=d2_obs,
+            in_slot=slot_dist <= c.goal_radius,
+            in_sep=_flag(torch.lt, d2_agents, c.separation_zone ** 2).mul_(self._off_diag_wl),
+            in_obs=_flag(torch.lt, d2_obs, c.obstacle_zone ** 2),
+            broken=_flag(torch.gt, d2_agents, c.comm_range ** 2).mul_(self._adjacency_wl),
+        )
 
-    def _reward_parts(self, g: dict[str, torch.Tensor]) -> torch.Tensor:
-        """(E, N, 4) weighted reward terms: goal, comm, obstacle, separation."""
+    def _reward_parts(self, f: Frame) -> torch.Tensor:
+        """(4, N, E) weighted reward terms: goal, comm, obstacle, separation."""
         c = self.config
-        r_goal = torch.where(g["in_slot"], torch.full_like(g["slot_dist"], c.r_goal), -g["slot_dist"])
+        r_goal = torch.where(f.in_slot, torch.full_like(f.slot_dist, c.r_goal), -f.slot_dist)
         if c.penalty == "constant":
             p = -c.penalty_value
-            r_comm = p * g["broken"].sum(-1)
-            r_obs = p * g["in_obs"].sum(-1)
-            r_sep = p * g["in_sep"].sum(-1)
-        else:
-            r_comm = -((g["d_agents"] - c.comm_range) * g["broken"]).sum(-1)
-            r_obs = -((c.obstacle_zone - g["d_obs"]) * g["in_obs"]).sum(-1)
-            r_sep = -((c.separation_zone - g["d_agents"]) * g["in_sep"]).sum(-1)
+            r_comm = p * f.broken.sum(1)
+            r_obs = p * f.in_obs.sum(1)
+            r_sep = p * f.in_sep.sum(1)
+        else:  # proportional to the violation, in distance units
+            d_agents = _sq_norm(f.rel_agents).sqrt_()
+            d_obs = f.d2_obs.sqrt()
+            r_comm = -((d_agents - c.comm_range) * f.broken).sum(1)
+            r_obs = -((c.obstacle_zone - d_obs) * f.in_obs).sum(1)
+            r_sep = -((c.separation_zone - d_agents) * f.in_sep).sum(1)
         w = (c.w_goal, c.w_comm, c.w_obstacle, c.w_separation)
-        return torch.stack([w[0] * r_goal, w[1] * r_comm, w[2] * r_obs, w[3] * r_sep], dim=-1)
+        return torch.stack([w[0] * r_goal, w[1] * r_comm, w[2] * r_obs, w[3] * r_sep])
 
-    def _nearest_first(self, d_obs: torch.Tensor) -> torch.Tensor:
-        """Obstacle order (E, N, M), nearest first, re-sorting only the rows that changed.
+    @staticmethod
+    def _nearest_rank(d2: torch.Tensor) -> torch.Tensor:
+        """(N, M, E) long rank of each obstacle by distance, nearest 0, ties by index.
 
-        Obstacles are static and agents move at most max_speed * dt per step, so from one step
-        to the next most rows keep their order: the last order is checked, and only rows that
-        are no longer sorted are sorted again (argsort of small rows dominates the step).
+        Counting, for each obstacle, the obstacles strictly nearer takes one (N, M, M, E)
+        comparison and a sum, without a sort or a gather (both several times slower over
+        20k rows of 10 on CPU). Ties (equal distances, where these counts repeat) are rare
+        and are broken by index over the whole batch: nearer, or as near and lower index.
         """
-        order = getattr(self, "_order", None)
-        if order is None or order.shape != d_obs.shape:
-            order = d_obs.argsort(dim=-1)
-        else:
-            d = d_obs.gather(-1, order)
-            stale = (d[..., 1:] < d[..., :-1]).any(-1).flatten().nonzero().squeeze(1)
-            if stale.numel():
-                flat = order.view(-1, order.shape[-1])
-                flat.index_copy_(0, stale, d_obs.view(-1, order.shape[-1]).index_select(0, stale).argsort(-1))
-        self._order = order
-        return order
+        m = d2.shape[1]
+        nearer = torch.lt(d2[:, None], d2[:, :, None], out=d2.new_empty(d2.shape[0], m, m, d2.shape[2]))
+        rank = nearer.sum(2)  # [i, k] = #{l : d_l < d_k}
+        if bool((rank.sum(1) != m * (m - 1) // 2).any()):  # some ranks repeat: a tie
+            below = torch.ones(m, m, device=d2.device).tril_(-1)[:, :, None]  # [k, l] = l < k
+            as_near = torch.eq(d2[:, None], d2[:, :, None], out=torch.empty_like(nearer))
+            rank = nearer.add_(as_near.mul_(below)).sum(2)
+        return rank.long()
 
-    def _observe(self, s: WorldState, g: dict[str, torch.Tensor] | None = None,
-                 order: torch.Tensor | None = None) -> torch.Tensor:
+    def _observe(self, f: Frame) -> torch.Tensor:
         """(E, N, obs_dim): own velocity, own position, vector to own slot, vectors to the
         other agents (increasing index), vectors to the obstacles (nearest first)."""
-        if g is None:
-            g = self._geometry(s)
-        e, n, m = s.positions.shape[0], self.n_agents, self.n_obstacles
-        # off-diagonal entries of the row-major (N, N) grid are exactly "the others, in order"
-        ox = g["ax"].reshape(e, n * n).index_select(1, self._others_flat).view(e, n, n - 1)
-        oy = g["ay"].reshape(e, n * n).index_select(1, self._others_flat).view(e, n, n - 1)
-        parts = [s.velocities, s.positions, torch.stack([g["sx"], g["sy"]], -1),
-                 torch.stack([ox, oy], -1).view(e, n, 2 * (n - 1))]
+        n, m, e = self.n_agents, self.n_obstacles, f.pos.shape[1]
+        # worlds-last, one int64 per (x, y) pair: (N, obs_dim / 2, E)
+        out = torch.empty(n, self.obs_dim // 2, e, dtype=torch.int64, device=self.device)
+        out[:, 0] = _pairs(f.vel)
+        out[:, 1] = _pairs(f.pos)
+        out[:, 2] = _pairs(f.slot)
+        k = 3 + (n - 1)
+        out[:, 3:k] = _pairs(f.rel_agents).view(n * n, e).index_select(0, self._others_flat).view(n, n - 1, e)
         if m:
-            if order is None:
-                order = g["d_obs"].argsort(dim=-1)
-            near = torch.stack([g["bx"].gather(2, order), g["by"].gather(2, order)], -1)
-            parts.append(near.view(e, n, 2 * m))
-        return torch.cat(parts, dim=-1)
+            out.scatter_(1, self._nearest_rank(f.d2_obs).add_(k), _pairs(f.rel_obs))
+        return out.permute(2, 0, 1).contiguous().view(torch.float32)
