@@ -112,6 +112,7 @@ def oracle_flags(env: FlockingEnv) -> list[dict]:
 def test_env_matches_oracle_over_random_rollouts(cfg: FlockingConfig) -> None:
     env = FlockingEnv(cfg, num_envs=12)
     env.reset(seed=3)
+    env.state.step[::3] = 2  # some worlds end earlier: resets of part of the batch too
     prev = oracle_flags(env)
     rng = np.random.default_rng(0)
     compared = 0
