@@ -136,9 +136,9 @@ def test_env_matches_oracle_over_random_rollouts(cfg: FlockingConfig) -> None:
             if not done[w]:
                 np.testing.assert_allclose(env.state.positions[w].numpy(), r["positions"], atol=2e-6)
                 np.testing.assert_allclose(env.state.velocities[w].numpy(), r["velocities"], atol=2e-6)
+        # a world that ended starts from its new episode's flags
         fresh = oracle_flags(env) if done.any() else None
-        prev = [fresh[w] if done[w] else r["flags"] for w, r in enumerate(ref)] if fresh else [
-            r["flags"] for r in ref]
+        prev = [fresh[w] if fresh is not None and done[w] else r["flags"] for w, r in enumerate(ref)]
     assert compared > 0.9 * 60 * env.num_envs  # ambiguity is rare
 
 

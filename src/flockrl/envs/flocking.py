@@ -353,7 +353,6 @@ class FlockingEnv:
                              f"(num_envs, n_agents, 4), this env has {want}")
         self.state = WorldState(**{f.name: d[f"state.{f.name}"].to(self.device).clone()
                                    for f in fields(WorldState)})
-        self._start_tracking()
         self._ep_parts = d["ep_parts"].to(self.device).float().permute(2, 1, 0).contiguous()
         self._ep_events = d["ep_events"].to(self.device).long().t().contiguous()
         for name in ("in_sep", "in_obs", "broken"):
@@ -379,8 +378,8 @@ class FlockingEnv:
 
     def _wl(self, name: str, t: torch.Tensor) -> torch.Tensor:
         """Worlds-last copy of a state tensor, cached until the tensor is replaced or
-        modified in place (its version counter moves), so static obstacles and goals are
-        transposed once per episode, not once per step."""
+        modified in place (its version counter moves): static obstacles are transposed once
+        per episode, and the positions and velocities a step writes are not transposed back."""
         hit = self._wl_cache.get(name)
         if hit is not None and hit[0] is t and hit[1] == t._version:
             return hit[2]
@@ -397,7 +396,7 @@ class FlockingEnv:
         speed = _sq_norm(vel).sqrt_()  # (N, E)
         vel.mul_(speed.clamp_min_(c.max_speed).reciprocal_().mul_(c.max_speed)[..., None])
         pos = self._wl("positions", s.positions) + vel * c.dt
-        clamped = torch.maximum(torch.minimum(pos, self._wall), -self._wall)
+        clamped = pos.clamp(-self._wall, self._wall)
         vel.masked_fill_(clamped != pos, 0.0)  # a wall stops the normal motion
         s.positions, s.velocities, s.step = worlds_first(clamped), worlds_first(vel), s.step + 1
         self._wl_cache["positions"] = (s.positions, s.positions._version, clamped)
@@ -470,7 +469,7 @@ class FlockingEnv:
         """Worlds-last geometry and zone flags of a state (see :class:`Frame`); pos and vel
         may be passed already worlds-last."""
         c = self.config
-        # the env's own state is transposed once per episode (cached); fresh states always
+        # the env's own obstacles are transposed once per episode (cached); fresh states' always
         cached = s is self.state
         if pos is None or vel is None:
             pos, vel = worlds_last(s.positions), worlds_last(s.velocities)
@@ -500,7 +499,7 @@ class FlockingEnv:
             r_obs = p * f.in_obs.sum(1)
             r_sep = p * f.in_sep.sum(1)
         else:  # proportional to the violation, in distance units
-            d_agents = _sq_norm(f.rel_agents).sqrt_()
+            d_agents = f.d2_agents.sqrt()
             d_obs = f.d2_obs.sqrt()
             r_comm = -((d_agents - c.comm_range) * f.broken).sum(1)
             r_obs = -((c.obstacle_zone - d_obs) * f.in_obs).sum(1)
