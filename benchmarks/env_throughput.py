@@ -1,11 +1,13 @@
 """Environment throughput in agent-steps per second, random actions, resets included.
 
-    python benchmarks/env_throughput.py [--num-envs 1 64 1024 4096] [--steps 200] [--json]
+    python benchmarks/env_throughput.py [--num-envs 1 64 1024 4096] [--steps 200] [--compile] [--json]
 
 Measures flockrl's batched ``FlockingEnv`` (N=5, M=10) at each num_envs, the PettingZoo adapter
 (one world), and, when installed (the ``[bench]`` extra), PettingZoo MPE ``simple_spread``
 (mpe2, N=5, continuous actions) and VMAS ``flocking`` at the largest num_envs, all in the
-same process. Each figure is the median of ``--repeats`` timed runs after a warm-up.
+same process. With ``--compile`` it also times ``FlockingEnv(compile=True)`` (the fused step of
+``flockrl.envs.fused``) at each num_envs >= 64; its compilation happens in the warm-up and is
+not timed. Each figure is the median of ``--repeats`` timed runs after a warm-up.
 """
 
 from __future__ import annotations
@@ -30,7 +32,8 @@ def _timed(fn: Callable[[], int], repeats: int) -> dict[str, float]:
     return {"median": statistics.median(rates), "min": min(rates), "max": max(rates)}
 
 
-def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5) -> Callable[[], int]:
+def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5,
+                    compile: bool = False) -> Callable[[], int]:
     from flockrl.envs import FlockingConfig, FlockingEnv
     from flockrl.envs.formation import diamond_offsets, formation_extent
 
@@ -40,7 +43,7 @@ def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5) -
     scale = max(1.0, 2.5 * ext / cfg.arena_height)
     cfg = cfg.replace(n_agents=n_agents, arena_width=cfg.arena_width * scale,
                       arena_height=cfg.arena_height * scale)
-    env = FlockingEnv(cfg, num_envs=num_envs, device=device)
+    env = FlockingEnv(cfg, num_envs=num_envs, device=device, compile=compile)
     env.reset(seed=0)
     g = torch.Generator(device=device).manual_seed(0)
 
@@ -128,6 +131,8 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-peers", action="store_true", help="skip MPE and VMAS")
     p.add_argument("--agents", type=int, default=5, help="agents per flockrl world (peers keep 5)")
+    p.add_argument("--compile", action="store_true",
+                   help="also time FlockingEnv(compile=True) at each num_envs >= 64")
     p.add_argument("--json", action="store_true", help="print one JSON object of agent-steps/s")
     a = p.parse_args()
 
@@ -135,6 +140,9 @@ def main() -> None:
     for e in a.num_envs:
         steps = max(20, a.steps if e >= 64 else a.steps * 5)
         results[f"flockrl/num_envs={e}"] = _timed(flockrl_batched(e, steps, a.device, a.agents), a.repeats)
+        if a.compile and e >= 64:
+            results[f"flockrl-compiled/num_envs={e}"] = _timed(
+                flockrl_batched(e, steps, a.device, a.agents, compile=True), a.repeats)
     if a.agents == 5:
         results["flockrl-pettingzoo"] = _timed(flockrl_pettingzoo(a.steps * 5), a.repeats)
     if not a.no_peers and a.agents == 5:

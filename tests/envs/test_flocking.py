@@ -250,6 +250,11 @@ def test_bad_actions() -> None:
     assert torch.allclose(env.state.positions, p_big)
 
 
+def test_compile_flag_must_be_a_bool() -> None:
+    with pytest.raises(TypeError, match="compile"):
+        FlockingEnv(num_envs=2, compile="yes")  # type: ignore[arg-type]
+
+
 def test_set_state_rejects_bad_shapes() -> None:
     env = FlockingEnv(num_envs=2)
     st = env.state.clone()

@@ -1,10 +1,13 @@
-"""The batched, worlds-last env against a plain oracle: one world and one agent at a time,
-in float64 NumPy, written straight from the rules in docs/environment.md.
+"""The batched, worlds-last env, eager and compiled (``compile=True``), against a plain oracle:
+one world and one agent at a time, in float64 NumPy, written straight from the rules in
+docs/environment.md.
 
 The env works in float32 with squared distances, so a world is left out of the exact
 comparisons on a step where some distance lies within ``AMBIGUOUS`` of a zone's edge, or two
 obstacles are that close to equally near one agent (their order is then a matter of rounding).
 """
+
+import shutil
 
 import numpy as np
 import pytest
@@ -14,6 +17,11 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 
 AMBIGUOUS = 1e-4
+
+
+needs_compiler = pytest.mark.skipif(
+    not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")),
+    reason="FlockingEnv(compile=True) needs a C++ compiler for torch.compile on CPU")
 
 
 def oracle_step(env: FlockingEnv, state, actions: np.ndarray, prev: list[dict]) -> list[dict]:
@@ -109,8 +117,10 @@ def oracle_flags(env: FlockingEnv) -> list[dict]:
     FlockingConfig(penalty="linear", n_agents=9, n_obstacles=6, arena_width=7.0, arena_height=4.0),
     FlockingConfig(n_agents=2, n_obstacles=1, max_steps=7),
 ], ids=["paper", "linear-N9", "N2-short"])
-def test_env_matches_oracle_over_random_rollouts(cfg: FlockingConfig) -> None:
-    env = FlockingEnv(cfg, num_envs=12)
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_compiler)],
+                         ids=["eager", "compiled"])
+def test_env_matches_oracle_over_random_rollouts(cfg: FlockingConfig, compiled: bool) -> None:
+    env = FlockingEnv(cfg, num_envs=12, compile=compiled)
     env.reset(seed=3)
     env.state.step[::3] = 2  # some worlds end earlier: resets of part of the batch too
     prev = oracle_flags(env)
@@ -155,6 +165,23 @@ def test_observed_obstacle_order_breaks_ties_by_index() -> None:
     assert torch.equal(near, torch.tensor([[0.0, 1.0], [1.0, 0.5], [2.0, 0.0], [2.0, 0.0]]))
     rank = env._nearest_rank(torch.tensor([2.0, 1.25, 2.0, 1.0]).view(1, 4, 1))
     assert rank.view(-1).tolist() == [2, 1, 3, 0]
+
+
+@needs_compiler
+def test_compiled_step_breaks_obstacle_ties_by_index() -> None:
+    """The fused kernel orders obstacles like the eager step, ties included."""
+    env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=4), num_envs=2, compile=True)
+    st = env.state.clone()
+    st.positions[:] = torch.tensor([[0.0, 0.0], [0.45, 0.0]])
+    st.velocities.zero_()
+    st.step.zero_()
+    st.obstacles[:] = torch.tensor([[2.0, 0.0], [1.0, 0.5], [2.0, 0.0], [0.0, 1.0]])
+    env.set_state(st)
+    obs = env.step(torch.zeros(2, 2, 2))[0]  # at rest with no force: nothing moves
+    assert env.compiled
+    near = obs[:, 0, 8:].reshape(2, 4, 2)
+    want = torch.tensor([[0.0, 1.0], [1.0, 0.5], [2.0, 0.0], [2.0, 0.0]])
+    assert torch.equal(near, want.expand(2, 4, 2))
 
 
 def oracle_place(cand: np.ndarray, goal: np.ndarray, offsets: np.ndarray, cfg: FlockingConfig,

@@ -23,6 +23,7 @@ from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
+from flockrl.envs.fused import FusedStep
 
 PARTS = ("goal", "comm", "obstacle", "separation")
 """Order of the reward parts in ``info["reward_parts"]``."""
@@ -84,6 +85,11 @@ def worlds_last(x: torch.Tensor) -> torch.Tensor:
 worlds_first = worlds_last
 
 
+def _planar(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(E, K, 2) -> two contiguous (K, E) coordinate arrays."""
+    return x[..., 0].t().contiguous(), x[..., 1].t().contiguous()
+
+
 def _sq_norm(v: torch.Tensor) -> torch.Tensor:
     """(..., 2) -> (...): x^2 + y^2."""
     return v[..., 0].square().add_(v[..., 1].square())
@@ -111,6 +117,10 @@ class FlockingEnv:
     with obs (E, N, obs_dim), actions (E, N, 2), rewards (E, N), terminated/truncated (E,).
     A world whose episode ends is reset inside the same step: ``obs`` is then its new first
     observation and ``info["final_obs"]`` (E, N, obs_dim) holds the last one of the ended episode.
+    With ``compile=True`` the step's arithmetic runs as one ``torch.compile``d kernel
+    (:mod:`flockrl.envs.fused`; it needs a C++ compiler on CPU, and the first step compiles
+    for some seconds): the same results up to float32 rounding, several times faster at
+    thousands of worlds.
     ``info["reward_parts"]`` (E, N, 4): weighted goal, comm, obstacle, separation terms;
     ``info["events"]``: dict of (E,) long counts this step (entries into critical zones,
     links breaking, agents in their slot); ``info["episode"]``, present only on steps where
@@ -123,7 +133,7 @@ class FlockingEnv:
     act_dim = 2
 
     def __init__(self, config: FlockingConfig | None = None, num_envs: int = 1,
-                 device: str | torch.device = "cpu") -> None:
+                 device: str | torch.device = "cpu", compile: bool = False) -> None:
         self.config = config if config is not None else FlockingConfig()
         if not isinstance(self.config, FlockingConfig):
             raise TypeError(f"config must be a FlockingConfig, got {type(self.config).__name__}")
@@ -161,6 +171,16 @@ class FlockingEnv:
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.act_dim,), dtype=np.float32)
         self.state = self._new_state(num_envs)
         self._start_tracking()
+        if not isinstance(compile, bool):
+            raise TypeError(f"compile must be a bool, got {compile!r}")
+        self.compiled = compile
+        self._fused: Any = None
+        if compile:
+            from flockrl.envs.fused import make_fused_step
+
+            wall = tuple(self._wall.tolist())
+            self._fused = torch.compile(make_fused_step(c, self.offsets, self.adjacency, wall),
+                                        dynamic=False, fullgraph=True)
 
     # ------------------------------------------------------------------ episode generation
     def _uniform(self, *shape: int) -> torch.Tensor:
@@ -365,32 +385,89 @@ class FlockingEnv:
         return self.state.goal[:, None] + self.offsets
 
     def _check_actions(self, actions: Any) -> torch.Tensor:
-        """Validated actions, worlds-last (N, E, 2), clipped to [-1, 1]."""
+        """Validated float32 actions (E, N, 2), not yet clipped."""
         a = torch.as_tensor(actions, device=self.device)
         want = (self.num_envs, self.n_agents, self.act_dim)
         if tuple(a.shape) != want:
             raise ValueError(f"actions must have shape (num_envs, n_agents, 2) = {want}, "
                              f"got {tuple(a.shape)}")
-        a = worlds_last(a.float())
+        a = a.float()
         if not bool(torch.isfinite(a).all()):
             raise ValueError("actions contain NaN or inf")
-        return a.clamp_(-1.0, 1.0)
+        return a
 
-    def _wl(self, name: str, t: torch.Tensor) -> torch.Tensor:
-        """Worlds-last copy of a state tensor, cached until the tensor is replaced or
-        modified in place (its version counter moves): static obstacles are transposed once
-        per episode, and the positions and velocities a step writes are not transposed back."""
+    def _wl(self, name: str, t: torch.Tensor, layout: Any = None) -> Any:
+        """Worlds-last copy of a state tensor (or ``layout(t)``), cached until the tensor is
+        replaced or modified in place (its version counter moves): static obstacles are
+        transposed once per episode, and the positions and velocities a step writes are not
+        transposed back."""
         hit = self._wl_cache.get(name)
         if hit is not None and hit[0] is t and hit[1] == t._version:
             return hit[2]
-        out = worlds_last(t)
+        out = (layout or worlds_last)(t)
         self._wl_cache[name] = (t, t._version, out)
         return out
 
     def step(self, actions: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Advance every world one step. See the class docstring for shapes."""
+        a = self._check_actions(actions)  # (E, N, 2)
+        if self._fused is not None:
+            obs, rewards, parts, parts_wl, events, all_in, slot_dist = self._fused_step(a)
+        else:
+            obs, rewards, parts, parts_wl, events, all_in, slot_dist = self._eager_step(a)
+        c, s = self.config, self.state
+        self._ep_parts += parts_wl
+        self._ep_events += torch.stack([events["collisions"], events["obstacle_hits"],
+                                        events["lost_links"]])
+        terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
+        truncated = (s.step >= c.max_steps) & ~terminated
+        info: dict[str, Any] = {"reward_parts": parts, "events": events, "final_obs": obs}
+        done = terminated | truncated
+        if bool(done.any()):
+            # totals of the finished episodes, read before their worlds are reset
+            info["episode"] = {
+                "reward_parts": self._ep_parts.permute(2, 1, 0).contiguous(),
+                "collisions": self._ep_events[0].clone(),
+                "obstacle_hits": self._ep_events[1].clone(),
+                "lost_links": self._ep_events[2].clone(),
+                "agents_in_slot": events["agents_in_slot"],
+                "final_slot_distance": slot_dist,
+                "length": s.step.clone(),
+            }
+            obs = self._reset_done(done, obs)
+        return obs, rewards, terminated, truncated, info
+
+    def _fused_step(self, a: torch.Tensor) -> tuple[Any, ...]:
+        """The step's arithmetic in the compiled kernel; returns what :meth:`step` reads."""
+        s = self.state
+        ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)  # (M, E) each, cached
+        px, py = self._wl("positions_planar", s.positions, _planar)  # the last step's own
+        vx, vy = self._wl("velocities_planar", s.velocities, _planar)
+        ax, ay = _planar(a)
+        try:
+            out = FusedStep(*self._fused(ax, ay, vx, vy, px, py, ox, oy, s.goal,
+                                         self._in_sep, self._in_obs, self._broken))
+        except Exception as e:  # noqa: BLE001 -- compilation: name the way out, keep the cause
+            if "BackendCompilerFailed" not in type(e).__name__ and "InductorError" not in type(e).__name__:
+                raise
+            raise RuntimeError(f"FlockingEnv(compile=True): torch.compile of the step failed "
+                               f"({type(e).__name__}); a C++ compiler is needed on CPU. "
+                               "Use compile=False for the eager step.") from e
+        s.positions = torch.stack([out.px, out.py], -1).transpose(0, 1).contiguous()
+        s.velocities = torch.stack([out.vx, out.vy], -1).transpose(0, 1).contiguous()
+        s.step = s.step + 1
+        self._wl_cache["positions_planar"] = (s.positions, s.positions._version, (out.px, out.py))
+        self._wl_cache["velocities_planar"] = (s.velocities, s.velocities._version, (out.vx, out.vy))
+        self._in_sep, self._in_obs, self._broken = out.in_sep, out.in_obs, out.broken
+        ev = out.events
+        events = {"collisions": ev[0], "obstacle_hits": ev[1], "lost_links": ev[2],
+                  "agents_in_slot": ev[3]}
+        return out.obs, out.rewards, out.parts, out.parts_wl, events, out.all_in, out.slot_dist_mean
+
+    def _eager_step(self, actions: torch.Tensor) -> tuple[Any, ...]:
+        """The step's arithmetic as eager ops, worlds-last; returns what :meth:`step` reads."""
         c = self.config
-        a = self._check_actions(actions)  # (N, E, 2)
+        a = worlds_last(actions).clamp_(-1.0, 1.0)  # (N, E, 2)
         s = self.state
         vel = self._wl("velocities", s.velocities).mul(1.0 - c.damping).add_(a, alpha=c.force_scale * c.dt)
         speed = _sq_norm(vel).sqrt_()  # (N, E)
@@ -411,31 +488,10 @@ class FlockingEnv:
             "agents_in_slot": frame.in_slot.sum(0),
         }
         self._in_sep, self._in_obs, self._broken = frame.in_sep, frame.in_obs, frame.broken
-        self._ep_parts += parts_wl
-        self._ep_events += torch.stack([events["collisions"], events["obstacle_hits"],
-                                        events["lost_links"]])
         rewards = parts_wl.sum(0).t().contiguous()  # (E, N)
         parts = parts_wl.permute(2, 1, 0).contiguous()  # (E, N, 4)
-
-        all_in = frame.in_slot.all(0)
-        terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
-        truncated = (s.step >= c.max_steps) & ~terminated
-        obs = self._observe(frame)
-        info: dict[str, Any] = {"reward_parts": parts, "events": events, "final_obs": obs}
-        done = terminated | truncated
-        if bool(done.any()):
-            # totals of the finished episodes, read before their worlds are reset
-            info["episode"] = {
-                "reward_parts": self._ep_parts.permute(2, 1, 0).contiguous(),
-                "collisions": self._ep_events[0].clone(),
-                "obstacle_hits": self._ep_events[1].clone(),
-                "lost_links": self._ep_events[2].clone(),
-                "agents_in_slot": events["agents_in_slot"],
-                "final_slot_distance": frame.slot_dist.t().mean(1),
-                "length": s.step.clone(),
-            }
-            obs = self._reset_done(done, obs)
-        return obs, rewards, terminated, truncated, info
+        return (self._observe(frame), rewards, parts, parts_wl, events, frame.in_slot.all(0),
+                frame.slot_dist.t().mean(1))
 
     @staticmethod
     def _entries(now: torch.Tensor, before: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:

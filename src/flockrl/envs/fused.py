@@ -1,0 +1,181 @@
+"""The arithmetic of one :class:`~flockrl.envs.FlockingEnv` step as a single fused kernel.
+
+``FlockingEnv(..., compile=True)`` steps with the function built here, compiled once by
+``torch.compile`` (inductor: generated C++ with OpenMP on CPU, Triton on CUDA). Eager PyTorch
+runs a step as about 70 separate ops, each a pass over memory; the compiled function does the
+same arithmetic in a few fused loops. It is a second implementation of the eager step in
+:mod:`flockrl.envs.flocking`, written for the compiler rather than for eager kernels, and the
+oracle test checks both against the same float64 reference (``tests/envs/test_flocking_oracle.py``).
+
+Written for the compiler means:
+
+* **planar, worlds-last**: every quantity is an ``(N, E)``, ``(N, M, E)`` or ``(N, N, E)``
+  array of one coordinate, so the generated loops vectorise over the E worlds with
+  contiguous loads (with interleaved (x, y) pairs the compiled step took 3.3 ms instead of
+  1.0 ms at 4096 worlds);
+* **nearest-first order by counting and selecting**: each obstacle's rank is the number of
+  obstacles nearer (ties by index), and slot r of the observation is the sum over obstacles
+  of ``[rank == r] * vector``: exact, since one term is non-zero, and branch-free;
+* inputs and outputs are planar too (a kernel that read the (E, N, 2) state itself took 12 ms:
+  the strided loads were repeated inside the obstacle-order loops), except the observation,
+  which the kernel writes in its public (E, N, obs_dim) layout.
+
+The zone flags and episode sums it carries between steps have the eager step's layouts
+(worlds-last float flags, ``(4, N, E)`` parts, ``(3, E)`` events), so the two paths share
+:meth:`FlockingEnv.state_dict`, resets and checkpoints.
+
+Rounding: the compiler may contract ``a * b + c`` into one fused multiply-add, so a compiled
+step can differ from the eager one in the last bit of a float32 value; a zone test or an
+obstacle order can then flip where a distance is within about 1e-7 of its threshold or of
+another distance. Both paths are exact to the float64 reference away from such edges.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import torch
+
+from flockrl.config import FlockingConfig
+
+__all__ = ["FusedStep", "make_fused_step"]
+
+
+class FusedStep(NamedTuple):
+    """Outputs of one fused step (E worlds, N agents, M obstacles).
+
+    px, py, vx, vy: (N, E) the new positions and velocities, per coordinate; obs: (E, N, obs_dim); rewards: (E, N);
+    parts: (E, N, 4) weighted reward parts; parts_wl: (4, N, E) the same, worlds-last;
+    in_sep (N, N, E), in_obs (N, M, E), broken (N, N, E): float 0/1 zone flags;
+    events: (4, E) long: collisions, obstacle hits, lost links (entries this step) and
+    agents in their slot; all_in: (E,) bool every agent in its slot; slot_dist_mean: (E,)
+    mean distance to the own slot.
+    """
+
+    px: torch.Tensor
+    py: torch.Tensor
+    vx: torch.Tensor
+    vy: torch.Tensor
+    obs: torch.Tensor
+    rewards: torch.Tensor
+    parts: torch.Tensor
+    parts_wl: torch.Tensor
+    in_sep: torch.Tensor
+    in_obs: torch.Tensor
+    broken: torch.Tensor
+    events: torch.Tensor
+    all_in: torch.Tensor
+    slot_dist_mean: torch.Tensor
+
+
+def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: torch.Tensor,
+                    wall: tuple[float, float]) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """The step arithmetic of ``config`` as a pure function (not yet compiled).
+
+    Args:
+        config: the world's constants (captured as Python numbers).
+        offsets: (N, 2) formation slot offsets; adjacency: (N, N) bool formation links.
+        wall: largest |x| and |y| of an agent centre.
+
+    Returns:
+        ``step(ax, ay, vx, vy, px, py, obstacles_x, obstacles_y, goal, in_sep, in_obs,
+        broken) -> tuple`` in the field order of :class:`FusedStep`, with actions,
+        velocities and positions (N, E) and obstacle centres (M, E) per coordinate,
+        goal (E, 2) and the previous step's flags. Actions must be finite; they are clipped
+        here.
+    """
+    c = config
+    n, m = c.n_agents, c.n_obstacles
+    dev = offsets.device
+    off_x, off_y = offsets[:, 0:1].clone(), offsets[:, 1:2].clone()  # (N, 1)
+    eye = torch.eye(n, dtype=torch.bool, device=dev)
+    off_diag = (~eye).float()[:, :, None]  # (N, N, 1)
+    links = adjacency.float()[:, :, None]
+    upper = torch.ones(n, n, device=dev).triu_(1)[:, :, None]  # each pair counted once
+    others = (~eye).flatten().nonzero().squeeze(1)  # (N (N - 1),) the others, in index order
+    below = torch.ones(m, m, device=dev).tril_(-1)[:, :, None]  # [k, l] = 1 if l < k
+    slots = torch.arange(m, device=dev, dtype=torch.float32)[None, :, None, None]
+    wall_x, wall_y = wall
+    damp, push = 1.0 - c.damping, c.force_scale * c.dt
+    sep2, obs2, comm2 = c.separation_zone ** 2, c.obstacle_zone ** 2, c.comm_range ** 2
+    weights = (c.w_goal, c.w_comm, c.w_obstacle, c.w_separation)
+
+    def step(ax: torch.Tensor, ay: torch.Tensor, vx: torch.Tensor, vy: torch.Tensor,
+             px: torch.Tensor, py: torch.Tensor, obstacles_x: torch.Tensor,
+             obstacles_y: torch.Tensor, goal: torch.Tensor, in_sep_before: torch.Tensor,
+             in_obs_before: torch.Tensor, broken_before: torch.Tensor) -> tuple[Any, ...]:
+        # dynamics, (N, E) per coordinate
+        vx = vx * damp + ax.clamp(-1.0, 1.0) * push
+        vy = vy * damp + ay.clamp(-1.0, 1.0) * push
+        cap = c.max_speed / (vx * vx + vy * vy).sqrt().clamp_min(c.max_speed)
+        vx, vy = vx * cap, vy * cap
+        qx = px + vx * c.dt
+        qy = py + vy * c.dt
+        px, py = qx.clamp(-wall_x, wall_x), qy.clamp(-wall_y, wall_y)
+        vx = torch.where(px != qx, 0.0, vx)  # a wall stops the normal motion
+        vy = torch.where(py != qy, 0.0, vy)
+
+        # geometry: own slot, the others ([i, j] = p_j - p_i), the obstacles ([i, k] = o_k - p_i)
+        sx, sy = (goal[:, 0] + off_x) - px, (goal[:, 1] + off_y) - py
+        slot_dist = torch.hypot(sx, sy)
+        ax_, ay_ = px[None] - px[:, None], py[None] - py[:, None]  # (N, N, E)
+        d2_agents = ax_ * ax_ + ay_ * ay_
+        in_slot = slot_dist <= c.goal_radius
+        in_sep = (d2_agents < sep2).float() * off_diag
+        broken = (d2_agents > comm2).float() * links
+        if m:
+            ox_, oy_ = obstacles_x[None] - px[:, None], obstacles_y[None] - py[:, None]  # (N, M, E)
+            d2_obs = ox_ * ox_ + oy_ * oy_
+            in_obs = (d2_obs < obs2).float()
+        else:
+            ox_ = oy_ = d2_obs = in_obs = px.new_zeros(n, 0, px.shape[1])
+
+        # reward parts, (4, N, E)
+        r_goal = torch.where(in_slot, c.r_goal, -slot_dist)
+        if c.penalty == "constant":
+            r_comm = -c.penalty_value * broken.sum(1)
+            r_obs = -c.penalty_value * in_obs.sum(1)
+            r_sep = -c.penalty_value * in_sep.sum(1)
+        else:
+            d_agents = d2_agents.sqrt()
+            r_comm = -((d_agents - c.comm_range) * broken).sum(1)
+            r_obs = -((c.obstacle_zone - d2_obs.sqrt()) * in_obs).sum(1)
+            r_sep = -((c.separation_zone - d_agents) * in_sep).sum(1)
+        parts = torch.stack([weights[0] * r_goal, weights[1] * r_comm,
+                             weights[2] * r_obs, weights[3] * r_sep])
+        events = torch.stack([
+            ((in_sep > in_sep_before).float() * upper).sum((0, 1)),
+            (in_obs > in_obs_before).float().sum((0, 1)),
+            ((broken > broken_before).float() * upper).sum((0, 1)),
+            in_slot.float().sum(0),
+        ]).long()
+
+        # observation: own velocity, position, slot vector, the others, obstacles nearest first
+        oth_x = ax_.reshape(n * n, -1)[others].reshape(n, n - 1, -1)
+        oth_y = ay_.reshape(n * n, -1)[others].reshape(n, n - 1, -1)
+        cols_x = [vx[:, None], px[:, None], sx[:, None], oth_x]
+        cols_y = [vy[:, None], py[:, None], sy[:, None], oth_y]
+        if m:
+            d_l, d_k = d2_obs[:, None], d2_obs[:, :, None]  # [i, k, l]
+            rank = ((d_l < d_k).float() + (d_l == d_k).float() * below).sum(2)  # (N, M, E)
+            pick = (rank[:, None] == slots).float()  # (N, slot r, obstacle k, E)
+            cols_x.append((pick * ox_[:, None]).sum(2))
+            cols_y.append((pick * oy_[:, None]).sum(2))
+        obs = torch.stack([torch.cat(cols_x, 1), torch.cat(cols_y, 1)], -1)  # (N, D/2, E, 2)
+        obs = obs.permute(2, 0, 1, 3).reshape(px.shape[1], n, -1)
+        return (
+            px, py, vx, vy,
+            obs,
+            parts.sum(0).t().contiguous(),
+            parts.permute(2, 1, 0).contiguous(),
+            parts.contiguous(),  # carried to the next step: keep them contiguous, worlds-last
+            in_sep.contiguous(),
+            in_obs.contiguous(),
+            broken.contiguous(),
+            events,
+            in_slot.all(0),
+            slot_dist.mean(0),
+        )
+
+    return step
