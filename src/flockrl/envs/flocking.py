@@ -29,6 +29,8 @@ PARTS = ("goal", "comm", "obstacle", "separation")
 """Order of the reward parts in ``info["reward_parts"]``."""
 EVENTS = ("collisions", "obstacle_hits", "lost_links", "agents_in_slot")
 """Keys of ``info["events"]``: per-world counts of the step."""
+K_NEAR, K_BAND, K_SPILL = 32, 96, 128
+"""Obstacle candidates per world: near the start->goal segment, in the band, over the arena."""
 
 
 @dataclass
@@ -169,18 +171,22 @@ class FlockingEnv:
         high = np.full(self.obs_dim, np.inf, dtype=np.float32)
         self.observation_space = spaces.Box(-high, high, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.act_dim,), dtype=np.float32)
-        self.state = self._new_state(num_envs)
-        self._start_tracking()
         if not isinstance(compile, bool):
             raise TypeError(f"compile must be a bool, got {compile!r}")
         self.compiled = compile
         self._fused: Any = None
+        self._fused_place: Any = None
+        self.state = self._new_state(num_envs)
+        self._start_tracking()
         if compile:
-            from flockrl.envs.fused import make_fused_step
+            from flockrl.envs.fused import make_fused_placement, make_fused_step
 
             wall = tuple(self._wall.tolist())
             self._fused = torch.compile(make_fused_step(c, self.offsets, self.adjacency, wall),
                                         dynamic=False, fullgraph=True)
+            lim = tuple((self._half - c.obstacle_radius).tolist())
+            self._fused_place = torch.compile(
+                make_fused_placement(c, self.offsets, lim, k_near=K_NEAR), dynamic=False, fullgraph=True)
 
     # ------------------------------------------------------------------ episode generation
     def _uniform(self, *shape: int) -> torch.Tensor:
@@ -205,8 +211,8 @@ class FlockingEnv:
         first = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
         return cand[torch.arange(n, device=self.device), first]
 
-    def _sample_obstacles(self, goal: torch.Tensor, k_near: int = 32, k_band: int = 96,
-                          k_spill: int = 128) -> torch.Tensor:
+    def _sample_obstacles(self, goal: torch.Tensor, k_near: int = K_NEAR, k_band: int = K_BAND,
+                          k_spill: int = K_SPILL) -> torch.Tensor:
         """(n, M, 2) obstacle centres, placed greedily from one candidate pool per world.
 
         The pool holds ``k_near`` candidates close to the start->goal segment (the first
@@ -221,21 +227,44 @@ class FlockingEnv:
         n, m = goal.shape[0], c.n_obstacles
         if m == 0:
             return torch.zeros(n, 0, 2, device=self.device)
+        draws = self._obstacle_draws(n, k_near + k_band, k_spill)
+        if self._fused_place is not None and n == self.num_envs:  # whole-batch resets only
+            placed, redo = self._fused_place(draws + self._segment(goal), goal)
+            if bool(redo.any()):  # some round found nothing that fits: the eager fallback
+                idx = redo.nonzero().squeeze(1)
+                placed[idx] = self._place_obstacles(
+                    self._candidates(tuple(d[idx] for d in draws), goal[idx], k_near), goal[idx], k_near)
+            return placed
+        return self._place_obstacles(self._candidates(draws, goal, k_near), goal, k_near)
+
+    def _obstacle_draws(self, n: int, k_pool: int, k_spill: int) -> tuple[torch.Tensor, ...]:
+        """The uniform [0, 1) draws of n worlds' candidate pools, in the generator's order:
+        (n, k_spill, 2) spill, then (n, k_pool, 2) for the uniform layout or two (n, k_pool)
+        (position along the segment, lateral offset) for the band."""
+        spill = self._uniform(n, k_spill, 2)
+        if self.config.obstacle_layout == "uniform":
+            return spill, self._uniform(n, k_pool, 2)
+        return spill, self._uniform(n, k_pool), self._uniform(n, k_pool)
+
+    def _segment(self, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Length (n, 1) and direction (n, 2) of each start->goal segment (the start is the origin)."""
+        length = goal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
+        return length, goal / length
+
+    def _candidates(self, draws: tuple[torch.Tensor, ...], goal: torch.Tensor, k_near: int) -> torch.Tensor:
+        """(n, K, 2) candidate pool from :meth:`_obstacle_draws` for goals (n, 2)."""
+        c = self.config
         lim = self._half - c.obstacle_radius
-        spill = (self._uniform(n, k_spill, 2) * 2 - 1) * lim
+        spill = (draws[0] * 2 - 1) * lim
         if c.obstacle_layout == "uniform":
-            cand = torch.cat([(self._uniform(n, k_near + k_band, 2) * 2 - 1) * lim, spill], dim=1)
-        else:
-            length = goal.norm(dim=-1, keepdim=True).clamp_min(1e-6)  # the start is the origin
-            u = goal / length  # (n, 2)
-            nrm = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
-            t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * self._uniform(
-                n, k_near + k_band)
-            lat = (self._uniform(n, k_near + k_band) * 2 - 1) * c.obstacle_band
-            lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
-            band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
-            cand = torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
-        return self._place_obstacles(cand, goal, k_near)
+            return torch.cat([(draws[1] * 2 - 1) * lim, spill], dim=1)
+        length, u = self._segment(goal)
+        nrm = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
+        t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * draws[1]
+        lat = (draws[2] * 2 - 1) * c.obstacle_band
+        lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
+        band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
+        return torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
 
     def _place_obstacles(self, cand: torch.Tensor, goal: torch.Tensor, k_near: int) -> torch.Tensor:
         """(n, M, 2) obstacles chosen greedily from candidates (n, K, 2) for goals (n, 2):

@@ -39,7 +39,7 @@ import torch
 
 from flockrl.config import FlockingConfig
 
-__all__ = ["FusedStep", "make_fused_step"]
+__all__ = ["FusedStep", "make_fused_placement", "make_fused_step"]
 
 
 class FusedStep(NamedTuple):
@@ -179,3 +179,79 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
         )
 
     return step
+
+
+def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tuple[float, float],
+                         k_near: int) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
+    """The greedy obstacle placement of :meth:`FlockingEnv._place_obstacles` as a pure function.
+
+    It takes the random draws of :meth:`FlockingEnv._obstacle_draws` (so a seed gives the
+    same draws in both paths), builds the candidate pool, and places the ``M`` obstacles
+    greedily, each on the first unused candidate that fits, with the candidates worlds-last
+    ``(K, n)`` so every round is one pass over the pool. Where some round finds no candidate
+    that fits, it cannot know the eager fallback's choice: such worlds are flagged, and the
+    caller places them again with the eager code.
+
+    Returns:
+        ``place(draws, goal) -> (obstacles (n, M, 2), redo (n,) bool)`` with ``draws`` the
+        tuple of :meth:`FlockingEnv._obstacle_draws`, for the band layout followed by the
+        segment length (n, 1) and direction (n, 2) (``torch.linalg.norm``'s rounding is its
+        own, so these come from the eager code), and ``goal`` (n, 2).
+    """
+    c = config
+    m = c.n_obstacles
+    ox, oy = offsets[:, 0].tolist(), offsets[:, 1].tolist()
+    lim_x, lim_y = lim  # largest |x|, |y| of an obstacle centre
+    clear2, sep2 = c.obstacle_slot_clearance ** 2, c.obstacle_min_separation ** 2
+    span = c.obstacle_band_end - c.obstacle_band_start
+    near_scale = c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
+
+    def nearest_slot_sq(qx: torch.Tensor, qy: torch.Tensor) -> torch.Tensor:
+        best = None
+        for sx, sy in zip(ox, oy, strict=True):  # unrolled at trace time: N slot offsets
+            d = (qx - sx) ** 2 + (qy - sy) ** 2
+            best = d if best is None else torch.minimum(best, d)
+        return best
+
+    def place(draws: tuple[torch.Tensor, ...], goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        spill = draws[0]  # (n, k_spill, 2) uniform in [0, 1)
+        spill_x, spill_y = (spill[..., 0] * 2 - 1) * lim_x, (spill[..., 1] * 2 - 1) * lim_y
+        if c.obstacle_layout == "uniform":
+            pool = draws[1]
+            pool_x, pool_y = (pool[..., 0] * 2 - 1) * lim_x, (pool[..., 1] * 2 - 1) * lim_y
+        else:
+            u01_t, u01_lat = draws[1], draws[2]  # (n, k_near + k_band)
+            length, u = draws[3], draws[4]  # the eager norm's rounding: computed outside
+            ux, uy = u[:, 0:1], u[:, 1:2]
+            t = c.obstacle_band_start + span * u01_t
+            lat = (u01_lat * 2 - 1) * c.obstacle_band
+            near = torch.arange(lat.shape[1], device=lat.device) < k_near
+            lat = torch.where(near, lat * near_scale, lat)
+            along = t * length
+            pool_x = (along * ux + lat * -uy).clamp(-lim_x, lim_x)
+            pool_y = (along * uy + lat * ux).clamp(-lim_y, lim_y)
+        cx = torch.cat([pool_x, spill_x], 1).t()  # (K, n)
+        cy = torch.cat([pool_y, spill_y], 1).t()
+        k_all = cx.shape[0]
+        gx, gy = goal[:, 0], goal[:, 1]
+        clear_sq = torch.minimum(nearest_slot_sq(cx, cy), nearest_slot_sq(cx - gx, cy - gy))
+        index = torch.arange(k_all, device=cx.device, dtype=cx.dtype)[:, None]
+        key = index + k_all * (clear_sq < clear2).float()  # (K, n): index + K * rules broken
+        redo = torch.zeros_like(gx, dtype=torch.bool)
+        xs, ys = [], []
+        for j in range(m):  # unrolled: M rounds
+            best = key[:k_near].amin(0) if j == 0 else key.amin(0)  # (n,)
+            redo = redo | (best >= k_all)
+            pick = torch.where(best < k_all, best, 0.0)
+            chosen = index == pick  # (K, n), one candidate per world
+            px = (cx * chosen).sum(0)  # exact: one non-zero term
+            py = (cy * chosen).sum(0)
+            xs.append(px)
+            ys.append(py)
+            key = key + k_all * chosen.float()  # used
+            if j + 1 < m:
+                d2 = (cx - px) ** 2 + (cy - py) ** 2
+                key = key + k_all * (d2 < sep2).float()
+        return torch.stack([torch.stack(xs, 1), torch.stack(ys, 1)], -1), redo
+
+    return place
