@@ -169,3 +169,13 @@ def test_a_kept_checkpoint_survives_the_next_save(tmp_path: Path, monkeypatch: p
     keep_copy(latest, kept)
     atomic_write_bytes(latest, b"episode 8")
     assert kept.read_bytes() == b"episode 4" and latest.read_bytes() == b"episode 8"
+
+
+def test_compile_env_is_for_the_flocking_world_only() -> None:
+    from flockrl.config import FlockingConfig
+    from flockrl.train import make_env, validate_train_config
+
+    with pytest.raises(ValueError, match="compile_env"):
+        validate_train_config(TrainConfig(compile_env=True, env="mpe2:simple_spread_v4"))
+    assert make_env(TrainConfig(compile_env=True, num_envs=2), FlockingConfig()).compiled
+    assert not make_env(TrainConfig(num_envs=2), FlockingConfig()).compiled

@@ -49,6 +49,9 @@ class TrainConfig:
     """Seed of networks, exploration, replay sampling and the worlds."""
     device: str = "cpu"
     """Torch device of everything ('cpu', 'cuda', 'cuda:1')."""
+    compile_env: bool = False
+    """Step the flocking worlds with the torch.compile'd kernel (FlockingEnv(compile=True):
+    same results up to float32 rounding, faster with many worlds, some seconds to compile)."""
 
     batch_size: int = 1024
     """Minibatch per agent and update."""
@@ -176,6 +179,8 @@ def validate_train_config(c: TrainConfig) -> None:
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
     need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
+    need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
+    need(not c.compile_env or c.env == "flocking", "compile_env", "applies to env='flocking' only")
 
 
 def learner_overrides(c: TrainConfig) -> dict[str, Any]:
@@ -219,7 +224,7 @@ def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
 def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
     """The batched env a run collects with (a FlockingEnv or a vectorised PettingZoo env)."""
     if cfg.env == "flocking":
-        return FlockingEnv(env_cfg, num_envs=cfg.num_envs, device=cfg.device)
+        return FlockingEnv(env_cfg, num_envs=cfg.num_envs, device=cfg.device, compile=cfg.compile_env)
     from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
 
     return PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), cfg.num_envs, cfg.device)

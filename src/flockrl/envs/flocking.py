@@ -87,6 +87,20 @@ def worlds_last(x: torch.Tensor) -> torch.Tensor:
 worlds_first = worlds_last
 
 
+def _compiled_call(fn: Any, *args: Any) -> Any:
+    """``fn(*args)`` for a ``torch.compile``d function; a failed compilation (the first call
+    compiles) is re-raised as a RuntimeError that says how to do without it."""
+    from torch._dynamo.exc import BackendCompilerFailed
+    from torch._inductor.exc import InductorError
+
+    try:
+        return fn(*args)
+    except (BackendCompilerFailed, InductorError) as e:
+        raise RuntimeError(f"FlockingEnv(compile=True): torch.compile failed ({type(e).__name__}); "
+                           "on CPU it needs a C++ compiler. Use compile=False for the eager "
+                           "step.") from e
+
+
 def _planar(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """(E, K, 2) -> two contiguous (K, E) coordinate arrays."""
     return x[..., 0].t().contiguous(), x[..., 1].t().contiguous()
@@ -164,7 +178,7 @@ class FlockingEnv:
         # the N-1 others of each agent, in increasing order (fixed observation order): the
         # off-diagonal entries of the row-major (N, N) grid
         self._others_flat = (~eye).flatten().nonzero().squeeze(1)  # (N (N - 1),)
-        self._wl_cache: dict[str, tuple[torch.Tensor, int, torch.Tensor]] = {}
+        self._wl_cache: dict[str, tuple[torch.Tensor, int, Any]] = {}
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(0)
 
@@ -229,7 +243,7 @@ class FlockingEnv:
             return torch.zeros(n, 0, 2, device=self.device)
         draws = self._obstacle_draws(n, k_near + k_band, k_spill)
         if self._fused_place is not None and n == self.num_envs:  # whole-batch resets only
-            placed, redo = self._fused_place(draws + self._segment(goal), goal)
+            placed, redo = _compiled_call(self._fused_place, draws + self._segment(goal), goal)
             if bool(redo.any()):  # some round found nothing that fits: the eager fallback
                 idx = redo.nonzero().squeeze(1)
                 placed[idx] = self._place_obstacles(
@@ -473,15 +487,8 @@ class FlockingEnv:
         px, py = self._wl("positions_planar", s.positions, _planar)  # the last step's own
         vx, vy = self._wl("velocities_planar", s.velocities, _planar)
         ax, ay = _planar(a)
-        try:
-            out = FusedStep(*self._fused(ax, ay, vx, vy, px, py, ox, oy, s.goal,
-                                         self._in_sep, self._in_obs, self._broken))
-        except Exception as e:  # noqa: BLE001 -- compilation: name the way out, keep the cause
-            if "BackendCompilerFailed" not in type(e).__name__ and "InductorError" not in type(e).__name__:
-                raise
-            raise RuntimeError(f"FlockingEnv(compile=True): torch.compile of the step failed "
-                               f"({type(e).__name__}); a C++ compiler is needed on CPU. "
-                               "Use compile=False for the eager step.") from e
+        out = FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
+                                        self._in_sep, self._in_obs, self._broken))
         s.positions = torch.stack([out.px, out.py], -1).transpose(0, 1).contiguous()
         s.velocities = torch.stack([out.vx, out.vy], -1).transpose(0, 1).contiguous()
         s.step = s.step + 1

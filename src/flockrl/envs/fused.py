@@ -207,10 +207,9 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
     near_scale = c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
 
     def nearest_slot_sq(qx: torch.Tensor, qy: torch.Tensor) -> torch.Tensor:
-        best = None
-        for sx, sy in zip(ox, oy, strict=True):  # unrolled at trace time: N slot offsets
-            d = (qx - sx) ** 2 + (qy - sy) ** 2
-            best = d if best is None else torch.minimum(best, d)
+        best = (qx - ox[0]) ** 2 + (qy - oy[0]) ** 2
+        for sx, sy in zip(ox[1:], oy[1:], strict=True):  # unrolled at trace time: the N slots
+            best = torch.minimum(best, (qx - sx) ** 2 + (qy - sy) ** 2)
         return best
 
     def place(draws: tuple[torch.Tensor, ...], goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
