@@ -43,7 +43,8 @@ def flockrl_batched(num_envs: int, steps: int, device: str, n_agents: int = 5,
     scale = max(1.0, 2.5 * ext / cfg.arena_height)
     cfg = cfg.replace(n_agents=n_agents, arena_width=cfg.arena_width * scale,
                       arena_height=cfg.arena_height * scale)
-    env = FlockingEnv(cfg, num_envs=num_envs, device=device, compile=compile)
+    # the keyword only when set, so the script also runs on revisions before it existed
+    env = FlockingEnv(cfg, num_envs=num_envs, device=device, **({"compile": True} if compile else {}))
     env.reset(seed=0)
     g = torch.Generator(device=device).manual_seed(0)
 

@@ -143,9 +143,14 @@ def table(results: dict[str, Any]) -> str:
     if mpe:
         lines.append(f"| flockrl 4096 worlds / MPE | {env.get('flockrl/num_envs=4096', 0) / mpe:,.0f}x |")
         lines.append(f"| flockrl 1 world / MPE | {env.get('flockrl/num_envs=1', 0) / mpe:.2f}x |")
+    compiled = env.get("flockrl-compiled/num_envs=4096")
+    if mpe and compiled:
+        lines.append(f"| flockrl compiled 4096 worlds / MPE | {compiled / mpe:,.0f}x |")
     for k, v in env.items():
         if k.startswith("vmas-flocking") and "flockrl/num_envs=4096" in env:
             lines.append(f"| flockrl / VMAS flocking at 4096 worlds | {env['flockrl/num_envs=4096'] / v:.1f}x |")
+            if compiled:
+                lines.append(f"| flockrl compiled / VMAS flocking at 4096 worlds | {compiled / v:.1f}x |")
     sh = upd["shapes"]
     precisions = upd.get("precisions", ["fp32"])
     for prec in precisions:
@@ -202,7 +207,7 @@ def main() -> None:
     if q:
         env_args = ["--num-envs", "1", "16", "--steps", "20", "--repeats", "1", "--no-peers", "--device", dev]
     else:
-        env_args += ["--repeats", "5"]
+        env_args += ["--repeats", "5", "--compile"]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     stem = out / f"{platform.node() or 'machine'}-{dev.replace(':', '')}-{results['date']}"
