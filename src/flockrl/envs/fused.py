@@ -1,6 +1,7 @@
-"""The arithmetic of one :class:`~flockrl.envs.FlockingEnv` step as a single fused kernel.
+"""The arithmetic of one :class:`~flockrl.envs.FlockingEnv` step, and its obstacle placement,
+as fused kernels.
 
-``FlockingEnv(..., compile=True)`` steps with the function built here, compiled once by
+``FlockingEnv(..., compile=True)`` steps with the functions built here, compiled once by
 ``torch.compile`` (inductor: generated C++ with OpenMP on CPU, Triton on CUDA). Eager PyTorch
 runs a step as about 70 separate ops, each a pass over memory; the compiled function does the
 same arithmetic in a few fused loops. It is a second implementation of the eager step in
@@ -24,10 +25,12 @@ The zone flags and episode sums it carries between steps have the eager step's l
 (worlds-last float flags, ``(4, N, E)`` parts, ``(3, E)`` events), so the two paths share
 :meth:`FlockingEnv.state_dict`, resets and checkpoints.
 
-Rounding: the compiler may contract ``a * b + c`` into one fused multiply-add, so a compiled
-step can differ from the eager one in the last bit of a float32 value; a zone test or an
-obstacle order can then flip where a distance is within about 1e-7 of its threshold or of
-another distance. Both paths are exact to the float64 reference away from such edges.
+Rounding: the generated code's vectorised ``sqrt``/``hypot`` and its order of summation can
+differ from the eager kernels in the last bit of a float32 value, so a zone test or an obstacle
+order can flip where a distance is within about 1e-7 of its threshold or of another distance.
+Both paths are exact to the float64 reference away from such edges. The placement compares
+the same float32 values as the eager code (inductor does not contract ``a * b + c`` into a
+fused multiply-add by default), and is tested to give the eager obstacles bit for bit.
 """
 
 from __future__ import annotations
