@@ -228,24 +228,24 @@ def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple
     FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8),
 ], ids=["band", "uniform", "crowded"])
 def test_compiled_placement_gives_the_eager_obstacles(cfg: FlockingConfig) -> None:
-    """The fused placement draws the same numbers and places the same obstacles, bit for bit.
-    Worlds where some obstacle finds no candidate that fits go to the eager fallback (a few
-    percent at the paper's settings, most of them in the crowded arena)."""
+    """The fused placement draws the same numbers and places the same obstacles, bit for bit,
+    also where no candidate fits and the least violating one is taken (a few percent of the
+    worlds at the paper's settings, most of them in the crowded arena)."""
     eager, fused = FlockingEnv(cfg, num_envs=256), FlockingEnv(cfg, num_envs=256, compile=True)
-    redone = 0
-    place = fused._fused_place
+    fallbacks = 0
+    least_violating = eager._least_violating
 
-    def counting(draws, goal):
-        nonlocal redone
-        placed, redo = place(draws, goal)
-        redone += int(redo.sum())
-        return placed, redo
+    def counting(*args):
+        nonlocal fallbacks
+        pick = least_violating(*args)
+        fallbacks += int(pick.numel())
+        return pick
 
-    fused._fused_place = counting
+    eager._least_violating = counting
     for seed in range(3):
         eager.reset(seed=seed)
         fused.reset(seed=seed)
         assert torch.equal(eager.state.obstacles, fused.state.obstacles)
         assert torch.equal(eager.state.goal, fused.state.goal)
     if cfg.n_obstacles == 14:
-        assert redone > 0.2 * 3 * 256  # the fallback path was taken, and matched
+        assert fallbacks > 0.2 * 3 * 256  # the fallback was needed, and matched

@@ -243,12 +243,7 @@ class FlockingEnv:
             return torch.zeros(n, 0, 2, device=self.device)
         draws = self._obstacle_draws(n, k_near + k_band, k_spill)
         if self._fused_place is not None and n == self.num_envs:  # whole-batch resets only
-            placed, redo = _compiled_call(self._fused_place, draws + self._segment(goal), goal)
-            if bool(redo.any()):  # some round found nothing that fits: the eager fallback
-                idx = redo.nonzero().squeeze(1)
-                placed[idx] = self._place_obstacles(
-                    self._candidates(tuple(d[idx] for d in draws), goal[idx], k_near), goal[idx], k_near)
-            return placed
+            return _compiled_call(self._fused_place, draws + self._segment(goal), goal)
         return self._place_obstacles(self._candidates(draws, goal, k_near), goal, k_near)
 
     def _obstacle_draws(self, n: int, k_pool: int, k_spill: int) -> tuple[torch.Tensor, ...]:

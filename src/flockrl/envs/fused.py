@@ -35,6 +35,7 @@ fused multiply-add by default), and is tested to give the eager obstacles bit fo
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -43,6 +44,9 @@ import torch
 from flockrl.config import FlockingConfig
 
 __all__ = ["FusedStep", "make_fused_placement", "make_fused_step"]
+
+_BIG = 1e6
+"""The deficit of a candidate that may not be taken (FlockingEnv._least_violating's ``big``)."""
 
 
 class FusedStep(NamedTuple):
@@ -185,18 +189,20 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
 
 
 def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tuple[float, float],
-                         k_near: int) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
+                         k_near: int) -> Callable[..., torch.Tensor]:
     """The greedy obstacle placement of :meth:`FlockingEnv._place_obstacles` as a pure function.
 
     It takes the random draws of :meth:`FlockingEnv._obstacle_draws` (so a seed gives the
     same draws in both paths), builds the candidate pool, and places the ``M`` obstacles
     greedily, each on the first unused candidate that fits, with the candidates worlds-last
-    ``(K, n)`` so every round is one pass over the pool. Where some round finds no candidate
-    that fits, it cannot know the eager fallback's choice: such worlds are flagged, and the
-    caller places them again with the eager code.
+    ``(K, n)`` so every round is one pass over the pool. Where no candidate fits, it takes
+    the eager code's fallback, the candidate with the smallest total violation
+    (:meth:`FlockingEnv._least_violating`), computed in every round from a running minimum
+    of the distances to the obstacles placed so far (the same float32 values as the eager
+    code's minimum over them).
 
     Returns:
-        ``place(draws, goal) -> (obstacles (n, M, 2), redo (n,) bool)`` with ``draws`` the
+        ``place(draws, goal) -> obstacles (n, M, 2)`` with ``draws`` the
         tuple of :meth:`FlockingEnv._obstacle_draws`, for the band layout followed by the
         segment length (n, 1) and direction (n, 2) (``torch.linalg.norm``'s rounding is its
         own, so these come from the eager code), and ``goal`` (n, 2).
@@ -237,14 +243,21 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
         k_all = cx.shape[0]
         gx, gy = goal[:, 0], goal[:, 1]
         clear_sq = torch.minimum(nearest_slot_sq(cx, cy), nearest_slot_sq(cx - gx, cy - gy))
+        base = (clear2 - clear_sq).clamp_min(0.0)  # clearance deficit, squared units
         index = torch.arange(k_all, device=cx.device, dtype=cx.dtype)[:, None]
-        key = index + k_all * (clear_sq < clear2).float()  # (K, n): index + K * rules broken
-        redo = torch.zeros_like(gx, dtype=torch.bool)
+        key = index + k_all * (base > 0).float()  # (K, n): index + K * rules broken
+        near_sq = torch.full_like(cx, math.inf)  # squared distance to the nearest placed one
         xs, ys = [], []
         for j in range(m):  # unrolled: M rounds
             best = key[:k_near].amin(0) if j == 0 else key.amin(0)  # (n,)
-            redo = redo | (best >= k_all)
-            pick = torch.where(best < k_all, best, 0.0)
+            # nothing fits: the least violating candidate, as FlockingEnv._least_violating
+            if j == 0:
+                deficit = torch.where(index < k_near, base, _BIG)
+            else:
+                deficit = base + (sep2 - near_sq).clamp_min(0.0)
+                deficit = torch.where(near_sq == 0, _BIG, deficit)
+            fallback = (deficit + k_all).argmin(0).to(cx.dtype)
+            pick = torch.where(best < k_all, best, fallback)
             chosen = index == pick  # (K, n), one candidate per world
             px = (cx * chosen).sum(0)  # exact: one non-zero term
             py = (cy * chosen).sum(0)
@@ -254,6 +267,7 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
             if j + 1 < m:
                 d2 = (cx - px) ** 2 + (cy - py) ** 2
                 key = key + k_all * (d2 < sep2).float()
-        return torch.stack([torch.stack(xs, 1), torch.stack(ys, 1)], -1), redo
+                near_sq = torch.minimum(near_sq, d2)
+        return torch.stack([torch.stack(xs, 1), torch.stack(ys, 1)], -1)
 
     return place
