@@ -221,7 +221,7 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
             best = torch.minimum(best, (qx - sx) ** 2 + (qy - sy) ** 2)
         return best
 
-    def place(draws: tuple[torch.Tensor, ...], goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def place(draws: tuple[torch.Tensor, ...], goal: torch.Tensor) -> torch.Tensor:
         spill = draws[0]  # (n, k_spill, 2) uniform in [0, 1)
         spill_x, spill_y = (spill[..., 0] * 2 - 1) * lim_x, (spill[..., 1] * 2 - 1) * lim_y
         if c.obstacle_layout == "uniform":
