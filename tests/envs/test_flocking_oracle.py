@@ -7,6 +7,7 @@ comparisons on a step where some distance lies within ``AMBIGUOUS`` of a zone's 
 obstacles are that close to equally near one agent (their order is then a matter of rounding).
 """
 
+import math
 import shutil
 
 import numpy as np
@@ -219,6 +220,22 @@ def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple
     for w in range(6):
         want = oracle_place(cand[w].numpy(), goal[w].numpy(), env.offsets.numpy(), cfg, 8)
         np.testing.assert_allclose(got[w], want, atol=1e-6)
+
+
+@needs_compiler
+def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
+    env = FlockingEnv(FlockingConfig(), num_envs=3, compile=True)
+    env.reset(seed=0)
+    env.step(torch.full((3, 5, 2), 0.5))
+    before, flags = env.state.clone(), env._in_sep.clone()
+    for value in (math.nan, math.inf):
+        bad = torch.zeros(3, 5, 2)
+        bad[1, 2, 0] = value
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.step(bad)
+        for name in ("positions", "velocities", "obstacles", "goal", "step"):
+            assert torch.equal(getattr(env.state, name), getattr(before, name)), name
+        assert torch.equal(env._in_sep, flags)
 
 
 @needs_compiler

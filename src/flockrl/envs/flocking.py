@@ -422,14 +422,18 @@ class FlockingEnv:
         """(E, N, 2) each agent's target position."""
         return self.state.goal[:, None] + self.offsets
 
-    def _check_actions(self, actions: Any) -> torch.Tensor:
-        """Validated float32 actions (E, N, 2), not yet clipped."""
+    def _as_actions(self, actions: Any) -> torch.Tensor:
+        """Float32 actions (E, N, 2) of the right shape, not yet checked for finiteness."""
         a = torch.as_tensor(actions, device=self.device)
         want = (self.num_envs, self.n_agents, self.act_dim)
         if tuple(a.shape) != want:
             raise ValueError(f"actions must have shape (num_envs, n_agents, 2) = {want}, "
                              f"got {tuple(a.shape)}")
-        a = a.float()
+        return a.float()
+
+    def _check_actions(self, actions: Any) -> torch.Tensor:
+        """Validated float32 actions (E, N, 2), not yet clipped."""
+        a = self._as_actions(actions)
         if not bool(torch.isfinite(a).all()):
             raise ValueError("actions contain NaN or inf")
         return a
@@ -448,20 +452,26 @@ class FlockingEnv:
 
     def step(self, actions: Any) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
         """Advance every world one step. See the class docstring for shapes."""
-        a = self._check_actions(actions)  # (E, N, 2)
         if self._fused is not None:
-            obs, rewards, parts, parts_wl, events, all_in, slot_dist = self._fused_step(a)
-        else:
-            obs, rewards, parts, parts_wl, events, all_in, slot_dist = self._eager_step(a)
+            return self._fused_step(self._as_actions(actions))
+        a = self._check_actions(actions)  # (E, N, 2)
+        obs, rewards, parts, parts_wl, events, all_in, slot_dist = self._eager_step(a)
         c, s = self.config, self.state
         self._ep_parts += parts_wl
         self._ep_events += torch.stack([events["collisions"], events["obstacle_hits"],
                                         events["lost_links"]])
         terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
         truncated = (s.step >= c.max_steps) & ~terminated
+        return self._finish(obs, rewards, terminated, truncated, parts, events, slot_dist,
+                            bool((terminated | truncated).any()))
+
+    def _finish(self, obs: torch.Tensor, rewards: torch.Tensor, terminated: torch.Tensor,
+                truncated: torch.Tensor, parts: torch.Tensor, events: dict[str, torch.Tensor],
+                slot_dist: torch.Tensor, any_done: bool) -> tuple[Any, ...]:
+        """The step's info, and the reset of the worlds whose episode ended."""
+        s = self.state
         info: dict[str, Any] = {"reward_parts": parts, "events": events, "final_obs": obs}
-        done = terminated | truncated
-        if bool(done.any()):
+        if any_done:
             # totals of the finished episodes, read before their worlds are reset
             info["episode"] = {
                 "reward_parts": self._ep_parts.permute(2, 1, 0).contiguous(),
@@ -472,28 +482,33 @@ class FlockingEnv:
                 "final_slot_distance": slot_dist,
                 "length": s.step.clone(),
             }
-            obs = self._reset_done(done, obs)
+            obs = self._reset_done(terminated | truncated, obs)
         return obs, rewards, terminated, truncated, info
 
     def _fused_step(self, a: torch.Tensor) -> tuple[Any, ...]:
-        """The step's arithmetic in the compiled kernel; returns what :meth:`step` reads."""
+        """:meth:`step` with the compiled kernel: every tensor op of the step is in it, the
+        finite-actions check and the "did an episode end" flag come back in one sync."""
         s = self.state
         ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)  # (M, E) each, cached
         px, py = self._wl("positions_planar", s.positions, _planar)  # the last step's own
         vx, vy = self._wl("velocities_planar", s.velocities, _planar)
         ax, ay = _planar(a)
         out = FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
-                                        self._in_sep, self._in_obs, self._broken))
-        s.positions = torch.stack([out.px, out.py], -1).transpose(0, 1).contiguous()
-        s.velocities = torch.stack([out.vx, out.vy], -1).transpose(0, 1).contiguous()
-        s.step = s.step + 1
+                                        self._in_sep, self._in_obs, self._broken,
+                                        self._ep_parts, self._ep_events, s.step))
+        bad, any_done = out.status.tolist()
+        if bad:  # nothing was committed
+            raise ValueError("actions contain NaN or inf")
+        s.positions, s.velocities, s.step = out.positions, out.velocities, out.step
         self._wl_cache["positions_planar"] = (s.positions, s.positions._version, (out.px, out.py))
         self._wl_cache["velocities_planar"] = (s.velocities, s.velocities._version, (out.vx, out.vy))
         self._in_sep, self._in_obs, self._broken = out.in_sep, out.in_obs, out.broken
+        self._ep_parts, self._ep_events = out.ep_parts, out.ep_events
         ev = out.events
         events = {"collisions": ev[0], "obstacle_hits": ev[1], "lost_links": ev[2],
                   "agents_in_slot": ev[3]}
-        return out.obs, out.rewards, out.parts, out.parts_wl, events, out.all_in, out.slot_dist_mean
+        return self._finish(out.obs, out.rewards, out.terminated, out.truncated, out.parts, events,
+                            out.slot_dist_mean, bool(any_done))
 
     def _eager_step(self, actions: torch.Tensor) -> tuple[Any, ...]:
         """The step's arithmetic as eager ops, worlds-last; returns what :meth:`step` reads."""

@@ -52,18 +52,23 @@ _BIG = 1e6
 class FusedStep(NamedTuple):
     """Outputs of one fused step (E worlds, N agents, M obstacles).
 
-    px, py, vx, vy: (N, E) the new positions and velocities, per coordinate; obs: (E, N, obs_dim); rewards: (E, N);
+    px, py, vx, vy: (N, E) the new positions and velocities, per coordinate; positions,
+    velocities: the same, (E, N, 2); step: (E,) long steps taken this episode; obs: (E, N, obs_dim); rewards: (E, N);
     parts: (E, N, 4) weighted reward parts; parts_wl: (4, N, E) the same, worlds-last;
     in_sep (N, N, E), in_obs (N, M, E), broken (N, N, E): float 0/1 zone flags;
     events: (4, E) long: collisions, obstacle hits, lost links (entries this step) and
-    agents in their slot; all_in: (E,) bool every agent in its slot; slot_dist_mean: (E,)
-    mean distance to the own slot.
+    agents in their slot; ep_parts (4, N, E), ep_events (3, E) long: the episode sums with
+    this step; terminated, truncated: (E,) bool; slot_dist_mean: (E,) mean distance to the own
+    slot; status: (2,) long, [some action was not finite, some episode ended].
     """
 
     px: torch.Tensor
     py: torch.Tensor
     vx: torch.Tensor
     vy: torch.Tensor
+    positions: torch.Tensor
+    velocities: torch.Tensor
+    step: torch.Tensor
     obs: torch.Tensor
     rewards: torch.Tensor
     parts: torch.Tensor
@@ -72,8 +77,12 @@ class FusedStep(NamedTuple):
     in_obs: torch.Tensor
     broken: torch.Tensor
     events: torch.Tensor
-    all_in: torch.Tensor
+    ep_parts: torch.Tensor
+    ep_events: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
     slot_dist_mean: torch.Tensor
+    status: torch.Tensor
 
 
 def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: torch.Tensor,
@@ -87,10 +96,11 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
 
     Returns:
         ``step(ax, ay, vx, vy, px, py, obstacles_x, obstacles_y, goal, in_sep, in_obs,
-        broken) -> tuple`` in the field order of :class:`FusedStep`, with actions,
-        velocities and positions (N, E) and obstacle centres (M, E) per coordinate,
-        goal (E, 2) and the previous step's flags. Actions must be finite; they are clipped
-        here.
+        broken, ep_parts, ep_events, step) -> tuple`` in the field order of
+        :class:`FusedStep`, with actions, velocities and positions (N, E) and obstacle
+        centres (M, E) per coordinate, goal (E, 2), the previous step's flags, the episode
+        sums so far and the step counter. Actions are clipped here; whether they were finite
+        comes back in ``status`` (the caller must not keep the outputs otherwise).
     """
     c = config
     n, m = c.n_agents, c.n_obstacles
@@ -111,7 +121,9 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
     def step(ax: torch.Tensor, ay: torch.Tensor, vx: torch.Tensor, vy: torch.Tensor,
              px: torch.Tensor, py: torch.Tensor, obstacles_x: torch.Tensor,
              obstacles_y: torch.Tensor, goal: torch.Tensor, in_sep_before: torch.Tensor,
-             in_obs_before: torch.Tensor, broken_before: torch.Tensor) -> tuple[Any, ...]:
+             in_obs_before: torch.Tensor, broken_before: torch.Tensor, ep_parts: torch.Tensor,
+             ep_events: torch.Tensor, steps: torch.Tensor) -> tuple[Any, ...]:
+        finite = torch.isfinite(ax).all() & torch.isfinite(ay).all()
         # dynamics, (N, E) per coordinate
         vx = vx * damp + ax.clamp(-1.0, 1.0) * push
         vy = vy * damp + ay.clamp(-1.0, 1.0) * push
@@ -171,8 +183,16 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
             cols_y.append((pick * oy_[:, None]).sum(2))
         obs = torch.stack([torch.cat(cols_x, 1), torch.cat(cols_y, 1)], -1)  # (N, D/2, E, 2)
         obs = obs.permute(2, 0, 1, 3).reshape(px.shape[1], n, -1)
+        all_in = in_slot.all(0)
+        terminated = all_in if c.terminate_on_success else torch.zeros_like(all_in)
+        steps = steps + 1
+        truncated = (steps >= c.max_steps) & ~terminated
+        status = torch.stack([~finite, (terminated | truncated).any()]).long()
         return (
             px, py, vx, vy,
+            torch.stack([px, py], -1).transpose(0, 1).contiguous(),
+            torch.stack([vx, vy], -1).transpose(0, 1).contiguous(),
+            steps,
             obs,
             parts.sum(0).t().contiguous(),
             parts.permute(2, 1, 0).contiguous(),
@@ -181,8 +201,12 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
             in_obs.contiguous(),
             broken.contiguous(),
             events,
-            in_slot.all(0),
+            (ep_parts + parts).contiguous(),
+            ep_events + events[:3],
+            terminated,
+            truncated,
             slot_dist.mean(0),
+            status,
         )
 
     return step
