@@ -128,15 +128,17 @@ class FlockingEnv:
         config: the world's constants.
         num_envs: number E of independent worlds.
         device: torch device of every tensor.
+        compile: step with the compiled kernels of :mod:`flockrl.envs.fused` (see below).
 
     ``reset(seed) -> obs`` and ``step(actions) -> (obs, rewards, terminated, truncated, info)``
     with obs (E, N, obs_dim), actions (E, N, 2), rewards (E, N), terminated/truncated (E,).
     A world whose episode ends is reset inside the same step: ``obs`` is then its new first
     observation and ``info["final_obs"]`` (E, N, obs_dim) holds the last one of the ended episode.
-    With ``compile=True`` the step's arithmetic runs as one ``torch.compile``d kernel
-    (:mod:`flockrl.envs.fused`; it needs a C++ compiler on CPU, and the first step compiles
-    for some seconds): the same results up to float32 rounding, several times faster at
-    thousands of worlds.
+    With ``compile=True`` the step runs as one ``torch.compile``d kernel and whole-batch
+    resets place obstacles with another (:mod:`flockrl.envs.fused`; a C++ compiler is needed
+    on CPU, and the first step and reset compile for some seconds): the same results up to
+    float32 rounding (the obstacles bit for bit), 1.7x the eager speed at 4096 worlds on the
+    2-core development CPU, no faster at around 100 worlds.
     ``info["reward_parts"]`` (E, N, 4): weighted goal, comm, obstacle, separation terms;
     ``info["events"]``: dict of (E,) long counts this step (entries into critical zones,
     links breaking, agents in their slot); ``info["episode"]``, present only on steps where
