@@ -179,3 +179,21 @@ def test_compile_env_is_for_the_flocking_world_only() -> None:
         validate_train_config(TrainConfig(compile_env=True, env="mpe2:simple_spread_v4"))
     assert make_env(TrainConfig(compile_env=True, num_envs=2), FlockingConfig()).compiled
     assert not make_env(TrainConfig(num_envs=2), FlockingConfig()).compiled
+
+
+@pytest.mark.skipif(not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")),
+                    reason="compile_env needs a C++ compiler for torch.compile on CPU")
+def test_training_with_the_compiled_env_logs_what_the_eager_one_does(tmp_path: Path) -> None:
+    """Before learning starts the actions are the same random draws, so the episodes logged
+    with the compiled env match the eager ones up to float32 rounding; after it, the run goes
+    on and logs every episode once."""
+    runs = {}
+    for compiled in (False, True):
+        cfg, env = _cfg(compile_env=compiled)
+        train(cfg, env, tmp_path / str(compiled))
+        runs[compiled] = _rows(tmp_path / str(compiled) / "metrics.csv")
+    assert [int(r["episode"]) for r in runs[True]] == list(range(1, 25))
+    warmup = TINY["learning_starts"] // (TINY["num_envs"] * TINY_ENV["max_steps"]) * TINY["num_envs"]
+    for eager, fused in zip(runs[False][:warmup], runs[True][:warmup], strict=True):
+        for col in ("reward_total", "reward_goal", "collisions", "obstacle_hits", "lost_links"):
+            assert float(fused[col]) == pytest.approx(float(eager[col]), rel=1e-4, abs=1e-3), col
