@@ -181,8 +181,7 @@ def test_compile_env_is_for_the_flocking_world_only() -> None:
     assert not make_env(TrainConfig(num_envs=2), FlockingConfig()).compiled
 
 
-@pytest.mark.skipif(not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")),
-                    reason="compile_env needs a C++ compiler for torch.compile on CPU")
+@pytest.mark.needs_compiler
 def test_training_with_the_compiled_env_logs_what_the_eager_one_does(tmp_path: Path) -> None:
     """Before learning starts the actions are the same random draws, so the episodes logged
     with the compiled env match the eager ones up to float32 rounding; after it, the run goes

@@ -8,7 +8,6 @@ obstacles are that close to equally near one agent (their order is then a matter
 """
 
 import math
-import shutil
 
 import numpy as np
 import pytest
@@ -18,11 +17,6 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 
 AMBIGUOUS = 1e-4
-
-
-needs_compiler = pytest.mark.skipif(
-    not any(shutil.which(cc) for cc in ("c++", "g++", "clang++")),
-    reason="FlockingEnv(compile=True) needs a C++ compiler for torch.compile on CPU")
 
 
 def oracle_step(env: FlockingEnv, state, actions: np.ndarray, prev: list[dict]) -> list[dict]:
@@ -118,7 +112,7 @@ def oracle_flags(env: FlockingEnv) -> list[dict]:
     FlockingConfig(penalty="linear", n_agents=9, n_obstacles=6, arena_width=7.0, arena_height=4.0),
     FlockingConfig(n_agents=2, n_obstacles=1, max_steps=7),
 ], ids=["paper", "linear-N9", "N2-short"])
-@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=needs_compiler)],
+@pytest.mark.parametrize("compiled", [False, pytest.param(True, marks=pytest.mark.needs_compiler)],
                          ids=["eager", "compiled"])
 def test_env_matches_oracle_over_random_rollouts(cfg: FlockingConfig, compiled: bool) -> None:
     env = FlockingEnv(cfg, num_envs=12, compile=compiled)
@@ -168,7 +162,7 @@ def test_observed_obstacle_order_breaks_ties_by_index() -> None:
     assert rank.view(-1).tolist() == [2, 1, 3, 0]
 
 
-@needs_compiler
+@pytest.mark.needs_compiler
 def test_compiled_step_breaks_obstacle_ties_by_index() -> None:
     """The fused kernel orders obstacles like the eager step, ties included."""
     env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=4), num_envs=2, compile=True)
@@ -222,7 +216,7 @@ def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple
         np.testing.assert_allclose(got[w], want, atol=1e-6)
 
 
-@needs_compiler
+@pytest.mark.needs_compiler
 def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
     env = FlockingEnv(FlockingConfig(), num_envs=3, compile=True)
     env.reset(seed=0)
@@ -238,7 +232,7 @@ def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
         assert torch.equal(env._in_sep, flags)
 
 
-@needs_compiler
+@pytest.mark.needs_compiler
 @pytest.mark.parametrize("cfg", [
     FlockingConfig(),
     FlockingConfig(obstacle_layout="uniform"),

@@ -23,7 +23,7 @@ from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
-from flockrl.envs.fused import FusedStep
+from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep
 
 PARTS = ("goal", "comm", "obstacle", "separation")
 """Order of the reward parts in ``info["reward_parts"]``."""
@@ -197,12 +197,9 @@ class FlockingEnv:
         if compile:
             from flockrl.envs.fused import make_fused_placement, make_fused_step
 
-            wall = tuple(self._wall.tolist())
-            self._fused = torch.compile(make_fused_step(c, self.offsets, self.adjacency, wall),
-                                        dynamic=False, fullgraph=True)
-            lim = tuple((self._half - c.obstacle_radius).tolist())
-            self._fused_place = torch.compile(
-                make_fused_placement(c, self.offsets, lim, k_near=K_NEAR), dynamic=False, fullgraph=True)
+            self._fused = torch.compile(make_fused_step(self), dynamic=False, fullgraph=True)
+            self._fused_place = torch.compile(make_fused_placement(self, k_near=K_NEAR),
+                                              dynamic=False, fullgraph=True)
 
     # ------------------------------------------------------------------ episode generation
     def _uniform(self, *shape: int) -> torch.Tensor:
@@ -337,14 +334,13 @@ class FlockingEnv:
         cx, cy, base: (w, K); placed: (w, j, 2) obstacles placed so far; only the first
         ``k_pool`` candidates are eligible.
         """
-        big = 1e6
         deficit = base.clone()
-        deficit[:, k_pool:] = big
+        deficit[:, k_pool:] = NOT_ELIGIBLE
         if placed.shape[1]:
             near_sq = ((cx[:, None] - placed[..., 0:1]).square_()
                        + (cy[:, None] - placed[..., 1:2]).square_()).amin(1)  # (w, K)
             deficit += (self.config.obstacle_min_separation ** 2 - near_sq).clamp_min_(0)
-            deficit[near_sq == 0] = big  # a placed obstacle's own candidate
+            deficit[near_sq == 0] = NOT_ELIGIBLE  # a placed obstacle's own candidate
         return (deficit + base.shape[1]).argmin(1)  # the pool size added, as ties round
 
     def _new_state(self, n: int) -> WorldState:

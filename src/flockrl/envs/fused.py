@@ -37,24 +37,26 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 
-from flockrl.config import FlockingConfig
+if TYPE_CHECKING:
+    from flockrl.envs.flocking import FlockingEnv
 
-__all__ = ["FusedStep", "make_fused_placement", "make_fused_step"]
+__all__ = ["NOT_ELIGIBLE", "FusedStep", "make_fused_placement", "make_fused_step"]
 
-_BIG = 1e6
-"""The deficit of a candidate that may not be taken (FlockingEnv._least_violating's ``big``)."""
+NOT_ELIGIBLE = 1e6
+"""The deficit given to a candidate that may not be taken in the least-violating fallback
+(eager: ``FlockingEnv._least_violating``; fused: :func:`make_fused_placement`)."""
 
 
 class FusedStep(NamedTuple):
     """Outputs of one fused step (E worlds, N agents, M obstacles).
 
     px, py, vx, vy: (N, E) the new positions and velocities, per coordinate; positions,
-    velocities: the same, (E, N, 2); step: (E,) long steps taken this episode; obs: (E, N, obs_dim); rewards: (E, N);
-    parts: (E, N, 4) weighted reward parts; parts_wl: (4, N, E) the same, worlds-last;
+    velocities: the same, (E, N, 2); step: (E,) long steps taken this episode;
+    obs: (E, N, obs_dim); rewards: (E, N); parts: (E, N, 4) weighted reward parts;
     in_sep (N, N, E), in_obs (N, M, E), broken (N, N, E): float 0/1 zone flags;
     events: (4, E) long: collisions, obstacle hits, lost links (entries this step) and
     agents in their slot; ep_parts (4, N, E), ep_events (3, E) long: the episode sums with
@@ -72,7 +74,6 @@ class FusedStep(NamedTuple):
     obs: torch.Tensor
     rewards: torch.Tensor
     parts: torch.Tensor
-    parts_wl: torch.Tensor
     in_sep: torch.Tensor
     in_obs: torch.Tensor
     broken: torch.Tensor
@@ -85,14 +86,12 @@ class FusedStep(NamedTuple):
     status: torch.Tensor
 
 
-def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: torch.Tensor,
-                    wall: tuple[float, float]) -> Callable[..., tuple[torch.Tensor, ...]]:
-    """The step arithmetic of ``config`` as a pure function (not yet compiled).
+def make_fused_step(env: FlockingEnv) -> Callable[..., tuple[torch.Tensor, ...]]:
+    """The step arithmetic of ``env`` as a pure function (not yet compiled).
 
-    Args:
-        config: the world's constants (captured as Python numbers).
-        offsets: (N, 2) formation slot offsets; adjacency: (N, N) bool formation links.
-        wall: largest |x| and |y| of an agent centre.
+    Its constants and masks are the env's own (read once here; the function keeps no
+    reference to the env): the config as Python numbers, the slot offsets, the worlds-last
+    off-diagonal, formation-link and upper-triangle masks, the others' order and the wall.
 
     Returns:
         ``step(ax, ay, vx, vy, px, py, obstacles_x, obstacles_y, goal, in_sep, in_obs,
@@ -102,18 +101,16 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
         sums so far and the step counter. Actions are clipped here; whether they were finite
         comes back in ``status`` (the caller must not keep the outputs otherwise).
     """
-    c = config
+    c = env.config
     n, m = c.n_agents, c.n_obstacles
-    dev = offsets.device
-    off_x, off_y = offsets[:, 0:1].clone(), offsets[:, 1:2].clone()  # (N, 1)
-    eye = torch.eye(n, dtype=torch.bool, device=dev)
-    off_diag = (~eye).float()[:, :, None]  # (N, N, 1)
-    links = adjacency.float()[:, :, None]
-    upper = torch.ones(n, n, device=dev).triu_(1)[:, :, None]  # each pair counted once
-    others = (~eye).flatten().nonzero().squeeze(1)  # (N (N - 1),) the others, in index order
+    dev = env.device
+    off_x, off_y = env.offsets[:, 0:1].clone(), env.offsets[:, 1:2].clone()  # (N, 1)
+    off_diag, links = env._off_diag_wl, env._adjacency_wl  # (N, N, 1) float masks
+    upper = env._triu_wl  # each pair counted once
+    others = env._others_flat  # (N (N - 1),) the others, in index order
     below = torch.ones(m, m, device=dev).tril_(-1)[:, :, None]  # [k, l] = 1 if l < k
     slots = torch.arange(m, device=dev, dtype=torch.float32)[None, :, None, None]
-    wall_x, wall_y = wall
+    wall_x, wall_y = env._wall.tolist()
     damp, push = 1.0 - c.damping, c.force_scale * c.dt
     sep2, obs2, comm2 = c.separation_zone ** 2, c.obstacle_zone ** 2, c.comm_range ** 2
     weights = (c.w_goal, c.w_comm, c.w_obstacle, c.w_separation)
@@ -196,8 +193,7 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
             obs,
             parts.sum(0).t().contiguous(),
             parts.permute(2, 1, 0).contiguous(),
-            parts.contiguous(),  # carried to the next step: keep them contiguous, worlds-last
-            in_sep.contiguous(),
+            in_sep.contiguous(),  # carried to the next step: keep them contiguous, worlds-last
             in_obs.contiguous(),
             broken.contiguous(),
             events,
@@ -212,9 +208,9 @@ def make_fused_step(config: FlockingConfig, offsets: torch.Tensor, adjacency: to
     return step
 
 
-def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tuple[float, float],
-                         k_near: int) -> Callable[..., torch.Tensor]:
-    """The greedy obstacle placement of :meth:`FlockingEnv._place_obstacles` as a pure function.
+def make_fused_placement(env: FlockingEnv, k_near: int) -> Callable[..., torch.Tensor]:
+    """The greedy obstacle placement of :meth:`FlockingEnv._place_obstacles` as a pure function
+    (the env's constants read once, as in :func:`make_fused_step`).
 
     It takes the random draws of :meth:`FlockingEnv._obstacle_draws` (so a seed gives the
     same draws in both paths), builds the candidate pool, and places the ``M`` obstacles
@@ -231,10 +227,10 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
         segment length (n, 1) and direction (n, 2) (``torch.linalg.norm``'s rounding is its
         own, so these come from the eager code), and ``goal`` (n, 2).
     """
-    c = config
+    c = env.config
     m = c.n_obstacles
-    ox, oy = offsets[:, 0].tolist(), offsets[:, 1].tolist()
-    lim_x, lim_y = lim  # largest |x|, |y| of an obstacle centre
+    ox, oy = env.offsets[:, 0].tolist(), env.offsets[:, 1].tolist()
+    lim_x, lim_y = (env._half - c.obstacle_radius).tolist()  # largest |x|, |y| of an obstacle centre
     clear2, sep2 = c.obstacle_slot_clearance ** 2, c.obstacle_min_separation ** 2
     span = c.obstacle_band_end - c.obstacle_band_start
     near_scale = c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
@@ -276,10 +272,10 @@ def make_fused_placement(config: FlockingConfig, offsets: torch.Tensor, lim: tup
             best = key[:k_near].amin(0) if j == 0 else key.amin(0)  # (n,)
             # nothing fits: the least violating candidate, as FlockingEnv._least_violating
             if j == 0:
-                deficit = torch.where(index < k_near, base, _BIG)
+                deficit = torch.where(index < k_near, base, NOT_ELIGIBLE)
             else:
                 deficit = base + (sep2 - near_sq).clamp_min(0.0)
-                deficit = torch.where(near_sq == 0, _BIG, deficit)
+                deficit = torch.where(near_sq == 0, NOT_ELIGIBLE, deficit)
             fallback = (deficit + k_all).argmin(0).to(cx.dtype)
             pick = torch.where(best < k_all, best, fallback)
             chosen = index == pick  # (K, n), one candidate per world
