@@ -189,7 +189,6 @@ class FlockingEnv:
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.act_dim,), dtype=np.float32)
         if not isinstance(compile, bool):
             raise TypeError(f"compile must be a bool, got {compile!r}")
-        self.compiled = compile
         self._fused: Any = None
         self._fused_place: Any = None
         self.state = self._new_state(num_envs)
@@ -414,6 +413,11 @@ class FlockingEnv:
         for name in ("in_sep", "in_obs", "broken"):
             setattr(self, f"_{name}", d[name].to(self.device).float().permute(1, 2, 0).contiguous())
         self.generator.set_state(d["generator"])
+
+    @property
+    def compiled(self) -> bool:
+        """Whether steps and whole-batch resets run the compiled kernels (``compile=True``)."""
+        return self._fused is not None
 
     @property
     def goal_slots(self) -> torch.Tensor:
