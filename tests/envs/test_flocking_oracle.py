@@ -209,7 +209,7 @@ def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple
     g = torch.Generator().manual_seed(5)
     half = torch.tensor(arena) / 2
     cand = (torch.rand(6, 48, 2, generator=g) * 2 - 1) * half
-    goal = env._sample_goals(6)
+    goal = env.state.goal
     got = env._place_obstacles(cand, goal, k_near=8).double().numpy()
     for w in range(6):
         want = oracle_place(cand[w].numpy(), goal[w].numpy(), env.offsets.numpy(), cfg, 8)
@@ -233,16 +233,20 @@ def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
 
 
 @pytest.mark.needs_compiler
-@pytest.mark.parametrize("cfg", [
-    FlockingConfig(),
-    FlockingConfig(obstacle_layout="uniform"),
-    FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8),
-], ids=["band", "uniform", "crowded"])
-def test_compiled_placement_gives_the_eager_obstacles(cfg: FlockingConfig) -> None:
-    """The fused placement draws the same numbers and places the same obstacles, bit for bit,
+@pytest.mark.parametrize("cfg,num_envs", [
+    (FlockingConfig(), 256),
+    (FlockingConfig(obstacle_layout="uniform"), 256),
+    (FlockingConfig(obstacle_min_separation=0.0), 256),
+    (FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8), 300),
+], ids=["band", "uniform", "no-separation", "crowded"])
+def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: int) -> None:
+    """The compiled reset draws the same numbers and places the same obstacles, bit for bit,
     also where no candidate fits and the least violating one is taken (a few percent of the
-    worlds at the paper's settings, most of them in the crowded arena)."""
-    eager, fused = FlockingEnv(cfg, num_envs=256), FlockingEnv(cfg, num_envs=256, compile=True)
+    worlds at the paper's settings; in the crowded arena nearly all, which the compiled path
+    redoes in three padded chunks of 128); its first observation and zone flags are the
+    eager ones."""
+    eager = FlockingEnv(cfg, num_envs=num_envs)
+    fused = FlockingEnv(cfg, num_envs=num_envs, compile=True)
     fallbacks = 0
     least_violating = eager._least_violating
 
@@ -254,9 +258,10 @@ def test_compiled_placement_gives_the_eager_obstacles(cfg: FlockingConfig) -> No
 
     eager._least_violating = counting
     for seed in range(3):
-        eager.reset(seed=seed)
-        fused.reset(seed=seed)
+        obs_eager, obs_fused = eager.reset(seed=seed), fused.reset(seed=seed)
         assert torch.equal(eager.state.obstacles, fused.state.obstacles)
         assert torch.equal(eager.state.goal, fused.state.goal)
-    if cfg.n_obstacles == 14:
-        assert fallbacks > 0.2 * 3 * 256  # the fallback was needed, and matched
+        torch.testing.assert_close(obs_fused, obs_eager, rtol=0, atol=1e-6)
+        for flags in ("_in_sep", "_in_obs", "_broken"):
+            assert torch.equal(getattr(eager, flags), getattr(fused, flags)), flags
+    assert fallbacks > (0.8 * 3 * num_envs if cfg.n_obstacles == 14 else 3)  # needed, and matched

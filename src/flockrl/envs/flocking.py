@@ -14,6 +14,7 @@ leaves open are in :class:`flockrl.config.FlockingConfig` and ``docs/environment
 from __future__ import annotations
 
 import math
+import types
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
@@ -23,6 +24,7 @@ from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
+from flockrl.envs.episodes import GOAL_CANDIDATES, draw_words, episode_bits, goals_from_unit, segment, split_draws, unit_floats
 from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep
 
 PARTS = ("goal", "comm", "obstacle", "separation")
@@ -31,6 +33,8 @@ EVENTS = ("collisions", "obstacle_hits", "lost_links", "agents_in_slot")
 """Keys of ``info["events"]``: per-world counts of the step."""
 K_NEAR, K_BAND, K_SPILL = 32, 96, 128
 """Obstacle candidates per world: near the start->goal segment, in the band, over the arena."""
+FALLBACK_CHUNK = 128
+"""Worlds per call of the compiled placement with the least-violating fallback."""
 
 
 @dataclass
@@ -170,7 +174,9 @@ class FlockingEnv:
         extent = formation_extent(self.offsets.cpu())
         self._goal_box = self._half - (extent + c.agent_radius)  # goal centre lies on this box
         box = self._goal_box.tolist()
+        self._goal_box_xy = (box[0], box[1])
         self._min_goal_distance = min(c.min_goal_distance, 0.95 * math.hypot(*box))
+        self._draw_words = draw_words(c.n_obstacles, K_NEAR + K_BAND, K_SPILL)
         # worlds-last constants: (N, 1, 2) offsets, (N, N, 1) float masks
         self._offsets_wl = self.offsets[:, None].contiguous()
         eye = torch.eye(n, dtype=torch.bool, device=self.device)
@@ -190,85 +196,96 @@ class FlockingEnv:
         if not isinstance(compile, bool):
             raise TypeError(f"compile must be a bool, got {compile!r}")
         self._fused: Any = None
+        self._fused_goals: Any = None
         self._fused_place: Any = None
+        self._fused_place_fallback: Any = None
+        self._fallback_chunk = min(FALLBACK_CHUNK, num_envs)
         self.state = self._new_state(num_envs)
         self._start_tracking()
         if compile:
-            from flockrl.envs.fused import make_fused_placement, make_fused_step
+            from flockrl.envs.fused import make_fused_goals, make_fused_placement, make_fused_step
 
-            self._fused = torch.compile(make_fused_step(self), dynamic=False, fullgraph=True)
-            self._fused_place = torch.compile(make_fused_placement(self, k_near=K_NEAR),
-                                              dynamic=False, fullgraph=True)
+            def build(fn: Any) -> Any:
+                # a copy with its own code object: dynamo keeps the compiled versions of a
+                # function per code object, at most 8, and fails beyond that with
+                # fullgraph=True; every env's kernels would share one list otherwise
+                own = types.FunctionType(fn.__code__.replace(), fn.__globals__, fn.__name__,
+                                         fn.__defaults__, fn.__closure__)
+                return torch.compile(own, dynamic=False, fullgraph=True)
+
+            pools = dict(k_near=K_NEAR, k_pool=K_NEAR + K_BAND, k_spill=K_SPILL)
+            self._fused = build(make_fused_step(self))
+            self._fused_goals = build(make_fused_goals(self))
+            self._fused_place = build(make_fused_placement(self, **pools, fallback=False))
+            self._fused_place_fallback = build(make_fused_placement(self, **pools, fallback=True))
 
     # ------------------------------------------------------------------ episode generation
-    def _uniform(self, *shape: int) -> torch.Tensor:
-        return torch.rand(*shape, generator=self.generator, device=self.device)
+    def _new_state(self, n: int) -> WorldState:
+        """A fresh episode for n worlds (start formation at the centre, new goal, obstacles),
+        from one draw of random words (:mod:`flockrl.envs.episodes`)."""
+        bits = episode_bits(n, self._draw_words, self.generator, self.device)
+        if self._fused is not None and n == self.num_envs:  # whole-batch resets
+            goal, obstacles = self._fused_new_episodes(bits)
+        else:
+            goal, obstacles = self._episodes(bits)
+        return WorldState(
+            positions=self.offsets.expand(n, -1, -1).clone(),
+            velocities=torch.zeros(n, self.n_agents, 2, device=self.device),
+            obstacles=obstacles,
+            goal=goal,
+            step=torch.zeros(n, dtype=torch.long, device=self.device),
+        )
 
-    def _sample_goals(self, n: int, k: int = 16) -> torch.Tensor:
-        """(n, 2) destinations uniform on the inset boundary, at least min_goal_distance away."""
-        bx, by = self._goal_box.tolist()
-        perim = 4 * (bx + by)
-        s = self._uniform(n, k) * perim
-        # walk the rectangle's perimeter: bottom, right, top, left edges
-        x = torch.where(s < 2 * bx, s - bx, torch.where(s < 2 * bx + 2 * by, torch.full_like(s, bx),
-                        torch.where(s < 4 * bx + 2 * by, bx - (s - 2 * bx - 2 * by), torch.full_like(s, -bx))))
-        y = torch.where(s < 2 * bx, torch.full_like(s, -by), torch.where(s < 2 * bx + 2 * by,
-                        s - 2 * bx - by, torch.where(s < 4 * bx + 2 * by, torch.full_like(s, by),
-                                                     by - (s - 4 * bx - 2 * by))))
-        cand = torch.stack([x, y], dim=-1)  # (n, k, 2)
-        dist = cand.norm(dim=-1)
-        ok = dist >= self._min_goal_distance
-        # first acceptable candidate; if none (probability ~1e-4), the farthest one
-        score = ok.float() * 2 + dist / (dist.max() + 1e-9) * (~ok).float()
-        first = torch.where(ok.any(1), ok.float().argmax(1), score.argmax(1))
-        return cand[torch.arange(n, device=self.device), first]
+    def _episodes(self, bits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Goals (n, 2) and obstacles (n, M, 2) of fresh episodes from their words (n, w).
 
-    def _sample_obstacles(self, goal: torch.Tensor, k_near: int = K_NEAR, k_band: int = K_BAND,
-                          k_spill: int = K_SPILL) -> torch.Tensor:
-        """(n, M, 2) obstacle centres, placed greedily from one candidate pool per world.
-
-        The pool holds ``k_near`` candidates close to the start->goal segment (the first
-        obstacle is taken from these, so the flock meets it), ``k_band`` in the band and
-        ``k_spill`` anywhere in the arena, in that order. Each obstacle takes the first unused
-        candidate that keeps the slot clearance and the minimum separation: the band fills up
-        to its capacity and later obstacles spill over the arena. Where no candidate fits,
-        the one that breaks the rules least is taken. The pool's order is random, so "first fit"
-        is a uniform draw among the candidates that fit.
+        Each world has one candidate pool: ``K_NEAR`` candidates close to the start->goal
+        segment (the first obstacle is taken from these, so the flock meets it), ``K_BAND``
+        in the band and ``K_SPILL`` anywhere in the arena, in that order. Each obstacle takes
+        the first unused candidate that keeps the slot clearance and the minimum separation:
+        the band fills up to its capacity and later obstacles spill over the arena. Where no
+        candidate fits, the one that breaks the rules least is taken. The pool's order is
+        random, so "first fit" is a uniform draw among the candidates that fit.
         """
         c = self.config
-        n, m = goal.shape[0], c.n_obstacles
-        if m == 0:
-            return torch.zeros(n, 0, 2, device=self.device)
-        draws = self._obstacle_draws(n, k_near + k_band, k_spill)
-        if self._fused_place is not None and n == self.num_envs:  # whole-batch resets only
-            return _compiled_call(self._fused_place, draws + self._segment(goal), goal)
-        return self._place_obstacles(self._candidates(draws, goal, k_near), goal, k_near)
+        u = unit_floats(bits)
+        goal = goals_from_unit(u[:, :GOAL_CANDIDATES], self._goal_box_xy, self._min_goal_distance)
+        if c.n_obstacles == 0:
+            return goal, torch.zeros(goal.shape[0], 0, 2, device=self.device)
+        _, spill, pool = split_draws(u, K_NEAR + K_BAND, K_SPILL, c.obstacle_layout == "uniform")
+        return goal, self._place_obstacles(self._candidates(spill, pool, goal, K_NEAR), goal, K_NEAR)
 
-    def _obstacle_draws(self, n: int, k_pool: int, k_spill: int) -> tuple[torch.Tensor, ...]:
-        """The uniform [0, 1) draws of n worlds' candidate pools, in the generator's order:
-        (n, k_spill, 2) spill, then (n, k_pool, 2) for the uniform layout or two (n, k_pool)
-        (position along the segment, lateral offset) for the band."""
-        spill = self._uniform(n, k_spill, 2)
-        if self.config.obstacle_layout == "uniform":
-            return spill, self._uniform(n, k_pool, 2)
-        return spill, self._uniform(n, k_pool), self._uniform(n, k_pool)
+    def _fused_new_episodes(self, bits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_episodes` for the whole batch with the compiled kernels: the goals, then
+        the placement without the least-violating fallback for every world, then the one with
+        it, in chunks of a fixed size (one compiled shape), for the worlds that needed it."""
+        goal = _compiled_call(self._fused_goals, bits)
+        if self.n_obstacles == 0:
+            return goal, torch.zeros(goal.shape[0], 0, 2, device=self.device)
+        length, direction = segment(goal)  # eager: its sqrt is exactly rounded
+        obstacles, stuck = _compiled_call(self._fused_place, bits, goal, length, direction)
+        redo = stuck.nonzero().squeeze(1)
+        chunk = self._fallback_chunk
+        for part in redo.split(chunk) if redo.numel() else ():
+            rows = torch.cat([part, part[:1].expand(chunk - part.numel())])  # padded with a repeat
+            fixed, _ = _compiled_call(self._fused_place_fallback, bits[rows], goal[rows], length[rows],
+                                      direction[rows])
+            obstacles[part] = fixed[:part.numel()]
+        return goal, obstacles
 
-    def _segment(self, goal: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Length (n, 1) and direction (n, 2) of each start->goal segment (the start is the origin)."""
-        length = goal.norm(dim=-1, keepdim=True).clamp_min(1e-6)
-        return length, goal / length
-
-    def _candidates(self, draws: tuple[torch.Tensor, ...], goal: torch.Tensor, k_near: int) -> torch.Tensor:
-        """(n, K, 2) candidate pool from :meth:`_obstacle_draws` for goals (n, 2)."""
+    def _candidates(self, spill: torch.Tensor, pool: tuple[torch.Tensor, ...], goal: torch.Tensor,
+                    k_near: int) -> torch.Tensor:
+        """(n, K, 2) candidate pool for goals (n, 2) from the uniform draws of
+        :func:`~flockrl.envs.episodes.split_draws`: the main pool, then the spill."""
         c = self.config
         lim = self._half - c.obstacle_radius
-        spill = (draws[0] * 2 - 1) * lim
+        spill = (spill * 2 - 1) * lim
         if c.obstacle_layout == "uniform":
-            return torch.cat([(draws[1] * 2 - 1) * lim, spill], dim=1)
-        length, u = self._segment(goal)
+            return torch.cat([(pool[0] * 2 - 1) * lim, spill], dim=1)
+        length, u = segment(goal)
         nrm = torch.stack([-u[:, 1], u[:, 0]], dim=-1)
-        t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * draws[1]
-        lat = (draws[2] * 2 - 1) * c.obstacle_band
+        t = c.obstacle_band_start + (c.obstacle_band_end - c.obstacle_band_start) * pool[0]
+        lat = (pool[1] * 2 - 1) * c.obstacle_band
         lat[:, :k_near] *= c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
         band = (t * length)[..., None] * u[:, None] + lat[..., None] * nrm[:, None]
         return torch.cat([torch.maximum(torch.minimum(band, lim), -lim), spill], dim=1)
@@ -342,17 +359,6 @@ class FlockingEnv:
             deficit[near_sq == 0] = NOT_ELIGIBLE  # a placed obstacle's own candidate
         return (deficit + base.shape[1]).argmin(1)  # the pool size added, as ties round
 
-    def _new_state(self, n: int) -> WorldState:
-        """A fresh episode for n worlds (start formation at the centre, new goal, obstacles)."""
-        goal = self._sample_goals(n)
-        return WorldState(
-            positions=self.offsets.expand(n, -1, -1).clone(),
-            velocities=torch.zeros(n, self.n_agents, 2, device=self.device),
-            obstacles=self._sample_obstacles(goal),
-            goal=goal,
-            step=torch.zeros(n, dtype=torch.long, device=self.device),
-        )
-
     def _start_tracking(self) -> Frame:
         """Start the zone flags and episode totals of every world from the current state;
         returns the state's frame."""
@@ -363,13 +369,39 @@ class FlockingEnv:
         self._in_sep, self._in_obs, self._broken = frame.in_sep, frame.in_obs, frame.broken
         return frame
 
+    def _begin_episodes(self) -> torch.Tensor:
+        """Start the tracking of fresh episodes in every world (:meth:`_start_tracking`);
+        returns their first observation (E, N, obs_dim).
+
+        Compiled, this is one call of the step kernel with zero actions: from rest at the
+        start slots (inside the walls) nothing moves, so its zone flags and observation are
+        those of the state itself.
+        """
+        if self._fused is None:
+            return self._observe(self._start_tracking())
+        s, e, n = self.state, self.num_envs, self.n_agents
+        # actions and velocities, per coordinate: separate tensors (inputs that alias each
+        # other would compile a second version of the kernel)
+        ax, ay, vx, vy = (torch.zeros(n, e, device=self.device) for _ in range(4))
+        px, py = _planar(s.positions)
+        ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)
+        out = FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
+                                        self._in_sep, self._in_obs, self._broken,
+                                        self._ep_parts, self._ep_events, s.step))
+        self._wl_cache["positions_planar"] = (s.positions, s.positions._version, (px, py))
+        self._wl_cache["velocities_planar"] = (s.velocities, s.velocities._version, (vx, vy))
+        self._in_sep, self._in_obs, self._broken = out.in_sep, out.in_obs, out.broken
+        self._ep_parts = torch.zeros(4, n, e, device=self.device)
+        self._ep_events = torch.zeros(3, e, dtype=torch.long, device=self.device)
+        return out.obs
+
     # ------------------------------------------------------------------ public API
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Start a new episode in every world; returns obs (E, N, obs_dim)."""
         if seed is not None:
             self.generator.manual_seed(int(seed))
         self.state = self._new_state(self.num_envs)
-        return self._observe(self._start_tracking())
+        return self._begin_episodes()
 
     def set_state(self, state: WorldState) -> torch.Tensor:
         """Place every world exactly (for tests and users); returns the observation."""
@@ -554,7 +586,7 @@ class FlockingEnv:
         fresh = self._new_state(int(idx.numel()))
         if idx.numel() == self.num_envs:  # every world at once (they truncate together)
             self.state = fresh
-            return self._observe(self._start_tracking())
+            return self._begin_episodes()
         for f in fields(WorldState):
             getattr(self.state, f.name)[idx] = getattr(fresh, f.name)
         frame = self._frame(fresh)

@@ -41,10 +41,12 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 
+from flockrl.envs.episodes import GOAL_CANDIDATES, goals_from_unit, split_draws, unit_floats
+
 if TYPE_CHECKING:
     from flockrl.envs.flocking import FlockingEnv
 
-__all__ = ["NOT_ELIGIBLE", "FusedStep", "make_fused_placement", "make_fused_step"]
+__all__ = ["NOT_ELIGIBLE", "FusedStep", "make_fused_goals", "make_fused_placement", "make_fused_step"]
 
 NOT_ELIGIBLE = 1e6
 """The deficit given to a candidate that may not be taken in the least-violating fallback
@@ -208,24 +210,43 @@ def make_fused_step(env: FlockingEnv) -> Callable[..., tuple[torch.Tensor, ...]]
     return step
 
 
-def make_fused_placement(env: FlockingEnv, k_near: int) -> Callable[..., torch.Tensor]:
-    """The greedy obstacle placement of :meth:`FlockingEnv._place_obstacles` as a pure function
-    (the env's constants read once, as in :func:`make_fused_step`).
+def make_fused_goals(env: FlockingEnv) -> Callable[[torch.Tensor], torch.Tensor]:
+    """``goals(bits) -> (n, 2)``: the destinations of fresh episodes from their words (n, w),
+    by :func:`~flockrl.envs.episodes.goals_from_unit`, as in the eager code."""
+    box, min_goal = tuple(env._goal_box.tolist()), env._min_goal_distance
 
-    It takes the random draws of :meth:`FlockingEnv._obstacle_draws` (so a seed gives the
-    same draws in both paths), builds the candidate pool, and places the ``M`` obstacles
-    greedily, each on the first unused candidate that fits, with the candidates worlds-last
-    ``(K, n)`` so every round is one pass over the pool. Where no candidate fits, it takes
-    the eager code's fallback, the candidate with the smallest total violation
-    (:meth:`FlockingEnv._least_violating`), computed in every round from a running minimum
-    of the distances to the obstacles placed so far (the same float32 values as the eager
-    code's minimum over them).
+    def goals(bits: torch.Tensor) -> torch.Tensor:
+        return goals_from_unit(unit_floats(bits[:, :GOAL_CANDIDATES // 2]), box, min_goal)
+
+    return goals
+
+
+def make_fused_placement(env: FlockingEnv, k_near: int, k_pool: int, k_spill: int,
+                         fallback: bool) -> Callable[..., tuple[torch.Tensor, torch.Tensor]]:
+    """The candidate pool and greedy obstacle placement of fresh episodes
+    (:meth:`FlockingEnv._candidates`, :meth:`FlockingEnv._place_obstacles`) as a pure
+    function, the env's constants read once, as in :func:`make_fused_step`.
+
+    The candidates come from the same words and the same exactly rounded arithmetic as in
+    the eager code. The segment's length and direction are inputs, computed by the eager
+    :func:`~flockrl.envs.episodes.segment`: the compiled ``sqrt`` is not exactly rounded.
+    The M obstacles are placed greedily, each on the first unused candidate that fits, with
+    the candidates worlds-last ``(K, n)`` so every round is one pass over the pool. Where no
+    candidate fits, the eager code takes the one with the smallest total violation
+    (:meth:`FlockingEnv._least_violating`):
+
+    * ``fallback=True`` computes that choice in every round, from a running minimum of the
+      distances to the obstacles placed so far (the same float32 values as the eager code's
+      minimum over them). Its argmin is about half the kernel's time;
+    * ``fallback=False`` leaves it out and flags the worlds that needed it (``stuck``), for
+      the caller to redo with ``fallback=True`` (a few percent of the worlds at the paper's
+      settings): the placement of the other worlds does not depend on it.
 
     Returns:
-        ``place(draws, goal) -> obstacles (n, M, 2)`` with ``draws`` the
-        tuple of :meth:`FlockingEnv._obstacle_draws`, for the band layout followed by the
-        segment length (n, 1) and direction (n, 2) (``torch.linalg.norm``'s rounding is its
-        own, so these come from the eager code), and ``goal`` (n, 2).
+        ``place(bits, goal, length, direction) -> (obstacles (n, M, 2), stuck (n,) bool)``
+        for words ``bits`` (n, w) int64 (:func:`~flockrl.envs.episodes.episode_bits`), goals
+        (n, 2), segment lengths (n, 1) and directions (n, 2); ``stuck`` is all False with
+        ``fallback=True``, and the obstacles of stuck worlds are not valid.
     """
     c = env.config
     m = c.n_obstacles
@@ -234,6 +255,7 @@ def make_fused_placement(env: FlockingEnv, k_near: int) -> Callable[..., torch.T
     clear2, sep2 = c.obstacle_slot_clearance ** 2, c.obstacle_min_separation ** 2
     span = c.obstacle_band_end - c.obstacle_band_start
     near_scale = c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
+    uniform = c.obstacle_layout == "uniform"
 
     def nearest_slot_sq(qx: torch.Tensor, qy: torch.Tensor) -> torch.Tensor:
         best = (qx - ox[0]) ** 2 + (qy - oy[0]) ** 2
@@ -241,19 +263,17 @@ def make_fused_placement(env: FlockingEnv, k_near: int) -> Callable[..., torch.T
             best = torch.minimum(best, (qx - sx) ** 2 + (qy - sy) ** 2)
         return best
 
-    def place(draws: tuple[torch.Tensor, ...], goal: torch.Tensor) -> torch.Tensor:
-        spill = draws[0]  # (n, k_spill, 2) uniform in [0, 1)
+    def place(bits: torch.Tensor, goal: torch.Tensor, length: torch.Tensor,
+              direction: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        _, spill, pool = split_draws(unit_floats(bits), k_pool, k_spill, uniform)
         spill_x, spill_y = (spill[..., 0] * 2 - 1) * lim_x, (spill[..., 1] * 2 - 1) * lim_y
-        if c.obstacle_layout == "uniform":
-            pool = draws[1]
-            pool_x, pool_y = (pool[..., 0] * 2 - 1) * lim_x, (pool[..., 1] * 2 - 1) * lim_y
+        if uniform:
+            pool_x, pool_y = (pool[0][..., 0] * 2 - 1) * lim_x, (pool[0][..., 1] * 2 - 1) * lim_y
         else:
-            u01_t, u01_lat = draws[1], draws[2]  # (n, k_near + k_band)
-            length, u = draws[3], draws[4]  # the eager norm's rounding: computed outside
-            ux, uy = u[:, 0:1], u[:, 1:2]
-            t = c.obstacle_band_start + span * u01_t
-            lat = (u01_lat * 2 - 1) * c.obstacle_band
-            near = torch.arange(lat.shape[1], device=lat.device) < k_near
+            ux, uy = direction[:, 0:1], direction[:, 1:2]
+            t = c.obstacle_band_start + span * pool[0]
+            lat = (pool[1] * 2 - 1) * c.obstacle_band
+            near = torch.arange(k_pool, device=lat.device) < k_near
             lat = torch.where(near, lat * near_scale, lat)
             along = t * length
             pool_x = (along * ux + lat * -uy).clamp(-lim_x, lim_x)
@@ -267,27 +287,31 @@ def make_fused_placement(env: FlockingEnv, k_near: int) -> Callable[..., torch.T
         index = torch.arange(k_all, device=cx.device, dtype=cx.dtype)[:, None]
         key = index + k_all * (base > 0).float()  # (K, n): index + K * rules broken
         near_sq = torch.full_like(cx, math.inf)  # squared distance to the nearest placed one
+        stuck = torch.zeros_like(gx, dtype=torch.bool)
         xs, ys = [], []
         for j in range(m):  # unrolled: M rounds
             best = key[:k_near].amin(0) if j == 0 else key.amin(0)  # (n,)
-            # nothing fits: the least violating candidate, as FlockingEnv._least_violating
-            if j == 0:
-                deficit = torch.where(index < k_near, base, NOT_ELIGIBLE)
+            if fallback:  # nothing fits: the least violating candidate, as FlockingEnv._least_violating
+                if j == 0:
+                    deficit = torch.where(index < k_near, base, NOT_ELIGIBLE)
+                else:
+                    deficit = base + (sep2 - near_sq).clamp_min(0.0)
+                    deficit = torch.where(near_sq == 0, NOT_ELIGIBLE, deficit)
+                pick = torch.where(best < k_all, best, (deficit + k_all).argmin(0).to(cx.dtype))
             else:
-                deficit = base + (sep2 - near_sq).clamp_min(0.0)
-                deficit = torch.where(near_sq == 0, NOT_ELIGIBLE, deficit)
-            fallback = (deficit + k_all).argmin(0).to(cx.dtype)
-            pick = torch.where(best < k_all, best, fallback)
-            chosen = index == pick  # (K, n), one candidate per world
-            px = (cx * chosen).sum(0)  # exact: one non-zero term
-            py = (cy * chosen).sum(0)
+                stuck = stuck | (best >= k_all)
+                pick = best.clamp_max(k_all - 1)
+            row = pick.long()[None]  # (1, n)
+            px, py = cx.gather(0, row)[0], cy.gather(0, row)[0]
             xs.append(px)
             ys.append(py)
-            key = key + k_all * chosen.float()  # used
             if j + 1 < m:
                 d2 = (cx - px) ** 2 + (cy - py) ** 2
-                key = key + k_all * (d2 < sep2).float()
-                near_sq = torch.minimum(near_sq, d2)
-        return torch.stack([torch.stack(xs, 1), torch.stack(ys, 1)], -1)
+                # too close to the new obstacle, which includes its own candidate (d2 = 0):
+                # that marks it used, except with no minimum separation
+                key = key + k_all * (d2 < sep2 if sep2 > 0 else (d2 < sep2) | (index == pick)).float()
+                if fallback:
+                    near_sq = torch.minimum(near_sq, d2)
+        return torch.stack([torch.stack(xs, 1), torch.stack(ys, 1)], -1), stuck
 
     return place
