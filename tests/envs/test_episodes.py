@@ -8,8 +8,14 @@ import pytest
 import torch
 
 from flockrl.envs import FlockingConfig, FlockingEnv
-from flockrl.envs.episodes import (GOAL_CANDIDATES, draw_words, episode_bits, goals_from_unit,
-                                   split_draws, unit_floats)
+from flockrl.envs.episodes import (
+    GOAL_CANDIDATES,
+    draw_words,
+    episode_bits,
+    goals_from_unit,
+    split_draws,
+    unit_floats,
+)
 
 
 def test_unit_floats_are_the_low_24_bits_of_each_half_word() -> None:

@@ -23,8 +23,16 @@ import torch
 from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
+from flockrl.envs.episodes import (
+    GOAL_CANDIDATES,
+    draw_words,
+    episode_bits,
+    goals_from_unit,
+    segment,
+    split_draws,
+    unit_floats,
+)
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
-from flockrl.envs.episodes import GOAL_CANDIDATES, draw_words, episode_bits, goals_from_unit, segment, split_draws, unit_floats
 from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep
 
 PARTS = ("goal", "comm", "obstacle", "separation")
@@ -213,7 +221,7 @@ class FlockingEnv:
                                          fn.__defaults__, fn.__closure__)
                 return torch.compile(own, dynamic=False, fullgraph=True)
 
-            pools = dict(k_near=K_NEAR, k_pool=K_NEAR + K_BAND, k_spill=K_SPILL)
+            pools = {"k_near": K_NEAR, "k_pool": K_NEAR + K_BAND, "k_spill": K_SPILL}
             self._fused = build(make_fused_step(self))
             self._fused_goals = build(make_fused_goals(self))
             self._fused_place = build(make_fused_placement(self, **pools, fallback=False))
