@@ -10,7 +10,8 @@ What is timed (median over ``--repeats`` after warm-up):
   ``update`` and ``update_priorities`` -- one training step's learning work;
 * ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs);
 * ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` and ``MADDPG.learn()``
-  at the same shapes;
+  at the same shapes, timed in turn with flockrl's update in every round (this VM's speed
+  drifts by 10-15% over minutes); the speed-up is the median of the rounds' ratios;
 * every update is timed in each of ``--precisions`` (default fp32 and bf16).
 
 Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
@@ -201,10 +202,10 @@ def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device)
     return median_ms(cycle, calls, args.repeats, args.warmup, device)
 
 
-def time_agilerl(args: argparse.Namespace, device: torch.device,
-                 algo: str = "matd3") -> tuple[float | None, str | None]:
-    """AgileRL ``MATD3.learn()`` / ``MADDPG.learn()`` ms at the same shapes; ``(None, reason)``
-    if unavailable."""
+def agilerl_learn(args: argparse.Namespace, device: torch.device,
+                  algo: str = "matd3") -> tuple[Callable[[], None] | None, str | None]:
+    """One call of AgileRL's ``MATD3.learn()`` / ``MADDPG.learn()`` at the same shapes, as a
+    function; ``(None, reason)`` if unavailable."""
     try:
         import numpy as np
         from agilerl.algorithms import MADDPG as AgileMADDPG
@@ -246,12 +247,60 @@ def time_agilerl(args: argparse.Namespace, device: torch.device,
             experiences: Any = TensorDict(fields, batch_size=[b], device=device)
         except ImportError:  # older AgileRL: a tuple of per-agent dicts
             experiences = tuple(fields.values())
-        calls = 2 * ((args.calls + 1) // 2)
-        return median_ms(
-            lambda: agent.learn(experiences), calls, args.repeats, args.warmup, device
-        ), None
+        agent.learn(experiences)  # fails here, not in the timing, if the API drifted
+        return lambda: agent.learn(experiences), None
     except Exception as e:  # noqa: BLE001 -- any API drift: report, don't fail the benchmark
         return None, f"agilerl failed: {type(e).__name__}: {e}"
+
+
+def interleaved(fns: dict[str, Callable[[], None]], calls: int, repeats: int, warmup: int,
+                device: torch.device) -> dict[str, list[float]]:
+    """Per-call wall ms of each function over ``repeats`` rounds, the functions timed in turn
+    within every round (a, b, c, a, b, c, ...), ``calls`` calls each.
+
+    This VM's speed drifts by 10-15% over minutes, so timings taken one after the other (all
+    of a, then all of b) compare different machines; a ratio of samples from the same round
+    compares the same one.
+    """
+    for fn in fns.values():
+        for _ in range(warmup * calls):
+            fn()
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(repeats):
+        for name, fn in fns.items():
+            sync(device)
+            t0 = time.perf_counter()
+            for _ in range(calls):
+                fn()
+            sync(device)
+            out[name].append((time.perf_counter() - t0) / calls * 1e3)
+    return out
+
+
+def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
+                 ours: dict[str, Any]) -> dict[str, Any]:
+    """AgileRL's ``learn()`` timed in turn with flockrl's update of each precision in ``ours``
+    (precision -> learner), see :func:`interleaved`.
+
+    Returns ``{"ms": AgileRL's median ms or None, "note": why None, "speedup": {precision:
+    median over rounds of AgileRL ms / flockrl ms}, "ours_ms": {precision: median ms}}``.
+    """
+    learn, why = agilerl_learn(args, device, algo)
+    if learn is None:
+        return {"ms": None, "note": why, "speedup": {}, "ours_ms": {}}
+    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    fns: dict[str, Callable[[], None]] = {"agilerl": learn}
+    for prec, learner in ours.items():
+        fns[prec] = lambda learner=learner: learner.update(batch)
+    calls = 2 * ((args.calls + 1) // 2)  # even: both MATD3s update their actors every 2nd call
+    t = interleaved(fns, calls, args.repeats, args.warmup, device)
+    return {
+        "ms": statistics.median(t["agilerl"]),
+        "note": None,
+        "speedup": {p: statistics.median(a / o for a, o in zip(t["agilerl"], t[p], strict=True))
+                    for p in ours},
+        "ours_ms": {p: statistics.median(t[p]) for p in ours},
+    }
 
 
 # --------------------------------------------------------------------- main
@@ -364,12 +413,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             None if args.no_buffer else time_per_cycle(t["learner"], args, device)
         )
     for algo in ("matd3", "maddpg"):
-        ms, why = (None, "skipped") if args.no_agilerl else time_agilerl(args, device, algo)
-        res[f"agilerl_{algo}_learn_ms"] = ms
-        res["agilerl_note"] = res.get("agilerl_note") or why
+        ours = {prec: timings[algo, prec]["learner"] for prec in precisions}
+        agile = ({"ms": None, "note": "skipped", "speedup": {}, "ours_ms": {}} if args.no_agilerl
+                 else time_agilerl(args, device, algo, ours))
+        res[f"agilerl_{algo}_learn_ms"] = agile["ms"]
+        res["agilerl_note"] = res.get("agilerl_note") or agile["note"]
         for prec in precisions:
-            ms_ours = res[f"{result_key(algo, prec)}_update_ms"]
-            res[speedup_key(algo, prec)] = ms / ms_ours if ms else None
+            res[speedup_key(algo, prec)] = agile["speedup"].get(prec)
+            # flockrl's own ms in the rounds it was timed in turn with AgileRL
+            res[f"{result_key(algo, prec)}_update_ms_beside_agilerl"] = agile["ours_ms"].get(prec)
 
     paper_transitions = 300_000 * 50
     for prec in precisions:

@@ -10,6 +10,8 @@ from torch import nn
 from flockrl.nets import (
     StackedLinear,
     StackedMLP,
+    bf16_matmuls,
+    bf16_matmuls_available,
     clip_grad_norm_per_stack_,
     mlp_forward_shared_input,
     stacked_linear,
@@ -144,3 +146,40 @@ def test_stacked_linear_under_autocast_keeps_narrow_outputs_float32():
     assert wide.dtype == torch.bfloat16 and narrow.dtype == torch.float32
     torch.testing.assert_close(narrow, torch.baddbmm(b[..., :1], x, w_narrow))
     torch.testing.assert_close(wide.float(), torch.baddbmm(b, x, w_wide), atol=0.3, rtol=0.02)
+
+
+def _precision() -> str:
+    mm = getattr(torch.backends.mkldnn, "matmul", None)
+    return getattr(mm, "fp32_precision", "none")
+
+
+@pytest.mark.skipif(not bf16_matmuls_available(torch.device("cpu")),
+                    reason="this CPU (or torch) has no oneDNN bf16 matmuls")
+def test_bf16_matmuls_round_wide_products_and_keep_narrow_ones_exact():
+    """Inside bf16_matmuls a float32 bmm has bf16 products (relative error ~2^-9, float32
+    output); stacked_linear's narrow layers (Q-values, actions) stay float32 products; the
+    switch is restored on leaving, also after an error."""
+    torch.manual_seed(7)
+    x, b = torch.randn(2, 256, 64), torch.randn(2, 1, 64)
+    w_wide, w_narrow = torch.randn(2, 64, 64), torch.randn(2, 64, 1)
+    exact = torch.baddbmm(b.double(), x.double(), w_wide.double())
+    before = _precision()
+    with bf16_matmuls():
+        wide = stacked_linear(x, w_wide, b)
+        narrow = stacked_linear(x, w_narrow, b[..., :1])
+    assert _precision() == before
+    assert wide.dtype == torch.float32
+    rel = ((wide.double() - exact).norm() / exact.norm()).item()
+    assert 1e-4 < rel < 1e-2, rel  # bf16's rounding, not float32's (~1e-7)
+    torch.testing.assert_close(narrow, torch.bmm(x, w_narrow) + b[..., :1])
+    with pytest.raises(RuntimeError, match="inside"), bf16_matmuls():
+        raise RuntimeError("inside")
+    assert _precision() == before
+
+
+def test_bf16_matmuls_disabled_is_a_no_op():
+    x, w = torch.randn(2, 32, 64), torch.randn(2, 64, 64)
+    with bf16_matmuls(enabled=False):
+        assert _precision() != "bf16"
+        out = torch.bmm(x, w)
+    torch.testing.assert_close(out, torch.bmm(x, w), rtol=0, atol=0)

@@ -13,10 +13,11 @@ batch ``B`` of rows.
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from itertools import pairwise
-from typing import Literal, cast
+from typing import Any, Literal, cast
 
 import torch
 from torch import nn
@@ -24,6 +25,8 @@ from torch import nn
 __all__ = [
     "StackedLinear",
     "StackedMLP",
+    "bf16_matmuls",
+    "bf16_matmuls_available",
     "clip_grad_norm_per_stack_",
     "mlp_forward",
     "mlp_forward_shared_input",
@@ -77,6 +80,48 @@ class StackedLinear(nn.Module):
 NARROW_MAX = 8
 
 
+def _onednn_matmul() -> Any:
+    """``torch.backends.mkldnn.matmul`` (its ``fp32_precision`` switch), None before torch 2.7."""
+    return getattr(torch.backends.mkldnn, "matmul", None)
+
+
+def bf16_matmuls_available(device: torch.device) -> bool:
+    """Whether :func:`bf16_matmuls` runs on ``device``: a CPU with native bf16 products
+    (AVX512-BF16 or AMX) and a torch with oneDNN's fp32-precision switch (2.7 and later)."""
+    mm = _onednn_matmul()
+    return (device.type == "cpu" and mm is not None and hasattr(mm, "fp32_precision")
+            and torch.backends.mkldnn.is_available()
+            and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()))
+
+
+@contextlib.contextmanager
+def bf16_matmuls(enabled: bool = True) -> Iterator[None]:
+    """Inside the block, float32 matmuls on the CPU multiply in bf16 (oneDNN; inputs rounded to
+    bf16 inside the kernel, products accumulated and returned in float32).
+
+    The CPU's counterpart of TF32 on GPUs: tensors, activations and elementwise work stay
+    float32, so there are no casts around the matmuls (autocast's copies and bf16 elementwise
+    ops cost more than its faster matmuls saved). The switch is process-wide while the block
+    runs, and restored afterwards. ``enabled=False`` (or unsupported hardware, see
+    :func:`bf16_matmuls_available`) makes it a no-op.
+    """
+    if not enabled:
+        yield
+        return
+    mm = _onednn_matmul()
+    before = mm.fp32_precision
+    mm.fp32_precision = "bf16"
+    try:
+        yield
+    finally:
+        mm.fp32_precision = before
+
+
+def _bf16_matmuls_on() -> bool:
+    mm = _onednn_matmul()
+    return mm is not None and getattr(mm, "fp32_precision", "none") == "bf16"
+
+
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels.
 
@@ -89,16 +134,31 @@ def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.T
     other devices ``baddbmm`` is used: there it was the faster one (autocast), or it folds
     the bias into the GEMM (cuBLAS). Narrow output layers (Q-values, actions) are always
     computed in float32: they cost little, and Q-values of a few hundred would otherwise
-    be rounded to bf16's 3 significant digits.
+    be rounded to bf16's 3 significant digits; the same holds inside :func:`bf16_matmuls`
+    (their forward products are float32, their backward ones bf16).
     """
     autocast = torch.is_autocast_enabled(x.device.type)
     if autocast and w.shape[-1] <= NARROW_MAX:
         with torch.autocast(x.device.type, enabled=False):
             return torch.baddbmm(b.float(), x.float(), w.float())
     if not autocast and x.device.type == "cpu":
+        if w.shape[-1] <= NARROW_MAX and _bf16_matmuls_on():
+            with _fp32_matmuls():  # Q-values and actions: float32 products
+                return torch.bmm(x, w).add_(b)
         # in place is safe: bmm's backward needs its inputs, not its output
         return torch.bmm(x, w).add_(b)
     return torch.baddbmm(b, x, w)
+
+
+@contextlib.contextmanager
+def _fp32_matmuls() -> Iterator[None]:
+    mm = _onednn_matmul()
+    before = mm.fp32_precision
+    mm.fp32_precision = "none"
+    try:
+        yield
+    finally:
+        mm.fp32_precision = before
 
 
 def mlp_forward(

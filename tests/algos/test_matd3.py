@@ -343,6 +343,17 @@ def test_nonfinite_loss_raises_naming_agent():
         learner.update(batch)
 
 
+def test_bf16_update_restores_the_matmul_precision_after_an_error():
+    learner = make_learner("matd3", N, O, A, precision="bf16")
+    batch = make_batch()
+    batch.rewards[0, 0] = float("nan")
+    mm = getattr(torch.backends.mkldnn, "matmul", None)
+    before = getattr(mm, "fp32_precision", None)
+    with pytest.raises(FloatingPointError):
+        learner.update(batch)
+    assert getattr(mm, "fp32_precision", None) == before
+
+
 def test_batch_shape_validation():
     learner = MATD3(N, O, A)
     batch = make_batch()._replace(obs=torch.zeros(N, B, N, O + 1))

@@ -42,6 +42,8 @@ import torch
 from flockrl.algos.core import polyak_update, smoothed_actions, td_target, weighted_mse
 from flockrl.nets import (
     StackedMLP,
+    bf16_matmuls,
+    bf16_matmuls_available,
     clip_grad_norm_per_stack_,
     mlp_forward,
     mlp_forward_shared_input,
@@ -117,10 +119,12 @@ class MATD3Config:
     check_finite: bool = True
     """Raise FloatingPointError from update() on a non-finite loss (one host sync per loss)."""
     precision: str = "fp32"
-    """Matmul precision of the update: 'fp32', or 'bf16' (autocast of the hidden layers'
-    matmuls to bfloat16; weights, optimiser state, Q-values, targets and losses stay
-    float32). bf16 is about 1.8x faster on CPUs with AVX-512 BF16 and on recent GPUs;
-    acting (``act``) is always float32."""
+    """Matmul precision of the update: 'fp32', or 'bf16': on CPUs with native bf16 products
+    (AVX512-BF16, AMX) the hidden layers' matmuls multiply in bf16 and accumulate in float32,
+    with every tensor float32 (:func:`flockrl.nets.bf16_matmuls`); elsewhere (GPUs, older
+    CPUs) autocast runs those matmuls in bfloat16. Weights, optimiser state, Q-values, targets
+    and losses stay float32 in both, and acting (``act``) is always float32. On the 2-core
+    development CPU (AMX) 'bf16' makes the MATD3 update about 1.35x faster."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, rule: str) -> None:
@@ -147,7 +151,7 @@ class MATD3Config:
 
 
 PRECISIONS = {"fp32": None, "bf16": torch.bfloat16}
-"""``MATD3Config.precision`` -> autocast dtype of the update (None: no autocast)."""
+"""``MATD3Config.precision`` -> the update's reduced matmul dtype (None: float32)."""
 
 
 def _is_number(x: Any) -> bool:
@@ -230,6 +234,8 @@ class MATD3:
         self.actor_optim = _adam(list(self.actor.parameters()), cfg.lr_actor)
         self.critic_optim = _adam(list(self.critic.parameters()), cfg.lr_critic)
 
+        # 'bf16': oneDNN's bf16 products where the CPU has them, autocast elsewhere
+        self._bf16_matmuls = cfg.precision == "bf16" and bf16_matmuls_available(dev)
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
@@ -343,6 +349,10 @@ class MATD3:
             FloatingPointError: a loss is non-finite (with ``config.check_finite``).
         """
         self._validate(batch)
+        with bf16_matmuls(self._bf16_matmuls):  # forward and backward passes
+            return self._update(batch)
+
+    def _update(self, batch: BatchLike) -> dict[str, Any]:
         cfg = self.config
         self.n_updates += 1
 
@@ -376,9 +386,11 @@ class MATD3:
         }
 
     def _autocast(self) -> torch.autocast:
-        """The update's precision context (a no-op context for 'fp32')."""
+        """The forward passes' autocast: 'bf16' where oneDNN's bf16 matmuls are not available
+        (a no-op context for 'fp32' and on CPUs that have them)."""
         dtype = PRECISIONS[self.config.precision]
-        return torch.autocast(self.device.type, dtype=dtype, enabled=dtype is not None)
+        enabled = dtype is not None and not self._bf16_matmuls
+        return torch.autocast(self.device.type, dtype=dtype, enabled=enabled)
 
     @torch.no_grad()
     def _td_targets(self, batch: BatchLike) -> torch.Tensor:
