@@ -261,3 +261,36 @@ def test_set_state_rejects_bad_shapes() -> None:
     st.positions = torch.zeros(2, 4, 2)
     with pytest.raises(ValueError, match="positions"):
         env.set_state(st)
+
+
+def test_a_failed_compilation_says_how_to_do_without_it() -> None:
+    from torch._inductor.exc import InductorError
+
+    from flockrl.envs.flocking import _compiled_call
+
+    def no_compiler(*args):
+        raise InductorError(RuntimeError("no C++ compiler"), None)
+
+    with pytest.raises(RuntimeError, match="compile=False"):
+        _compiled_call(no_compiler, 1)
+    assert not getattr(no_compiler, "_flockrl_compiled", False)  # the next call tries again
+
+    def fine(x):
+        return x + 1
+
+    assert _compiled_call(fine, 1) == 2 and fine._flockrl_compiled
+
+
+def test_even_parallel_loops_is_scoped() -> None:
+    """The loop-parallelism heuristic replaces inductor's only inside the block, also when the
+    block raises."""
+    cpp = pytest.importorskip("torch._inductor.codegen.cpp")
+    from flockrl.envs.fused import even_parallel_loops
+
+    stock = cpp.CppKernel.decide_parallel_depth
+    with even_parallel_loops():
+        assert cpp.CppKernel.decide_parallel_depth is not stock
+    assert cpp.CppKernel.decide_parallel_depth is stock
+    with pytest.raises(KeyError), even_parallel_loops():
+        raise KeyError("inside")
+    assert cpp.CppKernel.decide_parallel_depth is stock

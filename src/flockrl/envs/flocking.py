@@ -33,7 +33,7 @@ from flockrl.envs.episodes import (
     unit_floats,
 )
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
-from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep
+from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep, even_parallel_loops
 
 PARTS = ("goal", "comm", "obstacle", "separation")
 """Order of the reward parts in ``info["reward_parts"]``."""
@@ -100,17 +100,23 @@ worlds_first = worlds_last
 
 
 def _compiled_call(fn: Any, *args: Any) -> Any:
-    """``fn(*args)`` for a ``torch.compile``d function; a failed compilation (the first call
-    compiles) is re-raised as a RuntimeError that says how to do without it."""
+    """``fn(*args)`` for a ``torch.compile``d function. Its first call compiles it, inside
+    :func:`~flockrl.envs.fused.even_parallel_loops`; a failed compilation is re-raised as a
+    RuntimeError that says how to do without it. Later calls go straight to ``fn``."""
+    if getattr(fn, "_flockrl_compiled", False):
+        return fn(*args)
     from torch._dynamo.exc import BackendCompilerFailed
     from torch._inductor.exc import InductorError
 
     try:
-        return fn(*args)
+        with even_parallel_loops():
+            out = fn(*args)
     except (BackendCompilerFailed, InductorError) as e:
         raise RuntimeError(f"FlockingEnv(compile=True): torch.compile failed ({type(e).__name__}); "
                            "on CPU it needs a C++ compiler. Use compile=False for the eager "
                            "step.") from e
+    fn._flockrl_compiled = True
+    return out
 
 
 def _planar(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

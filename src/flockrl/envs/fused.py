@@ -35,8 +35,9 @@ fused multiply-add by default), and is tested to give the eager obstacles bit fo
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
@@ -46,11 +47,63 @@ from flockrl.envs.episodes import GOAL_CANDIDATES, goals_from_unit, split_draws,
 if TYPE_CHECKING:
     from flockrl.envs.flocking import FlockingEnv
 
-__all__ = ["NOT_ELIGIBLE", "FusedStep", "make_fused_goals", "make_fused_placement", "make_fused_step"]
+__all__ = ["NOT_ELIGIBLE", "FusedStep", "even_parallel_loops", "make_fused_goals",
+           "make_fused_placement", "make_fused_step"]
 
 NOT_ELIGIBLE = 1e6
 """The deficit given to a candidate that may not be taken in the least-violating fallback
 (eager: ``FlockingEnv._least_violating``; fused: :func:`make_fused_placement`)."""
+
+
+@contextlib.contextmanager
+def even_parallel_loops() -> Iterator[None]:
+    """While inductor compiles inside the block, its C++ loop nests are parallelised over
+    enough outer loops for the work to split evenly over the threads.
+
+    Inductor parallelises the outermost loops until there are at least twice as many
+    iterations as threads. The kernels here have the agents outermost, so with N = 5 and 2
+    threads a loop nest ran as 3 agents on one thread and 2 on the other. Going on until the
+    iteration count is a multiple of the threads (or at least 8 per thread) takes the step
+    kernel from 1.44 ms to 1.25 ms at 4096 worlds on the 2-core development CPU. This wraps
+    inductor's own decision (an internal method); where that method is not there or behaves
+    differently, the block changes nothing. The block also names the generated kernels after
+    inductor's nodes (``cpp.descriptive_names``): that option is part of inductor's cache key,
+    so a kernel compiled without this heuristic is not taken from the cache instead.
+    """
+    try:
+        from torch._inductor import config as inductor_config
+        from torch._inductor.codegen import cpp
+        from torch._inductor.virtualized import V
+
+        kernel_cls, parallel_depth = cpp.CppKernel, cpp.ParallelDepth
+        stock = kernel_cls.decide_parallel_depth
+        names = inductor_config.patch({"cpp.descriptive_names": "inductor_node"})
+    except (ImportError, AttributeError, RuntimeError):
+        yield
+        return
+
+    def decide(self: Any, max_parallel_depth: Any, threads: int) -> Any:
+        chosen = stock(self, max_parallel_depth, threads)
+        try:
+            start, depth = chosen.start_depth, chosen.parallel_depth
+            ranges = self.call_ranges[start:start + max_parallel_depth.parallel_depth]
+            sizes = [int(V.graph.sizevars.optimization_hint(r, fallback=8192)) for r in ranges]
+            if threads < 2 or depth == 0:
+                return chosen
+            par = math.prod(sizes[:depth])
+            while depth < len(sizes) and par % threads and par < 8 * threads:
+                par *= sizes[depth]
+                depth += 1
+            return parallel_depth(parallel_depth=depth, start_depth=start)
+        except Exception:  # noqa: BLE001 -- internals changed: inductor's own choice
+            return chosen
+
+    kernel_cls.decide_parallel_depth = decide
+    try:
+        with names:
+            yield
+    finally:
+        kernel_cls.decide_parallel_depth = stock
 
 
 def worlds_first(x: torch.Tensor) -> torch.Tensor:
