@@ -98,12 +98,12 @@ def even_parallel_loops() -> Iterator[None]:
         except Exception:  # noqa: BLE001 -- internals changed: inductor's own choice
             return chosen
 
-    kernel_cls.decide_parallel_depth = decide
+    kernel_cls.decide_parallel_depth = decide  # type: ignore[method-assign]
     try:
         with names:
             yield
     finally:
-        kernel_cls.decide_parallel_depth = stock
+        kernel_cls.decide_parallel_depth = stock  # type: ignore[method-assign]
 
 
 def worlds_first(x: torch.Tensor) -> torch.Tensor:
