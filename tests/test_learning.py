@@ -2,15 +2,19 @@
 
 from pathlib import Path
 
+import pytest
+
 from flockrl.evaluate import evaluate
 from flockrl.train import resolve_config, train
 
 
-def test_quick_matd3_beats_random_on_two_agents(tmp_path: Path) -> None:
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_quick_matd3_beats_random_on_two_agents(tmp_path: Path, precision: str) -> None:
     # the quick preset's algorithm and schedule, a smaller budget: ~20 s on one core
     cfg, env = resolve_config("quick", {"episodes": 800, "learning_starts": 2000, "train_every": 20,
                                         "batch_size": 256, "buffer_size": 50_000, "progress": False,
-                                        "tensorboard": False, "bias_every": 10**6},
+                                        "tensorboard": False, "bias_every": 10**6,
+                                        "precision": precision},
                               {"n_agents": 2, "n_obstacles": 0})
     train(cfg, env, tmp_path)
     learned = evaluate(tmp_path, episodes=200, seed=10_000)
