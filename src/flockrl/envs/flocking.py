@@ -153,10 +153,10 @@ class FlockingEnv:
     A world whose episode ends is reset inside the same step: ``obs`` is then its new first
     observation and ``info["final_obs"]`` (E, N, obs_dim) holds the last one of the ended episode.
     With ``compile=True`` the step runs as one ``torch.compile``d kernel and whole-batch
-    resets place obstacles with another (:mod:`flockrl.envs.fused`; a C++ compiler is needed
-    on CPU, and the first step and reset compile for some seconds): the same results up to
-    float32 rounding (the obstacles bit for bit), 1.7x the eager speed at 4096 worlds on the
-    2-core development CPU, no faster at around 100 worlds.
+    resets draw goals and obstacles with others (:mod:`flockrl.envs.fused`; a C++ compiler
+    is needed on CPU, and the first step and reset compile for some seconds): the same
+    results up to float32 rounding (goals and obstacles bit for bit), about 2x the eager
+    speed from 64 worlds up on the 2-core development CPU (10.7 M agent-steps/s at 4096).
     ``info["reward_parts"]`` (E, N, 4): weighted goal, comm, obstacle, separation terms;
     ``info["events"]``: dict of (E,) long counts this step (entries into critical zones,
     links breaking, agents in their slot); ``info["episode"]``, present only on steps where
