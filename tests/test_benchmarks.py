@@ -113,3 +113,26 @@ def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
     assert set(med) == {"ref", "new"}
     assert med["ref"]["flockrl/num_envs=1"] > 0 and med["new"]["flockrl/num_envs=1"] > 0
     assert "new/ref" in capsys.readouterr().out
+
+
+def test_update_throughput_times_a_peer_in_turn_with_flockrl(monkeypatch: pytest.MonkeyPatch) -> None:
+    """time_agilerl's protocol with a stand-in for AgileRL: every function is timed once per
+    round, in turn, and the speed-up is the median of the rounds' ratios."""
+    mod = _load("update_throughput")
+    order: list[str] = []
+    samples = mod.interleaved({"a": lambda: order.append("a"), "b": lambda: order.append("b")},
+                              calls=2, repeats=3, warmup=1, device=mod.torch.device("cpu"))
+    assert order == ["a", "a", "b", "b"] + ["a", "a", "b", "b"] * 3  # warm-up, then rounds in turn
+    assert [len(v) for v in samples.values()] == [3, 3] and all(t > 0 for v in samples.values() for t in v)
+
+    args = mod.parse_args(["--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
+                           "--calls", "2", "--repeats", "3", "--warmup", "1"])
+    learner = mod.make_learner("matd3", 2, 4, 2, num_units=8)
+    calls = []
+    monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (lambda: calls.append(1), None))
+    res = mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner})
+    assert len(calls) == 2 * (1 + 3) and res["note"] is None  # warm-up + 3 rounds of 2 calls
+    assert res["speedup"]["fp32"] > 0 and res["ours_ms"]["fp32"] > 0 and res["ms"] > 0
+    monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (None, "agilerl not installed (agilerl)"))
+    assert mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner}) == {
+        "ms": None, "note": "agilerl not installed (agilerl)", "speedup": {}, "ours_ms": {}}
