@@ -1,5 +1,5 @@
-"""The arithmetic of one :class:`~flockrl.envs.FlockingEnv` step, and its obstacle placement,
-as fused kernels.
+"""The arithmetic of one :class:`~flockrl.envs.FlockingEnv` step, and the goals and obstacle
+placement of its resets, as fused kernels.
 
 ``FlockingEnv(..., compile=True)`` steps with the functions built here, compiled once by
 ``torch.compile`` (inductor: generated C++ with OpenMP on CPU, Triton on CUDA). Eager PyTorch
@@ -28,9 +28,11 @@ The zone flags and episode sums it carries between steps have the eager step's l
 Rounding: the generated code's vectorised ``sqrt``/``hypot`` and its order of summation can
 differ from the eager kernels in the last bit of a float32 value, so a zone test or an obstacle
 order can flip where a distance is within about 1e-7 of its threshold or of another distance.
-Both paths are exact to the float64 reference away from such edges. The placement compares
-the same float32 values as the eager code (inductor does not contract ``a * b + c`` into a
-fused multiply-add by default), and is tested to give the eager obstacles bit for bit.
+Both paths are exact to the float64 reference away from such edges. The goals and the
+placement compute the same float32 values as the eager code (inductor does not contract
+``a * b + c`` into a fused multiply-add by default, and the one ``sqrt`` of a reset, the
+segment's length, is computed eagerly), and are tested to give the eager goals and obstacles
+bit for bit.
 """
 
 from __future__ import annotations
