@@ -412,15 +412,20 @@ def test_q_values_match_the_update_critic_on_the_same_states() -> None:
 
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
-def test_bf16_update_matches_fp32_closely(algo, share):
-    """bf16 autocast changes only the hidden layers' matmul rounding: the losses, Q-values,
-    targets and priorities of the same update agree with fp32 to bf16's precision, the
-    outputs stay float32, and the weights (master copies) stay float32 after the step."""
+@pytest.mark.parametrize("autocast", [False, True], ids=["native", "autocast"])
+def test_bf16_update_matches_fp32_closely(algo, share, autocast):
+    """bf16 changes only the hidden layers' matmul rounding: the losses, Q-values, targets
+    and priorities of the same update agree with fp32 to bf16's precision, the outputs stay
+    float32, and the weights (master copies) stay float32 after the step. Both ways of
+    getting bf16 products are checked: oneDNN's bf16 products where this CPU has them
+    ("native", else autocast too), and autocast (GPUs, older CPUs)."""
     batch = make_batch(n=3, b=64, o=5, seed=3)
     out, learners = {}, {}
     for prec in ("fp32", "bf16"):
         torch.manual_seed(5)
         learner = make_learner(algo, 3, 5, A, share_params=share, policy_delay=1, precision=prec)
+        if autocast:
+            learner._bf16_matmuls = False
         out[prec], learners[prec] = learner.update(batch), learner
     for key in ("critic_loss", "actor_loss", "q_mean", "target_mean", "td_abs"):
         a, b = out["fp32"][key], out["bf16"][key]
