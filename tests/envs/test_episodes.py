@@ -12,6 +12,7 @@ from flockrl.envs.episodes import (
     GOAL_CANDIDATES,
     draw_words,
     episode_bits,
+    goal_floats,
     goals_from_unit,
     split_draws,
     unit_floats,
@@ -41,13 +42,17 @@ def test_split_draws_layout() -> None:
     k_pool, k_spill = 6, 4
     w = draw_words(3, k_pool, k_spill)
     assert 2 * w == GOAL_CANDIDATES + 2 * k_spill + 2 * k_pool and draw_words(0, k_pool, k_spill) == 8
+    bits = torch.arange(2 * w, dtype=torch.int64).reshape(2, w) * 0x0001000000010001
+    goal = goal_floats(bits)
+    assert goal.shape == (2, GOAL_CANDIDATES)
+    assert torch.equal(goal, unit_floats(bits)[:, :GOAL_CANDIDATES])
     u = torch.arange(2 * 2 * w, dtype=torch.float32).reshape(2, 2 * w)
-    goal, spill, band = split_draws(u, k_pool, k_spill, uniform_layout=False)
-    assert goal.shape == (2, GOAL_CANDIDATES) and spill.shape == (2, k_spill, 2)
+    spill, band = split_draws(u, k_pool, k_spill, uniform_layout=False)
+    assert spill.shape == (2, k_spill, 2)
     assert spill[0, 1].tolist() == [GOAL_CANDIDATES + 2, GOAL_CANDIDATES + 3]
     along, lateral = band
     assert along[0, 0] == GOAL_CANDIDATES + 2 * k_spill and lateral[0, 0] == along[0, -1] + 1
-    (pairs,) = split_draws(u, k_pool, k_spill, uniform_layout=True)[2]
+    (pairs,) = split_draws(u, k_pool, k_spill, uniform_layout=True)[1]
     assert pairs.shape == (2, k_pool, 2) and pairs[1, -1, 1] == u[1, -1]
 
 

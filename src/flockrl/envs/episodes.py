@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["GOAL_CANDIDATES", "draw_words", "episode_bits", "goals_from_unit", "segment", "split_draws",
-           "unit_floats"]
+__all__ = ["GOAL_CANDIDATES", "draw_words", "episode_bits", "goal_floats", "goals_from_unit", "segment",
+           "split_draws", "unit_floats"]
 
 GOAL_CANDIDATES = 16
 """Destination candidates per world; the first one far enough from the start is taken."""
@@ -45,18 +45,23 @@ def unit_floats(bits: torch.Tensor) -> torch.Tensor:
     return (bits.view(torch.int32) & 0xFFFFFF).float() * 2.0 ** -24
 
 
+def goal_floats(bits: torch.Tensor) -> torch.Tensor:
+    """(n, GOAL_CANDIDATES) uniform floats of the destination draws, from a reset's words
+    (n, w): the first ``GOAL_CANDIDATES // 2`` words."""
+    return unit_floats(bits[:, :GOAL_CANDIDATES // 2])
+
+
 def split_draws(u: torch.Tensor, k_pool: int, k_spill: int,
-                uniform_layout: bool) -> tuple[torch.Tensor, torch.Tensor, tuple[torch.Tensor, ...]]:
-    """The parts of a reset's floats u (n, 2w): goal (n, GOAL_CANDIDATES), spill
-    (n, k_spill, 2), and the main pool: ((n, k_pool, 2),) for the uniform layout, or
-    (along (n, k_pool), lateral (n, k_pool)) for the band."""
+                uniform_layout: bool) -> tuple[torch.Tensor, tuple[torch.Tensor, ...]]:
+    """The obstacle parts of a reset's floats u (n, 2w) (the goal's come first, see
+    :func:`goal_floats`): spill (n, k_spill, 2), and the main pool: ((n, k_pool, 2),) for
+    the uniform layout, or (along (n, k_pool), lateral (n, k_pool)) for the band."""
     n = u.shape[0]
-    goal = u[:, :GOAL_CANDIDATES]
     a = GOAL_CANDIDATES + 2 * k_spill
     spill = u[:, GOAL_CANDIDATES:a].reshape(n, k_spill, 2)
     if uniform_layout:
-        return goal, spill, (u[:, a:a + 2 * k_pool].reshape(n, k_pool, 2),)
-    return goal, spill, (u[:, a:a + k_pool], u[:, a + k_pool:a + 2 * k_pool])
+        return spill, (u[:, a:a + 2 * k_pool].reshape(n, k_pool, 2),)
+    return spill, (u[:, a:a + k_pool], u[:, a + k_pool:a + 2 * k_pool])
 
 
 def goals_from_unit(u: torch.Tensor, box: tuple[float, float], min_distance: float) -> torch.Tensor:

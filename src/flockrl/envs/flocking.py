@@ -24,9 +24,9 @@ from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.episodes import (
-    GOAL_CANDIDATES,
     draw_words,
     episode_bits,
+    goal_floats,
     goals_from_unit,
     segment,
     split_draws,
@@ -262,11 +262,11 @@ class FlockingEnv:
         random, so "first fit" is a uniform draw among the candidates that fit.
         """
         c = self.config
-        u = unit_floats(bits)
-        goal = goals_from_unit(u[:, :GOAL_CANDIDATES], self._goal_box_xy, self._min_goal_distance)
+        goal = goals_from_unit(goal_floats(bits), self._goal_box_xy, self._min_goal_distance)
         if c.n_obstacles == 0:
             return goal, torch.zeros(goal.shape[0], 0, 2, device=self.device)
-        _, spill, pool = split_draws(u, K_NEAR + K_BAND, K_SPILL, c.obstacle_layout == "uniform")
+        spill, pool = split_draws(unit_floats(bits), K_NEAR + K_BAND, K_SPILL,
+                                  c.obstacle_layout == "uniform")
         return goal, self._place_obstacles(self._candidates(spill, pool, goal, K_NEAR), goal, K_NEAR)
 
     def _fused_new_episodes(self, bits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -398,10 +398,7 @@ class FlockingEnv:
         # other would compile a second version of the kernel)
         ax, ay, vx, vy = (torch.zeros(n, e, device=self.device) for _ in range(4))
         px, py = _planar(s.positions)
-        ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)
-        out = FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
-                                        self._in_sep, self._in_obs, self._broken,
-                                        self._ep_parts, self._ep_events, s.step))
+        out = self._run_fused(ax, ay, vx, vy, px, py)
         self._wl_cache["positions_planar"] = (s.positions, s.positions._version, (px, py))
         self._wl_cache["velocities_planar"] = (s.velocities, s.velocities._version, (vx, vy))
         self._in_sep, self._in_obs, self._broken = out.in_sep, out.in_obs, out.broken
@@ -533,17 +530,25 @@ class FlockingEnv:
             obs = self._reset_done(terminated | truncated, obs)
         return obs, rewards, terminated, truncated, info
 
+    def _run_fused(self, ax: torch.Tensor, ay: torch.Tensor, vx: torch.Tensor, vy: torch.Tensor,
+                   px: torch.Tensor, py: torch.Tensor) -> FusedStep:
+        """One call of the step kernel from actions, velocities and positions (N, E) per
+        coordinate, with the env's obstacles, goals, zone flags, episode sums and step
+        counter; nothing is committed here."""
+        s = self.state
+        ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)  # (M, E) each, cached
+        return FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
+                                         self._in_sep, self._in_obs, self._broken,
+                                         self._ep_parts, self._ep_events, s.step))
+
     def _fused_step(self, a: torch.Tensor) -> tuple[Any, ...]:
         """:meth:`step` with the compiled kernel: every tensor op of the step is in it, the
         finite-actions check and the "did an episode end" flag come back in one sync."""
         s = self.state
-        ox, oy = self._wl("obstacles_planar", s.obstacles, _planar)  # (M, E) each, cached
         px, py = self._wl("positions_planar", s.positions, _planar)  # the last step's own
         vx, vy = self._wl("velocities_planar", s.velocities, _planar)
         ax, ay = _planar(a)
-        out = FusedStep(*_compiled_call(self._fused, ax, ay, vx, vy, px, py, ox, oy, s.goal,
-                                        self._in_sep, self._in_obs, self._broken,
-                                        self._ep_parts, self._ep_events, s.step))
+        out = self._run_fused(ax, ay, vx, vy, px, py)
         bad, any_done = out.status.tolist()
         if bad:  # nothing was committed
             raise ValueError("actions contain NaN or inf")

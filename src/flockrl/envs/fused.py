@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 
 import torch
 
-from flockrl.envs.episodes import GOAL_CANDIDATES, goals_from_unit, split_draws, unit_floats
+from flockrl.envs.episodes import goal_floats, goals_from_unit, split_draws, unit_floats
 
 if TYPE_CHECKING:
     from flockrl.envs.flocking import FlockingEnv
@@ -66,7 +66,7 @@ def even_parallel_loops() -> Iterator[None]:
     iterations as threads. The kernels here have the agents outermost, so with N = 5 and 2
     threads a loop nest ran as 3 agents on one thread and 2 on the other. Going on until the
     iteration count is a multiple of the threads (or at least 8 per thread) takes the step
-    kernel from 1.44 ms to 1.25 ms at 4096 worlds on the 2-core development CPU. This wraps
+    kernel from 1.44 ms to 1.28 ms at 4096 worlds on the 2-core development CPU. This wraps
     inductor's own decision (an internal method); where that method is not there or behaves
     differently, the block changes nothing. The block also names the generated kernels after
     inductor's nodes (``cpp.descriptive_names``): that option is part of inductor's cache key,
@@ -86,12 +86,14 @@ def even_parallel_loops() -> Iterator[None]:
 
     def decide(self: Any, max_parallel_depth: Any, threads: int) -> Any:
         chosen = stock(self, max_parallel_depth, threads)
+        if threads < 2:
+            return chosen
         try:
             start, depth = chosen.start_depth, chosen.parallel_depth
+            if depth == 0:
+                return chosen
             ranges = self.call_ranges[start:start + max_parallel_depth.parallel_depth]
             sizes = [int(V.graph.sizevars.optimization_hint(r, fallback=8192)) for r in ranges]
-            if threads < 2 or depth == 0:
-                return chosen
             par = math.prod(sizes[:depth])
             while depth < len(sizes) and par % threads and par < 8 * threads:
                 par *= sizes[depth]
@@ -281,7 +283,7 @@ def make_fused_goals(env: FlockingEnv) -> Callable[[torch.Tensor], torch.Tensor]
     box, min_goal = tuple(env._goal_box.tolist()), env._min_goal_distance
 
     def goals(bits: torch.Tensor) -> torch.Tensor:
-        return goals_from_unit(unit_floats(bits[:, :GOAL_CANDIDATES // 2]), box, min_goal)
+        return goals_from_unit(goal_floats(bits), box, min_goal)
 
     return goals
 
@@ -330,7 +332,7 @@ def make_fused_placement(env: FlockingEnv, k_near: int, k_pool: int, k_spill: in
 
     def place(bits: torch.Tensor, goal: torch.Tensor, length: torch.Tensor,
               direction: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        _, spill, pool = split_draws(unit_floats(bits), k_pool, k_spill, uniform)
+        spill, pool = split_draws(unit_floats(bits), k_pool, k_spill, uniform)
         spill_x, spill_y = (spill[..., 0] * 2 - 1) * lim_x, (spill[..., 1] * 2 - 1) * lim_y
         if uniform:
             pool_x, pool_y = (pool[0][..., 0] * 2 - 1) * lim_x, (pool[0][..., 1] * 2 - 1) * lim_y
