@@ -108,9 +108,16 @@ def bf16_matmuls(enabled: bool = True) -> Iterator[None]:
     if not enabled:
         yield
         return
+    with _onednn_fp32_precision("bf16"):
+        yield
+
+
+@contextlib.contextmanager
+def _onednn_fp32_precision(value: str) -> Iterator[None]:
+    """oneDNN's float32 matmul precision set to ``value`` ('bf16' or 'none') inside the block."""
     mm = _onednn_matmul()
     before = mm.fp32_precision
-    mm.fp32_precision = "bf16"
+    mm.fp32_precision = value
     try:
         yield
     finally:
@@ -143,22 +150,11 @@ def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.T
             return torch.baddbmm(b.float(), x.float(), w.float())
     if not autocast and x.device.type == "cpu":
         if w.shape[-1] <= NARROW_MAX and _bf16_matmuls_on():
-            with _fp32_matmuls():  # Q-values and actions: float32 products
+            with _onednn_fp32_precision("none"):  # Q-values and actions: float32 products
                 return torch.bmm(x, w).add_(b)
         # in place is safe: bmm's backward needs its inputs, not its output
         return torch.bmm(x, w).add_(b)
     return torch.baddbmm(b, x, w)
-
-
-@contextlib.contextmanager
-def _fp32_matmuls() -> Iterator[None]:
-    mm = _onednn_matmul()
-    before = mm.fp32_precision
-    mm.fp32_precision = "none"
-    try:
-        yield
-    finally:
-        mm.fp32_precision = before
 
 
 def mlp_forward(
