@@ -277,6 +277,11 @@ def interleaved(fns: dict[str, Callable[[], None]], calls: int, repeats: int, wa
     return out
 
 
+def no_agilerl(note: str | None) -> dict[str, Any]:
+    """:func:`time_agilerl`'s result without AgileRL, saying why."""
+    return {"ms": None, "note": note, "speedup": {}, "ours_ms": {}}
+
+
 def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
                  ours: dict[str, Any]) -> dict[str, Any]:
     """AgileRL's ``learn()`` timed in turn with flockrl's update of each precision in ``ours``
@@ -287,7 +292,7 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
     """
     learn, why = agilerl_learn(args, device, algo)
     if learn is None:
-        return {"ms": None, "note": why, "speedup": {}, "ours_ms": {}}
+        return no_agilerl(why)
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     fns: dict[str, Callable[[], None]] = {"agilerl": learn}
     for prec, learner in ours.items():
@@ -414,8 +419,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         )
     for algo in ("matd3", "maddpg"):
         ours = {prec: timings[algo, prec]["learner"] for prec in precisions}
-        agile = ({"ms": None, "note": "skipped", "speedup": {}, "ours_ms": {}} if args.no_agilerl
-                 else time_agilerl(args, device, algo, ours))
+        agile = no_agilerl("skipped") if args.no_agilerl else time_agilerl(args, device, algo, ours)
         res[f"agilerl_{algo}_learn_ms"] = agile["ms"]
         res["agilerl_note"] = res.get("agilerl_note") or agile["note"]
         for prec in precisions:
