@@ -16,7 +16,8 @@ Hot paths (all keep parents exactly ``left + right`` in float64):
   contiguous, wrapping range of leaves and refreshes the ancestors with one
   strided-slice add per level.
 * :meth:`SumTree.update` walks the scattered leaves up with index ops only while
-  a level is large; the small top levels are recomputed whole with slice adds.
+  a level is large, four levels per gather of a 16-node block; the small top levels
+  are recomputed whole with slice adds.
 * :meth:`SumTree.find` descends in a few k-ary stages (one ``searchsorted`` into
   the cumulative sums of an upper level, then 16-ary block stages) instead of one
   binary step per level.
@@ -47,6 +48,10 @@ _FIND_CHUNK = 4
 # level) instead of walked with index ops (~6 small ops per level).
 _DENSE_NODES = 64
 _DENSE_PER_ITEM = 4
+# update(): the sparse levels are refreshed this many at a time, from one gather of the
+# 2**_WALK_BLOCK nodes under each touched ancestor (a binary walk, one level per step, was
+# 23% slower at 1e6 leaves, 5 trees, 1024 updates; 3- and 5-level blocks were slower too).
+_WALK_BLOCK = 4
 
 
 # Reads and writes go through 1-D index_select / scatter_: on CPU these stay
@@ -154,13 +159,11 @@ class SumTree:
         self.tree = memory.zeros(  # huge pages when large: find/update read it at random
             (self.n_trees, 2 * self.padded), dtype=torch.float64, device=self.device
         )
-        # Row offsets into the flattened tree: all reads/writes are 1-D
-        # index_select/scatter_ on flat positions (see _read/_write).
+        # Row offsets into the flattened tree: reads and writes are index_select, scatter_
+        # and index_copy_ on flat positions or on rows of tree.view(-1, 2**k).
         self._row_offset = (
             torch.arange(self.n_trees, device=self.device, dtype=torch.long) * 2 * self.padded
         ).unsqueeze(1)
-        # update(): flat parent of flat position `pos` is (pos >> 1) + row * P.
-        self._half_offset = self._row_offset >> 1
         # find(): levels of the first stage, then the block stages as
         # (k, (n_trees, 1) row offsets into tree.view(-1, 2**k)).
         self._find_first = min(self.depth, _FIND_FIRST)
@@ -223,26 +226,42 @@ class SumTree:
 
         flat = self.tree.view(-1)
         pos = indices + (self.padded + self._row_offset)  # flat positions of the leaves
-        value = priorities
-        _write(flat, pos, value)
+        _write(flat, pos, priorities)
         # The top `n_dense` levels (small, or dense in touched nodes) are recomputed
-        # whole afterwards; below them, walk up one level at a time: parent =
-        # child + sibling, i.e. each touched parent is recomputed from its two
-        # children's current values (the level below is fully written first).
-        # Float addition is commutative, so two children of one parent in the batch
-        # yield bit-identical parent values, and duplicates (equal values after
-        # dedupe) do too; recomputing instead of adding deltas means no drift.
-        # Row offsets are even, so `pos ^ 1` is the sibling within the same tree,
-        # and (pos >> 1) + row * P is the parent's flat position.
+        # whole afterwards; below them, the touched ancestors are recomputed from their
+        # children's current values, a few levels per stage (_walk_up). Recomputing
+        # instead of adding deltas means no drift, and duplicates (equal values after
+        # dedupe) give bit-identical parents.
         dense_nodes = max(_DENSE_NODES, _DENSE_PER_ITEM * indices.shape[1])
         n_dense = min(self.depth, dense_nodes.bit_length())  # levels 0 .. n_dense - 1
-        half = self._half_offset
-        for _ in range(self.depth - n_dense):
-            value = value + _read(flat, pos ^ 1)
-            pos = (pos >> 1) + half
-            _write(flat, pos, value)
+        self._walk_up(pos, self.depth - n_dense)
         top = 1 << n_dense  # level n_dense is final: refresh everything above it
         self._pull_up([(top, 2 * top)], n_dense)
+
+    def _walk_up(self, pos: torch.Tensor, n_levels: int) -> None:
+        """Recompute the ``n_levels`` levels of ancestors above the flat node positions ``pos``
+        ``(n_trees, B)``, whose values are final, in stages of up to ``_WALK_BLOCK`` levels.
+
+        A stage reads, for every position, the aligned block of ``2**k`` nodes under its
+        ancestor ``k`` levels up (one ``index_select`` of rows of ``tree.view(-1, 2**k)``),
+        sums it pairwise level by level exactly as the tree does (``parent = left + right``,
+        so the result is bit-identical to a one-level-at-a-time walk), and writes each of
+        those levels back as rows of ``tree.view(-1, width)``. Positions sharing a block
+        write equal values, so duplicates are harmless.
+        """
+        tree = self.tree
+        local = pos - self._row_offset  # node indices within each tree
+        while n_levels > 0:
+            k = min(_WALK_BLOCK, n_levels)
+            anc = local >> k  # the ancestor k levels up
+            # The 2**k nodes below it are one aligned row of tree.view(-1, 2**k).
+            sums = tree.view(-1, 1 << k).index_select(
+                0, (anc + (self._row_offset >> k)).view(-1))
+            for d in range(1, k + 1):  # the levels inside the block, bottom-up
+                sums = sums[:, 0::2] + sums[:, 1::2]  # (n * b, 2**(k - d)): parent = left + right
+                w = 1 << (k - d)
+                tree.view(-1, w).index_copy_(0, (anc + (self._row_offset >> (k - d))).view(-1), sums)
+            local, n_levels = anc, n_levels - k
 
     @torch.no_grad()
     def update_range(self, start: int, values: torch.Tensor) -> None:
