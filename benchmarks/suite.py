@@ -174,8 +174,14 @@ def table(results: dict[str, Any]) -> str:
         if ag:
             for prec in precisions:
                 key = algo if prec == "fp32" else f"{algo}_{prec}"
-                lines.append(f"| flockrl {label} {prec} / AgileRL speed-up | "
-                             f"{ag / upd[f'{key}_update_ms']:.1f}x |")
+                tail = ("" if algo == "matd3" else f"_{algo}") + ("" if prec == "fp32" else f"_{prec}")
+                # the median of per-round ratios (timed in turn); older results: ratio of medians
+                ratio = upd.get(f"speedup_vs_agilerl{tail}") or ag / upd[f"{key}_update_ms"]
+                lines.append(f"| flockrl {label} {prec} / AgileRL speed-up | {ratio:.2f}x |")
+                sampled = upd.get(f"speedup_vs_agilerl_with_sampling{tail}")
+                if sampled:
+                    lines.append(f"| flockrl {label} {prec} with PER sampling and priority updates "
+                                 f"/ AgileRL speed-up | {sampled:.2f}x |")
     for mode in ("prioritized", "uniform"):
         m = buf.get(mode) or {}
         if "steps_per_s_median" in m:

@@ -10,8 +10,10 @@ What is timed (median over ``--repeats`` after warm-up):
   ``update`` and ``update_priorities`` -- one training step's learning work;
 * ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs);
 * ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` and ``MADDPG.learn()``
-  at the same shapes, timed in turn with flockrl's update in every round (this VM's speed
-  drifts by 10-15% over minutes); the speed-up is the median of the rounds' ratios;
+  at the same shapes, timed in turn with flockrl's update and its ``per_cycle`` in every round
+  (this VM's speed drifts by 10-15% over minutes); the speed-ups are the median of the rounds'
+  ratios: ``speedup_vs_agilerl*`` for the update alone, ``speedup_vs_agilerl_with_sampling*``
+  for the cycle (issue 3's "sampling included"; AgileRL's ``learn()`` is given its batch);
 * every update is timed in each of ``--precisions`` (default fp32 and bf16).
 
 Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
@@ -173,8 +175,11 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device,
     }
 
 
-def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device) -> float | None:
-    """ms of ``sample + update + update_priorities`` with a 1e6 prioritized buffer, or None."""
+def make_buffer(args: argparse.Namespace, device: torch.device) -> Any | None:
+    """A prioritized buffer of capacity 1e6 holding ``--buffer-fill`` random transitions, or
+    None when ``--no-buffer`` is given or ``flockrl.buffers`` does not import."""
+    if args.no_buffer:
+        return None
     try:
         from flockrl.buffers import ReplayBuffer
     except ImportError:
@@ -191,6 +196,13 @@ def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device)
             torch.randn(t, n, o),
             torch.zeros(t, n),
         )
+    return buf
+
+
+def cycle_fn(learner: Any, buf: Any, args: argparse.Namespace,
+             device: torch.device) -> Callable[[], None]:
+    """One training step's learning work: ``sample`` from ``buf``, ``update``,
+    ``update_priorities`` (the update "sampling included" of issue 3)."""
     gen = torch.Generator(device).manual_seed(0)
 
     def cycle() -> None:
@@ -198,8 +210,7 @@ def time_per_cycle(learner: Any, args: argparse.Namespace, device: torch.device)
         out = learner.update(sample)
         buf.update_priorities(sample.indices, out["td_abs"])
 
-    calls = 2 * ((args.calls + 1) // 2)
-    return median_ms(cycle, calls, args.repeats, args.warmup, device)
+    return cycle
 
 
 def agilerl_learn(args: argparse.Namespace, device: torch.device,
@@ -279,16 +290,20 @@ def interleaved(fns: dict[str, Callable[[], None]], calls: int, repeats: int, wa
 
 def no_agilerl(note: str | None) -> dict[str, Any]:
     """:func:`time_agilerl`'s result without AgileRL, saying why."""
-    return {"ms": None, "note": note, "speedup": {}, "ours_ms": {}}
+    return {"ms": None, "note": note, "speedup": {}, "ours_ms": {},
+            "speedup_with_sampling": {}, "cycle_ms": {}}
 
 
 def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
-                 ours: dict[str, Any]) -> dict[str, Any]:
+                 ours: dict[str, Any], cycles: dict[str, Callable[[], None]] | None = None,
+                 ) -> dict[str, Any]:
     """AgileRL's ``learn()`` timed in turn with flockrl's update of each precision in ``ours``
-    (precision -> learner), see :func:`interleaved`.
+    (precision -> learner) and, if given, with the sampling-included cycles of ``cycles``
+    (precision -> :func:`cycle_fn`), see :func:`interleaved`.
 
     Returns ``{"ms": AgileRL's median ms or None, "note": why None, "speedup": {precision:
-    median over rounds of AgileRL ms / flockrl ms}, "ours_ms": {precision: median ms}}``.
+    median over rounds of AgileRL ms / flockrl update ms}, "ours_ms": {precision: median ms},
+    "speedup_with_sampling": {precision: likewise for the cycle}, "cycle_ms": {...}}``.
     """
     learn, why = agilerl_learn(args, device, algo)
     if learn is None:
@@ -297,14 +312,21 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
     fns: dict[str, Callable[[], None]] = {"agilerl": learn}
     for prec, learner in ours.items():
         fns[prec] = lambda learner=learner: learner.update(batch)
+    for prec, cycle in (cycles or {}).items():
+        fns[f"cycle:{prec}"] = cycle
     calls = 2 * ((args.calls + 1) // 2)  # even: both MATD3s update their actors every 2nd call
     t = interleaved(fns, calls, args.repeats, args.warmup, device)
+
+    def ratio(name: str) -> float:
+        return statistics.median(a / o for a, o in zip(t["agilerl"], t[name], strict=True))
+
     return {
         "ms": statistics.median(t["agilerl"]),
         "note": None,
-        "speedup": {p: statistics.median(a / o for a, o in zip(t["agilerl"], t[p], strict=True))
-                    for p in ours},
+        "speedup": {p: ratio(p) for p in ours},
         "ours_ms": {p: statistics.median(t[p]) for p in ours},
+        "speedup_with_sampling": {p: ratio(f"cycle:{p}") for p in cycles or {}},
+        "cycle_ms": {p: statistics.median(t[f"cycle:{p}"]) for p in cycles or {}},
     }
 
 
@@ -343,10 +365,11 @@ def result_key(algo: str, prec: str) -> str:
     return algo if prec == "fp32" else f"{algo}_{prec}"
 
 
-def speedup_key(algo: str, prec: str) -> str:
-    """JSON key of the speed-up over AgileRL: ``speedup_vs_agilerl[_maddpg][_bf16]``."""
-    return ("speedup_vs_agilerl" + ("" if algo == "matd3" else f"_{algo}")
-            + ("" if prec == "fp32" else f"_{prec}"))
+def speedup_key(algo: str, prec: str, sampling: bool = False) -> str:
+    """JSON key of the speed-up over AgileRL:
+    ``speedup_vs_agilerl[_with_sampling][_maddpg][_bf16]``."""
+    return ("speedup_vs_agilerl" + ("_with_sampling" if sampling else "")
+            + ("" if algo == "matd3" else f"_{algo}") + ("" if prec == "fp32" else f"_{prec}"))
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -414,18 +437,28 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         res[f"{key}_update_mflop"] = t["flops"] / 1e6
         res[f"{key}_update_gflops"] = t["gflops"]
         res[f"{key}_peak_fraction"] = t["gflops"] / peak  # against the FP32 peak, always
-        res[f"{key}_per_cycle_ms"] = (
-            None if args.no_buffer else time_per_cycle(t["learner"], args, device)
-        )
+        res[f"{key}_per_cycle_ms"] = None
+    buf = make_buffer(args, device)  # one buffer for every learner's cycle (timing only)
+    cycles = {} if buf is None else {
+        key: cycle_fn(t["learner"], buf, args, device) for key, t in timings.items()}
+    for (algo, prec), cycle in cycles.items():
+        res[f"{result_key(algo, prec)}_per_cycle_ms"] = median_ms(
+            cycle, 2 * ((args.calls + 1) // 2), args.repeats, args.warmup, device)
     for algo in ("matd3", "maddpg"):
         ours = {prec: timings[algo, prec]["learner"] for prec in precisions}
-        agile = no_agilerl("skipped") if args.no_agilerl else time_agilerl(args, device, algo, ours)
+        mine = {prec: cycles[algo, prec] for prec in precisions if (algo, prec) in cycles}
+        agile = (no_agilerl("skipped") if args.no_agilerl
+                 else time_agilerl(args, device, algo, ours, mine))
         res[f"agilerl_{algo}_learn_ms"] = agile["ms"]
         res["agilerl_note"] = res.get("agilerl_note") or agile["note"]
         for prec in precisions:
+            key = result_key(algo, prec)
             res[speedup_key(algo, prec)] = agile["speedup"].get(prec)
+            # issue 3's figure: flockrl's update with PER sampling and priority updates
+            res[speedup_key(algo, prec, sampling=True)] = agile["speedup_with_sampling"].get(prec)
             # flockrl's own ms in the rounds it was timed in turn with AgileRL
-            res[f"{result_key(algo, prec)}_update_ms_beside_agilerl"] = agile["ours_ms"].get(prec)
+            res[f"{key}_update_ms_beside_agilerl"] = agile["ours_ms"].get(prec)
+            res[f"{key}_per_cycle_ms_beside_agilerl"] = agile["cycle_ms"].get(prec)
 
     paper_transitions = 300_000 * 50
     for prec in precisions:
@@ -481,8 +514,11 @@ def print_table(res: dict[str, Any]) -> None:
             print(f"AgileRL {label}.learn: n/a ({res['agilerl_note']})")
             continue
         for prec in res["precisions"]:
+            with_sampling = res.get(speedup_key(algo, prec, sampling=True))
             print(f"AgileRL {label}.learn: {ms:.2f} ms -> flockrl {label} {prec} speed-up "
-                  f"{res[speedup_key(algo, prec)]:.2f}x")
+                  f"{res[speedup_key(algo, prec)]:.2f}x (update), "
+                  + ("n/a" if with_sampling is None else f"{with_sampling:.2f}x")
+                  + " (PER sampling and priority updates included)")
 
 if __name__ == "__main__":
     main(sys.argv[1:])

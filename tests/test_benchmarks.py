@@ -59,7 +59,7 @@ def test_suite_table_fit_and_plots(tmp_path: Path) -> None:
         "update": {"shapes": {"n_agents": 5, "batch": 1024}, "matd3_update_ms": 20.0,
                    "maddpg_update_ms": 15.0, "matd3_update_gflops": 90.0, "maddpg_update_gflops": 99.0,
                    "matd3_peak_fraction": 0.55, "maddpg_peak_fraction": 0.6, "peak_gflops": 160.0,
-                   "agilerl_matd3_learn_ms": 50.0},
+                   "agilerl_matd3_learn_ms": 50.0, "speedup_vs_agilerl_with_sampling": 1.75},
         "buffer": {"batch": 1024, "capacity": 10**6, "prioritized": {"steps_per_s_median": 80.0},
                    "uniform": {"steps_per_s_median": 200.0}},
         "scaling": {"n_agents": [3, 5], "batch": [64, 128], "update_ms_vs_n": [1.0, 2.0],
@@ -69,7 +69,8 @@ def test_suite_table_fit_and_plots(tmp_path: Path) -> None:
                     "env_step_ms_vs_n_exponent": 0.36},
     }
     text = mod.table(results)
-    assert "2,000x" in text and "2.5x" in text  # ratios to MPE and AgileRL
+    assert "2,000x" in text and "2.50x" in text  # ratios to MPE and AgileRL
+    assert "with PER sampling and priority updates / AgileRL speed-up | 1.75x" in text
     paths = mod.plots(results, tmp_path / "m")
     assert all(p.exists() and p.stat().st_size > 1000 for p in paths)
 
@@ -130,9 +131,28 @@ def test_update_throughput_times_a_peer_in_turn_with_flockrl(monkeypatch: pytest
     learner = mod.make_learner("matd3", 2, 4, 2, num_units=8)
     calls = []
     monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (lambda: calls.append(1), None))
-    res = mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner})
+    cycles: list[int] = []
+    res = mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner},
+                           {"fp32": lambda: cycles.append(1)})
     assert len(calls) == 2 * (1 + 3) and res["note"] is None  # warm-up + 3 rounds of 2 calls
+    assert len(cycles) == len(calls)  # the sampling-included cycle is timed in the same rounds
     assert res["speedup"]["fp32"] > 0 and res["ours_ms"]["fp32"] > 0 and res["ms"] > 0
+    assert res["speedup_with_sampling"]["fp32"] > 0 and res["cycle_ms"]["fp32"] > 0
     monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (None, "agilerl not installed (agilerl)"))
     assert mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner}) == {
-        "ms": None, "note": "agilerl not installed (agilerl)", "speedup": {}, "ours_ms": {}}
+        "ms": None, "note": "agilerl not installed (agilerl)", "speedup": {}, "ours_ms": {},
+        "speedup_with_sampling": {}, "cycle_ms": {}}
+
+
+def test_update_throughput_cycle_samples_updates_and_reprioritises() -> None:
+    """The sampling-included cycle really samples from the buffer and writes priorities."""
+    mod = _load("update_throughput")
+    args = mod.parse_args(["--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
+                           "--buffer-fill", "1000"])
+    buf = mod.make_buffer(args, mod.torch.device("cpu"))
+    assert buf.size == 1000
+    learner = mod.make_learner("matd3", 2, 4, 2, num_units=8)
+    before = buf.tree.total().clone()
+    mod.cycle_fn(learner, buf, args, mod.torch.device("cpu"))()
+    assert learner.n_updates == 1 and not mod.torch.equal(buf.tree.total(), before)
+    assert mod.make_buffer(mod.parse_args(["--no-buffer"]), mod.torch.device("cpu")) is None
