@@ -42,7 +42,11 @@ def export_src(rev: str, dest: Path) -> Path:
 def run_once(src: Path, script: str, args: list[str]) -> dict[str, float]:
     """The script's numeric JSON figures, run with ``src`` (a revision's sources) importable."""
     res = run_json(script, *args, env_extra={"PYTHONPATH": str(src)})
-    return {k: float(v) for k, v in res.items()
+    flat = dict(res)
+    for k, v in res.items():  # one level of nesting, e.g. buffer_throughput's per-mode figures
+        if isinstance(v, dict):
+            flat.update({f"{k}.{sub}": x for sub, x in v.items()})
+    return {k: float(v) for k, v in flat.items()
             if isinstance(v, (int, float)) and not isinstance(v, bool)}
 
 
