@@ -35,6 +35,14 @@ def test_bad_option_values_give_clear_errors(tmp_path: Path, capsys: pytest.Capt
     assert "comm_range" in capsys.readouterr().err
     assert main(["train", *TINY, "--batch-size", "0", "--out", str(tmp_path / "y")]) == 2
     assert "batch_size" in capsys.readouterr().err
+    # a learner rule (lr_actor > 0) is checked with the others, before the run folder exists
+    assert main(["train", *TINY, "--lr-actor", "-1", "--out", str(tmp_path / "z")]) == 2
+    assert "lr_actor" in capsys.readouterr().err
+    assert not (tmp_path / "z").exists()
+    # an env that cannot be built leaves no run folder either
+    assert main(["train", *TINY, "--env", "no_such_package:env", "--out", str(tmp_path / "w")]) == 2
+    assert "no_such_package" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
     with pytest.raises(SystemExit):
         main(["train", "--penalty", "quadratic"])
 

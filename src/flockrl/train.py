@@ -18,7 +18,7 @@ from typing import Any, Literal, Self
 import torch
 import yaml
 
-from flockrl.algos import MATD3, make_learner
+from flockrl.algos import MATD3, learner_config, make_learner
 from flockrl.algos.matd3 import PRECISIONS
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
@@ -182,6 +182,10 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
     need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
     need(not c.compile_env or c.env == "flocking", "compile_env", "applies to env='flocking' only")
+    try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
+        learner_config(c.algo, **learner_overrides(c))
+    except ValueError as e:
+        raise ValueError(f"TrainConfig: {e}") from None
 
 
 def learner_overrides(c: TrainConfig) -> dict[str, Any]:
@@ -263,8 +267,6 @@ class Trainer:
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"TrainConfig.device: {cfg.device!r} requested but CUDA is not available")
-        self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False))
         torch.manual_seed(cfg.seed)
         self.env = make_env(cfg, env_cfg)
         self.is_flocking = isinstance(self.env, FlockingEnv)
@@ -273,6 +275,10 @@ class Trainer:
                                            self.device, **learner_overrides(cfg))
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_agents, self.obs_dim, self.act_dim,
                                    self.device, prioritized=cfg.per, alpha=cfg.per_alpha, eps=cfg.per_eps)
+        # The run folder is made only once the env and learner exist, so a config that fails
+        # there (a missing PettingZoo package, a bad value) leaves no empty run behind.
+        self.out.mkdir(parents=True, exist_ok=True)
+        (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False))
         self.explore_gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
         self.sample_gen = torch.Generator(self.device).manual_seed(cfg.seed + 2)
         steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)

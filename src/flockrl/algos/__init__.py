@@ -9,7 +9,7 @@ import torch
 from flockrl.algos.maddpg import MADDPG, maddpg_config
 from flockrl.algos.matd3 import MATD3, MATD3Config
 
-__all__ = ["MADDPG", "MATD3", "MATD3Config", "maddpg_config", "make_learner"]
+__all__ = ["MADDPG", "MATD3", "MATD3Config", "learner_config", "maddpg_config", "make_learner"]
 
 Algo = Literal["matd3", "maddpg"]
 
@@ -29,9 +29,19 @@ def make_learner(
     Raises:
         ValueError: unknown ``algo`` or an invalid config value.
     """
+    cls = MADDPG if algo.lower() == "maddpg" else MATD3
+    return cls(n_agents, obs_dim, act_dim, learner_config(algo, **overrides), device)
+
+
+def learner_config(algo: Algo | str, **overrides: Any) -> MATD3Config:
+    """``algo``'s default config with ``overrides`` replacing fields (validated on creation).
+
+    Raises:
+        ValueError: unknown ``algo`` or an invalid config value.
+    """
     name = algo.lower()
     if name == "matd3":
-        return MATD3(n_agents, obs_dim, act_dim, MATD3Config(**overrides), device)
+        return MATD3Config(**overrides)
     if name == "maddpg":
-        return MADDPG(n_agents, obs_dim, act_dim, maddpg_config(**overrides), device)
+        return maddpg_config(**overrides)
     raise ValueError(f"algo must be 'matd3' or 'maddpg', got {algo!r}")
