@@ -196,3 +196,35 @@ def test_training_with_the_compiled_env_logs_what_the_eager_one_does(tmp_path: P
     for eager, fused in zip(runs[False][:warmup], runs[True][:warmup], strict=True):
         for col in ("reward_total", "reward_goal", "collisions", "obstacle_hits", "lost_links"):
             assert float(fused[col]) == pytest.approx(float(eager[col]), rel=1e-4, abs=1e-3), col
+
+
+class _Payload:
+    """Pickles as a call of ``os.system``: loading it with full unpickling would run a command."""
+
+    def __reduce__(self):  # the pickle protocol: "call os.system(...)" on load
+        import os
+
+        return (os.system, ("echo unpickled > /dev/null",))
+
+
+def test_checkpoints_are_never_unpickled(tmp_path: Path) -> None:
+    """A file holding arbitrary objects, a non-torch file and a truncated one are all refused
+    with a message naming the file, without running the pickled call or suggesting to."""
+    evil = tmp_path / "evil.pt"
+    torch.save({"x": _Payload()}, evil)
+    with pytest.raises(ValueError, match="(?i)evil.pt.*refuses to unpickle.*unsupported global") as e:
+        load_checkpoint(evil)
+    assert "weights_only" not in str(e.value)
+    junk = tmp_path / "junk.pt"
+    junk.write_text("garbage")
+    with pytest.raises(ValueError, match="junk.pt"):
+        load_checkpoint(junk)
+    good = tmp_path / "good.pt"
+    torch.save({"w": torch.ones(3)}, good)
+    trunc = tmp_path / "trunc.pt"
+    trunc.write_bytes(good.read_bytes()[:100])
+    with pytest.raises(ValueError, match="trunc.pt"):
+        load_checkpoint(trunc)
+    assert torch.equal(load_checkpoint(good)["w"], torch.ones(3))
+    with pytest.raises(FileNotFoundError, match="nope.pt"):
+        load_checkpoint(tmp_path / "nope.pt")

@@ -11,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import pickle
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -65,8 +66,34 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
+    except pickle.UnpicklingError as exc:
+        # torch's own text suggests weights_only=False, which would run arbitrary code from
+        # the file: say what happened instead, and keep the first line of the cause
+        raise ValueError(
+            f"cannot read checkpoint {path}: it is not a torch file, or it holds objects other "
+            f"than tensors and plain containers, which flockrl refuses to unpickle{_refusal(exc)}"
+        ) from exc
     except Exception as exc:  # corrupt, truncated, or not a torch file
-        raise ValueError(f"cannot read checkpoint {path}: {type(exc).__name__}: {exc}") from exc
+        raise ValueError(f"cannot read checkpoint {path} (truncated or corrupt?): "
+                         f"{type(exc).__name__}: {_first_line(exc)}") from exc
+
+
+def _refusal(exc: BaseException) -> str:
+    """The reason torch's weights-only unpickler gives (e.g. ``unsupported GLOBAL posix.system``),
+    without its boilerplate (which suggests ``weights_only=False``)."""
+    boilerplate = ("Weights only load failed", "Check the documentation", "Please file an issue")
+    for para in str(exc).split("\n\n"):
+        line = para.strip().splitlines()[0].strip() if para.strip() else ""
+        line = line.removeprefix("WeightsUnpickler error:").strip()
+        if line and not line.startswith(boilerplate):
+            return f" ({line})"
+    return ""
+
+
+def _first_line(exc: BaseException) -> str:
+    """The first sentence of the cause (torch's zip reader appends a paragraph of advice)."""
+    text = str(exc).strip()
+    return text.splitlines()[0].split(". ")[0] if text else type(exc).__name__
 
 
 class CsvLog:
