@@ -156,3 +156,19 @@ def test_update_throughput_cycle_samples_updates_and_reprioritises() -> None:
     mod.cycle_fn(learner, buf, args, mod.torch.device("cpu"))()
     assert learner.n_updates == 1 and not mod.torch.equal(buf.tree.total(), before)
     assert mod.make_buffer(mod.parse_args(["--no-buffer"]), mod.torch.device("cpu")) is None
+
+
+def test_update_profile_times_every_stage() -> None:
+    mod = _load("update_profile")
+    res = mod.main(["--json", "--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
+                    "--calls", "4", "--warmup", "1", "--per", "--buffer-fill", "500", "--ops", "3"])
+    ms = res["stages_ms"]
+    assert set(mod.STAGES) | {"sample", "update_priorities"} == set(ms)
+    assert all(v > 0 for v in ms.values())
+    assert ms["update"] >= ms["td_targets"] >= ms["target_actions"]  # nested stages count inside
+    assert len(res["ops"]) == 3 and all(op["ms_per_update"] > 0 for op in res["ops"])
+    # the timers are gone afterwards: the learner's methods are the class's again
+    learner = mod.make_learner("matd3", 2, 4, 2, num_units=8)
+    with mod.timed_methods(learner, {"update": "update"}, {}):
+        assert "update" in vars(learner)
+    assert "update" not in vars(learner)

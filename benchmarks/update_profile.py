@@ -1,0 +1,163 @@
+"""Where one MATD3 / MADDPG update spends its time: wall ms per stage, and the heaviest ops.
+
+    OMP_WAIT_POLICY=ACTIVE python benchmarks/update_profile.py [--algo matd3] [--precision fp32]
+        [--per] [--ops 20] [--json]
+
+The stages are the learner's own methods, each timed with ``perf_counter`` around every call
+while whole updates run (``--calls`` updates after ``--warmup``), and reported as ms per update:
+
+* ``update``: the whole ``MATD3.update`` call;
+* ``td_targets``: the TD targets, of which ``target_actions`` are the smoothed target actions
+  (every agent's target actor on every agent's batch: ``N * B`` rows each) and the rest the
+  target critics;
+* ``critic_values`` and ``critic_input``: all critic forward passes (target and online) and the
+  building of their inputs; they overlap ``td_targets``;
+* ``step``: backward, per-network gradient clipping and Adam, for critics and actors;
+* ``actor_loss``: the actor loss (on MATD3's every 2nd update, so about half an update's worth);
+* ``update_targets``: the Polyak averaging;
+* with ``--per``, ``sample`` and ``update_priorities`` of a 1e6 prioritized buffer, as in training.
+
+Nested stages count inside their parents, so the column does not sum to ``update``. With
+``--ops N`` the N heaviest ops of a separate profiled run (``torch.profiler``, by self CPU
+time, grouped by input shapes) follow. The profiler's per-op times add its own overhead and
+shift time between neighbouring ops; trust the stage times for totals.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
+from update_throughput import cycle_fn, make_buffer, synth_batch
+
+import flockrl  # noqa: F401 -- thread and heap settings, before any timing
+from flockrl.algos import make_learner
+
+STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input", "step",
+          "actor_loss", "update_targets")
+"""Learner methods timed (``update`` is public, the rest are ``_name``)."""
+
+
+@contextlib.contextmanager
+def timed_methods(obj: Any, names: dict[str, str], totals: dict[str, float]) -> Iterator[None]:
+    """Inside the block, every call of ``obj.<attr>`` (``names``: stage -> attribute) adds its
+    wall seconds to ``totals[stage]``. The instance attributes shadow the class's methods and
+    are removed afterwards."""
+    def wrap(stage: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                totals[stage] = totals.get(stage, 0.0) + time.perf_counter() - t0
+        return timed
+
+    for stage, attr in names.items():
+        setattr(obj, attr, wrap(stage, getattr(obj, attr)))
+    try:
+        yield
+    finally:
+        for attr in names.values():
+            delattr(obj, attr)
+
+
+def stage_times(args: argparse.Namespace) -> dict[str, float]:
+    """ms per update of every stage (see the module docstring)."""
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    learner = make_learner(args.algo, args.n_agents, args.obs_dim, args.act_dim, device,
+                           num_units=args.units, precision=args.precision)
+    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    step: Callable[[], None] = lambda: learner.update(batch)
+    buf = make_buffer(args, device) if args.per else None
+    if buf is not None:
+        step = cycle_fn(learner, buf, args, device)
+    for _ in range(args.warmup):
+        step()
+    totals: dict[str, float] = {}
+    names = {s: s if s == "update" else f"_{s}" for s in STAGES}
+    with contextlib.ExitStack() as stack:
+        stack.enter_context(timed_methods(learner, names, totals))
+        if buf is not None:
+            stack.enter_context(timed_methods(
+                buf, {"sample": "sample", "update_priorities": "update_priorities"}, totals))
+        for _ in range(args.calls):
+            step()
+        if device.type == "cuda":
+            torch.cuda.synchronize(device)
+    return {s: 1e3 * totals.get(s, 0.0) / args.calls for s in (*STAGES, "sample", "update_priorities")
+            if s in totals}
+
+
+def heaviest_ops(args: argparse.Namespace, n: int) -> list[dict[str, Any]]:
+    """The ``n`` ops with the most self CPU time per update, grouped by input shapes."""
+    from torch.profiler import ProfilerActivity, profile
+
+    device = torch.device(args.device)
+    torch.manual_seed(0)
+    learner = make_learner(args.algo, args.n_agents, args.obs_dim, args.act_dim, device,
+                           num_units=args.units, precision=args.precision)
+    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    for _ in range(args.warmup):
+        learner.update(batch)
+    with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
+        for _ in range(args.calls):
+            learner.update(batch)
+    events = sorted(prof.key_averages(group_by_input_shape=True),
+                    key=lambda e: -e.self_cpu_time_total)[:n]
+    return [{"op": e.key, "ms_per_update": e.self_cpu_time_total / 1e3 / args.calls,
+             "calls_per_update": e.count / args.calls, "shapes": str(e.input_shapes)}
+            for e in events]
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--algo", default="matd3", choices=["matd3", "maddpg"])
+    p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--n-agents", type=int, default=5)
+    p.add_argument("--obs-dim", type=int, default=34)
+    p.add_argument("--act-dim", type=int, default=2)
+    p.add_argument("--batch", type=int, default=1024)
+    p.add_argument("--units", type=int, default=64)
+    p.add_argument("--calls", type=int, default=100, help="timed updates (even: MATD3's delay)")
+    p.add_argument("--warmup", type=int, default=20)
+    p.add_argument("--per", action="store_true", help="sample from a prioritized buffer too")
+    p.add_argument("--buffer-fill", type=int, default=200_000)
+    p.add_argument("--ops", type=int, default=0, help="also list this many heaviest ops")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    args = p.parse_args(argv)
+    args.no_buffer = not args.per  # make_buffer's switch
+    return args
+
+
+def main(argv: list[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    res: dict[str, Any] = {"algo": args.algo, "precision": args.precision, "device": args.device,
+                           "threads": torch.get_num_threads(), "stages_ms": stage_times(args)}
+    if args.ops:
+        res["ops"] = heaviest_ops(args, args.ops)
+    if args.json:
+        print(json.dumps(res))
+        return res
+    print(f"{args.algo} {args.precision} on {args.device}, {res['threads']} threads, "
+          f"N={args.n_agents} B={args.batch} units={args.units}: ms per update")
+    for stage, ms in res["stages_ms"].items():
+        print(f"  {stage:18s} {ms:8.3f}")
+    for op in res.get("ops", []):
+        print(f"  {op['ms_per_update']:7.3f} ms  x{op['calls_per_update']:<5.1f} {op['op']:28s} "
+              f"{op['shapes'][:70]}")
+    return res
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
