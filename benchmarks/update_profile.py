@@ -37,7 +37,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
-from update_throughput import cycle_fn, make_buffer, synth_batch
+from update_throughput import add_shape_args, cycle_fn, even_calls, make_buffer, synth_batch
 
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
@@ -70,13 +70,19 @@ def timed_methods(obj: Any, names: dict[str, str], totals: dict[str, float]) -> 
             delattr(obj, attr)
 
 
-def stage_times(args: argparse.Namespace) -> dict[str, float]:
-    """ms per update of every stage (see the module docstring)."""
+def learner_and_batch(args: argparse.Namespace) -> tuple[Any, Any]:
+    """A freshly seeded learner of ``--algo`` and ``--precision``, and a synthetic batch."""
     device = torch.device(args.device)
     torch.manual_seed(0)
     learner = make_learner(args.algo, args.n_agents, args.obs_dim, args.act_dim, device,
                            num_units=args.units, precision=args.precision)
-    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    return learner, synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+
+
+def stage_times(args: argparse.Namespace) -> dict[str, float]:
+    """ms per update of every stage (see the module docstring)."""
+    device = torch.device(args.device)
+    learner, batch = learner_and_batch(args)
     step: Callable[[], None] = lambda: learner.update(batch)
     buf = make_buffer(args, device) if args.per else None
     if buf is not None:
@@ -102,11 +108,7 @@ def heaviest_ops(args: argparse.Namespace, n: int) -> list[dict[str, Any]]:
     """The ``n`` ops with the most self CPU time per update, grouped by input shapes."""
     from torch.profiler import ProfilerActivity, profile
 
-    device = torch.device(args.device)
-    torch.manual_seed(0)
-    learner = make_learner(args.algo, args.n_agents, args.obs_dim, args.act_dim, device,
-                           num_units=args.units, precision=args.precision)
-    batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
+    learner, batch = learner_and_batch(args)
     for _ in range(args.warmup):
         learner.update(batch)
     with profile(activities=[ProfilerActivity.CPU], record_shapes=True) as prof:
@@ -124,18 +126,14 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--algo", default="matd3", choices=["matd3", "maddpg"])
     p.add_argument("--precision", default="fp32", choices=["fp32", "bf16"])
     p.add_argument("--device", default="cpu")
-    p.add_argument("--n-agents", type=int, default=5)
-    p.add_argument("--obs-dim", type=int, default=34)
-    p.add_argument("--act-dim", type=int, default=2)
-    p.add_argument("--batch", type=int, default=1024)
-    p.add_argument("--units", type=int, default=64)
-    p.add_argument("--calls", type=int, default=100, help="timed updates (even: MATD3's delay)")
+    add_shape_args(p)
+    p.add_argument("--calls", type=int, default=100, help="timed updates (rounded up to even)")
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--per", action="store_true", help="sample from a prioritized buffer too")
-    p.add_argument("--buffer-fill", type=int, default=200_000)
     p.add_argument("--ops", type=int, default=0, help="also list this many heaviest ops")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
+    args.calls = even_calls(args.calls)  # MATD3's actors run on every 2nd update
     args.no_buffer = not args.per  # make_buffer's switch
     return args
 

@@ -59,6 +59,12 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize(device)
 
 
+def even_calls(calls: int) -> int:
+    """``calls`` rounded up to even: MATD3 updates its actors on every 2nd call, so a timing
+    over an even number of calls averages a whole schedule."""
+    return 2 * ((calls + 1) // 2)
+
+
 def median_ms(
     fn: Callable[[], None], calls: int, repeats: int, warmup: int, device: torch.device
 ) -> float:
@@ -154,7 +160,7 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device,
         share_params=args.share_params, precision=precision,
     )
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
-    calls = 2 * ((args.calls + 1) // 2)  # even: MATD3's actor runs every 2nd call
+    calls = even_calls(args.calls)
     ms, cpu_ms = timed(lambda: learner.update(batch), calls, args.repeats, args.warmup, device)
     cfg = learner.config
     flops = update_flops(
@@ -314,7 +320,7 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
         fns[prec] = lambda learner=learner: learner.update(batch)
     for prec, cycle in (cycles or {}).items():
         fns[f"cycle:{prec}"] = cycle
-    calls = 2 * ((args.calls + 1) // 2)  # even: both MATD3s update their actors every 2nd call
+    calls = even_calls(args.calls)  # both MATD3s update their actors every 2nd call
     t = interleaved(fns, calls, args.repeats, args.warmup, device)
 
     def ratio(name: str) -> float:
@@ -372,20 +378,26 @@ def speedup_key(algo: str, prec: str, sampling: bool = False) -> str:
             + ("" if algo == "matd3" else f"_{algo}") + ("" if prec == "fp32" else f"_{prec}"))
 
 
-def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+def add_shape_args(p: argparse.ArgumentParser) -> None:
+    """The update's shapes (the paper's by default) and the PER buffer's fill, shared with
+    ``update_profile.py``."""
     p.add_argument("--n-agents", type=int, default=5)
     p.add_argument("--obs-dim", type=int, default=34)
     p.add_argument("--act-dim", type=int, default=2)
     p.add_argument("--batch", type=int, default=1024)
     p.add_argument("--units", type=int, default=64)
+    p.add_argument("--buffer-fill", type=int, default=200_000)
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    add_shape_args(p)
     p.add_argument("--calls", type=int, default=10, help="update calls per repeat (even)")
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--warmup", type=int, default=1, help="warm-up repeats")
-    p.add_argument("--buffer-fill", type=int, default=200_000)
     p.add_argument("--no-buffer", action="store_true", help="skip the PER cycle timing")
     p.add_argument("--no-agilerl", action="store_true", help="skip the AgileRL timing")
     p.add_argument("--train-transitions", type=int, default=30_000,
@@ -443,7 +455,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         key: cycle_fn(t["learner"], buf, args, device) for key, t in timings.items()}
     for (algo, prec), cycle in cycles.items():
         res[f"{result_key(algo, prec)}_per_cycle_ms"] = median_ms(
-            cycle, 2 * ((args.calls + 1) // 2), args.repeats, args.warmup, device)
+            cycle, even_calls(args.calls), args.repeats, args.warmup, device)
     for algo in ("matd3", "maddpg"):
         ours = {prec: timings[algo, prec]["learner"] for prec in precisions}
         mine = {prec: cycles[algo, prec] for prec in precisions if (algo, prec) in cycles}
