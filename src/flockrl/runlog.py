@@ -68,7 +68,7 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
         return torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's own text suggests weights_only=False, which would run arbitrary code from
-        # the file: say what happened instead, and keep the first line of the cause
+        # the file: say what happened instead, with the unpickler's own reason
         raise ValueError(
             f"cannot read checkpoint {path}: it is not a torch file, or it holds objects other "
             f"than tensors and plain containers, which flockrl refuses to unpickle{_refusal(exc)}"
