@@ -17,6 +17,12 @@ while whole updates run (``--calls`` updates after ``--warmup``), and reported a
 * ``update_targets``: the Polyak averaging;
 * with ``--per``, ``sample`` and ``update_priorities`` of a 1e6 prioritized buffer, as in training.
 
+With ``--floor`` it also prints the update's matmul floor: every matrix product of two updates
+(one with MATD3's actor step, one without; backward included) is recorded with its shapes,
+strides and dtype, each distinct product is then timed alone on fresh tensors laid out the
+same way, and the sum is what the products would cost if nothing else ran. What an eager
+update spends above it is elementwise work, the optimiser and dispatch.
+
 Nested stages count inside their parents, so the column does not sum to ``update``. With
 ``--ops N`` the N heaviest ops of a separate profiled run (``torch.profiler``, by self CPU
 time, grouped by input shapes) follow. The profiler's per-op times add its own overhead and
@@ -28,19 +34,26 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import statistics
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
 from update_throughput import add_shape_args, cycle_fn, even_calls, make_buffer, synth_batch
 
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
+from flockrl.nets import bf16_matmuls
+
+MATMULS = ("mm", "bmm", "addmm", "baddbmm")
+"""The aten products that ``--floor`` records (the update's layers are ``bmm``)."""
 
 STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input", "step",
           "actor_loss", "update_targets")
@@ -121,6 +134,70 @@ def heaviest_ops(args: argparse.Namespace, n: int) -> list[dict[str, Any]]:
             for e in events]
 
 
+class _RecordMatmuls(TorchDispatchMode):
+    """Counts every aten product of :data:`MATMULS` by (op, shapes, strides, dtypes)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: Counter[tuple[Any, ...]] = Counter()
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        name = func.overloadpacket.__name__
+        if name in MATMULS:
+            self.counts[(name, *((tuple(a.shape), a.stride(), a.dtype)
+                                 for a in args if isinstance(a, torch.Tensor)))] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def _product_flop(name: str, *tensors: tuple[Any, ...]) -> float:
+    """FLOPs of one product from its operands' (shape, stride, dtype); the additive operand
+    of ``addmm``/``baddbmm`` comes first and is skipped."""
+    a, b = [t[0] for t in tensors][-2:]
+    batch = a[0] if len(a) == 3 else 1
+    return 2.0 * batch * a[-2] * a[-1] * b[-1]
+
+
+def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) -> dict[str, Any]:
+    """The update's matrix products timed alone (see the module docstring): ms and GFLOP per
+    update, and one row per distinct product, heaviest first."""
+    device = torch.device(args.device)
+    learner, batch = learner_and_batch(args)
+    for _ in range(args.warmup):
+        learner.update(batch)
+    rec = _RecordMatmuls()
+    with rec:
+        learner.update(batch)
+        learner.update(batch)
+    rows = []
+    with bf16_matmuls(getattr(learner, "_bf16_matmuls", False)):
+        for (name, *operands), count in rec.counts.items():
+            fn = getattr(torch, name)
+            ts = [torch.empty_strided(shape, stride, dtype=dtype, device=device).normal_()
+                  for shape, stride, dtype in operands]
+            for _ in range(5):
+                fn(*ts)
+            times = []
+            for _ in range(repeats):
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                t0 = time.perf_counter()
+                for _ in range(calls):
+                    fn(*ts)
+                if device.type == "cuda":
+                    torch.cuda.synchronize(device)
+                times.append((time.perf_counter() - t0) / calls)
+            ms = 1e3 * statistics.median(times)
+            flop = _product_flop(name, *operands)
+            rows.append({"op": name, "shapes": [list(o[0]) for o in operands],
+                         "calls_per_update": count / 2, "ms_each": ms, "gflop_each": flop / 1e9,
+                         "ms_per_update": ms * count / 2, "gflops": flop / ms / 1e6})
+    rows.sort(key=lambda r: -r["ms_per_update"])
+    total_ms = sum(r["ms_per_update"] for r in rows)
+    gflop = sum(r["calls_per_update"] * r["gflop_each"] for r in rows)
+    return {"ms_per_update": total_ms, "gflop_per_update": gflop,
+            "gflops": gflop / total_ms * 1e3 if total_ms else None, "products": rows}
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--algo", default="matd3", choices=["matd3", "maddpg"])
@@ -131,6 +208,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=int, default=20)
     p.add_argument("--per", action="store_true", help="sample from a prioritized buffer too")
     p.add_argument("--ops", type=int, default=0, help="also list this many heaviest ops")
+    p.add_argument("--floor", action="store_true",
+                   help="also time the update's matrix products alone (its matmul floor)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     args.calls = even_calls(args.calls)  # MATD3's actors run on every 2nd update
@@ -144,6 +223,8 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
                            "threads": torch.get_num_threads(), "stages_ms": stage_times(args)}
     if args.ops:
         res["ops"] = heaviest_ops(args, args.ops)
+    if args.floor:
+        res["matmul_floor"] = matmul_floor(args)
     if args.json:
         print(json.dumps(res))
         return res
@@ -154,6 +235,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for op in res.get("ops", []):
         print(f"  {op['ms_per_update']:7.3f} ms  x{op['calls_per_update']:<5.1f} {op['op']:28s} "
               f"{op['shapes'][:70]}")
+    floor = res.get("matmul_floor")
+    if floor:
+        update_ms = res["stages_ms"]["update"]
+        print(f"matmul floor: {floor['ms_per_update']:.3f} ms per update "
+              f"({floor['gflop_per_update']:.2f} GFLOP at {floor['gflops']:.0f} GFLOP/s, each "
+              f"product alone); the update spends {update_ms - floor['ms_per_update']:.3f} ms "
+              "above it")
+        for r in floor["products"]:
+            shapes = " @ ".join("x".join(map(str, s)) for s in r["shapes"])
+            print(f"  {r['ms_per_update']:7.3f} ms  x{r['calls_per_update']:<4g} {r['op']:7s} "
+                  f"{shapes:32s} {r['gflops']:6.0f} GFLOP/s")
     return res
 
 

@@ -16,7 +16,7 @@ What is timed (median over ``--repeats`` after warm-up):
   for the cycle (issue 3's "sampling included"; AgileRL's ``learn()`` is given its batch);
 * every update is timed in each of ``--precisions`` (default fp32 and bf16).
 
-Achieved GFLOP/s use an analytic FLOP count of the update (see :func:`update_flops`).
+Achieved GFLOP/s use an analytic count of the products the update runs (:func:`update_flops`).
 
 Threads: on the 2-vCPU VM this was developed on, torch's OpenMP workers go to sleep
 between the update's many short parallel regions and take milliseconds to wake, so
@@ -132,23 +132,48 @@ def mlp_flops(rows: int, dims: list[int]) -> int:
 
 
 def update_flops(
-    n: int, obs_dim: int, act_dim: int, b: int, units: int, n_critics: int, policy_delay: int
+    n: int, actor_in: int, critic_in: int, act_dim: int, b: int, units: int, n_critics: int,
+    policy_delay: int,
 ) -> float:
-    """Average FLOPs of one update call (convention: backward = 2x forward).
+    """Average FLOPs of one update call: the matrix products it runs, nothing more.
 
-    Target passes (no grad) x1; online critics (forward + backward) x3; the actor step
-    every ``policy_delay`` calls: actors x3 and critic 1 x2 (forward + input gradient,
-    no weight gradient is needed).
+    A trained layer costs its forward product, its weight gradient (as much again) and its
+    input gradient (as much again) except in the first layer, whose input needs none. So:
+    target actors (``N * B`` rows each) and target critics forward only; the online critics
+    trained; on every ``policy_delay``-th call the actors trained, critic 1's first layer
+    forward without gradient, its own-action columns (``act_dim -> units``, forward and input
+    gradient), and its other layers forward and input gradient (its weights are detached).
+    ``tests/test_benchmarks.py`` checks this against the products the update really runs.
+    (Until 2026-12-15 the count used the common convention backward = 2x forward everywhere,
+    which counted the first layers' unneeded input gradients: 1.87 instead of 1.57 GFLOP for
+    MATD3 at the paper's shapes.)
     """
-    actor = [obs_dim, units, units, act_dim]
-    critic = [n * (obs_dim + act_dim), units, units, 1]
+    actor = [actor_in, units, units, act_dim]
+    critic = [critic_in, units, units, 1]
+
+    def trained(rows: int, dims: list[int]) -> int:
+        return 2 * mlp_flops(rows, dims) + mlp_flops(rows, dims[1:])
+
     per_call = (
         n * mlp_flops(n * b, actor)  # target actors on all agents' next_obs
         + n_critics * n * mlp_flops(b, critic)  # target critics
-        + 3 * n_critics * n * mlp_flops(b, critic)  # online critics, fwd + bwd
+        + n_critics * n * trained(b, critic)  # online critics
     )
-    actor_step = 3 * n * mlp_flops(b, actor) + 2 * n * mlp_flops(b, critic)
+    actor_step = (
+        n * trained(b, actor)
+        + n * mlp_flops(b, critic[:2])  # [x, a] W1, no gradient
+        + 2 * n * mlp_flops(b, [act_dim, units])  # (mu_i - a_i) W1[a_i rows], and its gradient
+        + 2 * n * mlp_flops(b, critic[1:])  # critic 1's other layers, forward and input gradient
+    )
     return per_call + actor_step / policy_delay
+
+
+def learner_flops(learner: Any, b: int) -> float:
+    """:func:`update_flops` for a flockrl learner's own shapes (parameter sharing included)."""
+    cfg = learner.config
+    actor_in = learner.obs_dim + (learner.n_agents if cfg.share_params else 0)
+    return update_flops(learner.n_agents, actor_in, learner.critic_in_dim, learner.act_dim, b,
+                        cfg.num_units, cfg.n_critics, cfg.policy_delay)
 
 
 # ------------------------------------------------------------------ timings
@@ -162,16 +187,7 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device,
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     calls = even_calls(args.calls)
     ms, cpu_ms = timed(lambda: learner.update(batch), calls, args.repeats, args.warmup, device)
-    cfg = learner.config
-    flops = update_flops(
-        args.n_agents,
-        args.obs_dim,
-        args.act_dim,
-        args.batch,
-        args.units,
-        cfg.n_critics,
-        cfg.policy_delay,
-    )
+    flops = learner_flops(learner, args.batch)
     return {
         "ms": ms,
         "cpu_ms": cpu_ms,

@@ -172,3 +172,35 @@ def test_update_profile_times_every_stage() -> None:
     with mod.timed_methods(learner, {"update": "update"}, {}):
         assert "update" in vars(learner)
     assert "update" not in vars(learner)
+
+
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+@pytest.mark.parametrize("share", [False, True])
+def test_flop_count_matches_the_products_the_update_runs(algo: str, share: bool) -> None:
+    """The analytic FLOP count behind the GFLOP/s and peak fractions equals the sum over the
+    matrix products two real updates dispatch (backward included), recorded op by op."""
+    thr, prof = _load("update_throughput"), _load("update_profile")
+    torch = thr.torch
+    n, o, a, b = 3, 7, 2, 16
+    learner = thr.make_learner(algo, n, o, a, torch.device("cpu"), num_units=8, share_params=share)
+    batch = thr.synth_batch(n, b, o, a, torch.device("cpu"))
+    learner.update(batch)  # MATD3's actor step comes on the 2nd call, inside the recording
+    rec = prof._RecordMatmuls()
+    with rec:
+        learner.update(batch)
+        learner.update(batch)
+    executed = sum(count * prof._product_flop(name, *ops) for (name, *ops), count in rec.counts.items())
+    assert executed > 0
+    assert thr.learner_flops(learner, b) == pytest.approx(executed / 2, rel=1e-12)
+
+
+def test_update_profile_matmul_floor() -> None:
+    mod = _load("update_profile")
+    args = mod.parse_args(["--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
+                           "--warmup", "1"])
+    floor = mod.matmul_floor(args, repeats=1, calls=2)
+    assert floor["ms_per_update"] > 0 and floor["products"]
+    assert floor["ms_per_update"] == pytest.approx(sum(r["ms_per_update"] for r in floor["products"]))
+    assert floor["gflop_per_update"] == pytest.approx(
+        _load("update_throughput").learner_flops(
+            mod.learner_and_batch(args)[0], args.batch) / 1e9, rel=1e-9)
