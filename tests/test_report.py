@@ -32,12 +32,15 @@ def _write_csv(path: Path, header: list[str], rows: list[list[float]]) -> None:
 
 
 def fake_run(root: Path, algo: str, seed: int, episodes: int = 200, n_agents: int = 3,
-             eval_episodes: int = EVAL_EPISODES, logs: bool = True, **train_over) -> Path:
-    """A run folder as flockrl.train writes it, with synthetic logs and an eval.json."""
-    run = root / f"{algo}-s{seed}-{'-'.join(f'{k}{v}' for k, v in train_over.items())}"
+             eval_episodes: int = EVAL_EPISODES, logs: bool = True, env: dict | None = None,
+             **train_over) -> Path:
+    """A run folder as flockrl.train writes it, with synthetic logs and an eval.json; ``env``
+    overrides FlockingConfig fields."""
+    over = {**train_over, **(env or {})}
+    run = root / f"{algo}-s{seed}-{'-'.join(f'{k}{v}' for k, v in over.items())}"
     run.mkdir(parents=True)
     cfg = TrainConfig(algo=algo, seed=seed, episodes=episodes, **train_over)
-    env = FlockingConfig(**{**TINY_ENV, "n_agents": n_agents})
+    env = FlockingConfig(**{**TINY_ENV, "n_agents": n_agents, **(env or {})})
     (run / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env), sort_keys=False))
     (run / "wall_time.txt").write_text("75.0\n")
     if not logs:
@@ -259,3 +262,14 @@ def test_make_report_real_runs(tmp_path: Path) -> None:
     for g in ("MATD3-s0.gif", "MADDPG-s0.gif", "baseline.gif"):
         assert (out / g).stat().st_size > 1000 and f"]({g})" in md
     assert "| metric | MATD3 s0 | MADDPG s0 | baseline | random |" in md
+
+
+def test_group_runs_names_every_value_of_a_grid(tmp_path: Path) -> None:
+    """A grid's values are equally common: the default value is the unnamed one, and where the
+    default is not in the grid, every group is named (none is the plain algorithm)."""
+    runs = {m: fake_run(tmp_path, "matd3", 0, logs=False, env={"n_obstacles": m}) for m in (0, 3, 10)}
+    g = group_runs(list(runs.values()))
+    assert g == {"MATD3 (n_obstacles=0)": [runs[0]], "MATD3 (n_obstacles=3)": [runs[3]],
+                 "MATD3": [runs[10]]}  # 10 is FlockingConfig's default
+    lrs = [fake_run(tmp_path, "matd3", 0, logs=False, lr_actor=lr) for lr in (0.1, 0.2, 0.3)]
+    assert list(group_runs(lrs)) == [f"MATD3 (lr_actor={lr})" for lr in (0.1, 0.2, 0.3)]

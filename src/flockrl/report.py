@@ -123,6 +123,27 @@ def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
     return out
 
 
+def _defaults() -> dict[tuple[str, str], str]:
+    """The package defaults of every config field, flattened like :func:`_flatten` and as JSON."""
+    from flockrl.config import FlockingConfig
+    from flockrl.train import TrainConfig
+
+    cfg = {"train": dataclasses.asdict(TrainConfig()), "env": dataclasses.asdict(FlockingConfig())}
+    return {f: json.dumps(v, default=str) for f, v in _flatten(cfg).items()}
+
+
+def _reference_value(values: list[str], default: str | None) -> str | None:
+    """The value a group is *not* labelled with (JSON strings): the strictly most common one;
+    on a tie, the package default if it is among the tied; otherwise None (every group shows
+    the field: a grid's values are equally common, and none is the plain algorithm)."""
+    counts = {v: values.count(v) for v in values}
+    top = max(counts.values())
+    tied = [v for v, c in counts.items() if c == top]
+    if len(tied) == 1:
+        return tied[0]
+    return default if default in tied else None
+
+
 def _group_key(cfg: dict[str, Any]) -> str:
     flat = {f"{s}.{k}": v for (s, k), v in _flatten(cfg).items() if (s, k) not in IGNORED_FIELDS}
     return json.dumps(flat, sort_keys=True, default=str)
@@ -138,8 +159,10 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     Labels are the algorithm in upper case ("MATD3"); when two groups share an algorithm, the
     fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)"; with three or
     more, each group shows only the fields where it departs from the value most groups share,
-    e.g. "MATD3" and "MATD3 (per=False)" in an ablation. Groups keep the order of their first
-    run; runs inside a group are sorted by seed.
+    e.g. "MATD3" and "MATD3 (per=False)" in an ablation. Where values are equally common (a
+    grid), the package default is the one left unnamed, and where no default is among them
+    every group names the field. Groups keep the order of their first run; runs inside a group
+    are sorted by seed.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
@@ -169,13 +192,15 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         names = {f: f[1] if sum(g[1] == f[1] for g in differing) == 1 else f"{f[0]}.{f[1]}"
                  for f in differing}
         # Two groups: name both by every field they differ in. More (an ablation, a grid):
-        # name each group only by where it departs from the most common value of a field, so
-        # a one-at-a-time ablation reads "MATD3", "MATD3 (per=False)", ... (ties: first seen).
-        common: dict[tuple[str, str], str] = {}
+        # name each group only by where it departs from a field's reference value
+        # (_reference_value), so a one-at-a-time ablation reads "MATD3", "MATD3 (per=False)", ...
+        # and a grid over n_obstacles "MATD3 (n_obstacles=0)", ..., "MATD3" for the default 10.
+        common: dict[tuple[str, str], str | None] = {}
         if len(keys) > 2:
+            defaults = _defaults()
             for f in differing:
                 values = [json.dumps(flats[k].get(f), default=str) for k in keys]
-                common[f] = max(values, key=values.count)
+                common[f] = _reference_value(values, defaults.get(f))
         for k in keys:
             shown = [f for f in differing
                      if common.get(f) != json.dumps(flats[k].get(f), default=str)]
