@@ -228,3 +228,39 @@ def test_checkpoints_are_never_unpickled(tmp_path: Path) -> None:
     assert torch.equal(load_checkpoint(good)["w"], torch.ones(3))
     with pytest.raises(FileNotFoundError, match="nope.pt"):
         load_checkpoint(tmp_path / "nope.pt")
+
+
+def test_init_from_starts_from_another_runs_learner(tmp_path: Path) -> None:
+    """A warm start loads the networks (as an oracle: the saved weights), applies this run's
+    learning rates, collects with the loaded policy from the first step, and keeps its own
+    fresh counters and logs."""
+    cfg, env = _cfg()
+    train(cfg, env, tmp_path / "stage1")
+    saved = load_checkpoint(tmp_path / "stage1" / "checkpoints" / "final.pt")["learner"]
+    cfg2, env2 = _cfg(init_from=str(tmp_path / "stage1"), lr_actor=1e-3)
+    env2 = dataclasses.replace(env2, penalty_value=1.0)  # another reward: a curriculum's next stage
+    t = Trainer(cfg2, env2, tmp_path / "stage2")
+    for name, p in t.learner.actor.state_dict().items():
+        assert torch.equal(p, saved["actor"][name]), name
+    assert [g["lr"] for g in t.learner.actor_optim.param_groups] == [1e-3]
+    assert t.episodes == t.updates == 0 and t.buffer.size == 0
+    # the first actions are the loaded policy's (noise-free here), not uniform random ones
+    t.cfg = dataclasses.replace(t.cfg, noise_std=0.0)
+    assert torch.equal(t._actions(), t.learner.act(t.obs))
+    t.run()
+    assert [int(r["episode"]) for r in _rows(tmp_path / "stage2" / "metrics.csv")] == list(range(1, 25))
+    assert yaml.safe_load((tmp_path / "stage2" / "config.yaml").read_text())["train"]["init_from"] \
+        == str(tmp_path / "stage1")
+
+
+def test_init_from_refuses_what_does_not_fit(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    train(cfg, env, tmp_path / "matd3")
+    with pytest.raises(FileNotFoundError, match="init_from: no checkpoint at"):
+        Trainer(_cfg(init_from=str(tmp_path / "nowhere"))[0], env, tmp_path / "a")
+    with pytest.raises(ValueError, match="init_from: .* holds a 'matd3' learner, this run trains 'maddpg'"):
+        Trainer(_cfg(init_from=str(tmp_path / "matd3"), algo="maddpg")[0], env, tmp_path / "b")
+    more = dataclasses.replace(env, n_obstacles=3)  # another observation size
+    with pytest.raises(ValueError, match="init_from: .* does not fit this run's learner"):
+        Trainer(_cfg(init_from=str(tmp_path / "matd3"))[0], more, tmp_path / "c")
+    assert not any((tmp_path / d).exists() for d in "abc")  # no empty run folders left behind

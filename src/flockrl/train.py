@@ -104,6 +104,13 @@ class TrainConfig:
     :attr:`flockrl.algos.MATD3Config.precision`; about 1.3x faster MATD3 updates on the AMX
     development CPU; see docs/benchmarks.md for its effect on learning)."""
 
+    init_from: str = ""
+    """Start the learner (networks, targets and optimiser states) from this checkpoint, or from
+    this run folder's ``checkpoints/final.pt`` (else ``latest.pt``): fine-tuning, or a
+    curriculum in stages, e.g. a lighter penalty first. The learning rates are this run's; the
+    counters, RNGs, replay buffer and worlds start fresh, and the loaded policy (with
+    exploration noise) collects from the first step. Ignored on ``--resume``."""
+
     checkpoint_every: int = 5000
     """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
     checkpoint_buffer: bool = False
@@ -226,6 +233,18 @@ def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
     return resolve_config(None, train_values, data.get("env", {}))
 
 
+def init_checkpoint_path(source: str | Path) -> Path:
+    """The checkpoint :attr:`TrainConfig.init_from` names: a file, or a run folder's
+    ``checkpoints/final.pt`` (else ``latest.pt``)."""
+    path = Path(source)
+    if path.is_dir():
+        final = path / "checkpoints" / "final.pt"
+        path = final if final.is_file() else path / "checkpoints" / "latest.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"TrainConfig.init_from: no checkpoint at {path}")
+    return path
+
+
 def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
     """The batched env a run collects with (a FlockingEnv or a vectorised PettingZoo env)."""
     if cfg.env == "flocking":
@@ -275,8 +294,12 @@ class Trainer:
                                            self.device, **learner_overrides(cfg))
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_agents, self.obs_dim, self.act_dim,
                                    self.device, prioritized=cfg.per, alpha=cfg.per_alpha, eps=cfg.per_eps)
-        # The run folder is made only once the env and learner exist, so a config that fails
-        # there (a missing PettingZoo package, a bad value) leaves no empty run behind.
+        self.warm_start = bool(cfg.init_from) and not resume
+        if self.warm_start:
+            self._init_from(cfg.init_from)
+        # The run folder is made only once the env and learner exist (and init_from is loaded),
+        # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
+        # that does not fit) leaves no empty run behind.
         self.out.mkdir(parents=True, exist_ok=True)
         (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False))
         self.explore_gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
@@ -355,9 +378,27 @@ class Trainer:
         else:  # refill before learning again
             self.learning_starts = self.buffer.size + self.learning_starts
 
+    def _init_from(self, source: str) -> None:
+        """Load the learner of another run (:attr:`TrainConfig.init_from`)."""
+        path = init_checkpoint_path(source)
+        ck = load_checkpoint(path, map_location=self.device)
+        if ck.get("algo") != self.cfg.algo:
+            raise ValueError(f"TrainConfig.init_from: {path} holds a {ck.get('algo')!r} learner, "
+                             f"this run trains {self.cfg.algo!r}")
+        try:
+            self.learner.load_state_dict(ck["learner"])
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise ValueError(f"TrainConfig.init_from: {path} does not fit this run's learner "
+                             f"(agents, obstacles and network options must match): {exc}") from None
+        # the optimiser states carry the old run's learning rates: this run's apply
+        for optim, lr in ((self.learner.actor_optim, self.learner.config.lr_actor),
+                          (self.learner.critic_optim, self.learner.config.lr_critic)):
+            for group in optim.param_groups:
+                group["lr"] = lr
+
     # ------------------------------------------------------------------ the loop
     def _actions(self) -> torch.Tensor:
-        if self.buffer.size < self.learning_starts and self.updates == 0:
+        if self.buffer.size < self.learning_starts and self.updates == 0 and not self.warm_start:
             shape = (self.env.num_envs, self.n_agents, self.act_dim)
             return torch.rand(shape, generator=self.explore_gen, device=self.device) * 2 - 1
         return self.learner.act(self.obs, self.cfg.noise_std, self.explore_gen)
