@@ -62,3 +62,21 @@ def test_record_episode_writes_gif(tmp_path) -> None:
     assert abs(sum(m["reward_parts"].values()) - m["return"]) < 1e-3
     assert len(m["returns"]) == cfg.n_agents and isinstance(m["collisions"], int)
     assert list(tmp_path.iterdir()) == [path]  # no temporary file left behind
+
+
+def test_record_episode_counts_success_as_evaluation_does(tmp_path) -> None:
+    """A GIF's ``success`` and ``in_formation`` are the evaluation's (flockrl.rollout) for the
+    same world and seed: in formation at the end, and for success also no collision and no hit
+    (a flock that ends in its slots after a collision is in formation, not a success)."""
+    from flockrl.baselines import PotentialFieldController
+    from flockrl.rollout import run_episodes
+
+    cfg = FlockingConfig()
+    env = FlockingEnv(cfg, num_envs=6)
+    policy = PotentialFieldController(cfg)
+    ref = run_episodes(env, policy, 6, seed=5)
+    assert bool(((ref["in_formation"] == 1) & (ref["success"] == 0)).any())  # the case that differs
+    for w in range(6):
+        m = record_episode(env, policy, tmp_path / f"{w}.gif", seed=5, world=w, size=(96, 64))
+        assert m["in_formation"] == bool(ref["in_formation"][w]), w
+        assert m["success"] == bool(ref["success"][w]), w

@@ -274,7 +274,9 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         the episode of world ``world``: ``length``, ``return`` (per-agent return, averaged over
         agents), ``returns`` (per agent), ``reward_parts`` (part -> agent-averaged sum),
         ``collisions``, ``obstacle_hits``, ``lost_links``, ``agents_in_slot`` (at the end),
-        ``final_slot_distance``, ``success`` (every agent in its slot), ``frames``, ``path``.
+        ``final_slot_distance``, ``in_formation`` (every agent in its slot), ``success`` (in
+        formation with no collision and no obstacle hit, as ``flockrl evaluate`` counts it),
+        ``frames``, ``path``.
     """
     renderer = Renderer(env.config, env.offsets, env.adjacency, size)
     trail: deque[np.ndarray] = deque(maxlen=max(trail_length, 1))
@@ -308,6 +310,7 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
 
     parts = ep["reward_parts"]  # (N, 4) summed over the episode
     returns = parts.sum(-1)
+    in_formation = int(ep["agents_in_slot"]) == env.config.n_agents
     return {
         "length": int(ep["length"]),
         "return": float(returns.mean()),
@@ -318,7 +321,8 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         "lost_links": int(ep["lost_links"]),
         "agents_in_slot": int(ep["agents_in_slot"]),
         "final_slot_distance": float(ep["final_slot_distance"]),
-        "success": int(ep["agents_in_slot"]) == env.config.n_agents,
+        "in_formation": in_formation,
+        "success": in_formation and int(ep["collisions"]) == 0 and int(ep["obstacle_hits"]) == 0,
         "frames": len(frames),
         "path": path,
     }
