@@ -157,6 +157,14 @@ def _product_flop(name: str, *tensors: tuple[Any, ...]) -> float:
     return 2.0 * batch * a[-2] * a[-1] * b[-1]
 
 
+def _laid_out(shape: tuple[int, ...], stride: tuple[int, ...], dtype: torch.dtype,
+              device: torch.device) -> torch.Tensor:
+    """Random values viewed with exactly these shape and strides (overlapping, e.g. expanded,
+    layouts included)."""
+    extent = 1 + sum((n - 1) * st for n, st in zip(shape, stride, strict=True) if n > 0)
+    return torch.randn(extent, dtype=dtype, device=device).as_strided(shape, stride)
+
+
 def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) -> dict[str, Any]:
     """The update's matrix products timed alone (see the module docstring): ms and GFLOP per
     update, and one row per distinct product, heaviest first."""
@@ -172,8 +180,7 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
     with bf16_matmuls(getattr(learner, "_bf16_matmuls", False)):
         for (name, *operands), count in rec.counts.items():
             fn = getattr(torch, name)
-            ts = [torch.empty_strided(shape, stride, dtype=dtype, device=device).normal_()
-                  for shape, stride, dtype in operands]
+            ts = [_laid_out(shape, stride, dtype, device) for shape, stride, dtype in operands]
             for _ in range(5):
                 fn(*ts)
             times = []
