@@ -294,8 +294,8 @@ class Trainer:
                                            self.device, **learner_overrides(cfg))
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_agents, self.obs_dim, self.act_dim,
                                    self.device, prioritized=cfg.per, alpha=cfg.per_alpha, eps=cfg.per_eps)
-        self.warm_start = bool(cfg.init_from) and not resume
-        if self.warm_start:
+        self.warm_start = bool(cfg.init_from)  # the learner acts from the first step
+        if self.warm_start and not resume:  # a resume restores its own, warm-started, learner
             self._init_from(cfg.init_from)
         # The run folder is made only once the env and learner exist (and init_from is loaded),
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
