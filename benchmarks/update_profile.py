@@ -33,8 +33,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
-import statistics
 import sys
 import time
 from collections import Counter
@@ -46,7 +46,14 @@ import torch
 from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
-from update_throughput import add_shape_args, cycle_fn, even_calls, make_buffer, synth_batch
+from update_throughput import (
+    add_shape_args,
+    cycle_fn,
+    even_calls,
+    make_buffer,
+    median_ms,
+    synth_batch,
+)
 
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
@@ -181,19 +188,7 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
         for (name, *operands), count in rec.counts.items():
             fn = getattr(torch, name)
             ts = [_laid_out(shape, stride, dtype, device) for shape, stride, dtype in operands]
-            for _ in range(5):
-                fn(*ts)
-            times = []
-            for _ in range(repeats):
-                if device.type == "cuda":
-                    torch.cuda.synchronize(device)
-                t0 = time.perf_counter()
-                for _ in range(calls):
-                    fn(*ts)
-                if device.type == "cuda":
-                    torch.cuda.synchronize(device)
-                times.append((time.perf_counter() - t0) / calls)
-            ms = 1e3 * statistics.median(times)
+            ms = median_ms(functools.partial(fn, *ts), calls, repeats, 1, device)
             flop = _product_flop(name, *operands)
             rows.append({"op": name, "shapes": [list(o[0]) for o in operands],
                          "calls_per_update": count / 2, "ms_each": ms, "gflop_each": flop / 1e9,

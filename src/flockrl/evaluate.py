@@ -19,7 +19,7 @@ from flockrl.baselines import PotentialFieldController, RandomController
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.rollout import Policy, run_episodes
-from flockrl.runlog import atomic_write_bytes, load_checkpoint
+from flockrl.runlog import atomic_write_bytes, load_checkpoint, run_checkpoint
 from flockrl.train import learner_overrides, load_run_config
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
@@ -73,11 +73,7 @@ def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, devi
     ``latest.pt``); also the checkpoint's path and its counters (episodes, env_steps, updates)."""
     run_dir = Path(run_dir)
     cfg, env_cfg = load_run_config(run_dir)
-    if checkpoint is None:
-        final = run_dir / "checkpoints" / "final.pt"
-        path = final if final.exists() else run_dir / "checkpoints" / "latest.pt"
-    else:
-        path = Path(checkpoint)
+    path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
     ck = load_checkpoint(path, map_location=device)
     if cfg.env != "flocking":
         raise ValueError(f"{run_dir} was trained on {cfg.env!r}; flockrl evaluate measures the flocking env")

@@ -55,6 +55,13 @@ def keep_copy(src: Path, dst: Path) -> None:
         atomic_write_bytes(dst, src.read_bytes())
 
 
+def run_checkpoint(run_dir: Path | str) -> Path:
+    """A run folder's checkpoint to load by default: ``checkpoints/final.pt`` once the run has
+    finished, else ``checkpoints/latest.pt`` (which may not exist yet)."""
+    final = Path(run_dir) / "checkpoints" / "final.pt"
+    return final if final.is_file() else final.with_name("latest.pt")
+
+
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling).
 

@@ -24,7 +24,7 @@ from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.rollout import episode_metrics
-from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, save_checkpoint
+from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
 
 METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p in PARTS),
                   "collisions", "obstacle_hits", "lost_links", "agents_in_slot",
@@ -238,8 +238,7 @@ def init_checkpoint_path(source: str | Path) -> Path:
     ``checkpoints/final.pt`` (else ``latest.pt``)."""
     path = Path(source)
     if path.is_dir():
-        final = path / "checkpoints" / "final.pt"
-        path = final if final.is_file() else path / "checkpoints" / "latest.pt"
+        path = run_checkpoint(path)
     if not path.is_file():
         raise FileNotFoundError(f"TrainConfig.init_from: no checkpoint at {path}")
     return path
