@@ -273,3 +273,26 @@ def test_group_runs_names_every_value_of_a_grid(tmp_path: Path) -> None:
                  "MATD3": [runs[10]]}  # 10 is FlockingConfig's default
     lrs = [fake_run(tmp_path, "matd3", 0, logs=False, lr_actor=lr) for lr in (0.1, 0.2, 0.3)]
     assert list(group_runs(lrs)) == [f"MATD3 (lr_actor={lr})" for lr in (0.1, 0.2, 0.3)]
+
+
+def test_group_runs_groups_curriculum_stages_across_seeds(tmp_path: Path) -> None:
+    """Stages started with init_from group across seeds (their init_from paths differ per seed)
+    and apart from each other, even where their configs are equal (stages 2 and 3)."""
+    runs: dict[tuple[int, int], Path] = {}
+    for seed in (1, 2):
+        s1 = fake_run(tmp_path / "st1", "matd3", seed, logs=False, env={"penalty_value": 1.0})
+        s2 = fake_run(tmp_path / "st2", "matd3", seed, logs=False, init_from=str(s1))
+        s3 = fake_run(tmp_path / "st3", "matd3", seed, logs=False,
+                      init_from=str(s2 / "checkpoints" / "final.pt"))  # a checkpoint file
+        runs.update({(1, seed): s1, (2, seed): s2, (3, seed): s3})
+    g = group_runs(list(runs.values()))
+    assert g == {"MATD3 (penalty_value=1)": [runs[1, 1], runs[1, 2]],
+                 "MATD3 (stage 2)": [runs[2, 1], runs[2, 2]],
+                 "MATD3 (stage 3)": [runs[3, 1], runs[3, 2]]}
+    # two groups name both by every difference
+    assert list(group_runs([runs[1, 1], runs[2, 1]])) == [
+        "MATD3 (penalty_value=1, stage 1)", "MATD3 (penalty_value=10, stage 2)"]
+    # a stage whose source is gone keeps its path: its seeds no longer group
+    lost = [fake_run(tmp_path / "lost", "matd3", s, logs=False, init_from=str(tmp_path / f"gone{s}"))
+            for s in (1, 2)]
+    assert len(group_runs(lost)) == 2

@@ -63,8 +63,10 @@ def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
 
 def test_shipped_sweep_files_expand() -> None:
     root = Path(__file__).resolve().parents[1] / "sweeps"
-    sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "ablation-quick", "quick")}
-    assert sizes == {"paper": 10, "ablation": 24, "ablation-quick": 18, "quick": 4}
+    sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "ablation-quick", "quick", "curriculum")}
+    assert sizes == {"paper": 10, "ablation": 24, "ablation-quick": 18, "quick": 4, "curriculum": 6}
+    for path in root.glob("*.yaml"):  # every shipped sweep is valid
+        assert expand(load_spec(path)), path.name
 
 
 def test_iqm_and_stratified_bootstrap_against_hand_values() -> None:
@@ -178,3 +180,60 @@ def test_sweep_and_report_from_the_command_line(tmp_path: Path, ray_local) -> No
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "Sweep summary" in text and "maddpg" in text and "reward_total.png" in text
     assert main(["sweep"]) == 2  # neither a sweep file nor --resume
+
+
+def test_stages_chain_each_config_and_seed() -> None:
+    spec = {"algos": ["matd3"], "seeds": [1, 2], "grid": {"lr_actor": [0.01, 0.001]},
+            "env": {"obstacles": 3},
+            "stages": [{"name": "soft", "penalty_value": 1.0, "episodes": 100}, {}]}
+    trials = expand(spec)
+    assert len(trials) == 2 * 2 * 2
+    by_name = {t.name: t for t in trials}
+    soft = by_name["matd3-lr_actor=0.01-soft-s1"]
+    paper = by_name["matd3-lr_actor=0.01-stage2-s1"]
+    assert soft.stage == 0 and soft.after is None and soft.config_name == "matd3-lr_actor=0.01-soft"
+    assert soft.env == {"n_obstacles": 3, "penalty_value": 1.0} and soft.train["episodes"] == 100
+    assert paper.stage == 1 and paper.after == soft.name  # same config, same seed
+    assert paper.env == {"n_obstacles": 3} and "episodes" not in paper.train
+    assert by_name["matd3-lr_actor=0.001-stage2-s2"].after == "matd3-lr_actor=0.001-soft-s2"
+    # every stage comes after the stage it starts from
+    order = [t.name for t in trials]
+    assert all(order.index(t.after) < order.index(t.name) for t in trials if t.after)
+    assert [t.name for t in expand({"seeds": [0]})] == ["matd3-s0"]  # no stages: as before
+
+
+@pytest.mark.parametrize(("stages", "match"), [
+    ({"name": "a"}, "non-empty list"),
+    ([], "non-empty list"),
+    ([{"name": "a b"}], "name must be"),
+    ([{"name": "a"}, {"name": "a"}], "distinct names"),
+    ([{"init_from": "runs/x"}], "init_from is set by the sweep"),
+    ([{"bogus": 1}], "bogus"),
+])
+def test_bad_stages_name_the_problem(stages, match) -> None:
+    with pytest.raises(ValueError, match=match):
+        expand({"stages": stages})
+
+
+def test_staged_sweep_starts_each_stage_from_the_previous_one(tmp_path: Path, ray_local) -> None:
+    from flockrl.report import group_runs
+    from flockrl.sweep import run_sweep
+    from flockrl.train import load_run_config
+
+    env = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
+    spec = {"algos": ["matd3"], "seeds": [0], "train": TINY, "env": env, "evaluate": {"episodes": 8},
+            "stages": [{"name": "soft", "penalty_value": 1.0}, {"name": "paper"}]}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "sweep"
+    dirs = run_sweep(path, out, max_concurrent=2)
+    assert [d.name for d in dirs] == ["matd3-soft-s0", "matd3-paper-s0"]
+    soft_cfg, soft_env = load_run_config(dirs[0])
+    paper_cfg, paper_env = load_run_config(dirs[1])
+    assert soft_cfg.init_from == "" and soft_env.penalty_value == 1.0
+    assert Path(paper_cfg.init_from) == out.resolve() / "trials" / "matd3-soft-s0"
+    assert paper_env.penalty_value == 10.0
+    text = (out / "summary.md").read_text()
+    assert "matd3-soft" in text and "matd3-paper" in text
+    assert list(group_runs(dirs)) == ["MATD3 (penalty_value=1, stage 1)",
+                                      "MATD3 (penalty_value=10, stage 2)"]

@@ -144,6 +144,32 @@ def _reference_value(values: list[str], default: str | None) -> str | None:
     return default if default in tied else None
 
 
+def _source_run(init_from: str) -> Path | None:
+    """The run folder that ``TrainConfig.init_from`` of ``run`` names (a run folder or one of
+    its checkpoints; relative paths as typed, i.e. from the working directory), if it has a
+    config.yaml."""
+    path = Path(init_from)
+    if path.suffix == ".pt" and path.parent.name == "checkpoints":
+        path = path.parent.parent
+    return path if (path / "config.yaml").is_file() else None
+
+
+def _with_lineage(cfg: dict[str, Any], depth: int = 0) -> dict[str, Any]:
+    """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
+    key>}`` when the source run can be read: the stages of a curriculum then group across seeds
+    (their init_from paths differ per seed) and apart from each other (their configs may be
+    equal). An unreadable source keeps the path."""
+    source = str(cfg["train"].get("init_from") or "")
+    src = _source_run(source) if source and depth < 32 else None
+    if src is None:
+        return cfg
+    parent = _with_lineage(_load_config(src), depth + 1)
+    init = parent["train"].get("init_from")
+    stage = (init["stage"] if isinstance(init, dict) else 1) + 1
+    return {**cfg, "train": {**cfg["train"],
+                             "init_from": {"stage": stage, "from": _group_key(parent)}}}
+
+
 def _group_key(cfg: dict[str, Any]) -> str:
     flat = {f"{s}.{k}": v for (s, k), v in _flatten(cfg).items() if (s, k) not in IGNORED_FIELDS}
     return json.dumps(flat, sort_keys=True, default=str)
@@ -151,6 +177,16 @@ def _group_key(cfg: dict[str, Any]) -> str:
 
 def _short(v: Any) -> str:
     return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _field_label(name: str, value: Any) -> str:
+    """``name=value`` in a group label; ``init_from`` reads "stage N" (:func:`_with_lineage`),
+    and "stage 1" where it is empty."""
+    if isinstance(value, dict) and "stage" in value:
+        return f"stage {value['stage']}"
+    if name.endswith("init_from") and not value:
+        return "stage 1"
+    return f"{name}={_short(value)}"
 
 
 def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
@@ -161,8 +197,9 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     more, each group shows only the fields where it departs from the value most groups share,
     e.g. "MATD3" and "MATD3 (per=False)" in an ablation. Where values are equally common (a
     grid), the package default is the one left unnamed, and where no default is among them
-    every group names the field. Groups keep the order of their first run; runs inside a group
-    are sorted by seed.
+    every group names the field. The stages of a curriculum (runs started with ``init_from``
+    from another run's learner) group across seeds and are labelled "stage N". Groups keep the
+    order of their first run; runs inside a group are sorted by seed.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
@@ -174,7 +211,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         if run.resolve() in seen:
             continue
         seen.add(run.resolve())
-        cfg = _load_config(run)
+        cfg = _with_lineage(_load_config(run))
         groups.setdefault(_group_key(cfg), []).append((run, cfg))
 
     by_algo: dict[str, list[str]] = {}
@@ -204,7 +241,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         for k in keys:
             shown = [f for f in differing
                      if common.get(f) != json.dumps(flats[k].get(f), default=str)]
-            desc = ", ".join(f"{names[f]}={_short(flats[k].get(f))}" for f in shown)
+            desc = ", ".join(_field_label(names[f], flats[k].get(f)) for f in shown)
             labels[k] = f"{algo.upper()} ({desc})" if desc else algo.upper()
 
     def seed_of(item: tuple[Path, dict[str, Any]]) -> tuple[Any, str]:

@@ -9,6 +9,7 @@ FlockingConfig fields::
     seeds: [0, 1, 2]
     grid: {lr_actor: [0.01, 0.001], per: [true, false]}
     variants: [{}, {per: false}]   # optional: one-factor-at-a-time settings, x grid
+    stages: [{name: soft, penalty_value: 1.0}, {name: paper}]  # optional: a curriculum
     train: {episodes: 2000}        # fixed overrides
     env: {n_obstacles: 10}
     evaluate: {episodes: 1000}
@@ -18,6 +19,11 @@ under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials
 default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRESS``. Resuming a
 sweep skips finished trials and continues the others from their own checkpoints, so nothing
 already computed is repeated.
+
+With ``stages`` every configuration and seed becomes a chain of trials, one per stage: stage
+``k + 1`` starts from the learner of stage ``k`` of the same configuration and seed
+(``TrainConfig.init_from``), with that stage's overrides applied last. The stages run one after
+the other, each stage's trials in parallel; the summary has one row per configuration and stage.
 """
 
 from __future__ import annotations
@@ -37,7 +43,8 @@ import yaml
 from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
 
-SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "train", "env", "evaluate"}
+SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "stages", "train", "env",
+             "evaluate"}
 
 
 @dataclass(frozen=True)
@@ -49,6 +56,10 @@ class Trial:
     """The trial's name without its seed: trials sharing it are seeds of one config."""
     train: dict[str, Any] = field(default_factory=dict)
     env: dict[str, Any] = field(default_factory=dict)
+    stage: int = 0
+    """Index of the trial's stage (0 without ``stages``)."""
+    after: str | None = None
+    """Name of the trial whose learner this one starts from (the previous stage), if any."""
 
 
 def _route(key: str) -> tuple[str, str]:
@@ -79,12 +90,43 @@ def load_spec(path: Path | str) -> dict[str, Any]:
     return spec
 
 
+def _stages(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
+    """``spec['stages']`` as ``(name, overrides)`` pairs (one unnamed stage without it)."""
+    stages = spec.get("stages")
+    if stages is None:
+        return [("", {})]
+    if not isinstance(stages, list) or not stages or not all(isinstance(x, dict) for x in stages):
+        raise ValueError("sweep key 'stages' needs a non-empty list of mappings, "
+                         "e.g. [{name: soft, penalty_value: 1.0}, {name: paper}]")
+    out = []
+    for k, stage in enumerate(stages, 1):
+        overrides = dict(stage)
+        name = overrides.pop("name", f"stage{k}")
+        if not isinstance(name, str) or not name or _slug(name) != name:
+            raise ValueError(f"sweep stage {k}: name must be letters, digits, '.', '+' or '-', "
+                             f"got {name!r}")
+        if any(FIELD_ALIASES.get(key, key) == "init_from" for key in overrides):
+            raise ValueError(f"sweep stage {name!r}: init_from is set by the sweep (each stage "
+                             "starts from the previous one); remove it")
+        for key in overrides:
+            _route(key)  # names the stage's unknown field
+        out.append((name, overrides))
+    names = [n for n, _ in out]
+    if len(set(names)) != len(names):
+        raise ValueError(f"sweep stages need distinct names, got {names}")
+    return out
+
+
 def expand(spec: dict[str, Any]) -> list[Trial]:
-    """All trials of a sweep spec: algorithms × variants × grid points × seeds, in a stable order.
+    """All trials of a sweep spec: algorithms × variants × grid points × seeds (× stages), in a
+    stable order.
 
     ``variants`` (optional) is a list of override mappings tried one at a time (an ablation
     changes one thing per variant, unlike the grid's full product); ``{}`` is the unchanged
     configuration. Each variant's keys are TrainConfig or FlockingConfig fields, like the grid's.
+    ``stages`` (optional) is a list of override mappings with an optional ``name``: each trial
+    becomes one per stage, named ``<config>-<stage>-s<seed>``, stage ``k + 1`` starting from the
+    learner of stage ``k`` (see :attr:`Trial.after`).
     """
     from flockrl.train import preset_values
 
@@ -100,6 +142,7 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     if not isinstance(variants, list) or not all(isinstance(v, dict) for v in variants):
         raise ValueError("sweep key 'variants' needs a list of mappings, e.g. [{}, {per: false}]")
     keys = list(grid)
+    stages = _stages(spec)
     trials = []
     for algo, variant, values in itertools.product(
             algos, variants, itertools.product(*(grid[k] for k in keys))):
@@ -110,9 +153,18 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
             where, name = _route(k)
             (train if where == "train" else env)[name] = v
             parts.append(f"{name}={_slug(v)}")
-        cfg_name = "-".join(parts)
         for seed in seeds:
-            trials.append(Trial(f"{cfg_name}-s{seed}", cfg_name, {**train, "seed": int(seed)}, env))
+            before = None
+            for k, (stage, overrides) in enumerate(stages):
+                s_train, s_env = dict(train), dict(env)
+                for key, v in overrides.items():
+                    where, name = _route(key)
+                    (s_train if where == "train" else s_env)[name] = v
+                cfg_name = "-".join(parts + ([stage] if stage else []))
+                trial = Trial(f"{cfg_name}-s{seed}", cfg_name, {**s_train, "seed": int(seed)},
+                              s_env, stage=k, after=before)
+                trials.append(trial)
+                before = trial.name
     names = [t.name for t in trials]
     if len(set(names)) != len(names):
         raise ValueError("sweep has duplicate trials (repeated algos, seeds or grid values)")
@@ -180,9 +232,13 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
         atomic_write_bytes(saved, yaml.safe_dump(spec, sort_keys=False).encode())
     trials = expand(spec)
     dirs = [out / "trials" / t.name for t in trials]
-    todo = [{"name": t.name, "dir": str(d), "train": t.train, "env": t.env}
-            for t, d in zip(trials, dirs, strict=True) if not _trial_done(d)]
-    if todo:
+    for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
+        todo = [{"name": t.name, "dir": str(d), "env": t.env,
+                 "train": t.train if t.after is None
+                 else {**t.train, "init_from": str(out / "trials" / t.after)}}
+                for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
+        if not todo:
+            continue
         address = address or os.environ.get("RAY_ADDRESS")
         if not ray.is_initialized():
             ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
@@ -191,7 +247,8 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
             tune.with_resources(run_trial, {"cpu": 1}),
             param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate", {})},
             tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or os.cpu_count() or 1),
-            run_config=tune.RunConfig(name="tune", storage_path=str(out / "ray"), verbose=0),
+            run_config=tune.RunConfig(name=f"tune-{stage}" if stage else "tune",
+                                      storage_path=str(out / "ray"), verbose=0),
         )
         results = tuner.fit()
         # ResultGrid is a sequence by __len__/__getitem__ only (typed without __iter__)
