@@ -146,7 +146,7 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     trials = []
     for algo, variant, values in itertools.product(
             algos, variants, itertools.product(*(grid[k] for k in keys))):
-        # one configuration: the variant's overrides, then the grid point's
+        # one configuration: the variant's overrides, then the grid point's (then each stage's)
         train, env = {**base_train, "algo": algo}, dict(base_env)
         parts = [algo]
         for k, v in [*variant.items(), *zip(keys, values, strict=True)]:
@@ -155,14 +155,14 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
             parts.append(f"{name}={_slug(v)}")
         for seed in seeds:
             before = None
-            for k, (stage, overrides) in enumerate(stages):
+            for index, (stage, overrides) in enumerate(stages):
                 s_train, s_env = dict(train), dict(env)
                 for key, v in overrides.items():
                     where, name = _route(key)
                     (s_train if where == "train" else s_env)[name] = v
                 cfg_name = "-".join(parts + ([stage] if stage else []))
                 trial = Trial(f"{cfg_name}-s{seed}", cfg_name, {**s_train, "seed": int(seed)},
-                              s_env, stage=k, after=before)
+                              s_env, stage=index, after=before)
                 trials.append(trial)
                 before = trial.name
     names = [t.name for t in trials]
