@@ -1,0 +1,18 @@
+name: curriculum-ramp
+algos:
+- matd3
+seeds:
+- 1
+- 2
+stages:
+- name: soft
+  penalty_value: 1.0
+- name: mid
+  penalty_value: 3.0
+- name: paper
+train:
+  episodes: 20000
+  num_envs: 100
+  tensorboard: false
+evaluate:
+  episodes: 1000
