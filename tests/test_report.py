@@ -296,3 +296,15 @@ def test_group_runs_groups_curriculum_stages_across_seeds(tmp_path: Path) -> Non
     lost = [fake_run(tmp_path / "lost", "matd3", s, logs=False, init_from=str(tmp_path / f"gone{s}"))
             for s in (1, 2)]
     assert len(group_runs(lost)) == 2
+
+
+def test_env_headings_name_what_differs() -> None:
+    """A report's evaluation sections are titled by N, M and any other env field in which
+    its runs' env configs differ (a curriculum's stages differ only in their penalties)."""
+    from flockrl.report import _env_heading
+
+    soft, paper = FlockingConfig(penalty_value=1.0), FlockingConfig()
+    three = FlockingConfig(n_obstacles=3)
+    assert _env_heading(soft, [soft, paper]) == "N = 5 agents, M = 10 obstacles, penalty_value = 1"
+    assert _env_heading(paper, [soft, paper]) == "N = 5 agents, M = 10 obstacles, penalty_value = 10"
+    assert _env_heading(three, [three, paper]) == "N = 5 agents, M = 3 obstacles"

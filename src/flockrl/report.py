@@ -189,6 +189,16 @@ def _field_label(name: str, value: Any) -> str:
     return f"{name}={_short(value)}"
 
 
+def _env_heading(cfg: Any, all_cfgs: Sequence[Any]) -> str:
+    """"N = 5 agents, M = 10 obstacles", plus every other FlockingConfig field in which the
+    report's env configs differ (e.g. "penalty_value = 1" for a curriculum's soft stage)."""
+    rows = [dataclasses.asdict(c) for c in all_cfgs]
+    mine = dataclasses.asdict(cfg)
+    other = [f"{f} = {_short(mine[f])}" for f in mine
+             if f not in ("n_agents", "n_obstacles") and len({json.dumps(r[f]) for r in rows}) > 1]
+    return ", ".join([f"N = {cfg.n_agents} agents, M = {cfg.n_obstacles} obstacles", *other])
+
+
 def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     """Runs whose config.yaml agree except for seed, device, progress and tensorboard.
 
@@ -818,7 +828,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                 cols[name if name not in cols else f"{name} ({loaded[i].path.name})"] = loaded[i].eval
         cols.update(refs[k])
         if len(env_cfgs) > 1:
-            md += [f"### N = {cfg.n_agents} agents, M = {cfg.n_obstacles} obstacles", ""]
+            md += [f"### {_env_heading(cfg, env_cfgs)}", ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
