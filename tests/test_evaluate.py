@@ -7,7 +7,7 @@ import torch
 
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv, WorldState
-from flockrl.evaluate import EVAL_KEYS, bootstrap_ci, evaluate, summarize
+from flockrl.evaluate import EVAL_KEYS, bootstrap_ci, evaluate, summarize, with_counts
 from flockrl.rollout import episode_metrics, run_episodes
 from flockrl.train import resolve_config, train
 
@@ -156,3 +156,19 @@ def test_an_earlier_checkpoint_is_evaluated_and_named(tiny_run: Path, tmp_path: 
     assert (tiny_run / "eval.json").read_bytes() == own
     with pytest.raises(ValueError, match="policy 'learned'"):
         evaluate(tiny_run, policy="baseline", episodes=4, checkpoint=earlier)
+
+
+def test_a_policy_observing_k_obstacles_runs_with_any_m_at_least_k(tmp_path: Path) -> None:
+    cfg, env = resolve_config(None, {"episodes": 4, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+                                     "learning_starts": 40, "train_every": 10, "progress": False,
+                                     "tensorboard": False, "bias_every": 0, "num_units": 16},
+                              {"n_agents": 3, "n_obstacles": 2, "observed_obstacles": 2, "max_steps": 10})
+    train(cfg, env, tmp_path / "k2")
+    res = evaluate(tmp_path / "k2", episodes=4, n_obstacles=6)
+    assert res["env"]["n_obstacles"] == 6 and res["env"]["observed_obstacles"] == 2
+    with pytest.raises(ValueError, match="observes the 2 nearest obstacles"):
+        evaluate(tmp_path / "k2", episodes=4, n_obstacles=1)
+    # the default policy observes all M: fewer obstacles change its observation size
+    with pytest.raises(ValueError, match="observed_obstacles=K runs with any M"):
+        with_counts(FlockingConfig(n_obstacles=4), None, 2, learned=True)
+    assert with_counts(FlockingConfig(n_obstacles=4), None, 2, learned=False).obs_dim == 6 + 8 + 4

@@ -81,7 +81,7 @@ class PotentialFieldController:
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
         c, g = self.config, self.gains
-        n, m = c.n_agents, c.n_obstacles
+        n, m = c.n_agents, c.n_observed_obstacles
         vel, to_slot = obs[..., 0:2], obs[..., 4:6]
         rel = obs[..., 6:6 + 2 * (n - 1)].unflatten(-1, (n - 1, 2))  # vectors to the others
         # each other's vector to its own slot, seen from agent i: to_slot_i - rel_ij + off_j - off_i

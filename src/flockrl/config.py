@@ -95,6 +95,10 @@ class FlockingConfig:
     lowered automatically to what the inset arena allows when larger than that."""
     terminate_on_success: bool = False
     """End the episode (terminated=True) once every agent is in its slot. The paper runs fixed 50-step episodes."""
+    observed_obstacles: int = -1
+    """How many obstacles an agent observes, nearest first: -1 (the paper) all M; K in [0, M]
+    the K nearest, so that the observation size, 6 + 2 (N - 1) + 2 K, does not depend on M and
+    a policy trained with one number of obstacles runs with another."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, name: str, msg: str) -> None:
@@ -105,6 +109,9 @@ class FlockingConfig:
         need(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0, "n_obstacles", "must be an int >= 0")
         need(isinstance(self.max_steps, int) and self.max_steps >= 1, "max_steps", "must be an int >= 1")
         need(self.penalty in ("constant", "linear"), "penalty", "must be 'constant' or 'linear'")
+        need(isinstance(self.observed_obstacles, int) and not isinstance(self.observed_obstacles, bool)
+             and -1 <= self.observed_obstacles <= self.n_obstacles, "observed_obstacles",
+             f"must be -1 (all) or an int in [0, n_obstacles={self.n_obstacles}]")
         need(self.obstacle_layout in ("band", "uniform"), "obstacle_layout", "must be 'band' or 'uniform'")
         for name in ("arena_width", "arena_height", "agent_radius", "formation_spacing", "dt",
                      "force_scale", "max_speed", "goal_radius", "comm_range", "obstacle_zone",
@@ -132,9 +139,15 @@ class FlockingConfig:
              f"arena too small for a {self.n_agents}-agent formation of half-extent {ext:.3f}")
 
     @property
+    def n_observed_obstacles(self) -> int:
+        """K: the number of obstacle vectors in an observation (M unless observed_obstacles >= 0)."""
+        return self.n_obstacles if self.observed_obstacles < 0 else self.observed_obstacles
+
+    @property
     def obs_dim(self) -> int:
-        """6 + 2 (N - 1) + 2 M: own velocity, own position, vector to own slot, others, obstacles."""
-        return 6 + 2 * (self.n_agents - 1) + 2 * self.n_obstacles
+        """6 + 2 (N - 1) + 2 K: own velocity, own position, vector to own slot, others, the K
+        nearest obstacles (K = M by default)."""
+        return 6 + 2 * (self.n_agents - 1) + 2 * self.n_observed_obstacles
 
     def replace(self, **changes: Any) -> FlockingConfig:
         """A copy with some fields changed (validated again)."""

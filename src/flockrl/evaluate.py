@@ -90,17 +90,22 @@ def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, devi
 def with_counts(env_cfg: FlockingConfig, n_agents: int | None, n_obstacles: int | None,
                 learned: bool) -> FlockingConfig:
     """``env_cfg`` with other agent / obstacle counts; refused for a learned policy whose
-    observation size would change (it depends on both N and M, shared parameters or not)."""
+    observation size would change (it depends on N, and on M unless the policy observes a fixed
+    number of obstacles, ``observed_obstacles``; shared parameters or not)."""
     changes = {k: v for k, v in (("n_agents", n_agents), ("n_obstacles", n_obstacles)) if v is not None}
     if not changes:
         return env_cfg
+    if env_cfg.observed_obstacles > changes.get("n_obstacles", env_cfg.n_obstacles):
+        raise ValueError(f"cannot run this policy with {changes}: it observes the "
+                         f"{env_cfg.observed_obstacles} nearest obstacles (observed_obstacles)")
     new_cfg = env_cfg.replace(**changes)
     if learned and new_cfg.obs_dim != env_cfg.obs_dim:
         raise ValueError(
             f"cannot run this policy with {changes}: it was trained with "
             f"n_agents={env_cfg.n_agents}, n_obstacles={env_cfg.n_obstacles}, and the "
             f"observation size depends on both ({env_cfg.obs_dim} -> {new_cfg.obs_dim}); "
-            "parameter sharing shares weights across agents but not across observation sizes")
+            "parameter sharing shares weights across agents but not across observation sizes; "
+            "a policy trained with observed_obstacles=K runs with any M >= K")
     return new_cfg
 
 

@@ -294,3 +294,39 @@ def test_even_parallel_loops_is_scoped() -> None:
     with pytest.raises(KeyError), even_parallel_loops():
         raise KeyError("inside")
     assert cpp.CppKernel.decide_parallel_depth is stock
+
+
+@pytest.mark.parametrize("k", [0, 1, 3])
+def test_observing_the_k_nearest_obstacles_cuts_the_full_observation(k: int) -> None:
+    """observed_obstacles=K only shortens the observation to the K nearest obstacles: the same
+    worlds, rewards and events as observing all M, and the first 6 + 2 (N - 1) + 2 K numbers
+    of the full observation."""
+    full_cfg = FlockingConfig(n_agents=3, n_obstacles=4)
+    cfg = full_cfg.replace(observed_obstacles=k)
+    assert cfg.obs_dim == 6 + 2 * 2 + 2 * k and full_cfg.n_observed_obstacles == 4
+    full, part = FlockingEnv(full_cfg, num_envs=16), FlockingEnv(cfg, num_envs=16)
+    assert part.observation_space.shape == (cfg.obs_dim,)
+    a, b = full.reset(seed=3), part.reset(seed=3)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(60):  # past the 50-step time limit: auto-resets included
+        torch.testing.assert_close(b, a[..., : cfg.obs_dim], rtol=0, atol=0)
+        act = torch.rand(16, 3, 2, generator=g) * 2 - 1
+        a, ra, *_, ia = full.step(act)
+        b, rb, *_, ib = part.step(act)
+        assert torch.equal(ra, rb)
+        assert all(torch.equal(ia["events"][key], ib["events"][key]) for key in ia["events"])
+    # the scripted controller reads the K obstacle vectors it is given
+    from flockrl.baselines import PotentialFieldController
+
+    assert PotentialFieldController(cfg)(b).shape == (16, 3, 2)
+
+
+def test_observed_obstacles_must_fit_the_obstacles() -> None:
+    for bad in (-2, 11, 1.5, True):
+        with pytest.raises(ValueError, match="observed_obstacles"):
+            FlockingConfig(observed_obstacles=bad)
+    with pytest.raises(ValueError, match="observed_obstacles"):
+        FlockingConfig(n_obstacles=2, observed_obstacles=3)
+    # the observation size no longer depends on M
+    assert FlockingConfig(n_obstacles=3, observed_obstacles=3).obs_dim == FlockingConfig(
+        n_obstacles=10, observed_obstacles=3).obs_dim == 20

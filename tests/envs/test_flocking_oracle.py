@@ -265,3 +265,18 @@ def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: 
         for flags in ("_in_sep", "_in_obs", "_broken"):
             assert torch.equal(getattr(eager, flags), getattr(fused, flags)), flags
     assert fallbacks > (0.8 * 3 * num_envs if cfg.n_obstacles == 14 else 3)  # needed, and matched
+
+
+@pytest.mark.needs_compiler
+def test_compiled_step_observes_the_k_nearest_obstacles() -> None:
+    """With observed_obstacles=K the fused kernel's observation is the eager one."""
+    cfg = FlockingConfig(observed_obstacles=3)
+    eager, fused = FlockingEnv(cfg, num_envs=8), FlockingEnv(cfg, num_envs=8, compile=True)
+    a, b = eager.reset(seed=1), fused.reset(seed=1)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(5):
+        torch.testing.assert_close(b, a, rtol=0, atol=1e-6)
+        act = torch.rand(8, 5, 2, generator=g) * 2 - 1
+        a, b = eager.step(act)[0], fused.step(act)[0]
+    assert fused.compiled and a.shape == (8, 5, 6 + 8 + 6)
+    torch.testing.assert_close(b, a, rtol=0, atol=1e-6)

@@ -682,10 +682,13 @@ class FlockingEnv:
 
     def _observe(self, f: Frame) -> torch.Tensor:
         """(E, N, obs_dim): own velocity, own position, vector to own slot, vectors to the
-        other agents (increasing index), vectors to the obstacles (nearest first)."""
+        other agents (increasing index), vectors to the K nearest obstacles (nearest first;
+        K = M unless ``observed_obstacles`` says otherwise)."""
         n, m, e = self.n_agents, self.n_obstacles, f.pos.shape[1]
-        # worlds-last, one int64 per (x, y) pair: (N, obs_dim / 2, E)
-        out = torch.empty(n, self.obs_dim // 2, e, dtype=torch.int64, device=self.device)
+        # worlds-last, one int64 per (x, y) pair: (N, obs_dim / 2 + M - K, E); the M - K
+        # farthest obstacles land in the extra pairs, which are cut off below
+        pairs = self.obs_dim // 2 + m - self.config.n_observed_obstacles
+        out = torch.empty(n, pairs, e, dtype=torch.int64, device=self.device)
         out[:, 0] = _pairs(f.vel)
         out[:, 1] = _pairs(f.pos)
         out[:, 2] = _pairs(f.slot)
@@ -693,4 +696,4 @@ class FlockingEnv:
         out[:, 3:k] = _pairs(f.rel_agents).view(n * n, e).index_select(0, self._others_flat).view(n, n - 1, e)
         if m:
             out.scatter_(1, self._nearest_rank(f.d2_obs).add_(k), _pairs(f.rel_obs))
-        return out.permute(2, 0, 1).contiguous().view(torch.float32)
+        return out[:, : self.obs_dim // 2].permute(2, 0, 1).contiguous().view(torch.float32)

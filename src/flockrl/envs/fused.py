@@ -175,7 +175,8 @@ def make_fused_step(env: FlockingEnv) -> Callable[..., tuple[torch.Tensor, ...]]
     upper = env._triu_wl  # each pair counted once
     others = env._others_flat  # (N (N - 1),) the others, in index order
     below = torch.ones(m, m, device=dev).tril_(-1)[:, :, None]  # [k, l] = 1 if l < k
-    slots = torch.arange(m, device=dev, dtype=torch.float32)[None, :, None, None]
+    k_obs = c.n_observed_obstacles  # the K nearest obstacles are observed
+    slots = torch.arange(k_obs, device=dev, dtype=torch.float32)[None, :, None, None]
     wall_x, wall_y = env._wall.tolist()
     damp, push = 1.0 - c.damping, c.force_scale * c.dt
     sep2, obs2, comm2 = c.separation_zone ** 2, c.obstacle_zone ** 2, c.comm_range ** 2
@@ -238,7 +239,7 @@ def make_fused_step(env: FlockingEnv) -> Callable[..., tuple[torch.Tensor, ...]]
         oth_y = ay_.reshape(n * n, -1)[others].reshape(n, n - 1, -1)
         cols_x = [vx[:, None], px[:, None], sx[:, None], oth_x]
         cols_y = [vy[:, None], py[:, None], sy[:, None], oth_y]
-        if m:
+        if k_obs:
             d_l, d_k = d2_obs[:, None], d2_obs[:, :, None]  # [i, k, l]
             rank = ((d_l < d_k).float() + (d_l == d_k).float() * below).sum(2)  # (N, M, E)
             pick = (rank[:, None] == slots).float()  # (N, slot r, obstacle k, E)
