@@ -696,4 +696,6 @@ class FlockingEnv:
         out[:, 3:k] = _pairs(f.rel_agents).view(n * n, e).index_select(0, self._others_flat).view(n, n - 1, e)
         if m:
             out.scatter_(1, self._nearest_rank(f.d2_obs).add_(k), _pairs(f.rel_obs))
-        return out[:, : self.obs_dim // 2].permute(2, 0, 1).contiguous().view(torch.float32)
+        if pairs > self.obs_dim // 2:  # observed_obstacles < M
+            out = out[:, : self.obs_dim // 2]
+        return out.permute(2, 0, 1).contiguous().view(torch.float32)

@@ -1,0 +1,21 @@
+name: curriculum-obstacles
+algos:
+- matd3
+seeds:
+- 1
+- 2
+stages:
+- name: soft3
+  n_obstacles: 3
+  penalty_value: 1.0
+- name: paper3
+  n_obstacles: 3
+- name: paper10
+train:
+  episodes: 20000
+  num_envs: 100
+  tensorboard: false
+env:
+  observed_obstacles: 3
+evaluate:
+  episodes: 1000
