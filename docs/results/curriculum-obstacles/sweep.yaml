@@ -1,6 +1,7 @@
 name: curriculum-obstacles
 algos:
 - matd3
+- maddpg
 seeds:
 - 1
 - 2
