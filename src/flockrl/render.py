@@ -25,6 +25,7 @@ from matplotlib.patches import Circle, Patch, Polygon, Rectangle
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv, WorldState
 from flockrl.envs.formation import link_pairs
+from flockrl.rollout import episode_metrics
 
 DEFAULT_SIZE = (800, 520)
 """Default frame size (W, H) in pixels: fits the 5.5 x 3 km arena, its axes and the legend."""
@@ -294,7 +295,7 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
             trail.append(_np(shown.positions[world]))
             frames.append(renderer.draw(shown, world, list(trail)))
             if bool(term[world] | trunc[world]):
-                ep = {k: v[world] for k, v in info["episode"].items()}
+                ep = {k: v[world : world + 1] for k, v in info["episode"].items()}
                 break
     finally:
         renderer.close()
@@ -308,9 +309,9 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
     path = os.fspath(path)
     atomic_write_bytes(Path(path), gif)
 
-    parts = ep["reward_parts"]  # (N, 4) summed over the episode
+    parts = ep["reward_parts"][0]  # (N, 4) summed over the episode
     returns = parts.sum(-1)
-    in_formation = int(ep["agents_in_slot"]) == env.config.n_agents
+    counted = episode_metrics(ep, env.config.n_agents)  # in formation and success, as evaluated
     return {
         "length": int(ep["length"]),
         "return": float(returns.mean()),
@@ -321,8 +322,8 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         "lost_links": int(ep["lost_links"]),
         "agents_in_slot": int(ep["agents_in_slot"]),
         "final_slot_distance": float(ep["final_slot_distance"]),
-        "in_formation": in_formation,
-        "success": in_formation and int(ep["collisions"]) == 0 and int(ep["obstacle_hits"]) == 0,
+        "in_formation": bool(counted["in_formation"][0]),
+        "success": bool(counted["success"][0]),
         "frames": len(frames),
         "path": path,
     }
