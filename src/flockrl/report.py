@@ -145,8 +145,8 @@ def _reference_value(values: list[str], default: str | None) -> str | None:
 
 
 def _source_run(init_from: str) -> Path | None:
-    """The run folder that ``TrainConfig.init_from`` of ``run`` names (a run folder or one of
-    its checkpoints; relative paths as typed, i.e. from the working directory), if it has a
+    """The run folder that a ``TrainConfig.init_from`` value names (a run folder or one of its
+    checkpoints; relative paths as typed, i.e. from the working directory), if it has a
     config.yaml."""
     path = Path(init_from)
     if path.suffix == ".pt" and path.parent.name == "checkpoints":

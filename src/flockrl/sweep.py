@@ -73,6 +73,17 @@ def _route(key: str) -> tuple[str, str]:
     raise ValueError(f"sweep grid key {key!r} is neither a TrainConfig nor a FlockingConfig field")
 
 
+def _apply(items: Any, train: dict[str, Any], env: dict[str, Any]) -> list[str]:
+    """Set each ``(key, value)`` of ``items`` in ``train`` or ``env``, whichever config has the
+    field (:func:`_route`); returns the fields' canonical names."""
+    names = []
+    for key, value in items:
+        where, name = _route(key)
+        (train if where == "train" else env)[name] = value
+        names.append(name)
+    return names
+
+
 def _slug(v: Any) -> str:
     return re.sub(r"[^A-Za-z0-9.+-]", "_", str(v))
 
@@ -108,8 +119,7 @@ def _stages(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         if any(FIELD_ALIASES.get(key, key) == "init_from" for key in overrides):
             raise ValueError(f"sweep stage {name!r}: init_from is set by the sweep (each stage "
                              "starts from the previous one); remove it")
-        for key in overrides:
-            _route(key)  # names the stage's unknown field
+        _apply(overrides.items(), {}, {})  # names the stage's unknown field
         out.append((name, overrides))
     names = [n for n, _ in out]
     if len(set(names)) != len(names):
@@ -148,18 +158,14 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
             algos, variants, itertools.product(*(grid[k] for k in keys))):
         # one configuration: the variant's overrides, then the grid point's (then each stage's)
         train, env = {**base_train, "algo": algo}, dict(base_env)
-        parts = [algo]
-        for k, v in [*variant.items(), *zip(keys, values, strict=True)]:
-            where, name = _route(k)
-            (train if where == "train" else env)[name] = v
-            parts.append(f"{name}={_slug(v)}")
+        point = [*variant.items(), *zip(keys, values, strict=True)]
+        names = _apply(point, train, env)
+        parts = [algo, *(f"{name}={_slug(v)}" for name, (_, v) in zip(names, point, strict=True))]
         for seed in seeds:
             before = None
             for index, (stage, overrides) in enumerate(stages):
                 s_train, s_env = dict(train), dict(env)
-                for key, v in overrides.items():
-                    where, name = _route(key)
-                    (s_train if where == "train" else s_env)[name] = v
+                _apply(overrides.items(), s_train, s_env)
                 cfg_name = "-".join(parts + ([stage] if stage else []))
                 trial = Trial(f"{cfg_name}-s{seed}", cfg_name, {**s_train, "seed": int(seed)},
                               s_env, stage=index, after=before)
