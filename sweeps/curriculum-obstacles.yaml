@@ -2,14 +2,15 @@
 # (observed_obstacles: 3), so their observation has the same size with 3 obstacles and with
 # the paper's 10. 20,000 episodes with 3 obstacles at penalties of -1, then 20,000 with 3 at
 # the paper's -10, then 20,000 with the paper's 10 obstacles at -10; each stage starts from the
-# previous stage's learner. MATD3 and MADDPG, seeds 1-2. With 3 obstacles, observing the 3
+# previous stage's learner. MATD3 and MADDPG, seeds 1-4. With 3 obstacles, observing the 3
 # nearest is observing all of them, so MATD3's first two stages are the 3-obstacle curriculum
 # of docs/results.md.
-# About 40 minutes here, two trials at a time.
+# About 80 minutes here, two trials at a time (seeds 1-2 first took 40; adding seeds to a
+# finished sweep folder runs only the new trials).
 #   flockrl sweep sweeps/curriculum-obstacles.yaml --out sweeps/curriculum-obstacles --max-concurrent 2
 name: curriculum-obstacles
 algos: [matd3, maddpg]
-seeds: [1, 2]
+seeds: [1, 2, 3, 4]
 stages:
   - {name: soft3, n_obstacles: 3, penalty_value: 1.0}
   - {name: paper3, n_obstacles: 3}

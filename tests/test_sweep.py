@@ -167,6 +167,24 @@ def test_fresh_sweep_refuses_a_different_sweep_folder(tmp_path: Path) -> None:
         run_sweep(p, out)
 
 
+def test_a_sweep_folder_can_be_extended_but_not_changed(tmp_path: Path) -> None:
+    from flockrl.sweep import _check_extends
+
+    base = {"algos": ["matd3"], "seeds": [1, 2], "train": {"episodes": 100},
+            "stages": [{"name": "soft", "penalty_value": 1.0}, {"name": "paper"}]}
+    more = {**base, "algos": ["matd3", "maddpg"], "seeds": [1, 2, 3],
+            "stages": [*base["stages"], {"name": "longer", "episodes": 200}]}
+    _check_extends(base, more, tmp_path)  # only adds trials: accepted
+    with pytest.raises(ValueError, match="trial 'matd3-soft-s2' is not in the new spec"):
+        _check_extends(base, {**base, "seeds": [1]}, tmp_path)
+    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-soft-s1'"):
+        _check_extends(base, {**base, "train": {"episodes": 200}}, tmp_path)
+    # a stage inserted before an existing one changes where that one starts from
+    inserted = {**base, "stages": [base["stages"][0], {"name": "mid"}, base["stages"][1]]}
+    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-paper-s1'"):
+        _check_extends(base, inserted, tmp_path)
+
+
 def test_sweep_and_report_from_the_command_line(tmp_path: Path, ray_local) -> None:
     from flockrl.cli import main
 

@@ -18,7 +18,9 @@ Every algorithm × variant × grid point × seed is one trial: an ordinary ``flo
 under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials, locally by
 default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRESS``. Resuming a
 sweep skips finished trials and continues the others from their own checkpoints, so nothing
-already computed is repeated.
+already computed is repeated. A spec that only adds trials (more seeds, algorithms, grid
+values, variants or stages) may be run into an existing sweep folder: the new trials run, the
+finished ones are kept.
 
 With ``stages`` every configuration and seed becomes a chain of trials, one per stage: stage
 ``k + 1`` starts from the learner of stage ``k`` of the same configuration and seed
@@ -177,6 +179,25 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     return trials
 
 
+def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> None:
+    """Refuse a changed spec for the sweep folder ``out`` unless it only adds trials.
+
+    A sweep may be extended in place (more seeds, algorithms, grid values, variants or
+    stages): every trial of the saved spec ``before`` must still be in ``spec``'s expansion
+    with the same settings, so the finished trials stay valid and only the new ones run.
+    """
+    new = {t.name: t for t in expand(spec)}
+    for t in expand(before):
+        if t.name not in new:
+            raise ValueError(f"{out} holds a different sweep: its trial {t.name!r} is not in the "
+                             f"new spec (a sweep can be extended, not narrowed); resume it with "
+                             f"--resume {out}, or pick another --out")
+        if new[t.name] != t:
+            raise ValueError(f"{out} holds a different sweep: the new spec changes the settings "
+                             f"of its trial {t.name!r}; resume it with --resume {out}, or pick "
+                             "another --out")
+
+
 def _trial_done(run_dir: Path) -> bool:
     return (run_dir / "checkpoints" / "final.pt").exists() and (run_dir / "eval.json").exists()
 
@@ -232,8 +253,8 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
         spec = load_spec(saved)
     else:
         spec = load_spec(spec_path) if spec_path is not None else {}
-        if saved.exists() and yaml.safe_load(saved.read_text()) != spec:
-            raise ValueError(f"{out} holds a different sweep: resume it with --resume {out}, or pick another --out")
+        if saved.exists() and (before := yaml.safe_load(saved.read_text())) != spec:
+            _check_extends(before, spec, out)  # more seeds, configs or stages may be added
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(saved, yaml.safe_dump(spec, sort_keys=False).encode())
     trials = expand(spec)
