@@ -441,3 +441,29 @@ def test_bf16_update_matches_fp32_closely(algo, share, autocast):
     # acting never autocasts
     obs = torch.randn(4, 3, 5)
     assert learners["bf16"].act(obs).dtype == torch.float32
+
+
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+def test_replay_samples_gathered_critic_inputs_give_the_concatenating_update(algo):
+    """A ReplayBuffer sample carries the critic inputs gathered whole (joint, next_joint); the
+    update reading them is bit-identical to the one that concatenates obs and actions."""
+    from flockrl.buffers import ReplayBuffer
+
+    n, o, a = 3, 4, 2
+    torch.manual_seed(14)
+    buf = ReplayBuffer(50, n, o, a)
+    buf.add(torch.randn(50, n, o), torch.rand(50, n, a) * 2 - 1, torch.randn(50, n),
+            torch.randn(50, n, o), torch.zeros(50, n))
+    learner = make_learner(algo, n, o, a)
+    twin = copy.deepcopy(learner)
+    for step in range(2):  # the second call updates MATD3's actors too
+        s = buf.sample(8, 0.5, generator=torch.Generator().manual_seed(step))
+        assert s.joint is not None and s.next_joint is not None
+        plain = s._replace(joint=None, next_joint=None)
+        x, y = learner.update(s), twin.update(plain)
+        for key in ("critic_loss", "actor_loss", "q_mean", "target_mean", "td_abs"):
+            torch.testing.assert_close(x[key], y[key], rtol=0, atol=0, equal_nan=True, msg=key)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        assert same(getattr(learner, name), getattr(twin, name))
+    with pytest.raises(ValueError, match="batch.joint"):
+        learner.update(s._replace(joint=s.joint[..., :-1]))

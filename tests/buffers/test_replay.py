@@ -148,6 +148,11 @@ def test_per_agent_gather_of_joint_transitions(device):
     assert torch.equal(s.rewards, 100.0 * s.indices + agent)  # own reward of agent i
     assert torch.equal(s.terminated, data["terminated"][s.indices, agent].float())
     assert s.obs.shape == (n, 32, n, OBS) and s.rewards.shape == (n, 32)
+    # the critic inputs come gathered whole: [o_1..o_N, a_1..a_N], next: [o'_1..o'_N, 0..0]
+    flat = (n, 32, -1)
+    assert torch.equal(s.joint, torch.cat([s.obs.reshape(flat), s.actions.reshape(flat)], -1))
+    assert torch.equal(s.next_joint[..., : n * OBS], s.next_obs.reshape(flat))
+    assert s.next_joint.shape == s.joint.shape and not s.next_joint[..., n * OBS :].any()
 
 
 def test_never_samples_unfilled_slots_and_is_reproducible():

@@ -83,6 +83,10 @@ class BatchLike(Protocol):
     def terminated(self) -> torch.Tensor:  # (N, B) 1.0 = terminal (no bootstrap)
         ...
 
+    # Optional (read with getattr; ReplayBuffer.sample fills them): ``joint``
+    # (N, B, N * (obs_dim + act_dim)) = [obs | actions] of each row, the critic input, and
+    # ``next_joint``, the same shape, = [next_obs | scratch]; the learner writes its target
+    # actions into the scratch columns. Either may be None.
 
 
 @dataclass(frozen=True)
@@ -271,11 +275,17 @@ class MATD3:
         out_act = None if pre_tanh else net.out_act
         return mlp_forward(self._grouped(obs), net.layer_params(), out_act).reshape(n, m, self.act_dim)
 
-    def _critic_input(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> ``(G, R, critic_in_dim)``."""
+    def _critic_input(self, obs: torch.Tensor, actions: torch.Tensor,
+                      joint: torch.Tensor | None = None) -> torch.Tensor:
+        """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> ``(G, R, critic_in_dim)``.
+
+        ``joint``: the same rows already side by side, ``(N, B, N * (O + A))`` (a replay
+        sample's :attr:`~flockrl.buffers.ReplaySample.joint`), used as is when given.
+        """
         n, b = obs.shape[:2]
-        z = torch.cat([obs.reshape(n, b, -1), actions.reshape(n, b, -1)], dim=-1)
-        return self._grouped(z)
+        if joint is None:
+            joint = torch.cat([obs.reshape(n, b, -1), actions.reshape(n, b, -1)], dim=-1)
+        return self._grouped(joint)
 
     def _critic_values(self, net: StackedMLP, z: torch.Tensor) -> torch.Tensor:
         """All ``K`` critics of every agent on its own batch: ``(G, R, D)`` -> ``(K, N, B)``."""
@@ -358,7 +368,8 @@ class MATD3:
 
         with self._autocast():
             y = self._td_targets(batch)  # (N, B), no grad
-            z = self._critic_input(batch.obs, batch.actions)  # (G, R, D), reused by the actor
+            z = self._critic_input(batch.obs, batch.actions, getattr(batch, "joint", None))
+            # (G, R, D), reused by the actor loss
             q = self._critic_values(self.critic, z)  # (K, N, B), float32 in any precision
         critic_loss = weighted_mse(q, y, batch.weights).sum(0)  # (N,)
         if cfg.check_finite:
@@ -395,8 +406,12 @@ class MATD3:
     @torch.no_grad()
     def _td_targets(self, batch: BatchLike) -> torch.Tensor:
         """``y_i = r_i + gamma (1 - d_i) min_k Q'_i^k(x', a')``, ``(N, B)``."""
-        next_actions = self._target_actions(batch.next_obs)
-        z_next = self._critic_input(batch.next_obs, next_actions)
+        next_actions = self._target_actions(batch.next_obs)  # (N, B, N, A)
+        joint = getattr(batch, "next_joint", None)  # [o'_1 .. o'_N, scratch], see ReplaySample
+        if joint is not None:  # the target actions go into the scratch columns: no concatenation
+            n, b = next_actions.shape[:2]
+            joint[..., n * self.obs_dim:].view(n, b, n, self.act_dim).copy_(next_actions)
+        z_next = self._critic_input(batch.next_obs, next_actions, joint)
         next_q = self._critic_values(self.critic_target, z_next)
         return td_target(batch.rewards, batch.terminated, next_q, self.config.gamma)
 
@@ -422,7 +437,7 @@ class MATD3:
         layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
         (w1, b1), rest = layers[0], layers[1:]
         if z is None:
-            z = self._critic_input(batch.obs, batch.actions)  # (G, R, D)
+            z = self._critic_input(batch.obs, batch.actions, getattr(batch, "joint", None))
         with torch.no_grad():
             h = stacked_linear(z, w1, b1)  # (G, R, H)
         w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
@@ -456,6 +471,9 @@ class MATD3:
             "next_obs": (n, b, n, o),
             "terminated": (n, b),
         }
+        for field in ("joint", "next_joint"):  # optional
+            if getattr(batch, field, None) is not None:
+                expected[field] = (n, b, n * (o + a))
         for field, shape in expected.items():
             got = tuple(getattr(batch, field).shape)
             if got != shape:

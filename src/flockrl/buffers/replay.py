@@ -44,6 +44,15 @@ class ReplaySample(NamedTuple):
         next_obs: ``(N, B, N, obs_dim)`` float32, the joint next observations.
         terminated: ``(N, B)`` float32, agent ``i``'s OWN terminal flag
             (1.0 = true terminal, do not bootstrap; truncation is not a terminal).
+        joint: ``(N, B, N * (obs_dim + act_dim))`` float32 or None: each sampled transition's
+            joint observation and joint action side by side, ``[o_1 .. o_N, a_1 .. a_N]``,
+            i.e. a centralised critic's input. ``obs`` and ``actions`` are views into it.
+        next_joint: the same shape or None: ``[o'_1 .. o'_N]`` followed by ``N * act_dim``
+            scratch columns, which a learner may overwrite with its target actions to get
+            the target critics' input without a copy. ``next_obs`` is a view into it.
+
+    :meth:`ReplayBuffer.sample` fills ``joint`` and ``next_joint``; a sample built by hand may
+    leave them None (learners then concatenate ``obs`` and ``actions`` themselves).
     """
 
     indices: torch.Tensor
@@ -53,6 +62,8 @@ class ReplaySample(NamedTuple):
     rewards: torch.Tensor
     next_obs: torch.Tensor
     terminated: torch.Tensor
+    joint: torch.Tensor | None = None
+    next_joint: torch.Tensor | None = None
 
 
 # Storage fields with their per-transition trailing shapes (filled in per instance).
@@ -76,6 +87,10 @@ class ReplayBuffer:
     Attributes:
         obs, next_obs: ``(capacity, N, obs_dim)`` float32 storage.
         actions: ``(capacity, N, act_dim)`` float32 storage.
+            ``obs`` and ``actions`` are views into one ``(capacity, N * (obs_dim + act_dim))``
+            table (a transition's row is a centralised critic's input), ``next_obs`` into a
+            second one whose last ``N * act_dim`` columns stay 0: one gather per table gives
+            :attr:`ReplaySample.joint` and :attr:`ReplaySample.next_joint`, no concatenation.
         rewards, terminated: ``(capacity, N)`` float32 storage.
         size: number of valid transitions (python int); slots ``[0, size)`` are filled.
         cursor: next slot to write (python int).
@@ -126,17 +141,20 @@ class ReplayBuffer:
             "next_obs": (n, self.obs_dim),
             "terminated": (n,),
         }
-        # Storage, one float32 (capacity, *shape) tensor per field of _FIELDS (allocated in
-        # that order); the other methods reach them generically through getattr(self, name).
-        def storage(name: str) -> torch.Tensor:
-            shape = self._shapes[name]
+        # Storage: a float32 (capacity, *shape) tensor per field of _FIELDS, which the other
+        # methods reach generically through getattr(self, name). obs and actions are views of
+        # the joint table, next_obs of the next-joint table (see the class docstring).
+        def storage(*shape: int) -> torch.Tensor:
             return memory.zeros((self.capacity, *shape), dtype=torch.float32, device=self.device)
 
-        self.obs: torch.Tensor = storage("obs")
-        self.actions: torch.Tensor = storage("actions")
-        self.rewards: torch.Tensor = storage("rewards")
-        self.next_obs: torch.Tensor = storage("next_obs")
-        self.terminated: torch.Tensor = storage("terminated")
+        n_obs = n * self.obs_dim
+        self._joint = storage(n_obs + n * self.act_dim)
+        self._next_joint = storage(n_obs + n * self.act_dim)
+        self.obs: torch.Tensor = self._joint[:, :n_obs].unflatten(1, (n, self.obs_dim))
+        self.actions: torch.Tensor = self._joint[:, n_obs:].unflatten(1, (n, self.act_dim))
+        self.rewards: torch.Tensor = storage(n)
+        self.next_obs: torch.Tensor = self._next_joint[:, :n_obs].unflatten(1, (n, self.obs_dim))
+        self.terminated: torch.Tensor = storage(n)
         self.size = 0
         self.cursor = 0
         # Kept as a tensor (not a python float) so update_priorities never syncs.
@@ -264,13 +282,12 @@ class ReplayBuffer:
             weights = (prob * self.size).pow(-beta)
             weights = (weights / weights.amax(dim=1, keepdim=True)).to(torch.float32)
 
-        # Agent i's joint transitions. index_select on the flattened slot index is
-        # several times faster than advanced indexing `self.obs[idx]` on CPU.
+        # Agent i's joint transitions: one gather per table. index_select on the flattened
+        # slot index is several times faster than advanced indexing `self.obs[idx]` on CPU.
         flat_idx = idx.reshape(-1)
-        joint = (n, b, n)
-
-        def rows(storage: torch.Tensor) -> torch.Tensor:
-            return storage.index_select(0, flat_idx).view(*joint, storage.shape[-1])
+        joint = self._joint.index_select(0, flat_idx).view(n, b, -1)
+        next_joint = self._next_joint.index_select(0, flat_idx).view(n, b, -1)
+        n_obs = n * self.obs_dim
 
         # Own reward / flag of agent i: element (idx[i, b], i) of the (capacity, N) table.
         own = (idx * n + self._agent_ids).reshape(-1)
@@ -281,11 +298,13 @@ class ReplayBuffer:
         return ReplaySample(
             indices=idx,
             weights=weights,
-            obs=rows(self.obs),  # (N, B, N, obs_dim)
-            actions=rows(self.actions),
+            obs=joint[..., :n_obs].unflatten(-1, (n, self.obs_dim)),  # (N, B, N, obs_dim)
+            actions=joint[..., n_obs:].unflatten(-1, (n, self.act_dim)),
             rewards=own_entry(self.rewards),  # (N, B)
-            next_obs=rows(self.next_obs),
+            next_obs=next_joint[..., :n_obs].unflatten(-1, (n, self.obs_dim)),
             terminated=own_entry(self.terminated),
+            joint=joint,
+            next_joint=next_joint,
         )
 
     # ------------------------------------------------------------- priorities
