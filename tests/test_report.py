@@ -308,3 +308,22 @@ def test_env_headings_name_what_differs() -> None:
     assert _env_heading(soft, [soft, paper]) == "N = 5 agents, M = 10 obstacles, penalty_value = 1"
     assert _env_heading(paper, [soft, paper]) == "N = 5 agents, M = 10 obstacles, penalty_value = 10"
     assert _env_heading(three, [three, paper]) == "N = 5 agents, M = 3 obstacles"
+
+
+def test_long_legends_go_beside_the_axes(tmp_path: Path) -> None:
+    """A sweep's many groups would hide the curves under the legend: past LEGEND_INSIDE_MAX
+    entries it goes beside the axes and the saved figure grows to hold it."""
+    import imageio.v3 as iio
+
+    from flockrl.report import DPI, LEGEND_INSIDE_MAX, _legend, _new_figure, _save
+
+    widths = {}
+    for n in (3, LEGEND_INSIDE_MAX + 4):
+        fig, (ax,) = _new_figure(1, (7.5, 4.0))
+        for i in range(n):
+            ax.plot([0, 1], [i, i + 1], label=f"group {i}: Q - MC (mean of 4 seeds)")
+        _legend(ax)
+        _save(fig, tmp_path / f"{n}.png")
+        widths[n] = iio.imread(tmp_path / f"{n}.png").shape[1]
+    assert widths[3] == round(7.5 * DPI)  # short legend: inside, fixed size
+    assert widths[LEGEND_INSIDE_MAX + 4] > widths[3] * 1.2  # long legend: beside the axes

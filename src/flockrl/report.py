@@ -396,9 +396,26 @@ def _new_figure(nrows: int, size: tuple[float, float]) -> tuple[Any, Any]:
     return fig, axes.ravel()
 
 
+LEGEND_INSIDE_MAX = 8
+"""Legends with more entries go beside the axes instead of over the curves."""
+
+
+def _legend(ax: Any, fontsize: int = 8, ncol: int = 1) -> None:
+    """The axes' legend: inside where it fits best, or beside the axes when it is long (a
+    sweep's groups times Q, min-Q and MC lines would cover the data)."""
+    n = len(ax.get_legend_handles_labels()[1])
+    if n <= LEGEND_INSIDE_MAX:
+        ax.legend(fontsize=fontsize, loc="best", ncol=ncol)
+        return
+    leg = ax.legend(fontsize=fontsize, loc="upper left", bbox_to_anchor=(1.01, 1.0),
+                    borderaxespad=0.0, ncol=1 if n <= 3 * LEGEND_INSIDE_MAX else 2)
+    leg.flockrl_outside = True  # _save then grows the figure to hold it
+
+
 def _save(fig: Any, path: Path) -> None:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
+    outside = any(getattr(a.get_legend(), "flockrl_outside", False) for a in fig.axes)
+    fig.savefig(buf, format="png", dpi=DPI, bbox_inches="tight" if outside else None)
     atomic_write_bytes(path, buf.getvalue())
     fig.clear()
 
@@ -496,7 +513,7 @@ def _training_figures(runs: list[Run], labels: list[str], colors: dict[str, str]
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         if drew:
-            ax.legend(fontsize=8, loc="best")
+            _legend(ax)
         return drew
 
     def ref(key: str) -> float | None:
@@ -627,7 +644,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     for a in (ax, bx):
         a.axhline(0.0, color="gray", linewidth=0.8)
         a.grid(alpha=0.3)
-        a.legend(fontsize=7, loc="best", ncol=2)
+        _legend(a, fontsize=7, ncol=2)
     ax.set_title("Critic estimate vs Monte Carlo return")
     ax.set_ylabel("discounted return\n(mean over agents and states)")
     bx.set_title("Bias = Q - MC return (> 0: overestimation)")
@@ -668,7 +685,7 @@ def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     bx.set_xlabel("update (gradient steps per agent)")
     for a in (ax, bx):
         a.grid(alpha=0.3)
-        a.legend(fontsize=8, loc="best")
+        _legend(a)
     _save(fig, out / file)
     return FigureEntry(file, cap)
 

@@ -5,6 +5,8 @@ algos:
 seeds:
 - 1
 - 2
+- 3
+- 4
 stages:
 - name: soft3
   n_obstacles: 3
