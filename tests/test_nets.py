@@ -135,29 +135,6 @@ def test_mlp_forward_shared_input_equals_repeated_input(n_layers):
         torch.testing.assert_close(g, p.grad)
 
 
-@pytest.mark.parametrize(("n_layers", "out_act"), [(1, None), (3, None), (3, "tanh")])
-def test_shared_input_feature_major_layout_equals_row_major(monkeypatch, n_layers, out_act):
-    """The CPU's transposed (feature-major) twin-critic path gives the row-major path's values
-    and gradients (that path still runs under autocast and on other devices)."""
-    import flockrl.nets as nets
-
-    torch.manual_seed(7)
-    net = StackedMLP(2 * 3, 7, 2, hidden=16, n_layers=n_layers, out_act=out_act)
-    x = torch.randn(3, 5, 7)
-    results = []
-    for feature_major in (True, False):
-        monkeypatch.setattr(nets, "_feature_major", lambda t, fm=feature_major: fm)
-        net.zero_grad()
-        y = mlp_forward_shared_input(x, net.layer_params(), 2, out_act)
-        assert y.shape == (6, 5, 2)
-        (y * torch.arange(y.numel()).view(y.shape)).sum().backward()  # every output its own weight
-        results.append((y.detach(), [p.grad.clone() for p in net.parameters()]))
-    (y_t, g_t), (y_r, g_r) = results
-    torch.testing.assert_close(y_t, y_r)
-    for a, b in zip(g_t, g_r, strict=True):
-        torch.testing.assert_close(a, b)
-
-
 def test_stacked_linear_under_autocast_keeps_narrow_outputs_float32():
     """bf16 autocast: wide layers run in bf16, narrow ones (Q-values, actions) in float32."""
     torch.manual_seed(6)

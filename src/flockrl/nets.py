@@ -216,8 +216,6 @@ def mlp_forward_shared_input(
     """
     if n_copies == 1:
         return mlp_forward(x, layers, out_act)
-    if _feature_major(x):
-        return _shared_input_feature_major(x, layers, n_copies, out_act)
     (w, b), rest = layers[0], layers[1:]
     k, (g, r, d), h = n_copies, x.shape, w.shape[-1]
     w_fused = w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
@@ -225,61 +223,6 @@ def mlp_forward_shared_input(
     y = stacked_linear(x, w_fused, b_fused)  # (G, R, K*H)
     y = y.view(g, r, k, h).permute(2, 0, 1, 3).reshape(k * g, r, h)
     return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
-
-
-def _feature_major(x: torch.Tensor) -> bool:
-    """Whether :func:`mlp_forward_shared_input` runs in the feature-major layout: float32 on
-    the CPU, outside autocast (elsewhere the row-major path and its bias rules are kept)."""
-    return (x.device.type == "cpu" and x.dtype == torch.float32
-            and not torch.is_autocast_enabled("cpu"))
-
-
-def _linear_t(x_t: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """:func:`stacked_linear` in the feature-major layout: ``x_t (S, in, R)`` ->
-    ``w^T x_t + b^T``, ``(S, out, R)``; narrow outputs keep float32 products under
-    :func:`bf16_matmuls`, as there."""
-    if w.shape[-1] <= NARROW_MAX and _bf16_matmuls_on():
-        with _onednn_fp32_precision("none"):
-            return torch.bmm(w.transpose(1, 2), x_t).add_(b.transpose(1, 2))
-    return torch.bmm(w.transpose(1, 2), x_t).add_(b.transpose(1, 2))
-
-
-def _group_major(t: torch.Tensor, k: int) -> torch.Tensor:
-    """Stacks of ``t (K*G, ...)`` reordered from copy-major (``c * G + g``) to group-major
-    (``g * K + c``)."""
-    return t.view(k, -1, *t.shape[1:]).transpose(0, 1).reshape(t.shape)
-
-
-def _shared_input_feature_major(
-    x: torch.Tensor,
-    layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
-    n_copies: int,
-    out_act: OutAct,
-) -> torch.Tensor:
-    """:func:`mlp_forward_shared_input` with activations kept transposed, ``(S, features, R)``.
-
-    In the row-major layout the fused first layer's output ``(G, R, K*H)`` has to be copied
-    into ``(K*G, R, H)`` for the next layer, forward and backward. Transposed, the fused
-    output ``(G, K*H, R)`` *is* ``(G*K, H, R)`` (a view), so there are no activation copies;
-    the stacks are then group-major (``g * K + c``) and only the small weights are reordered
-    to match. The input is read through a transposed view of ``x`` (no copy either).
-    """
-    (w, b), rest = layers[0], layers[1:]
-    k, (g, r, d), h = n_copies, x.shape, w.shape[-1]
-    w_fused = w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
-    b_fused = b.view(k, g, 1, h).permute(1, 2, 0, 3).reshape(g, 1, k * h)
-    y = _linear_t(x.transpose(1, 2), w_fused, b_fused)  # (G, K*H, R)
-    if rest:
-        y = torch.relu_(y)  # on the whole tensor, before the view (not in place on a view)
-    y = y.view(g * k, h, r)  # group-major stacks
-    last = len(rest) - 1
-    for i, (w, b) in enumerate(rest):
-        y = _linear_t(y, _group_major(w, k), _group_major(b, k))
-        if i < last:
-            y = torch.relu_(y)
-    out = y.shape[1]
-    y = y.view(g, k, out, r).permute(1, 0, 3, 2).reshape(k * g, r, out)  # copy-major, row-major
-    return _out_activation(y, out_act)
 
 
 class StackedMLP(nn.Module):
