@@ -53,21 +53,6 @@ def test_duplicates_last_occurrence_wins():
     assert_consistent(st)
 
 
-def test_duplicates_in_sorted_rows_last_occurrence_wins():
-    """Sorted rows (as a stratified sample's are) skip the sort: same rule, same tree."""
-    idx = torch.tensor([[1, 3, 3, 3, 6], [0, 0, 2, 5, 5]])
-    val = torch.tensor([[1.0, 2.0, 4.0, 5.0, 3.0], [7.0, 1.0, 8.0, 9.0, 6.0]])
-    sorted_tree, shuffled_tree = SumTree(2, 8, "cpu"), SumTree(2, 8, "cpu")
-    sorted_tree.update(idx, val)
-    # the same writes with the duplicates interleaved differently: a real sort happens
-    order = torch.tensor([[1, 0, 2, 4, 3], [3, 0, 2, 4, 1]])  # each index keeps its time order
-    shuffled_tree.update(idx.gather(1, order), val.gather(1, order))
-    assert sorted_tree.leaves()[0, 3] == 5.0 and sorted_tree.leaves()[1, 0] == 1.0
-    assert sorted_tree.leaves()[1, 5] == 6.0
-    torch.testing.assert_close(sorted_tree.tree, shuffled_tree.tree, rtol=0, atol=0)
-    assert_consistent(sorted_tree)
-
-
 @pytest.mark.parametrize("device", DEVICES)
 @pytest.mark.parametrize("capacity", [1, 5, 64, 777])
 def test_find_matches_searchsorted(device, capacity):

@@ -89,15 +89,10 @@ def _dedupe_keep_last(
     batch = indices.shape[1]
     if batch <= 1:
         return indices, values
-    if indices.device.type == "cpu" and bool((indices[:, 1:] >= indices[:, :-1]).all()):
-        # Already sorted (a stratified prioritized sample is: its masses ascend), and a stable
-        # sort would be the identity. The test costs a host sync, so only on the CPU.
-        sorted_idx, sorted_val = indices, values
-    else:
-        # Stable sort keeps equal indices in their original (time) order, so the
-        # last element of each run of equal indices is the last occurrence.
-        sorted_idx, order = torch.sort(indices, dim=1, stable=True)
-        sorted_val = values.gather(1, order)
+    # Stable sort keeps equal indices in their original (time) order, so the
+    # last element of each run of equal indices is the last occurrence.
+    sorted_idx, order = torch.sort(indices, dim=1, stable=True)
+    sorted_val = values.gather(1, order)
     is_last = torch.ones_like(sorted_idx, dtype=torch.bool)
     is_last[:, :-1] = sorted_idx[:, 1:] != sorted_idx[:, :-1]
     pos = torch.arange(batch, device=indices.device).expand_as(sorted_idx)
