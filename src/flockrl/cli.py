@@ -149,6 +149,16 @@ def _sweep(ns: argparse.Namespace) -> int:
     if ns.resume is None and (ns.spec is None or ns.out is None):
         raise ValueError("flockrl sweep needs SWEEP.yaml and --out DIR, or --resume DIR")
     out = ns.resume if ns.resume is not None else ns.out
+    if ns.dry_run:
+        from flockrl.sweep import plan
+
+        states = plan(ns.spec, out, resume=ns.resume is not None)
+        for t, state in states:
+            print(f"{state:6s}  stage {t.stage + 1}  {t.name}")
+        counts = {k: sum(s == k for _, s in states) for k in ("new", "resume", "done")}
+        print(f"{len(states)} trials in {Path(out) / 'trials'}: {counts['new']} new, "
+              f"{counts['resume']} to resume, {counts['done']} done (nothing was run)")
+        return 0
     dirs = run_sweep(ns.spec, out, max_concurrent=ns.max_concurrent, address=ns.address,
                      resume=ns.resume is not None)
     print((Path(out) / "summary.md").read_text())
@@ -225,6 +235,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep")
     w.add_argument("--max-concurrent", type=int, help="trials at once (default: CPU count)")
     w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS or local)")
+    w.add_argument("--dry-run", action="store_true",
+                   help="list the trials and which are new, to resume or done; run nothing")
     w.set_defaults(func=_sweep)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")

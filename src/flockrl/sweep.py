@@ -241,6 +241,31 @@ def _tune_report() -> Any:
     return tune.report
 
 
+def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict[str, Any]:
+    """The spec a run of the sweep folder ``out`` uses: the saved one to resume, else the file's,
+    checked against the saved one (it may only add trials, :func:`_check_extends`)."""
+    saved = out / "sweep.yaml"
+    if resume:
+        return load_spec(saved)
+    spec = load_spec(spec_path) if spec_path is not None else {}
+    if saved.exists() and (before := yaml.safe_load(saved.read_text())) != spec:
+        _check_extends(before, spec, out)  # more seeds, configs or stages may be added
+    return spec
+
+
+def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False) -> list[tuple[Trial, str]]:
+    """What :func:`run_sweep` with the same arguments would do, without doing it: every trial
+    with its state, ``"done"`` (skipped), ``"resume"`` (continues from its ``latest.pt``) or
+    ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
+    out = Path(out).resolve()
+    states = []
+    for t in expand(_resolve_spec(spec_path, out, resume)):
+        d = out / "trials" / t.name
+        states.append((t, "done" if _trial_done(d)
+                       else "resume" if (d / "checkpoints" / "latest.pt").exists() else "new"))
+    return states
+
+
 def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int | None = None,
               address: str | None = None, resume: bool = False) -> list[Path]:
     """Run (or resume) a sweep into ``out``; returns the trial run folders."""
@@ -248,15 +273,10 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     from ray import tune
 
     out = Path(out).resolve()
-    saved = out / "sweep.yaml"
-    if resume:
-        spec = load_spec(saved)
-    else:
-        spec = load_spec(spec_path) if spec_path is not None else {}
-        if saved.exists() and (before := yaml.safe_load(saved.read_text())) != spec:
-            _check_extends(before, spec, out)  # more seeds, configs or stages may be added
+    spec = _resolve_spec(spec_path, out, resume)
+    if not resume:
         out.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(saved, yaml.safe_dump(spec, sort_keys=False).encode())
+        atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
     trials = expand(spec)
     dirs = [out / "trials" / t.name for t in trials]
     for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
