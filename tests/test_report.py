@@ -327,3 +327,55 @@ def test_long_legends_go_beside_the_axes(tmp_path: Path) -> None:
         widths[n] = iio.imread(tmp_path / f"{n}.png").shape[1]
     assert widths[3] == round(7.5 * DPI)  # short legend: inside, fixed size
     assert widths[LEGEND_INSIDE_MAX + 4] > widths[3] * 1.2  # long legend: beside the axes
+
+
+def test_curriculum_reports_plot_each_stages_evaluation(tmp_path: Path) -> None:
+    """A report over a curriculum's stages draws stages.png: per stage, the mean over seeds of
+    the evaluations with a t-interval, at the episodes trained in all; a report without stages
+    draws none."""
+    from flockrl.report import _load_runs, _stage_parents, _stage_points
+
+    runs = []
+    for algo in ("matd3", "maddpg"):
+        for seed in (1, 2):
+            prev = None
+            for stage in (1, 2, 3):
+                over = {"init_from": str(prev)} if prev else {}
+                env = {"penalty_value": 1.0} if stage == 1 else None
+                run = fake_run(tmp_path / f"st{stage}", algo, seed, episodes=50 * stage, env=env,
+                               **over)
+                res = json.loads((run / "eval.json").read_text())
+                for k in EVAL_KEYS:  # MATD3's stage 3: 0.95 and 1.0, an interval beyond 1
+                    res[k]["mean"] = 0.3 * stage + 0.05 * seed - (0.2 if algo == "maddpg" else 0)
+                (run / "eval.json").write_text(json.dumps(res))
+                runs.append(run)
+                prev = run
+    groups = group_runs(runs)
+    loaded = _load_runs(groups)
+    for r in loaded:
+        r.eval = json.loads((r.path / "eval.json").read_text())
+    parents = _stage_parents(loaded)
+    first = {a: f"{a} (penalty_value=1, episodes=50)" for a in ("MATD3", "MADDPG")}
+    assert parents == {**{lab: None for lab in first.values()},
+                       **{f"{a} (episodes=100, stage 2)": first[a] for a in first},
+                       **{f"{a} (episodes=150, stage 3)": f"{a} (episodes=100, stage 2)"
+                          for a in first}}
+    points = _stage_points(loaded, list(groups))
+    x, values, n = points["MATD3 (episodes=150, stage 3)"]
+    assert x == 50 + 100 + 150 and n == 2  # the episodes of the stage and of those before it
+    a, b = 0.9 + 0.05, 0.9 + 0.1
+    half = t975(1) * abs(a - b) / math.sqrt(2) / math.sqrt(2)  # t * sd / sqrt(n), n = 2
+    m, lo, hi = values["return"]
+    assert m == pytest.approx((a + b) / 2) and lo == pytest.approx(m - half)
+    assert hi == pytest.approx(m + half)
+    assert values["success_rate"][2] == 1.0 and values["success_rate"][1] == pytest.approx(m - half)
+    assert points[first["MADDPG"]][0] == 50
+    assert points[first["MADDPG"]][1]["collisions_per_1000"][0] == pytest.approx(0.3 + 0.075 - 0.2)
+
+    out = tmp_path / "report"
+    md = make_report(runs, out, episodes=EVAL_EPISODES, gifs=False).read_text()
+    _check_png(out / "stages.png")
+    assert "](stages.png)" in md and "### Along the curriculum" in md
+    plain = tmp_path / "plain"
+    md = make_report([runs[0], runs[3]], plain, episodes=EVAL_EPISODES, gifs=False).read_text()
+    assert not (plain / "stages.png").exists() and "stages.png" not in md  # two stage-1 runs
