@@ -14,6 +14,7 @@ stages:
 - name: paper3
   n_obstacles: 3
 - name: paper10
+- name: paper10-more
 train:
   episodes: 20000
   num_envs: 100
