@@ -15,6 +15,7 @@ stages:
   n_obstacles: 3
 - name: paper10
 - name: paper10-more
+- name: paper10-more2
 train:
   episodes: 20000
   num_envs: 100
