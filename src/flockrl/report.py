@@ -154,16 +154,24 @@ def _source_run(init_from: str) -> Path | None:
     return path if (path / "config.yaml").is_file() else None
 
 
+def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
+    """The config of the run whose learner ``cfg``'s run started from (``train.init_from``),
+    or None when it has none, the source cannot be read, or ``depth`` links were followed
+    already (32: a guard against a cycle of links)."""
+    source = str(cfg["train"].get("init_from") or "")
+    src = _source_run(source) if source and depth < 32 else None
+    return None if src is None else _load_config(src)
+
+
 def _with_lineage(cfg: dict[str, Any], depth: int = 0) -> dict[str, Any]:
     """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
     key>}`` when the source run can be read: the stages of a curriculum then group across seeds
     (their init_from paths differ per seed) and apart from each other (their configs may be
     equal). An unreadable source keeps the path."""
-    source = str(cfg["train"].get("init_from") or "")
-    src = _source_run(source) if source and depth < 32 else None
-    if src is None:
+    source = _source_config(cfg, depth)
+    if source is None:
         return cfg
-    parent = _with_lineage(_load_config(src), depth + 1)
+    parent = _with_lineage(source, depth + 1)
     init = parent["train"].get("init_from")
     stage = (init["stage"] if isinstance(init, dict) else 1) + 1
     return {**cfg, "train": {**cfg["train"],
@@ -709,9 +717,8 @@ def _episodes_in_all(cfg: dict[str, Any], depth: int = 0) -> float:
     """Episodes configured for a run plus those of the runs its learner was started from
     (``init_from``, followed on disk); a source that cannot be read adds nothing."""
     own = float(cfg["train"].get("episodes") or 0)
-    source = str(cfg["train"].get("init_from") or "")
-    src = _source_run(source) if source and depth < 32 else None
-    return own if src is None else own + _episodes_in_all(_load_config(src), depth + 1)
+    source = _source_config(cfg, depth)
+    return own if source is None else own + _episodes_in_all(source, depth + 1)
 
 
 def _stage_parents(runs: list[Run]) -> dict[str, str | None]:
@@ -790,9 +797,9 @@ def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], o
         for lab, pts in points.items():
             top = root(lab)
             m, lo, hi = pts[key]
-            ax.errorbar([x_of[lab] / scale], [m], yerr=[[max(m - lo, 0.0)], [max(hi - m, 0.0)]], color=chain_color[top],
-                        marker="o", markersize=4, capsize=3, linewidth=0, elinewidth=1.2,
-                        label=None if top in named else chain_name[top])
+            ax.errorbar([x_of[lab] / scale], [m], yerr=[[max(m - lo, 0.0)], [max(hi - m, 0.0)]],
+                        color=chain_color[top], marker="o", markersize=4, capsize=3, linewidth=0,
+                        elinewidth=1.2, label=None if top in named else chain_name[top])
             named.add(top)
             p = parents.get(lab)
             if p in points:
