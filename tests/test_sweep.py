@@ -212,6 +212,33 @@ def test_dry_run_lists_each_trials_state_and_writes_nothing(tmp_path: Path, caps
         plan(narrower, out)
 
 
+def test_only_selects_trials_with_the_stages_they_start_from(tmp_path: Path, capsys) -> None:
+    from flockrl.cli import main
+    from flockrl.sweep import plan
+
+    spec = {"algos": ["matd3", "maddpg"], "seeds": [1, 2], "stages": [{"name": "a"}, {"name": "b"}]}
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "sw"
+
+    def chosen(*only: str) -> list[str]:
+        return [t.name for t, _ in plan(path, out, only=list(only))]
+
+    assert chosen("*-s2") == ["matd3-a-s2", "matd3-b-s2", "maddpg-a-s2", "maddpg-b-s2"]
+    # a later stage brings the stage it starts from; the order stays the sweep's
+    assert chosen("maddpg-b-s1", "matd3-a-*") == ["matd3-a-s1", "matd3-a-s2", "maddpg-a-s1",
+                                                 "maddpg-b-s1"]
+    assert len(chosen()) == 8  # no pattern: every trial
+    with pytest.raises(ValueError, match=r"--only 'td3-\*' matches no trial of this sweep; "
+                                         "its trials are matd3-a-s1, matd3-b-s1"):
+        chosen("td3-*")
+    assert main(["sweep", str(path), "--out", str(out), "--dry-run", "--only", "*-b-s1"]) == 0
+    printed = capsys.readouterr().out
+    assert "new     stage 2  maddpg-b-s1" in printed and "matd3-a-s2" not in printed
+    assert "4 trials selected by --only in" in printed
+    assert not out.exists()
+
+
 def test_sweep_and_report_from_the_command_line(tmp_path: Path, ray_local) -> None:
     from flockrl.cli import main
 
@@ -220,7 +247,13 @@ def test_sweep_and_report_from_the_command_line(tmp_path: Path, ray_local) -> No
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump(spec))
     out = tmp_path / "sweep"
+    # part of the sweep first (--only), then the rest into the same folder
+    assert main(["sweep", str(path), "--out", str(out), "--only", "matd3-*"]) == 0
+    assert sorted(p.name for p in (out / "trials").iterdir()) == ["matd3-s0"]
+    stamp = (out / "trials" / "matd3-s0" / "metrics.csv").stat().st_mtime_ns
     assert main(["sweep", str(path), "--out", str(out), "--max-concurrent", "2"]) == 0
+    assert (out / "trials" / "maddpg-s0" / "eval.json").exists()
+    assert (out / "trials" / "matd3-s0" / "metrics.csv").stat().st_mtime_ns == stamp  # kept
     assert main(["report", str(out), "--out", str(tmp_path / "rep"), "--episodes", "8", "--no-gif"]) == 0
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "Sweep summary" in text and "maddpg" in text and "reward_total.png" in text

@@ -152,15 +152,16 @@ def _sweep(ns: argparse.Namespace) -> int:
     if ns.dry_run:
         from flockrl.sweep import plan
 
-        states = plan(ns.spec, out, resume=ns.resume is not None)
+        states = plan(ns.spec, out, resume=ns.resume is not None, only=ns.only)
         for t, state in states:
             print(f"{state:6s}  stage {t.stage + 1}  {t.name}")
         counts = {k: sum(s == k for _, s in states) for k in ("new", "resume", "done")}
-        print(f"{len(states)} trials in {Path(out) / 'trials'}: {counts['new']} new, "
+        chosen = " selected by --only" if ns.only else ""
+        print(f"{len(states)} trials{chosen} in {Path(out) / 'trials'}: {counts['new']} new, "
               f"{counts['resume']} to resume, {counts['done']} done (nothing was run)")
         return 0
     dirs = run_sweep(ns.spec, out, max_concurrent=ns.max_concurrent, address=ns.address,
-                     resume=ns.resume is not None)
+                     resume=ns.resume is not None, only=ns.only)
     print((Path(out) / "summary.md").read_text())
     print(f"{len(dirs)} trials in {Path(out) / 'trials'}")
     return 0
@@ -237,6 +238,9 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS or local)")
     w.add_argument("--dry-run", action="store_true",
                    help="list the trials and which are new, to resume or done; run nothing")
+    w.add_argument("--only", action="append", metavar="PATTERN",
+                   help="run only the trials whose names match this shell pattern (repeatable), "
+                        "with the earlier stages they start from, e.g. --only '*-s1'")
     w.set_defaults(func=_sweep)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")

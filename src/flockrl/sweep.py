@@ -31,10 +31,13 @@ the other, each stage's trials in parallel; the summary has one row per configur
 from __future__ import annotations
 
 import dataclasses
+import fnmatch
 import itertools
 import json
 import os
 import re
+import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -179,6 +182,32 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     return trials
 
 
+def select(trials: list[Trial], only: Sequence[str] | None) -> list[Trial]:
+    """The trials that ``only`` names, with the earlier stages each starts from, in the order of
+    ``trials`` (all of them for None or an empty list).
+
+    ``only`` holds shell patterns matched against the trial names (``'*-s1'``: every trial of
+    seed 1; ``'matd3-*'``: every MATD3 trial), so part of a sweep can run now and the rest later
+    into the same folder. A pattern that matches no trial raises ValueError naming it.
+    """
+    if not only:
+        return list(trials)
+    by_name = {t.name: t for t in trials}
+    chosen: set[str] = set()
+    for pattern in only:
+        hits = [name for name in by_name if fnmatch.fnmatchcase(name, pattern)]
+        if not hits:
+            names = list(by_name)
+            raise ValueError(f"--only {pattern!r} matches no trial of this sweep; its trials are "
+                             + ", ".join(names[:6]) + (", ..." if len(names) > 6 else ""))
+        for name in hits:
+            step: str | None = name
+            while step is not None and step not in chosen:  # the stages it starts from too
+                chosen.add(step)
+                step = by_name[step].after
+    return [t for t in trials if t.name in chosen]
+
+
 def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> None:
     """Refuse a changed spec for the sweep folder ``out`` unless it only adds trials.
 
@@ -253,13 +282,14 @@ def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict
     return spec
 
 
-def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False) -> list[tuple[Trial, str]]:
+def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False,
+         only: Sequence[str] | None = None) -> list[tuple[Trial, str]]:
     """What :func:`run_sweep` with the same arguments would do, without doing it: every trial
-    with its state, ``"done"`` (skipped), ``"resume"`` (continues from its ``latest.pt``) or
+    (of those ``only`` selects, see :func:`select`) with its state, ``"done"`` (skipped), ``"resume"`` (continues from its ``latest.pt``) or
     ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
     out = Path(out).resolve()
     states = []
-    for t in expand(_resolve_spec(spec_path, out, resume)):
+    for t in select(expand(_resolve_spec(spec_path, out, resume)), only):
         d = out / "trials" / t.name
         states.append((t, "done" if _trial_done(d)
                        else "resume" if (d / "checkpoints" / "latest.pt").exists() else "new"))
@@ -267,8 +297,13 @@ def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False) ->
 
 
 def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int | None = None,
-              address: str | None = None, resume: bool = False) -> list[Path]:
-    """Run (or resume) a sweep into ``out``; returns the trial run folders."""
+              address: str | None = None, resume: bool = False,
+              only: Sequence[str] | None = None) -> list[Path]:
+    """Run (or resume) a sweep into ``out``; returns the trial run folders.
+
+    ``only``: shell patterns of trial names (:func:`select`); then only those trials and the
+    earlier stages they start from run, and ``out/sweep.yaml`` still records the whole spec,
+    so a later call runs the rest into the same folder."""
     import ray
     from ray import tune
 
@@ -277,8 +312,9 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
-    trials = expand(spec)
+    trials = select(expand(spec), only)
     dirs = [out / "trials" / t.name for t in trials]
+    started = time.strftime("%Y%m%d-%H%M%S")
     for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
         todo = [{"name": t.name, "dir": str(d), "env": t.env,
                  "train": t.train if t.after is None
@@ -294,7 +330,9 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
             tune.with_resources(run_trial, {"cpu": 1}),
             param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate", {})},
             tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or os.cpu_count() or 1),
-            run_config=tune.RunConfig(name=f"tune-{stage}" if stage else "tune",
+            # a fresh Tune experiment per call and stage: an extended or partial (--only) sweep
+            # runs into a folder that already holds earlier calls' experiments
+            run_config=tune.RunConfig(name=f"tune-{started}-stage{stage + 1}",
                                       storage_path=str(out / "ray"), verbose=0),
         )
         results = tuner.fit()
