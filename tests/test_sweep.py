@@ -196,15 +196,17 @@ def test_dry_run_lists_each_trials_state_and_writes_nothing(tmp_path: Path, caps
     (out / "trials" / "matd3-a-s1" / "eval.json").write_text("{}")
     (out / "trials" / "matd3-b-s1" / "checkpoints").mkdir(parents=True)
     (out / "trials" / "matd3-b-s1" / "checkpoints" / "latest.pt").write_bytes(b"")
+    (out / "trials" / "matd3-a-s2" / "checkpoints").mkdir(parents=True)  # trained, not evaluated
+    (out / "trials" / "matd3-a-s2" / "checkpoints" / "final.pt").write_bytes(b"")
     (out / "sweep.yaml").write_text(yaml.safe_dump(spec))
     bigger = tmp_path / "bigger.yaml"
     bigger.write_text(yaml.safe_dump({**spec, "seeds": [1, 2, 3]}))
     states = {t.name: state for t, state in plan(bigger, out)}
-    assert states == {"matd3-a-s1": "done", "matd3-b-s1": "resume", "matd3-a-s2": "new",
+    assert states == {"matd3-a-s1": "done", "matd3-b-s1": "resume", "matd3-a-s2": "resume",
                       "matd3-b-s2": "new", "matd3-a-s3": "new", "matd3-b-s3": "new"}
     assert main(["sweep", str(bigger), "--out", str(out), "--dry-run"]) == 0
     printed = capsys.readouterr().out
-    assert "resume  stage 2  matd3-b-s1" in printed and "4 new, 1 to resume, 1 done" in printed
+    assert "resume  stage 2  matd3-b-s1" in printed and "3 new, 2 to resume, 1 done" in printed
     assert yaml.safe_load((out / "sweep.yaml").read_text()) == spec  # nothing written
     narrower = tmp_path / "narrower.yaml"
     narrower.write_text(yaml.safe_dump({**spec, "seeds": [2]}))

@@ -227,8 +227,17 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
                              "another --out")
 
 
+def _trial_state(run_dir: Path) -> str:
+    """``"done"`` (trained to ``final.pt`` and evaluated), ``"resume"`` (a ``latest.pt`` to
+    continue from, or a ``final.pt`` still to evaluate) or ``"new"``."""
+    ckpt = run_dir / "checkpoints"
+    if (ckpt / "final.pt").exists():
+        return "done" if (run_dir / "eval.json").exists() else "resume"
+    return "resume" if (ckpt / "latest.pt").exists() else "new"
+
+
 def _trial_done(run_dir: Path) -> bool:
-    return (run_dir / "checkpoints" / "final.pt").exists() and (run_dir / "eval.json").exists()
+    return _trial_state(run_dir) == "done"
 
 
 def run_trial(config: dict[str, Any]) -> dict[str, Any]:
@@ -242,8 +251,8 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
     t = config["trial"]
     run_dir = Path(t["dir"])
     report = _tune_report()
-    if not (run_dir / "checkpoints" / "final.pt").exists():
-        if (run_dir / "checkpoints" / "latest.pt").exists():
+    if not (run_dir / "checkpoints" / "final.pt").exists():  # else only the evaluation is left
+        if _trial_state(run_dir) == "resume":
             cfg, env_cfg = load_run_config(run_dir)
             train(cfg, env_cfg, run_dir, resume=True, callback=report)
         else:
@@ -285,14 +294,12 @@ def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict
 def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False,
          only: Sequence[str] | None = None) -> list[tuple[Trial, str]]:
     """What :func:`run_sweep` with the same arguments would do, without doing it: every trial
-    (of those ``only`` selects, see :func:`select`) with its state, ``"done"`` (skipped), ``"resume"`` (continues from its ``latest.pt``) or
-    ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
+    (of those ``only`` selects, see :func:`select`) with its state, as :func:`_trial_state`
+    tells it: ``"done"`` (skipped), ``"resume"`` or ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
     out = Path(out).resolve()
     states = []
     for t in select(expand(_resolve_spec(spec_path, out, resume)), only):
-        d = out / "trials" / t.name
-        states.append((t, "done" if _trial_done(d)
-                       else "resume" if (d / "checkpoints" / "latest.pt").exists() else "new"))
+        states.append((t, _trial_state(out / "trials" / t.name)))
     return states
 
 
