@@ -8,8 +8,12 @@ episodes and plots the metrics against the episodes trained.
 
 Checkpoints are taken from RUN_DIR/checkpoints/ep*.pt (kept by ``flockrl train
 --keep-checkpoints``), RUN_DIR/snapshots/*.pt (copies of ``latest.pt`` made by hand while the
-run trained) and RUN_DIR/checkpoints/final.pt; rows are keyed by the episodes each was trained. Writes DIR/checkpoints.json and
-DIR/checkpoints.png.
+run trained) and RUN_DIR/checkpoints/final.pt; rows are keyed by the episodes each was
+trained. Writes DIR/checkpoints.json and DIR/checkpoints.png.
+
+Run again into the same DIR (same --episodes and --seed), it evaluates only the checkpoints
+that are new or changed since (by file size and mtime) and keeps the rows of the others, so it
+can follow a run while it trains and finish quickly when the run does.
 """
 
 from __future__ import annotations
@@ -38,18 +42,47 @@ def checkpoints(run: Path) -> list[Path]:
     return paths + ([final] if final.exists() else [])
 
 
-def curve(run: Path, episodes: int, seed: int) -> list[dict]:
+def _stamp(ck: Path) -> str:
+    """What identifies one version of a checkpoint file: its size and modification time."""
+    st = ck.stat()
+    return f"{st.st_size}-{st.st_mtime_ns}"
+
+
+def curve(run: Path, episodes: int, seed: int,
+          known: list[dict] | None = None) -> tuple[list[dict], list[dict]]:
+    """The evaluation of every checkpoint of ``run``, and of those the rows of the curve: one
+    per episodes trained (the last checkpoint found wins), in that order. A row of ``known``
+    (an earlier evaluation with the same episodes and seed) is reused if its file is unchanged."""
+    reuse = {(r.get("path"), r.get("stamp")): r for r in known or []}
+    every: list[dict] = []
     rows: dict[int, dict] = {}
     for ck in checkpoints(run):
-        res = evaluate(run, episodes=episodes, seed=seed, checkpoint=ck)
-        trained = res["trained"]["episodes"]
-        rows[trained] = {"episodes_trained": trained, "checkpoint": ck.name,
-                         **{k: res[k]["mean"] for k, _ in PANELS},
-                         "in_formation_rate": res["in_formation_rate"]["mean"],
-                         "success_rate": res["success_rate"]["mean"]}
-        print(f"{run.name} {trained:>7} " + " ".join(f"{k}={rows[trained][k]:.4g}" for k, _ in PANELS),
-              flush=True)
-    return [rows[k] for k in sorted(rows)]
+        rel, stamp = str(ck.relative_to(run)), _stamp(ck)
+        row = reuse.get((rel, stamp))
+        if row is None:
+            res = evaluate(run, episodes=episodes, seed=seed, checkpoint=ck)
+            trained = res["trained"]["episodes"]
+            row = {"episodes_trained": trained, "checkpoint": ck.name, "path": rel, "stamp": stamp,
+                   **{k: res[k]["mean"] for k, _ in PANELS},
+                   "in_formation_rate": res["in_formation_rate"]["mean"],
+                   "success_rate": res["success_rate"]["mean"]}
+            print(f"{run.name} {trained:>7} " + " ".join(f"{k}={row[k]:.4g}" for k, _ in PANELS),
+                  flush=True)
+        every.append(row)
+        rows[row["episodes_trained"]] = row
+    return [rows[k] for k in sorted(rows)], every
+
+
+def _earlier(out: Path, episodes: int, seed: int) -> dict[str, list[dict]]:
+    """Every checkpoint evaluated by an earlier ``checkpoints.json`` in ``out`` made with the
+    same episodes and seed, by run ({} if there is none)."""
+    path = out / "checkpoints.json"
+    if not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    if old.get("episodes") != episodes or old.get("seed") != seed:
+        return {}
+    return old.get("evaluated", {})
 
 
 def main() -> None:
@@ -61,9 +94,12 @@ def main() -> None:
     a = p.parse_args()
     torch.set_num_threads(1)
     a.out.mkdir(parents=True, exist_ok=True)
-    table = {str(r): curve(r, a.episodes, a.seed) for r in a.runs}
+    earlier = _earlier(a.out, a.episodes, a.seed)
+    curves = {str(r): curve(r, a.episodes, a.seed, earlier.get(str(r))) for r in a.runs}
+    table = {run: rows for run, (rows, _) in curves.items()}
     atomic_write_bytes(a.out / "checkpoints.json", json.dumps(
-        {"episodes": a.episodes, "seed": a.seed, "runs": table}, indent=1).encode())
+        {"episodes": a.episodes, "seed": a.seed, "runs": table,
+         "evaluated": {run: every for run, (_, every) in curves.items()}}, indent=1).encode())
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4 * len(PANELS), 3.2))
     for run, rows in table.items():
         x = [r["episodes_trained"] / 1000 for r in rows]

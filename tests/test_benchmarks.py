@@ -100,6 +100,21 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     assert [r["episodes_trained"] for r in rows] == [4, 8]
     assert (tmp_path / "out" / "checkpoints.png").stat().st_size > 0
 
+    # run again: unchanged checkpoints are not evaluated again, a changed one is
+    evaluated = []
+    real = mod.evaluate
+    monkeypatch.setattr(mod, "evaluate", lambda run, **kw: evaluated.append(kw["checkpoint"].name)
+                        or real(run, **kw))
+    mod.main()
+    assert evaluated == []
+    assert json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"][str(run)] == rows
+    shutil.copy(run / "checkpoints" / "ep0000004.pt", run / "snapshots" / "a.pt")  # now 4 episodes
+    mod.main()
+    assert evaluated == ["a.pt"]
+    again = json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"][str(run)]
+    assert [r["episodes_trained"] for r in again] == [4, 8]
+    assert again[1]["checkpoint"] == "final.pt"  # the 8-episode row now comes from final.pt only
+
 
 def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
     import subprocess
