@@ -106,7 +106,7 @@ def _report(ns: argparse.Namespace) -> int:
 
 def _render(ns: argparse.Namespace) -> int:
     from flockrl.envs.flocking import FlockingEnv
-    from flockrl.evaluate import load_learner, make_policy, with_counts
+    from flockrl.evaluate import load_learner, make_policy, run_env_class, with_counts
     from flockrl.render import record_episode
     from flockrl.train import load_run_config
 
@@ -119,7 +119,8 @@ def _render(ns: argparse.Namespace) -> int:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
-    metrics = record_episode(FlockingEnv(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
+    env_class = run_env_class(ns.run_dir) if ns.run_dir else FlockingEnv
+    metrics = record_episode(env_class(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},
                      indent=2, default=str))
     return 0

@@ -18,6 +18,7 @@ from flockrl.algos import MATD3, make_learner
 from flockrl.baselines import PotentialFieldController, RandomController
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
+from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
 from flockrl.runlog import atomic_write_bytes, load_checkpoint, run_checkpoint
 from flockrl.train import learner_overrides, load_run_config
@@ -67,6 +68,21 @@ def summarize(ep: dict[str, torch.Tensor], seed: int = 0) -> dict[str, dict[str,
     return out
 
 
+def run_env_class(run_dir: Path | str) -> type[FlockingEnv]:
+    """The flocking env class a run folder trained on: FlockingEnv, or the subclass its
+    ``TrainConfig.env`` names. ValueError for a run on a PettingZoo env, or a class that
+    cannot be imported here."""
+    cfg, _ = load_run_config(Path(run_dir))
+    try:
+        cls = flocking_class(cfg.env)
+    except ValueError as exc:
+        raise ValueError(f"{run_dir}: {exc}") from None
+    if cls is None:
+        raise ValueError(f"{run_dir} was trained on {cfg.env!r}; flockrl evaluate measures the "
+                         "flocking env (or a subclass of it)")
+    return cls
+
+
 def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, device: str = "cpu"
                  ) -> tuple[MATD3, FlockingConfig, Path, dict[str, Any]]:
     """The learner of a run folder, from ``checkpoint`` or else ``checkpoints/final.pt`` (else
@@ -75,8 +91,7 @@ def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, devi
     cfg, env_cfg = load_run_config(run_dir)
     path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
     ck = load_checkpoint(path, map_location=device)
-    if cfg.env != "flocking":
-        raise ValueError(f"{run_dir} was trained on {cfg.env!r}; flockrl evaluate measures the flocking env")
+    run_env_class(run_dir)  # refuses a run on another env
     learner = make_learner(cfg.algo, env_cfg.n_agents, env_cfg.obs_dim, 2, device, **learner_overrides(cfg))
     try:
         learner.load_state_dict(ck["learner"])
@@ -124,18 +139,21 @@ def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None
 def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episodes: int = 1000,
              seed: int = 10_000, n_agents: int | None = None, n_obstacles: int | None = None,
              env_cfg: FlockingConfig | None = None, num_envs: int = 500, device: str = "cpu",
-             out: Path | str | None = None, checkpoint: Path | str | None = None
-             ) -> dict[str, Any]:
+             out: Path | str | None = None, checkpoint: Path | str | None = None,
+             env_class: type[FlockingEnv] | None = None) -> dict[str, Any]:
     """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
     run's env config). Evaluation seeds start at ``seed`` (training uses small seeds).
     ``checkpoint`` picks another checkpoint of the run (e.g. a copy of an earlier
     ``latest.pt``); the result then records its path and training counters, and is not
-    written into the run folder unless ``out`` says so.
+    written into the run folder unless ``out`` says so. The episodes run in ``env_class``,
+    by default the run's (FlockingEnv or the subclass its config names; FlockingEnv without
+    a run).
     """
     learner = None
     trained: dict[str, Any] = {}
+    run_class: type[FlockingEnv] = FlockingEnv
     if checkpoint is not None and (run_dir is None or policy != "learned"):
         raise ValueError("a checkpoint is evaluated with policy 'learned' and its run folder")
     if run_dir is not None:
@@ -145,11 +163,12 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         else:
             _, run_env = load_run_config(Path(run_dir))
         env_cfg = env_cfg or run_env
+        run_class = run_env_class(run_dir)  # the run's reward, for every policy
     env_cfg = with_counts(env_cfg or FlockingConfig(), n_agents, n_obstacles, learned=learner is not None)
     if policy == "learned" and learner is None:
         raise ValueError("policy 'learned' needs a run folder")
     pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
-    env = FlockingEnv(env_cfg, num_envs=min(num_envs, episodes), device=device)
+    env = (env_class or run_class)(env_cfg, num_envs=min(num_envs, episodes), device=device)
     ep = run_episodes(env, pol, episodes, seed=seed)
     result: dict[str, Any] = summarize(ep, seed=seed)
     result.update(episodes=episodes, seed=seed, policy=policy,

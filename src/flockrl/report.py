@@ -368,6 +368,17 @@ def _read_json(path: Path) -> dict[str, Any] | None:
         return None
 
 
+def _env_class(run: Run) -> Any:
+    """The flocking env class of a run (FlockingEnv or the subclass its config names), or None
+    for a run on a PettingZoo env or on a class that cannot be imported here."""
+    from flockrl.envs.spec import flocking_class
+
+    try:
+        return flocking_class(run.config["train"].get("env", "flocking"))
+    except ValueError:
+        return None
+
+
 def _run_eval(run: Run, episodes: int, seed: int) -> None:
     from flockrl.evaluate import evaluate
 
@@ -379,7 +390,7 @@ def _run_eval(run: Run, episodes: int, seed: int) -> None:
         if newest <= path.stat().st_mtime:  # not trained further since
             run.eval = res
             return
-    if run.config["train"].get("env", "flocking") != "flocking":
+    if _env_class(run) is None:
         run.eval_note = f"trained on {run.config['train']['env']!r}: not evaluated on the flocking env"
         return
     try:
@@ -835,20 +846,20 @@ def _safe(name: str) -> str:
     return re.sub(r"[^A-Za-z0-9_.=-]+", "_", name).strip("_")
 
 
-def _gifs(runs: list[Run], env_cfgs: list[Any], out: Path, seed: int, notes: list[str]
+def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, notes: list[str]
           ) -> list[tuple[str, str]]:
-    from flockrl.envs.flocking import FlockingEnv
+    """One GIF per run and one of the baseline per ``(env class, FlockingConfig)`` of ``envs``."""
     from flockrl.evaluate import load_learner, make_policy
     from flockrl.render import record_episode
 
     gifs: list[tuple[str, str]] = []
     for r in runs:
-        if r.config["train"].get("env", "flocking") != "flocking":
+        if (env_class := _env_class(r)) is None:
             continue
         name = f"{_safe(r.label)}-s{r.seed}.gif"
         try:
             learner, env_cfg, _, _ = load_learner(r.path)
-            m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
+            m = record_episode(env_class(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
                                out / name, seed=seed)
         except (FileNotFoundError, ValueError) as exc:
             notes.append(f"no GIF for `{r.path}`: {exc}")
@@ -857,9 +868,9 @@ def _gifs(runs: list[Run], env_cfgs: list[Any], out: Path, seed: int, notes: lis
                             f"return {m['return']:.1f}, {m['collisions']} collisions, "
                             f"{m['obstacle_hits']} obstacle hits, {m['agents_in_slot']}/"
                             f"{env_cfg.n_agents} agents in their slot at the end.")))
-    for k, env_cfg in enumerate(env_cfgs):
-        name = "baseline.gif" if len(env_cfgs) == 1 else f"baseline-{k + 1}.gif"
-        m = record_episode(FlockingEnv(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
+    for k, (env_class, env_cfg) in enumerate(envs):
+        name = "baseline.gif" if len(envs) == 1 else f"baseline-{k + 1}.gif"
+        m = record_episode(env_class(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
                            out / name, seed=seed)
         gifs.append((name, (f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
                             f"{env_cfg.n_obstacles}), same seed {seed}; "
@@ -920,20 +931,22 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         _run_eval(r, episodes, eval_seed)
         if r.eval_note:
             notes.append(f"`{r.path}`: {r.eval_note}")
-    env_cfgs: list[Any] = []
+    envs: list[tuple[Any, Any]] = []  # distinct (env class, FlockingConfig) of the runs
     run_env: dict[int, int] = {}
     for i, r in enumerate(loaded):
-        if r.config["train"].get("env", "flocking") != "flocking":
+        if (env_class := _env_class(r)) is None:
             continue
-        cfg = load_run_config(r.path)[1]
-        if cfg not in env_cfgs:
-            env_cfgs.append(cfg)
-        run_env[i] = env_cfgs.index(cfg)
+        key = (env_class, load_run_config(r.path)[1])
+        if key not in envs:
+            envs.append(key)
+        run_env[i] = envs.index(key)
+    env_cfgs = [cfg for _, cfg in envs]
     refs: list[dict[str, dict[str, Any]]] = []
-    for k, cfg in enumerate(env_cfgs):
-        suffix = "" if len(env_cfgs) == 1 else f"_{k + 1}"
-        refs.append({p: evaluate(None, policy=p, env_cfg=cfg, episodes=episodes, seed=eval_seed,
-                                 out=out / f"eval_{p}{suffix}.json") for p in ("baseline", "random")})
+    for k, (env_class, cfg) in enumerate(envs):
+        suffix = "" if len(envs) == 1 else f"_{k + 1}"
+        refs.append({p: evaluate(None, policy=p, env_cfg=cfg, env_class=env_class, episodes=episodes,
+                                 seed=eval_seed, out=out / f"eval_{p}{suffix}.json")
+                     for p in ("baseline", "random")})
     baseline_ref = refs[0]["baseline"] if len(refs) == 1 else None
 
     # ---- figures
@@ -945,7 +958,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     for i, e in run_env.items():
         baseline_of.setdefault(loaded[i].label, refs[e]["baseline"])
     stages = _stages_figure(loaded, labels, colors, out, baseline_of)
-    gif_list = _gifs(loaded, env_cfgs, out, eval_seed, notes) if gifs else []
+    gif_list = _gifs(loaded, envs, out, eval_seed, notes) if gifs else []
 
     # ---- report.md
     md: list[str] = ["# flockrl report: MATD3 vs MADDPG flocking", ""]
@@ -992,7 +1005,9 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                 cols[name if name not in cols else f"{name} ({loaded[i].path.name})"] = loaded[i].eval
         cols.update(refs[k])
         if len(env_cfgs) > 1:
-            md += [f"### {_env_heading(cfg, env_cfgs)}", ""]
+            named = len({c for c, _ in envs}) > 1  # runs on more than one env class
+            md += [f"### {_env_heading(cfg, env_cfgs)}"
+                   + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]

@@ -23,6 +23,7 @@ from flockrl.algos.matd3 import PRECISIONS
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
+from flockrl.envs.spec import flocking_class
 from flockrl.rollout import episode_metrics
 from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
 
@@ -38,7 +39,8 @@ class TrainConfig:
     algo: str = "matd3"
     """'matd3' or 'maddpg'."""
     env: str = "flocking"
-    """'flocking' (the batched world) or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v4'."""
+    """'flocking' (the batched world), 'module:Class' for a subclass of FlockingEnv (e.g. another
+    reward), or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v4'."""
     env_kwargs: dict[str, Any] = field(default_factory=dict)
     """Keyword arguments of a PettingZoo factory (e.g. {continuous_actions: true})."""
     episodes: int = 300_000
@@ -188,7 +190,12 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
     need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
     need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
-    need(not c.compile_env or c.env == "flocking", "compile_env", "applies to env='flocking' only")
+    if c.compile_env:
+        try:
+            flocking = flocking_class(c.env) is not None
+        except ValueError as e:
+            raise ValueError(f"TrainConfig.env: {e}") from None
+        need(flocking, "compile_env", "applies to the flocking env (or a subclass) only")
     try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
         learner_config(c.algo, **learner_overrides(c))
     except ValueError as e:
@@ -245,9 +252,11 @@ def init_checkpoint_path(source: str | Path) -> Path:
 
 
 def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
-    """The batched env a run collects with (a FlockingEnv or a vectorised PettingZoo env)."""
-    if cfg.env == "flocking":
-        return FlockingEnv(env_cfg, num_envs=cfg.num_envs, device=cfg.device, compile=cfg.compile_env)
+    """The batched env a run collects with (a FlockingEnv, a subclass of it named by
+    ``cfg.env``, or a vectorised PettingZoo env)."""
+    cls = flocking_class(cfg.env)
+    if cls is not None:
+        return cls(env_cfg, num_envs=cfg.num_envs, device=cfg.device, compile=cfg.compile_env)
     from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
 
     return PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), cfg.num_envs, cfg.device)
@@ -516,7 +525,8 @@ class Trainer:
     def measure_bias(self) -> dict[str, list[float]]:
         """Critic estimates against the Monte Carlo discounted return of the greedy policy."""
         row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds,
-                           seed=1_000_003 + self.episodes, device=self.device)
+                           seed=1_000_003 + self.episodes, device=self.device,
+                           env_class=type(self.env))
         vals = [row[k] for k in ("q", "q_min", "mc_return", "bias")]
         self.bias_log.write([[self.episodes, self.env_steps, *itertools.chain.from_iterable(vals)]])
         if self.tb is not None:
@@ -527,16 +537,18 @@ class Trainer:
 
 @torch.no_grad()
 def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
-                 device: str | torch.device = "cpu", tail: int = 100) -> dict[str, list[float]]:
+                 device: str | torch.device = "cpu", tail: int = 100,
+                 env_class: type[FlockingEnv] = FlockingEnv) -> dict[str, list[float]]:
     """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and the min over critics) at the
     states the deterministic policy visits in an episode, against the discounted return
     actually obtained from those states. The episode is run ``tail`` steps longer so the
     Monte Carlo return of every visited state is complete up to gamma**tail.
 
+    ``env_class``: the run's flocking env (a subclass has its own reward).
     Returns lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
     """
     gamma = learner.config.gamma
-    env = FlockingEnv(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
+    env = env_class(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
     obs = env.reset(seed=seed)
     t_eval = env_cfg.max_steps
     qs, qmins, rewards = [], [], []

@@ -164,6 +164,10 @@ class FlockingEnv:
     ``terminated | truncated``): reward_parts (E, N, 4) summed, collisions, obstacle_hits,
     lost_links (E,) event counts, agents_in_slot (E,) at the last step,
     final_slot_distance (E,) mean over agents, length (E,).
+
+    Another reward: subclass and override :meth:`reward_parts`, then train with
+    ``TrainConfig.env = 'module:Class'`` (``flockrl train --env mypkg.envs:MyFlocking``);
+    ``evaluate``, ``report``, ``render`` and the bias measurement build the run's class.
     """
 
     act_dim = 2
@@ -209,6 +213,10 @@ class FlockingEnv:
         self.action_space = spaces.Box(-1.0, 1.0, shape=(self.act_dim,), dtype=np.float32)
         if not isinstance(compile, bool):
             raise TypeError(f"compile must be a bool, got {compile!r}")
+        if compile and type(self).reward_parts is not FlockingEnv.reward_parts:
+            raise ValueError(f"{type(self).__name__} overrides reward_parts, which the compiled "
+                             "step does not call (it has its own copy of the paper's reward); "
+                             "use compile=False")
         self._fused: Any = None
         self._fused_goals: Any = None
         self._fused_place: Any = None
@@ -579,7 +587,7 @@ class FlockingEnv:
         self._wl_cache["velocities"] = (s.velocities, s.velocities._version, vel)
 
         frame = self._frame(s, clamped, vel)
-        parts_wl = self._reward_parts(frame)  # (4, N, E), weighted
+        parts_wl = self.reward_parts(frame)  # (4, N, E), weighted
         events = {
             "collisions": self._entries(frame.in_sep, self._in_sep, self._triu_wl),
             "obstacle_hits": self._entries(frame.in_obs, self._in_obs),
@@ -644,8 +652,17 @@ class FlockingEnv:
             broken=_flag(torch.gt, d2_agents, c.comm_range ** 2).mul_(self._adjacency_wl),
         )
 
-    def _reward_parts(self, f: Frame) -> torch.Tensor:
-        """(4, N, E) weighted reward terms: goal, comm, obstacle, separation."""
+    def reward_parts(self, f: Frame) -> torch.Tensor:
+        """(4, N, E) weighted reward terms of this step: goal, comm, obstacle, separation
+        (:data:`PARTS`); each agent's reward is their sum over the first axis.
+
+        ``f`` is the step's geometry after the move, worlds-last (:class:`Frame`). A subclass
+        may override this for another reward: any tensor ops on ``f`` and ``self.config``
+        that return the four terms in this shape (fold a new term into one of them, or return
+        zeros for a term it drops); the logs, the evaluation and the bias measurement then use
+        it. The compiled step (``compile=True``) has its own copy of this reward and refuses
+        a class that overrides it.
+        """
         c = self.config
         r_goal = torch.where(f.in_slot, torch.full_like(f.slot_dist, c.r_goal), -f.slot_dist)
         if c.penalty == "constant":

@@ -8,13 +8,14 @@ the learner are in [-1, 1] and are mapped affinely onto each agent's Box.
 
 from __future__ import annotations
 
-import importlib
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 from gymnasium import spaces
+
+from flockrl.envs.spec import import_attr
 
 
 def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Callable[[], Any]:
@@ -23,19 +24,7 @@ def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Calla
     ``attr`` may be a module with a ``parallel_env`` function (``mpe2:simple_spread_v4``) or
     the function itself (``flockrl.envs:parallel_env``).
     """
-    if ":" not in spec:
-        raise ValueError(f"env must be 'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4), got {spec!r}")
-    mod_name, attr = spec.split(":", 1)
-    try:
-        mod = importlib.import_module(mod_name)
-    except ImportError as exc:
-        raise ValueError(f"env {spec!r}: cannot import {mod_name!r} ({exc})") from exc
-    obj = getattr(mod, attr, None)
-    if obj is None:
-        try:
-            obj = importlib.import_module(f"{mod_name}.{attr}")
-        except ImportError as exc:
-            raise ValueError(f"env {spec!r}: {mod_name!r} has no {attr!r}") from exc
+    obj = import_attr(spec)
     fn = getattr(obj, "parallel_env", obj)
     if not callable(fn):
         raise ValueError(f"env {spec!r} is not a ParallelEnv factory")

@@ -1,0 +1,115 @@
+"""A subclass of FlockingEnv with another reward, named by TrainConfig.env = 'module:Class':
+trained on, evaluated, reported and bias-measured in its own reward."""
+
+from pathlib import Path
+
+import pytest
+import torch
+
+from flockrl.config import FlockingConfig
+from flockrl.envs import FlockingEnv, flocking_class
+
+MODULE = '''
+import torch
+from flockrl.envs import FlockingEnv
+
+
+class GoalOnly(FlockingEnv):
+    """The paper's goal term; no comm or obstacle term; +1 per agent and step as the fourth."""
+
+    def reward_parts(self, f):
+        parts = super().reward_parts(f)
+        parts[1:3] = 0.0
+        parts[3] = 1.0
+        return parts
+
+
+class Constant(FlockingEnv):
+    """A reward of exactly 1 per agent and step (0.25 in each part)."""
+
+    def reward_parts(self, f):
+        return torch.full((4, *f.slot_dist.shape), 0.25)
+'''
+
+TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,
+        "train_every": 10, "tensorboard": False, "progress": False, "bias_every": 4,
+        "bias_worlds": 2, "num_units": 16, "checkpoint_every": 4}
+ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
+
+
+@pytest.fixture
+def module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
+    (tmp_path / "myflock.py").write_text(MODULE)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    return "myflock"
+
+
+def test_a_subclass_changes_the_reward_and_nothing_else(module: str) -> None:
+    cls = flocking_class(f"{module}:GoalOnly")
+    assert cls is not None and cls.__name__ == "GoalOnly" and issubclass(cls, FlockingEnv)
+    assert flocking_class("flocking") is FlockingEnv
+    cfg = FlockingConfig(n_agents=3, n_obstacles=4, max_steps=12)
+    mine, paper = cls(cfg, num_envs=6), FlockingEnv(cfg, num_envs=6)
+    assert torch.equal(mine.reset(seed=3), paper.reset(seed=3))
+    g = torch.Generator().manual_seed(0)
+    for _ in range(15):  # past one episode end, so resets are compared too
+        a = torch.rand(6, 3, 2, generator=g) * 2 - 1
+        o1, r1, te1, tr1, i1 = mine.step(a)
+        o2, r2, te2, tr2, i2 = paper.step(a)
+        assert torch.equal(o1, o2) and torch.equal(te1, te2) and torch.equal(tr1, tr2)
+        p1, p2 = i1["reward_parts"], i2["reward_parts"]
+        assert torch.equal(p1[..., 0], p2[..., 0])  # the goal term is the paper's
+        assert torch.equal(p1[..., 1:3], torch.zeros_like(p1[..., 1:3]))
+        assert torch.equal(p1[..., 3], torch.ones_like(p1[..., 3]))
+        assert torch.allclose(r1, p2[..., 0] + 1.0) and torch.allclose(r2, p2.sum(-1))
+        for k in ("collisions", "obstacle_hits", "lost_links"):  # events are the world's
+            assert torch.equal(i1["events"][k], i2["events"][k])
+
+
+def test_the_compiled_step_refuses_a_class_with_its_own_reward(module: str) -> None:
+    cls = flocking_class(f"{module}:Constant")
+    with pytest.raises(ValueError, match="Constant overrides reward_parts"):
+        cls(FlockingConfig(n_agents=3, n_obstacles=2), num_envs=2, compile=True)
+    assert flocking_class("flockrl.envs:parallel_env") is None  # a PettingZoo factory
+    with pytest.raises(ValueError, match="cannot import 'nosuchmodule'"):
+        flocking_class("nosuchmodule:Env")
+
+
+def test_bias_is_measured_against_the_classes_own_reward(module: str) -> None:
+    from flockrl.algos import make_learner
+    from flockrl.train import measure_bias
+
+    cls = flocking_class(f"{module}:Constant")
+    cfg = FlockingConfig(**ENV)
+    learner = make_learner("matd3", 3, cfg.obs_dim, 2)
+    row = measure_bias(learner, cfg, worlds=2, seed=0, tail=5, env_class=cls)
+    # reward 1 every step: the return from step t sums gamma^k over the T + tail - t steps left
+    gamma, steps, total = learner.config.gamma, cfg.max_steps, cfg.max_steps + 5
+    expected = sum(sum(gamma ** k for k in range(total - t)) for t in range(steps)) / steps
+    assert row["mc_return"] == pytest.approx([expected] * 3, rel=1e-5)
+
+
+def test_train_evaluate_and_report_use_the_runs_class(module: str, tmp_path: Path) -> None:
+    import csv
+
+    from flockrl.evaluate import evaluate
+    from flockrl.report import make_report
+    from flockrl.train import load_run_config, resolve_config, train
+
+    cfg, env = resolve_config(None, {**TINY, "env": f"{module}:Constant"}, ENV)
+    run = tmp_path / "run"
+    train(cfg, env, run)
+    assert load_run_config(run)[0].env == "myflock:Constant"
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert len(rows) == 8 and all(float(r["reward_total"]) == pytest.approx(10.0) for r in rows)
+    bias = list(csv.DictReader((run / "bias.csv").open()))
+    assert bias and float(bias[0]["mc_return_0"]) > 9.0  # the constant reward, not the paper's
+
+    res = evaluate(run, episodes=6, num_envs=3)
+    assert res["return"]["mean"] == pytest.approx(10.0)  # 1 per step, 10 steps
+    assert res["reward_goal"]["mean"] == pytest.approx(2.5)
+    assert evaluate(run, policy="baseline", episodes=4)["return"]["mean"] == pytest.approx(10.0)
+
+    report = make_report([run], tmp_path / "rep", episodes=4, gifs=False)
+    text = report.read_text()
+    assert "| return | 10 [10, 10] | 10 [10, 10] | 10 [10, 10] |" in text  # run, baseline, random
