@@ -190,12 +190,12 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
     need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
     need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
-    if c.compile_env:
+    if c.compile_env and c.env != "flocking":
         try:
             flocking = flocking_class(c.env) is not None
-        except ValueError as e:
-            raise ValueError(f"TrainConfig.env: {e}") from None
-        need(flocking, "compile_env", "applies to the flocking env (or a subclass) only")
+        except ValueError:  # not importable here: make_env names the problem
+            flocking = False
+        need(flocking, "compile_env", "applies to the flocking env (or a subclass of it) only")
     try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
         learner_config(c.algo, **learner_overrides(c))
     except ValueError as e:
