@@ -391,7 +391,8 @@ def _run_eval(run: Run, episodes: int, seed: int) -> None:
             run.eval = res
             return
     if _env_class(run) is None:
-        run.eval_note = f"trained on {run.config['train']['env']!r}: not evaluated on the flocking env"
+        run.eval_note = (f"trained on {run.config['train']['env']!r}, which is not a flocking env "
+                         "importable here: not evaluated")
         return
     try:
         run.eval = evaluate(run.path, episodes=episodes, seed=seed)
