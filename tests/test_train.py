@@ -120,6 +120,11 @@ def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
     rows = _rows(tmp_path / "metrics.csv")
     assert len(rows) == 12 and rows[0]["collisions"] == "nan"
     assert math.isfinite(float(rows[-1]["reward_total"]))
+    from flockrl.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="trained on 'flockrl.envs:parallel_env'; flockrl evaluate "
+                                         "measures the flocking env"):
+        evaluate(tmp_path, episodes=2)
 
 
 def test_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path: Path) -> None:
