@@ -3,6 +3,7 @@ trained on, evaluated, reported and bias-measured in its own reward."""
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -64,6 +65,21 @@ def test_a_subclass_changes_the_reward_and_nothing_else(module: str) -> None:
         assert torch.allclose(r1, p2[..., 0] + 1.0) and torch.allclose(r2, p2.sum(-1))
         for k in ("collisions", "obstacle_hits", "lost_links"):  # events are the world's
             assert torch.equal(i1["events"][k], i2["events"][k])
+
+
+def test_the_pettingzoo_adapter_steps_a_subclass(module: str) -> None:
+    from pettingzoo.test import parallel_api_test
+
+    from flockrl.envs.pettingzoo import FlockingParallelEnv
+
+    cls = flocking_class(f"{module}:Constant")
+    env = FlockingParallelEnv(FlockingConfig(**ENV), env_class=cls)
+    env.reset(seed=0)
+    _, rewards, *_ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
+    assert rewards == {a: pytest.approx(1.0) for a in env.possible_agents}
+    parallel_api_test(FlockingParallelEnv(FlockingConfig(**ENV), env_class=cls), num_cycles=20)
+    with pytest.raises(TypeError, match="env_class must be FlockingEnv or a subclass"):
+        FlockingParallelEnv(env_class=dict)  # type: ignore[arg-type]
 
 
 def test_the_compiled_step_refuses_a_class_with_its_own_reward(module: str) -> None:

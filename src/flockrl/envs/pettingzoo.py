@@ -32,6 +32,8 @@ class FlockingParallelEnv(ParallelEnv):
     Args:
         config: the world's constants.
         render_mode: None or "rgb_array" (``render`` then returns an (H, W, 3) uint8 frame).
+        env_class: the batched world stepped underneath, :class:`FlockingEnv` or a subclass
+            of it (e.g. with another ``reward_parts``).
 
     Per agent: observation float32 (obs_dim,), action float32 (2,) in [-1, 1], reward a python
     float (sum of the four weighted parts). ``step`` infos per agent: the agent's weighted
@@ -43,13 +45,15 @@ class FlockingParallelEnv(ParallelEnv):
                                           "is_parallelizable": True, "render_fps": 10}
 
     def __init__(self, config: FlockingConfig | None = None,
-                 render_mode: str | None = None) -> None:
+                 render_mode: str | None = None, env_class: type[FlockingEnv] = FlockingEnv) -> None:
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, "
                              f"got {render_mode!r}")
         self.config = config if config is not None else FlockingConfig()
         self.render_mode = render_mode
-        self.batched_env = FlockingEnv(self.config, num_envs=1, device="cpu")
+        if not (isinstance(env_class, type) and issubclass(env_class, FlockingEnv)):
+            raise TypeError(f"env_class must be FlockingEnv or a subclass of it, got {env_class!r}")
+        self.batched_env = env_class(self.config, num_envs=1, device="cpu")
         n = self.config.n_agents
         self.possible_agents: list[str] = [f"uav_{i}" for i in range(n)]
         self.agents: list[str] = []  # filled by reset
