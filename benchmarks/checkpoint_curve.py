@@ -14,6 +14,10 @@ trained. Writes DIR/checkpoints.json and DIR/checkpoints.png.
 Run again into the same DIR (same --episodes and --seed), it evaluates only the checkpoints
 that are new or changed since (by file size and mtime) and keeps the rows of the others, so it
 can follow a run while it trains and finish quickly when the run does.
+
+``--also FILE`` (repeatable) draws the curves of an earlier checkpoints.json beside them, e.g.
+other seeds whose run folders are gone; it must have been made with the same --episodes and
+--seed. Its rows are drawn, not copied into DIR/checkpoints.json.
 """
 
 from __future__ import annotations
@@ -91,7 +95,16 @@ def main() -> None:
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--episodes", type=int, default=1000)
     p.add_argument("--seed", type=int, default=10_000)
+    p.add_argument("--also", type=Path, action="append", default=[], metavar="FILE",
+                   help="an earlier checkpoints.json whose curves are drawn too (same episodes and seed)")
     a = p.parse_args()
+    drawn_too: dict[str, list[dict]] = {}
+    for path in a.also:
+        old = json.loads(path.read_text())
+        if (old.get("episodes"), old.get("seed")) != (a.episodes, a.seed):
+            raise SystemExit(f"--also {path}: made with --episodes {old.get('episodes')} --seed "
+                             f"{old.get('seed')}, not {a.episodes} and {a.seed}")
+        drawn_too.update(old["runs"])
     torch.set_num_threads(1)
     a.out.mkdir(parents=True, exist_ok=True)
     earlier = _earlier(a.out, a.episodes, a.seed)
@@ -101,7 +114,7 @@ def main() -> None:
         {"episodes": a.episodes, "seed": a.seed, "runs": table,
          "evaluated": {run: every for run, (_, every) in curves.items()}}, indent=1).encode())
     fig, axes = plt.subplots(1, len(PANELS), figsize=(4 * len(PANELS), 3.2))
-    for run, rows in table.items():
+    for run, rows in {**drawn_too, **table}.items():
         x = [r["episodes_trained"] / 1000 for r in rows]
         for ax, (k, _) in zip(axes, PANELS, strict=True):
             ax.plot(x, [r[k] for r in rows], marker=".", label=Path(run).name)

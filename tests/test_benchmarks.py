@@ -115,6 +115,17 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     assert [r["episodes_trained"] for r in again] == [4, 8]
     assert again[1]["checkpoint"] == "final.pt"  # the 8-episode row now comes from final.pt only
 
+    # --also draws an earlier file's curves, and refuses one made on other episodes
+    earlier = tmp_path / "earlier.json"
+    earlier.write_text(json.dumps({"episodes": 4, "seed": 10_000, "runs": {"old/run-s0": again}}))
+    monkeypatch.setattr(sys, "argv", ["x", str(run), "--out", str(tmp_path / "out"), "--episodes", "4",
+                                      "--also", str(earlier)])
+    mod.main()
+    assert list(json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"]) == [str(run)]
+    earlier.write_text(json.dumps({"episodes": 5, "seed": 10_000, "runs": {}}))
+    with pytest.raises(SystemExit, match="made with --episodes 5"):
+        mod.main()
+
 
 def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
     import subprocess
