@@ -120,6 +120,23 @@ def test_learned_policy_evaluation_writes_eval_json(tiny_run: Path) -> None:
     assert res["env"]["n_agents"] == 3
 
 
+def test_evaluate_reads_the_run_config_once(tiny_run: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import flockrl.evaluate as ev
+
+    calls: list[Path] = []
+    real = ev.load_run_config
+
+    def counting(run_dir: Path):  # type: ignore[no-untyped-def]
+        calls.append(Path(run_dir))
+        return real(run_dir)
+
+    monkeypatch.setattr(ev, "load_run_config", counting)
+    for policy in ("learned", "baseline"):
+        calls.clear()
+        evaluate(tiny_run, policy=policy, episodes=2, out=tiny_run / "scratch.json")
+        assert calls == [tiny_run], policy
+
+
 def test_other_agent_count_is_refused_with_a_reason(tiny_run: Path) -> None:
     with pytest.raises(ValueError, match="observation size"):
         evaluate(tiny_run, episodes=4, n_agents=5)

@@ -21,7 +21,7 @@ from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
 from flockrl.runlog import atomic_write_bytes, load_checkpoint, run_checkpoint
-from flockrl.train import learner_overrides, load_run_config
+from flockrl.train import TrainConfig, learner_overrides, load_run_config
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
              "obstacle_hits_per_1000", "lost_links_per_1000", "episodes_with_collision",
@@ -68,30 +68,41 @@ def summarize(ep: dict[str, torch.Tensor], seed: int = 0) -> dict[str, dict[str,
     return out
 
 
-def run_env_class(run_dir: Path | str) -> type[FlockingEnv]:
-    """The flocking env class a run folder trained on: FlockingEnv, or the subclass its
-    ``TrainConfig.env`` names. ValueError for a run on a PettingZoo env, or a class that
-    cannot be imported here."""
-    cfg, _ = load_run_config(Path(run_dir))
+def env_class_of(env: str, run: Path | str | None = None) -> type[FlockingEnv]:
+    """The flocking env class a run's ``TrainConfig.env`` names: FlockingEnv, or the subclass
+    ``'module:Class'`` names. ValueError (naming the ``run`` folder when given) for a PettingZoo
+    env, or for a class that cannot be imported here."""
+    where = f"{run}: " if run is not None else ""
     try:
-        cls = flocking_class(cfg.env)
+        cls = flocking_class(env)
     except ValueError as exc:
-        raise ValueError(f"{run_dir}: {exc}") from None
+        raise ValueError(f"{where}{exc}") from None
     if cls is None:
-        raise ValueError(f"{run_dir} was trained on {cfg.env!r}; flockrl evaluate measures the "
-                         "flocking env (or a subclass of it)")
+        raise ValueError(f"{where}trained on {env!r}; flockrl evaluate measures the flocking env "
+                         "(or a subclass of it)")
     return cls
+
+
+def run_env_class(run_dir: Path | str) -> type[FlockingEnv]:
+    """The flocking env class a run folder trained on (see :func:`env_class_of`)."""
+    return env_class_of(load_run_config(Path(run_dir))[0].env, run_dir)
 
 
 def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, device: str = "cpu"
                  ) -> tuple[MATD3, FlockingConfig, Path, dict[str, Any]]:
     """The learner of a run folder, from ``checkpoint`` or else ``checkpoints/final.pt`` (else
     ``latest.pt``); also the checkpoint's path and its counters (episodes, env_steps, updates)."""
-    run_dir = Path(run_dir)
-    cfg, env_cfg = load_run_config(run_dir)
+    cfg, env_cfg = load_run_config(Path(run_dir))
+    return _load_learner(Path(run_dir), cfg, env_cfg, checkpoint, device)
+
+
+def _load_learner(run_dir: Path, cfg: TrainConfig, env_cfg: FlockingConfig,
+                  checkpoint: Path | str | None, device: str
+                  ) -> tuple[MATD3, FlockingConfig, Path, dict[str, Any]]:
+    """:func:`load_learner` for a run whose config is already loaded."""
     path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
     ck = load_checkpoint(path, map_location=device)
-    run_env_class(run_dir)  # refuses a run on another env
+    env_class_of(cfg.env, run_dir)  # refuses a run on another env
     learner = make_learner(cfg.algo, env_cfg.n_agents, env_cfg.obs_dim, 2, device, **learner_overrides(cfg))
     try:
         learner.load_state_dict(ck["learner"])
@@ -157,13 +168,13 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     if checkpoint is not None and (run_dir is None or policy != "learned"):
         raise ValueError("a checkpoint is evaluated with policy 'learned' and its run folder")
     if run_dir is not None:
+        run_cfg, run_env = load_run_config(Path(run_dir))
+        run_class = env_class_of(run_cfg.env, run_dir)  # the run's reward, for every policy
         if policy == "learned":
-            learner, run_env, ck_path, counters = load_learner(run_dir, checkpoint, device=device)
+            learner, _, ck_path, counters = _load_learner(Path(run_dir), run_cfg, run_env, checkpoint,
+                                                          device)
             trained = {"checkpoint": str(ck_path), "trained": counters}
-        else:
-            _, run_env = load_run_config(Path(run_dir))
         env_cfg = env_cfg or run_env
-        run_class = run_env_class(run_dir)  # the run's reward, for every policy
     env_cfg = with_counts(env_cfg or FlockingConfig(), n_agents, n_obstacles, learned=learner is not None)
     if policy == "learned" and learner is None:
         raise ValueError("policy 'learned' needs a run folder")

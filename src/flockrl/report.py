@@ -371,10 +371,10 @@ def _read_json(path: Path) -> dict[str, Any] | None:
 def _env_class(run: Run) -> Any:
     """The flocking env class of a run (FlockingEnv or the subclass its config names), or None
     for a run on a PettingZoo env or on a class that cannot be imported here."""
-    from flockrl.envs.spec import flocking_class
+    from flockrl.evaluate import env_class_of
 
     try:
-        return flocking_class(run.config["train"].get("env", "flocking"))
+        return env_class_of(run.config["train"].get("env", "flocking"))
     except ValueError:
         return None
 
