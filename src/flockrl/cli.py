@@ -1,4 +1,4 @@
-"""The ``flockrl`` command: train, evaluate, report, render, demo, run."""
+"""The ``flockrl`` command: train, evaluate, report, render, demo, export, sweep, run."""
 
 from __future__ import annotations
 
@@ -126,6 +126,13 @@ def _render(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _export(ns: argparse.Namespace) -> int:
+    from flockrl.export import export_run
+
+    print(json.dumps(export_run(ns.run_dir, ns.out, ns.checkpoint), indent=2))
+    return 0
+
+
 def _demo(ns: argparse.Namespace) -> int:
     """A roll-out of the scripted controller: a GIF and the episode metrics."""
     from flockrl.baselines import PotentialFieldController
@@ -243,6 +250,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run only the trials whose names match this shell pattern (repeatable), "
                         "with the earlier stages they start from, e.g. --only '*-s1'")
     w.set_defaults(func=_sweep)
+
+    x = sub.add_parser("export", help="the run's actors as an ONNX model for deployment",
+                       description="Write the run's deterministic policy, obs (B, N, O) -> actions "
+                       "(B, N, A), as ONNX, verified in onnxruntime (needs the [export] extra).")
+    x.add_argument("run_dir")
+    x.add_argument("--out", help="the .onnx file (default RUN_DIR/policy.onnx)")
+    x.add_argument("--checkpoint", help="export this checkpoint of the run instead of its final one")
+    x.set_defaults(func=_export)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")
     m.add_argument("--out", default="runs/main")

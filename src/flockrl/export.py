@@ -1,0 +1,174 @@
+"""Export a run's actors for deployment: an ONNX model ``obs (B, N, O) -> actions (B, N, A)``.
+
+The exported graph is the learner's deterministic :meth:`~flockrl.algos.MATD3.act`, traced by
+``torch.onnx.export(dynamo=True)`` with a dynamic batch axis ``B`` (1 for one flock, any number
+of flocks at once). Each agent's actor reads only its own row ``obs[:, i]`` (decentralised
+execution), so a robot can also run the model on its own observation padded into a batch.
+Nothing of flockrl or PyTorch is needed to run it: ``onnxruntime`` on a companion computer, or
+any other ONNX runtime.
+
+The model carries its contract in its metadata (``onnx.load(path).metadata_props``):
+``flockrl.n_agents``, ``obs_dim``, ``act_dim``, ``algo``, ``env`` (the class name), the
+training counters, and ``flockrl.env_config``, the run's :class:`~flockrl.config.FlockingConfig`
+as JSON (the observation layout depends on it: docs/environment.md).
+
+After writing, :func:`export_onnx` runs the file in onnxruntime on observations of the run's
+own environment and checks the actions against the learner's; the largest difference is
+returned and stored in the metadata (``flockrl.verified_max_abs_diff``).
+
+Needs the ``[export]`` extra (onnx, onnxscript, onnxruntime).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import json
+import logging
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from flockrl.algos import MATD3
+from flockrl.config import FlockingConfig
+from flockrl.envs.flocking import FlockingEnv
+from flockrl.runlog import atomic_write_bytes
+
+__all__ = ["ActorModule", "export_onnx", "export_run"]
+
+TOLERANCE = 1e-4
+"""Largest |onnxruntime action - learner action| accepted when verifying an export."""
+
+_EXTRA = "flockrl export needs the [export] extra: pip install -e '.[export]' (onnx, onnxscript, onnxruntime)"
+
+
+class ActorModule(nn.Module):
+    """The learner's deterministic policy as a module: ``obs (B, N, O) -> actions (B, N, A)``.
+
+    It holds the learner's online actor (``self.actor``, so the weights are the module's
+    parameters) and calls :meth:`MATD3.act` without noise, so the exported graph is the very
+    code that acts in training and evaluation.
+    """
+
+    def __init__(self, learner: MATD3) -> None:
+        super().__init__()
+        self.actor = learner.actor
+        self._learner = learner
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self._learner.act(obs)
+
+
+def _require(module: str) -> Any:
+    try:
+        return __import__(module)
+    except ImportError as exc:
+        raise ValueError(f"{_EXTRA}; missing {module!r} ({exc})") from None
+
+
+@contextlib.contextmanager
+def _quiet_exporter() -> Iterator[None]:
+    """The exporter logs a warning per torchvision op it cannot register, and torch.export
+    emits deprecation warnings of its own: neither concerns this model."""
+    loggers = [logging.getLogger(n) for n in ("torch.onnx", "torch.export", "torch._export")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def sample_observations(env_class: type[FlockingEnv], env_cfg: FlockingConfig, learner: MATD3,
+                        worlds: int = 64, steps: int = 20, seed: int = 123) -> torch.Tensor:
+    """Observations the policy meets: ``(worlds * (steps + 1), N, O)`` from rolling the learner
+    out in the run's environment (start states and ``steps`` steps of every world)."""
+    env = env_class(env_cfg, num_envs=worlds)
+    obs = env.reset(seed=seed)
+    seen = [obs]
+    for _ in range(steps):
+        obs = env.step(learner.act(obs))[0]
+        seen.append(obs)
+    return torch.cat(seen)
+
+
+def export_onnx(learner: MATD3, path: Path | str, check_obs: torch.Tensor,
+                metadata: dict[str, str] | None = None) -> float:
+    """Write ``learner``'s deterministic policy to ``path`` as ONNX (atomically) and verify it.
+
+    Args:
+        learner: a MATD3 / MADDPG learner (on any device; exported from the CPU).
+        path: the ``.onnx`` file to write.
+        check_obs: ``(M, N, O)`` observations on which onnxruntime must reproduce
+            ``learner.act`` to within :data:`TOLERANCE`.
+        metadata: extra ``metadata_props`` (keys are stored as given).
+
+    Returns:
+        The largest absolute difference between onnxruntime's and the learner's actions.
+
+    Raises:
+        ValueError: the ``[export]`` extra is missing, ``check_obs`` has the wrong shape, or the
+            exported model does not reproduce the learner (nothing is written then).
+    """
+    _require("onnx")
+    _require("onnxscript")
+    ort = _require("onnxruntime")
+    n, o = learner.n_agents, learner.obs_dim
+    if check_obs.dim() != 3 or tuple(check_obs.shape[1:]) != (n, o):
+        raise ValueError(f"check_obs: expected shape (M, {n}, {o}), got {tuple(check_obs.shape)}")
+    if learner.device.type != "cpu":
+        raise ValueError("export a learner loaded on the CPU (load_learner(..., device='cpu'))")
+    module = ActorModule(learner).eval()
+    with _quiet_exporter():
+        program = torch.onnx.export(
+            module, (check_obs[:2].float(),), dynamo=True, verbose=False, input_names=["obs"],
+            output_names=["actions"], dynamic_shapes={"obs": {0: torch.export.Dim("batch", min=1)}},
+        )
+    if program is None:  # the legacy exporter's return; dynamo=True gives a program
+        raise RuntimeError("torch.onnx.export returned no program")
+    model = program.model_proto
+    session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
+    got = torch.from_numpy(session.run(None, {"obs": check_obs.float().numpy()})[0])
+    diff = float((got - learner.act(check_obs)).abs().max())
+    if not diff <= TOLERANCE:
+        raise ValueError(f"the exported model's actions differ from the learner's by {diff:.3g} "
+                         f"(> {TOLERANCE}): {path} not written")
+    props = {"flockrl.n_agents": str(n), "flockrl.obs_dim": str(o),
+             "flockrl.act_dim": str(learner.act_dim),
+             "flockrl.verified_max_abs_diff": f"{diff:.3g}", **(metadata or {})}
+    for key, value in props.items():
+        model.metadata_props.add(key=key, value=value)
+    atomic_write_bytes(Path(path), model.SerializeToString())
+    return diff
+
+
+def export_run(run_dir: Path | str, out: Path | str | None = None,
+               checkpoint: Path | str | None = None) -> dict[str, Any]:
+    """Export a run folder's policy (its final checkpoint, or ``checkpoint``) to ONNX.
+
+    Writes ``out`` (default ``RUN_DIR/policy.onnx``) and returns what was written: the path,
+    the shapes, the checkpoint and its counters, and the verified difference.
+    """
+    from flockrl.evaluate import env_class_of, load_learner
+    from flockrl.train import load_run_config
+
+    run_dir = Path(run_dir)
+    cfg, env_cfg = load_run_config(run_dir)
+    env_class = env_class_of(cfg.env, run_dir)
+    learner, env_cfg, ck_path, counters = load_learner(run_dir, checkpoint)
+    out = Path(out) if out is not None else run_dir / "policy.onnx"
+    meta = {"flockrl.algo": cfg.algo, "flockrl.env": f"{env_class.__module__}:{env_class.__qualname__}",
+            "flockrl.env_config": json.dumps(dataclasses.asdict(env_cfg)),
+            "flockrl.checkpoint": str(ck_path), "flockrl.trained": json.dumps(counters)}
+    diff = export_onnx(learner, out, sample_observations(env_class, env_cfg, learner), meta)
+    return {"onnx": str(out), "input": ["batch", learner.n_agents, learner.obs_dim],
+            "output": ["batch", learner.n_agents, learner.act_dim], "checkpoint": str(ck_path),
+            "trained": counters, "verified_max_abs_diff": diff}

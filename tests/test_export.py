@@ -1,0 +1,105 @@
+"""ONNX export of a run's actors: onnxruntime against a hand-written forward pass, metadata,
+shared parameters, the CLI, and errors."""
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from flockrl.algos import make_learner
+from flockrl.cli import main
+from flockrl.export import export_onnx, export_run
+from flockrl.train import load_run_config, resolve_config, train
+
+onnx = pytest.importorskip("onnx")  # in the test extras, via [export]
+ort = pytest.importorskip("onnxruntime")
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("run")
+    cfg, env = resolve_config(None, {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+                                     "learning_starts": 40, "train_every": 10, "progress": False,
+                                     "tensorboard": False, "num_units": 16},
+                              {"n_agents": 3, "n_obstacles": 2, "max_steps": 10})
+    train(cfg, env, path)
+    return path
+
+
+def _by_hand(actor: torch.nn.Module, obs: torch.Tensor, one_hot: bool) -> np.ndarray:
+    """Each agent's actor, layer by layer, from the stacked weights: obs (B, N, O) -> (B, N, A)."""
+    b, n, _ = obs.shape
+    out = []
+    for i in range(n):
+        x = obs[:, i]
+        if one_hot:
+            x = torch.cat([x, torch.eye(n)[i].expand(b, n)], dim=1)
+        s = 0 if one_hot else i
+        for k, layer in enumerate(actor.layers):
+            x = x @ layer.weight[s] + layer.bias[s, 0]
+            x = torch.relu(x) if k < len(actor.layers) - 1 else torch.tanh(x)
+        out.append(x)
+    return torch.stack(out, dim=1).detach().numpy()
+
+
+def _run(path: Path, obs: np.ndarray) -> np.ndarray:
+    return ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, {"obs": obs})[0]
+
+
+def test_exported_run_matches_the_actors_by_hand_and_carries_its_contract(tiny_run: Path) -> None:
+    out = tiny_run / "exported" / "policy.onnx"
+    res = export_run(tiny_run, out)
+    assert res["input"] == ["batch", 3, 14] and res["output"] == ["batch", 3, 2]
+    assert res["trained"]["episodes"] == 8 and res["verified_max_abs_diff"] <= 1e-4
+    from flockrl.evaluate import load_learner
+
+    learner = load_learner(tiny_run)[0]
+    for batch in (1, 5, 300):  # the batch axis is dynamic
+        obs = torch.randn(batch, 3, 14) * 3
+        np.testing.assert_allclose(_run(out, obs.numpy()), _by_hand(learner.actor, obs, False),
+                                   atol=1e-5)
+    meta = {p.key: p.value for p in onnx.load(out).metadata_props}
+    assert meta["flockrl.n_agents"] == "3" and meta["flockrl.obs_dim"] == "14"
+    assert meta["flockrl.algo"] == "matd3" and meta["flockrl.env"] == "flockrl.envs.flocking:FlockingEnv"
+    _, env_cfg = load_run_config(tiny_run)
+    assert json.loads(meta["flockrl.env_config"])["n_obstacles"] == env_cfg.n_obstacles == 2
+    assert json.loads(meta["flockrl.trained"])["episodes"] == 8
+
+
+def test_shared_parameters_export_with_the_one_hot_id() -> None:
+    torch.manual_seed(0)
+    learner = make_learner("maddpg", 4, 6, 2, "cpu", share_params=True, num_units=8)
+    obs = torch.randn(50, 4, 6)
+    path = Path(pytest.importorskip("tempfile").mkdtemp()) / "shared.onnx"
+    diff = export_onnx(learner, path, obs)
+    assert diff <= 1e-5
+    np.testing.assert_allclose(_run(path, obs.numpy()), _by_hand(learner.actor, obs, True), atol=1e-5)
+
+
+def test_cli_writes_policy_onnx_into_the_run_folder(tiny_run: Path, capsys: pytest.CaptureFixture[str]
+                                                   ) -> None:
+    assert main(["export", str(tiny_run)]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["onnx"] == str(tiny_run / "policy.onnx") and (tiny_run / "policy.onnx").is_file()
+
+
+def test_errors_name_the_problem(tiny_run: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                 capsys: pytest.CaptureFixture[str]) -> None:
+    learner = make_learner("matd3", 3, 20, 2, "cpu", num_units=16)
+    with pytest.raises(ValueError, match=r"check_obs: expected shape \(M, 3, 20\)"):
+        export_onnx(learner, tmp_path / "x.onnx", torch.zeros(4, 3, 19))
+    assert main(["export", str(tmp_path / "nothing")]) == 2
+    assert "config.yaml" in capsys.readouterr().err
+    import flockrl.export as ex
+
+    with monkeypatch.context() as m:  # an export that does not reproduce the learner is not written
+        m.setattr(ex, "TOLERANCE", -1.0)
+        with pytest.raises(ValueError, match="differ from the learner's"):
+            export_onnx(learner, tmp_path / "x.onnx", torch.zeros(4, 3, 20))
+    monkeypatch.setitem(sys.modules, "onnxruntime", None)  # as if the extra were not installed
+    with pytest.raises(ValueError, match=r"\[export\] extra"):
+        export_onnx(learner, tmp_path / "x.onnx", torch.zeros(4, 3, 20))
+    assert not (tmp_path / "x.onnx").exists()
