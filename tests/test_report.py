@@ -15,7 +15,7 @@ import yaml
 
 from flockrl.config import FlockingConfig
 from flockrl.evaluate import EVAL_KEYS
-from flockrl.report import group_runs, make_report, seed_band, t975, windowed
+from flockrl.report import group_runs, make_report, seed_band, seed_table, t975, windowed
 from flockrl.train import METRIC_COLUMNS, TrainConfig, config_to_dict
 
 TINY_ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
@@ -149,6 +149,33 @@ def test_group_runs_groups_seeds_and_separates_algos(tmp_path: Path) -> None:
     assert g["MATD3 (per=False)"] == [no_per] and len(g["MATD3"]) == 2
 
 
+def test_older_config_files_and_bookkeeping_fields_group_with_the_rest(tmp_path: Path) -> None:
+    new = fake_run(tmp_path, "matd3", 0, logs=False)
+    old = fake_run(tmp_path, "matd3", 1, logs=False, keep_checkpoints=True, checkpoint_every=10,
+                   log_updates_every=7)
+    cfg = yaml.safe_load((old / "config.yaml").read_text())
+    del cfg["train"]["compile_env"], cfg["env"]["observed_obstacles"]  # written before they existed
+    (old / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert group_runs([new, old]) == {"MATD3": [new, old]}
+    # a config without action_reg trained without the regulariser (LEGACY_DEFAULTS): apart
+    legacy = fake_run(tmp_path, "matd3", 2, logs=False, bias_worlds=7)
+    cfg = yaml.safe_load((legacy / "config.yaml").read_text())
+    del cfg["train"]["action_reg"]
+    cfg["train"]["bias_worlds"] = TrainConfig().bias_worlds
+    (legacy / "config.yaml").write_text(yaml.safe_dump(cfg))
+    assert group_runs([new, old, legacy]) == {"MATD3 (action_reg=0.001)": [new, old],
+                                              "MATD3 (action_reg=0)": [legacy]}
+
+
+def test_seed_table_hand_computed() -> None:
+    evals = [{"return": {"mean": v}, "success_rate": {"mean": v / 10}} for v in (1.0, 2.0, 4.0)]
+    table = seed_table({"A": evals, "B": evals[:1]}, ["return", "success_rate"]).splitlines()
+    # mean 7/3, sd sqrt(7/3), t_{0.975, 2} = 4.303: 2.333 +- 3.795; fractions cut at 0
+    assert table[0] == "| metric | A (3 seeds) | B (1 seeds) |"
+    assert table[2] == "| return | 2.33 [-1.46, 6.13] | 1 |"
+    assert table[3] == "| success_rate | 0.233 [0, 0.613] | 0.1 |"
+
+
 def test_missing_config_names_the_folder(tmp_path: Path) -> None:
     good = fake_run(tmp_path, "matd3", 0, logs=False)
     bad = tmp_path / "not-a-run"
@@ -193,6 +220,12 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     assert "200 / 200" in md  # episodes trained / configured
     assert "MADDPG: mean bias" in md and "MATD3: mean bias" in md
     assert not list(out.glob("*.gif")) and not list(out.glob(".*tmp"))
+    # over seeds: each run's eval mean is 0.5 + seed, so seeds 0 and 1 give mean 1 and the
+    # t-interval 1 +- 12.706 * sd(0.5, 1.5) / sqrt(2) = 1 +- 6.353, cut to [0, 1] for fractions
+    assert "| metric | MATD3 (2 seeds) | MADDPG (2 seeds) |" in md
+    assert "| return | 1 [-5.35, 7.35] | 1 [-5.35, 7.35] |" in md
+    assert "| success_rate | 1 [0, 1] | 1 [0, 1] |" in md
+    assert "| collisions_per_1000 | 1 [0, 7.35] | 1 [0, 7.35] |" in md
 
 
 def _checkpoint(run: Path) -> None:

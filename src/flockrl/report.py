@@ -28,9 +28,12 @@ import yaml
 from flockrl.envs.flocking import PARTS
 from flockrl.runlog import atomic_write_bytes, read_csv
 
-# fields of config.yaml that do not make two runs different experiments
+# fields of config.yaml that do not make two runs different experiments: the seed, where the
+# run computed, and what it wrote besides its learning (progress, logs, checkpoints)
 IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
-                  ("train", "tensorboard")}
+                  ("train", "tensorboard"), ("train", "log_updates_every"),
+                  ("train", "checkpoint_every"), ("train", "keep_checkpoints"),
+                  ("train", "checkpoint_buffer")}
 ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
 PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
            "tab:cyan", "tab:gray"]
@@ -53,6 +56,41 @@ def t975(df: int) -> float:
     return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
 
 # ---------------------------------------------------------------------------------- helpers
+def metric_range(key: str) -> tuple[float, float]:
+    """The possible range of an evaluation metric: [0, 1] for fractions, [0, inf) for counts
+    and distances, unbounded for rewards."""
+    if key.endswith("_rate") or key.startswith("episodes_with"):
+        return 0.0, 1.0
+    if key.endswith(("_per_1000", "distance")):
+        return 0.0, math.inf
+    return -math.inf, math.inf
+
+
+def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> str:
+    """A Markdown table over seeds: one column per group, one row per metric of ``keys``.
+
+    Args:
+        groups: label -> the eval.json results of the group's runs (one per training seed).
+        keys: the metrics (each result's ``[k]["mean"]`` is the run's evaluation mean).
+
+    Cells: the mean over seeds of the runs' evaluation means [95% Student-t interval of that
+    mean over seeds (:func:`seed_band`), cut to the metric's :func:`metric_range`]; a group of
+    one seed gets no interval.
+    """
+    names = list(groups)
+    lines = ["| metric | " + " | ".join(f"{n} ({len(groups[n])} seeds)" for n in names) + " |",
+             "|---|" + "---|" * len(names)]
+    for k in keys:
+        cells = []
+        for n in names:
+            mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
+            low, high = metric_range(k)
+            cells.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
+                         f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
     """Means of ``x`` over consecutive, non-overlapping windows of ``window`` items.
 
@@ -112,7 +150,20 @@ def _load_config(run: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
         raise ValueError(f"{path}: expected a mapping with 'train' (and 'env')")
     data.setdefault("env", {})
-    return data
+    return _with_defaults(data)
+
+
+def _with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with the fields its config.yaml lacks filled in as the run trained with them: a
+    field added after the run was saved has the package default (or, for the few fields whose
+    default has changed since, ``flockrl.train.LEGACY_DEFAULTS``), as ``load_run_config`` reads
+    it. Runs saved before and after a field was added then group together."""
+    from flockrl.config import FlockingConfig
+    from flockrl.train import LEGACY_DEFAULTS, TrainConfig
+
+    train = {**dataclasses.asdict(TrainConfig()), **LEGACY_DEFAULTS, **cfg["train"]}
+    env = {**dataclasses.asdict(FlockingConfig()), **(cfg.get("env") or {})}
+    return {**cfg, "train": train, "env": env}
 
 
 def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
@@ -208,7 +259,8 @@ def _env_heading(cfg: Any, all_cfgs: Sequence[Any]) -> str:
 
 
 def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
-    """Runs whose config.yaml agree except for seed, device, progress and tensorboard.
+    """Runs whose config.yaml agree except for the :data:`IGNORED_FIELDS` (seed, device, progress,
+    logging and checkpointing), fields a config lacks counting as the package default.
 
     Labels are the algorithm in upper case ("MATD3"); when two groups share an algorithm, the
     fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)"; with three or
@@ -895,6 +947,8 @@ def _episodes_trained(r: Run) -> str:
     got = 0
     if r.metrics is not None and "episode" in r.metrics and len(r.metrics["episode"]):
         got = int(np.nanmax(r.metrics["episode"]))
+    elif r.eval is not None and "episodes" in r.eval.get("trained", {}):
+        got = int(r.eval["trained"]["episodes"])  # a folder kept without its metrics.csv
     return f"{got} / {want}"
 
 
@@ -913,7 +967,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
-    from flockrl.evaluate import evaluate, format_table
+    from flockrl.evaluate import EVAL_KEYS, evaluate, format_table
     from flockrl.train import load_run_config
 
     if not runs:
@@ -970,8 +1024,10 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                   f"{_wall_time(r.path)} |")
     md.append("")
     if len(labels) > 1 or any(len(v) > 1 for v in groups.values()):
-        md.append("Runs with equal config.yaml except for `train.seed` (and device, progress, "
-                  "tensorboard) form one group; the figures show one line per group.")
+        ignored = ", ".join(k for s, k in sorted(IGNORED_FIELDS) if k != "seed")
+        md.append("Runs with equal config.yaml except for `train.seed` (and the bookkeeping fields "
+                  f"{ignored}) form one group, a field missing from an older config.yaml counting "
+                  "as the value that run trained with; the figures show one line per group.")
         md.append("")
 
     md += ["## Training curves", "", BAND_EXPLAINED, ""]
@@ -1010,6 +1066,16 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
             md += [f"### {_env_heading(cfg, env_cfgs)}"
                    + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
+        seeded: dict[str, list[dict[str, Any]]] = {}
+        for i, e in run_env.items():
+            if e == k and loaded[i].eval is not None:
+                seeded.setdefault(loaded[i].label, []).append(loaded[i].eval)  # type: ignore[arg-type]
+        if any(len(v) > 1 for v in seeded.values()):
+            md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
+                    "Student-t interval of that mean over seeds, cut to the metric's range]. With "
+                    "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
+                    "for 3)."), "",
+                   seed_table(seeded, EVAL_KEYS), ""]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 
