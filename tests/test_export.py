@@ -103,3 +103,33 @@ def test_errors_name_the_problem(tiny_run: Path, tmp_path: Path, monkeypatch: py
     with pytest.raises(ValueError, match=r"\[export\] extra"):
         export_onnx(learner, tmp_path / "x.onnx", torch.zeros(4, 3, 20))
     assert not (tmp_path / "x.onnx").exists()
+
+
+def test_evaluating_the_exported_model_gives_the_runs_numbers(tiny_run: Path, tmp_path: Path) -> None:
+    from flockrl.evaluate import evaluate
+
+    path = tmp_path / "policy.onnx"
+    export_run(tiny_run, path)
+    deployed = evaluate(onnx=path, episodes=12, out=tmp_path / "onnx-eval.json")
+    learned = evaluate(tiny_run, episodes=12, out=tmp_path / "learned-eval.json")
+    assert deployed["policy"] == "onnx" and deployed["onnx"] == str(path) and deployed["run"] is None
+    assert deployed["env"] == learned["env"] and deployed["trained"]["episodes"] == 8
+    assert deployed["return"]["mean"] == pytest.approx(learned["return"]["mean"], abs=1e-4)
+    for k in ("collisions_per_1000", "obstacle_hits_per_1000", "lost_links_per_1000"):
+        assert deployed[k]["mean"] == learned[k]["mean"], k
+    assert json.loads((tmp_path / "onnx-eval.json").read_text())["policy"] == "onnx"
+    with pytest.raises(ValueError, match="evaluated alone"):
+        evaluate(tiny_run, onnx=path, episodes=2)
+    with pytest.raises(ValueError, match="observation size"):  # the model's sizes are fixed
+        evaluate(onnx=path, episodes=2, n_agents=4)
+    # a file that is not a model, and a model that flockrl did not write
+    (tmp_path / "bad.onnx").write_bytes(b"not a model")
+    with pytest.raises(ValueError, match="not a readable ONNX model"):
+        evaluate(onnx=tmp_path / "bad.onnx", episodes=2)
+    model = onnx.load(path)
+    del model.metadata_props[:]
+    onnx.save(model, tmp_path / "foreign.onnx")
+    with pytest.raises(ValueError, match="not written by flockrl export"):
+        evaluate(onnx=tmp_path / "foreign.onnx", episodes=2)
+    with pytest.raises(FileNotFoundError, match="no ONNX model"):
+        evaluate(onnx=tmp_path / "missing.onnx", episodes=2)

@@ -75,8 +75,8 @@ def _evaluate(ns: argparse.Namespace) -> int:
 
     res = evaluate(ns.run_dir, policy=ns.policy, episodes=ns.episodes, seed=ns.seed,
                    n_agents=ns.agents, n_obstacles=ns.obstacles, device=ns.device,
-                   out=ns.out, checkpoint=ns.checkpoint)
-    print(format_table({ns.policy: res}))
+                   out=ns.out, checkpoint=ns.checkpoint, onnx=ns.onnx)
+    print(format_table({"onnx" if ns.onnx else ns.policy: res}))
     return 0
 
 
@@ -211,6 +211,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--obstacles", type=int)
     e.add_argument("--device", default="cpu")
     e.add_argument("--checkpoint", help="evaluate this checkpoint of the run instead of its final one")
+    e.add_argument("--onnx", help="evaluate a model written by flockrl export (alone, in the env "
+                   "its metadata names; written only where --out says)")
     e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json; with "
                    "--checkpoint, written only where --out says)")
     e.set_defaults(func=_evaluate)

@@ -151,7 +151,8 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
              seed: int = 10_000, n_agents: int | None = None, n_obstacles: int | None = None,
              env_cfg: FlockingConfig | None = None, num_envs: int = 500, device: str = "cpu",
              out: Path | str | None = None, checkpoint: Path | str | None = None,
-             env_class: type[FlockingEnv] | None = None) -> dict[str, Any]:
+             env_class: type[FlockingEnv] | None = None, onnx: Path | str | None = None
+             ) -> dict[str, Any]:
     """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
@@ -161,12 +162,25 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     written into the run folder unless ``out`` says so. The episodes run in ``env_class``,
     by default the run's (FlockingEnv or the subclass its config names; FlockingEnv without
     a run).
+
+    ``onnx`` evaluates a model written by ``flockrl export`` instead, alone (no run folder): in
+    onnxruntime, in the env class and config its metadata names (``env_cfg``, ``n_agents`` and
+    ``n_obstacles`` as for a learned policy); the result is written only where ``out`` says.
     """
     learner = None
+    pol: Policy | None = None
     trained: dict[str, Any] = {}
     run_class: type[FlockingEnv] = FlockingEnv
     if checkpoint is not None and (run_dir is None or policy != "learned"):
         raise ValueError("a checkpoint is evaluated with policy 'learned' and its run folder")
+    if onnx is not None:
+        if run_dir is not None or policy != "learned":
+            raise ValueError("an ONNX model is evaluated alone: no run folder, policy or checkpoint")
+        from flockrl.export import OnnxPolicy
+
+        pol = deployed = OnnxPolicy(onnx)
+        env_cfg, run_class, policy = env_cfg or deployed.env_config, deployed.env_class, "onnx"
+        trained = {"onnx": str(onnx), "trained": json.loads(deployed.metadata.get("flockrl.trained", "{}"))}
     if run_dir is not None:
         run_cfg, run_env = load_run_config(Path(run_dir))
         run_class = env_class_of(run_cfg.env, run_dir)  # the run's reward, for every policy
@@ -175,10 +189,12 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
                                                           device)
             trained = {"checkpoint": str(ck_path), "trained": counters}
         env_cfg = env_cfg or run_env
-    env_cfg = with_counts(env_cfg or FlockingConfig(), n_agents, n_obstacles, learned=learner is not None)
+    learned = learner is not None or pol is not None
+    env_cfg = with_counts(env_cfg or FlockingConfig(), n_agents, n_obstacles, learned=learned)
     if policy == "learned" and learner is None:
         raise ValueError("policy 'learned' needs a run folder")
-    pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
+    if pol is None:
+        pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
     env = (env_class or run_class)(env_cfg, num_envs=min(num_envs, episodes), device=device)
     ep = run_episodes(env, pol, episodes, seed=seed)
     result: dict[str, Any] = summarize(ep, seed=seed)

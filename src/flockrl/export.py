@@ -38,7 +38,7 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.runlog import atomic_write_bytes
 
-__all__ = ["ActorModule", "export_onnx", "export_run"]
+__all__ = ["ActorModule", "OnnxPolicy", "export_onnx", "export_run"]
 
 TOLERANCE = 1e-4
 """Largest |onnxruntime action - learner action| accepted when verifying an export."""
@@ -172,3 +172,46 @@ def export_run(run_dir: Path | str, out: Path | str | None = None,
     return {"onnx": str(out), "input": ["batch", learner.n_agents, learner.obs_dim],
             "output": ["batch", learner.n_agents, learner.act_dim], "checkpoint": str(ck_path),
             "trained": counters, "verified_max_abs_diff": diff}
+
+
+class OnnxPolicy:
+    """An exported model as a flockrl policy: ``obs (E, N, O)`` -> ``actions (E, N, A)``, run in
+    onnxruntime, with the world it was trained in read from its metadata.
+
+    Attributes:
+        path: the .onnx file.
+        env_config: the run's :class:`~flockrl.config.FlockingConfig` (``flockrl.env_config``).
+        env_class: the run's flocking env class (``flockrl.env``).
+        metadata: every ``metadata_props`` entry.
+    """
+
+    def __init__(self, path: Path | str) -> None:
+        onnx = _require("onnx")
+        ort = _require("onnxruntime")
+        from flockrl.envs.spec import flocking_class
+        from flockrl.train import resolve_config
+
+        self.path = Path(path)
+        if not self.path.is_file():
+            raise FileNotFoundError(f"no ONNX model at {self.path}")
+        from google.protobuf.message import Error as ProtobufError  # type: ignore[import-untyped]
+
+        try:
+            model = onnx.load(self.path)
+        except (OSError, ProtobufError) as exc:
+            raise ValueError(f"{self.path} is not a readable ONNX model ({exc})") from None
+        self.metadata = {p.key: p.value for p in model.metadata_props}
+        missing = [k for k in ("flockrl.env_config", "flockrl.env") if k not in self.metadata]
+        if missing:
+            raise ValueError(f"{self.path} has no {missing} metadata: not written by flockrl export")
+        self.env_config = resolve_config(None, {}, json.loads(self.metadata["flockrl.env_config"]))[1]
+        cls = flocking_class(self.metadata["flockrl.env"])
+        if cls is None:
+            raise ValueError(f"{self.path}: {self.metadata['flockrl.env']!r} is not a flocking env")
+        self.env_class: type[FlockingEnv] = cls
+        self._session = ort.InferenceSession(model.SerializeToString(),
+                                             providers=["CPUExecutionProvider"])
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        out = self._session.run(None, {"obs": obs.detach().to("cpu", torch.float32).numpy()})[0]
+        return torch.from_numpy(out).to(obs.device)
