@@ -48,6 +48,7 @@ import torch
 
 import flockrl
 from flockrl.algos import make_learner
+from flockrl.buffers import ReplaySample
 
 # Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
 Batch = namedtuple("Batch", "indices weights obs actions rewards next_obs terminated")
@@ -95,19 +96,37 @@ def timed(
     return statistics.median(wall), statistics.median(cpu)
 
 
-def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device) -> Batch:
-    """A random batch with ReplaySample's shapes: ``obs (N, B, N, obs_dim)`` etc."""
+def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device,
+                joint: bool = True) -> Any:
+    """A random batch as ``ReplayBuffer.sample`` returns it: ``obs (N, B, N, obs_dim)`` etc.
+
+    With ``joint`` (the default) it is a :class:`~flockrl.buffers.ReplaySample` laid out like
+    the buffer's: each row's observations and actions side by side in ``joint`` (the critic's
+    input, of which ``obs`` and ``actions`` are views) and the next observations in
+    ``next_joint`` with scratch columns for the target actions. The update then does exactly
+    the work it does in training, where it never concatenates its critic inputs. Without, a
+    plain batch of separate tensors, which the update concatenates itself.
+    """
     g = torch.Generator().manual_seed(0)
-    batch = Batch(
-        indices=torch.randint(0, 1_000_000, (n, b), generator=g),
-        weights=torch.rand(n, b, generator=g),
-        obs=torch.randn(n, b, n, obs_dim, generator=g),
-        actions=torch.rand(n, b, n, act_dim, generator=g) * 2 - 1,
-        rewards=torch.randn(n, b, generator=g),
-        next_obs=torch.randn(n, b, n, obs_dim, generator=g),
-        terminated=(torch.rand(n, b, generator=g) < 0.02).float(),
-    )
-    return Batch(*(t.to(device) for t in batch))
+    n_obs = n * obs_dim
+    rows = torch.empty(n, b, n_obs + n * act_dim)
+    rows[..., :n_obs] = torch.randn(n, b, n_obs, generator=g)
+    rows[..., n_obs:] = torch.rand(n, b, n * act_dim, generator=g) * 2 - 1
+    next_rows = torch.zeros_like(rows)
+    next_rows[..., :n_obs] = torch.randn(n, b, n_obs, generator=g)
+    rows, next_rows = rows.to(device), next_rows.to(device)
+    fields = {
+        "indices": torch.randint(0, 1_000_000, (n, b), generator=g).to(device),
+        "weights": torch.rand(n, b, generator=g).to(device),
+        "obs": rows[..., :n_obs].unflatten(-1, (n, obs_dim)),
+        "actions": rows[..., n_obs:].unflatten(-1, (n, act_dim)),
+        "rewards": torch.randn(n, b, generator=g).to(device),
+        "next_obs": next_rows[..., :n_obs].unflatten(-1, (n, obs_dim)),
+        "terminated": (torch.rand(n, b, generator=g) < 0.02).float().to(device),
+    }
+    if not joint:
+        return Batch(**{k: v.contiguous() for k, v in fields.items()})
+    return ReplaySample(**fields, joint=rows, next_joint=next_rows)
 
 
 def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5,

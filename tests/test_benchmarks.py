@@ -230,3 +230,21 @@ def test_update_profile_matmul_floor() -> None:
     assert floor["gflop_per_update"] == pytest.approx(
         _load("update_throughput").learner_flops(
             mod.learner_and_batch(args)[0], args.batch) / 1e9, rel=1e-9)
+
+
+def test_synthetic_batch_is_laid_out_like_a_replay_sample() -> None:
+    """The update benchmarks feed the update what ReplayBuffer.sample gives it in training."""
+    thr = _load("update_throughput")
+    torch = thr.torch
+    n, b, o, a = 3, 8, 5, 2
+    s = thr.synth_batch(n, b, o, a, torch.device("cpu"))
+    plain = thr.synth_batch(n, b, o, a, torch.device("cpu"), joint=False)
+    assert s.obs.shape == (n, b, n, o) and s.actions.shape == (n, b, n, a)
+    assert s.joint.shape == s.next_joint.shape == (n, b, n * (o + a))
+    assert s.obs.data_ptr() == s.joint.data_ptr()  # a view, as in the buffer's sample
+    assert torch.equal(s.joint, torch.cat([s.obs.reshape(n, b, -1), s.actions.reshape(n, b, -1)], -1))
+    assert torch.equal(s.next_joint[..., : n * o], s.next_obs.reshape(n, b, -1))
+    assert not s.next_joint[..., n * o:].any()
+    for f in ("obs", "actions", "rewards", "next_obs", "terminated", "weights", "indices"):
+        assert torch.equal(getattr(s, f), getattr(plain, f)), f
+    assert not hasattr(plain, "joint")
