@@ -133,3 +133,32 @@ def test_evaluating_the_exported_model_gives_the_runs_numbers(tiny_run: Path, tm
         evaluate(onnx=tmp_path / "foreign.onnx", episodes=2)
     with pytest.raises(FileNotFoundError, match="no ONNX model"):
         evaluate(onnx=tmp_path / "missing.onnx", episodes=2)
+
+
+def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path) -> None:
+    from flockrl.evaluate import evaluate
+
+    cfg, env = resolve_config(None, {"episodes": 6, "num_envs": 2, "batch_size": 16, "buffer_size": 500,
+                                     "learning_starts": 20, "train_every": 10, "progress": False,
+                                     "tensorboard": False, "num_units": 8, "bias_every": 0,
+                                     "env": "flockrl.envs:parallel_env",
+                                     "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10}},
+                              None)
+    run = tmp_path / "pz"
+    train(cfg, env, run)
+    res = export_run(run)
+    assert res["env"] == "flockrl.envs:parallel_env" and res["input"][1] == 2
+    meta = {p.key: p.value for p in onnx.load(run / "policy.onnx").metadata_props}
+    assert json.loads(meta["flockrl.env_kwargs"])["n_agents"] == 2
+    assert np.array(json.loads(meta["flockrl.action_low"])).shape == (2, 2)
+    assert "flockrl.env_config" not in meta
+    from flockrl.algos import make_learner as make
+    from flockrl.evaluate import restore_learner
+
+    learner = make("matd3", 2, res["input"][2], 2, "cpu", num_units=8)
+    restore_learner(learner, run)
+    obs = torch.randn(9, 2, res["input"][2])
+    np.testing.assert_allclose(_run(run / "policy.onnx", obs.numpy()), _by_hand(learner.actor, obs, False),
+                               atol=1e-5)
+    with pytest.raises(ValueError, match="exported from a run on 'flockrl.envs:parallel_env'"):
+        evaluate(onnx=run / "policy.onnx", episodes=2)

@@ -100,17 +100,26 @@ def _load_learner(run_dir: Path, cfg: TrainConfig, env_cfg: FlockingConfig,
                   checkpoint: Path | str | None, device: str
                   ) -> tuple[MATD3, FlockingConfig, Path, dict[str, Any]]:
     """:func:`load_learner` for a run whose config is already loaded."""
-    path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
-    ck = load_checkpoint(path, map_location=device)
     env_class_of(cfg.env, run_dir)  # refuses a run on another env
     learner = make_learner(cfg.algo, env_cfg.n_agents, env_cfg.obs_dim, 2, device, **learner_overrides(cfg))
+    path, counters = restore_learner(learner, run_dir, checkpoint)
+    return learner, env_cfg, path, counters
+
+
+def restore_learner(learner: MATD3, run_dir: Path | str, checkpoint: Path | str | None = None
+                    ) -> tuple[Path, dict[str, int]]:
+    """Load ``checkpoint`` (default: the run folder's final, else latest) into ``learner``;
+    returns its path and training counters (episodes, env_steps, updates). ValueError naming
+    the file when it does not fit the learner."""
+    path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
+    ck = load_checkpoint(path, map_location=learner.device)
     try:
         learner.load_state_dict(ck["learner"])
     except (KeyError, RuntimeError, ValueError) as exc:
         raise ValueError(f"checkpoint {path} does not match the run's config: {exc}") from exc
     counters = {k: int(v) for k, v in ck.get("counters", {}).items()
                 if k in ("episodes", "env_steps", "updates")}
-    return learner, env_cfg, path, counters
+    return path, counters
 
 
 def with_counts(env_cfg: FlockingConfig, n_agents: int | None, n_obstacles: int | None,

@@ -8,11 +8,13 @@ Nothing of flockrl or PyTorch is needed to run it: ``onnxruntime`` on a companio
 any other ONNX runtime.
 
 The model carries its contract in its metadata (``onnx.load(path).metadata_props``):
-``flockrl.n_agents``, ``obs_dim``, ``act_dim``, ``algo``, ``env`` (the class name), the
-training counters, and ``flockrl.env_config``, the run's :class:`~flockrl.config.FlockingConfig`
-as JSON (the observation layout depends on it: docs/environment.md).
+``flockrl.n_agents``, ``obs_dim``, ``act_dim``, ``algo``, ``env`` and the training counters;
+for a flocking run also ``flockrl.env_config``, the run's :class:`~flockrl.config.FlockingConfig`
+as JSON (the observation layout depends on it: docs/environment.md), and for a run on a
+PettingZoo env its ``env_kwargs`` and the Box bounds ``action_low`` / ``action_high`` that the
+trainer scaled the [-1, 1] actions to.
 
-After writing, :func:`export_onnx` runs the file in onnxruntime on observations of the run's
+Before writing, :func:`export_onnx` runs the model in onnxruntime on observations of the run's
 own environment and checks the actions against the learner's; the largest difference is
 returned and stored in the metadata (``flockrl.verified_max_abs_diff``).
 
@@ -34,7 +36,6 @@ import torch
 from torch import nn
 
 from flockrl.algos import MATD3
-from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.runlog import atomic_write_bytes
 
@@ -87,17 +88,16 @@ def _quiet_exporter() -> Iterator[None]:
             lg.setLevel(level)
 
 
-def sample_observations(env_class: type[FlockingEnv], env_cfg: FlockingConfig, learner: MATD3,
-                        worlds: int = 64, steps: int = 20, seed: int = 123) -> torch.Tensor:
-    """Observations the policy meets: ``(worlds * (steps + 1), N, O)`` from rolling the learner
-    out in the run's environment (start states and ``steps`` steps of every world)."""
-    env = env_class(env_cfg, num_envs=worlds)
+def sample_observations(env: Any, learner: MATD3, steps: int = 20, seed: int = 123) -> torch.Tensor:
+    """Observations the policy meets: ``(num_envs * (steps + 1), N, O)`` from rolling the
+    learner out in ``env`` (a batched env: FlockingEnv or a vectorised PettingZoo env), start
+    states and ``steps`` steps of every world."""
     obs = env.reset(seed=seed)
     seen = [obs]
     for _ in range(steps):
         obs = env.step(learner.act(obs))[0]
         seen.append(obs)
-    return torch.cat(seen)
+    return torch.cat(seen).float()
 
 
 def export_onnx(learner: MATD3, path: Path | str, check_obs: torch.Tensor,
@@ -154,22 +154,42 @@ def export_run(run_dir: Path | str, out: Path | str | None = None,
                checkpoint: Path | str | None = None) -> dict[str, Any]:
     """Export a run folder's policy (its final checkpoint, or ``checkpoint``) to ONNX.
 
-    Writes ``out`` (default ``RUN_DIR/policy.onnx``) and returns what was written: the path,
-    the shapes, the checkpoint and its counters, and the verified difference.
+    Any run: on the flocking env, a subclass of it, or a PettingZoo env (whose actions the
+    model gives in [-1, 1], as the learner does; the metadata ``flockrl.action_low`` and
+    ``flockrl.action_high`` say how the trainer scaled them to the env's Box). Writes ``out``
+    (default ``RUN_DIR/policy.onnx``) and returns what was written: the path, the shapes, the
+    checkpoint and its counters, and the verified difference.
     """
-    from flockrl.evaluate import env_class_of, load_learner
-    from flockrl.train import load_run_config
+    from flockrl.algos import make_learner
+    from flockrl.envs.spec import flocking_class
+    from flockrl.evaluate import restore_learner
+    from flockrl.train import learner_overrides, load_run_config, make_env
 
     run_dir = Path(run_dir)
     cfg, env_cfg = load_run_config(run_dir)
-    env_class = env_class_of(cfg.env, run_dir)
-    learner, env_cfg, ck_path, counters = load_learner(run_dir, checkpoint)
+    try:
+        env_class = flocking_class(cfg.env)
+    except ValueError as exc:
+        raise ValueError(f"{run_dir}: {exc}") from None
+    # a few worlds on the CPU, eager, to roll the policy out in for the check
+    env = make_env(dataclasses.replace(cfg, num_envs=64 if env_class else 4, device="cpu",
+                                       compile_env=False), env_cfg)
+    learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, "cpu", **learner_overrides(cfg))
+    ck_path, counters = restore_learner(learner, run_dir, checkpoint)
+    meta = {"flockrl.algo": cfg.algo, "flockrl.checkpoint": str(ck_path),
+            "flockrl.trained": json.dumps(counters)}
+    if env_class is not None:
+        meta["flockrl.env"] = f"{env_class.__module__}:{env_class.__qualname__}"
+        meta["flockrl.env_config"] = json.dumps(dataclasses.asdict(env_cfg))
+    else:
+        meta["flockrl.env"] = cfg.env
+        meta["flockrl.env_kwargs"] = json.dumps(cfg.env_kwargs)
+        meta["flockrl.action_low"] = json.dumps(env.action_low.tolist())
+        meta["flockrl.action_high"] = json.dumps(env.action_high.tolist())
     out = Path(out) if out is not None else run_dir / "policy.onnx"
-    meta = {"flockrl.algo": cfg.algo, "flockrl.env": f"{env_class.__module__}:{env_class.__qualname__}",
-            "flockrl.env_config": json.dumps(dataclasses.asdict(env_cfg)),
-            "flockrl.checkpoint": str(ck_path), "flockrl.trained": json.dumps(counters)}
-    diff = export_onnx(learner, out, sample_observations(env_class, env_cfg, learner), meta)
-    return {"onnx": str(out), "input": ["batch", learner.n_agents, learner.obs_dim],
+    diff = export_onnx(learner, out, sample_observations(env, learner), meta)
+    return {"onnx": str(out), "env": meta["flockrl.env"],
+            "input": ["batch", learner.n_agents, learner.obs_dim],
             "output": ["batch", learner.n_agents, learner.act_dim], "checkpoint": str(ck_path),
             "trained": counters, "verified_max_abs_diff": diff}
 
@@ -201,13 +221,14 @@ class OnnxPolicy:
         except (OSError, ProtobufError) as exc:
             raise ValueError(f"{self.path} is not a readable ONNX model ({exc})") from None
         self.metadata = {p.key: p.value for p in model.metadata_props}
-        missing = [k for k in ("flockrl.env_config", "flockrl.env") if k not in self.metadata]
-        if missing:
-            raise ValueError(f"{self.path} has no {missing} metadata: not written by flockrl export")
+        if "flockrl.env" not in self.metadata:
+            raise ValueError(f"{self.path} has no flockrl.env metadata: not written by flockrl export")
+        spec = self.metadata["flockrl.env"]
+        cls = flocking_class(spec)
+        if cls is None or "flockrl.env_config" not in self.metadata:
+            raise ValueError(f"{self.path} was exported from a run on {spec!r}; flockrl evaluate "
+                             "measures the flocking env (or a subclass of it)")
         self.env_config = resolve_config(None, {}, json.loads(self.metadata["flockrl.env_config"]))[1]
-        cls = flocking_class(self.metadata["flockrl.env"])
-        if cls is None:
-            raise ValueError(f"{self.path}: {self.metadata['flockrl.env']!r} is not a flocking env")
         self.env_class: type[FlockingEnv] = cls
         self._session = ort.InferenceSession(model.SerializeToString(),
                                              providers=["CPUExecutionProvider"])

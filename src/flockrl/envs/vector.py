@@ -33,7 +33,11 @@ def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Calla
 
 
 class PettingZooVecEnv:
-    """``num_envs`` copies of a ParallelEnv stepped in turn, as batched tensors."""
+    """``num_envs`` copies of a ParallelEnv stepped in turn, as batched tensors.
+
+    Actions are taken in [-1, 1] (the learners' tanh range) and scaled to each agent's Box:
+    ``action_low + (a + 1) / 2 * (action_high - action_low)``, both ``(N, act_dim)``.
+    """
 
     def __init__(self, make: Callable[[], Any], num_envs: int = 1, device: str | torch.device = "cpu") -> None:
         self.envs = [make() for _ in range(num_envs)]
@@ -53,8 +57,8 @@ class PettingZooVecEnv:
         if len(dims) != 1 or len(adims) != 1:
             raise ValueError(f"all agents need the same observation and action sizes, got {dims} and {adims}")
         self.obs_dim, self.act_dim = dims.pop(), adims.pop()
-        self._low = torch.tensor(np.stack([sp.low.ravel() for sp in act_sp]), dtype=torch.float32)
-        self._high = torch.tensor(np.stack([sp.high.ravel() for sp in act_sp]), dtype=torch.float32)
+        self.action_low = torch.tensor(np.stack([sp.low.ravel() for sp in act_sp]), dtype=torch.float32)
+        self.action_high = torch.tensor(np.stack([sp.high.ravel() for sp in act_sp]), dtype=torch.float32)
         self.max_steps = int(getattr(getattr(e0, "unwrapped", e0), "max_cycles", 25))
         self._ret = torch.zeros(num_envs, self.n_agents)
         self._len = torch.zeros(num_envs, dtype=torch.long)
@@ -80,7 +84,7 @@ class PettingZooVecEnv:
         if tuple(a.shape) != (self.num_envs, self.n_agents, self.act_dim):
             raise ValueError(f"actions must have shape {(self.num_envs, self.n_agents, self.act_dim)}, "
                              f"got {tuple(a.shape)}")
-        a = self._low + (a.clamp(-1, 1) + 1) * 0.5 * (self._high - self._low)
+        a = self.action_low + (a.clamp(-1, 1) + 1) * 0.5 * (self.action_high - self.action_low)
         obs_l, final_l, rew_l, term_l, trunc_l = [], [], [], [], []
         for k, env in enumerate(self.envs):
             act = {ag: a[k, i].numpy() for i, ag in enumerate(self.agents)}
