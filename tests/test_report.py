@@ -219,6 +219,10 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     assert "bootstrap" in md and "n_obstacles: 2" in md and "1.2 min" in md
     assert "200 / 200" in md  # episodes trained / configured
     assert "MADDPG: mean bias" in md and "MATD3: mean bias" in md
+    # the fake MATD3 bias is Q - MC = 0.7 k at measurement k on both seeds: the last 2 of 10
+    # give 0.7 * 9.5 = 6.65, with a zero-width interval over the two seeds
+    assert "MATD3: mean bias (Q - MC return) over the last 2 of 10 measurements = +6.65 [95% " \
+           "t-interval over 2 seeds: +6.65, +6.65; per seed: +6.65, +6.65]" in md
     assert not list(out.glob("*.gif")) and not list(out.glob(".*tmp"))
     # over seeds: each run's eval mean is 0.5 + seed, so seeds 0 and 1 give mean 1 and the
     # t-interval 1 +- 12.706 * sd(0.5, 1.5) / sqrt(2) = 1 +- 6.353, cut to [0, 1] for fractions

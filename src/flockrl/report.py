@@ -706,10 +706,16 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
             _draw_band(bx, x, [b for b in qm[:, :t2] - ms[:, :t2]], c, f"{lab}: min-critic Q - MC",
                        linestyle="--")
         # headline: mean bias over the last quarter of the measurements
-        b = np.nanmean(np.stack(bias), axis=0)
-        tail = b[-max(1, len(b) // 4):]
-        summary.append(f"{lab}: mean bias (Q - MC return) over the last {len(tail)} of {len(b)} "
-                       f"measurements = {np.nanmean(tail):+.3g}")
+        per_seed = np.stack(bias)  # (seeds, measurements)
+        n_tail = max(1, per_seed.shape[1] // 4)
+        tails = np.nanmean(per_seed[:, -n_tail:], axis=1)  # each seed's headline
+        line = (f"{lab}: mean bias (Q - MC return) over the last {n_tail} of {per_seed.shape[1]} "
+                f"measurements = {np.nanmean(tails):+.3g}")
+        if len(tails) > 1:
+            _, lo, hi = seed_band(tails[:, None])
+            line += (f" [95% t-interval over {len(tails)} seeds: {lo[0]:+.3g}, {hi[0]:+.3g}; "
+                     "per seed: " + ", ".join(f"{v:+.3g}" for v in tails) + "]")
+        summary.append(line)
     if not drew:
         fig.clear()
         return FigureEntry(file, cap, "skipped: no rows in any run's bias.csv")
