@@ -1,4 +1,4 @@
-"""The ``flockrl`` command: train, evaluate, report, render, demo, export, sweep, run."""
+"""The ``flockrl`` command: train, evaluate, report, render, demo, export, status, sweep, run."""
 
 from __future__ import annotations
 
@@ -133,6 +133,14 @@ def _export(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _status(ns: argparse.Namespace) -> int:
+    from flockrl.status import find_runs, format_status, run_status
+
+    rows = [run_status(r) for r in find_runs(ns.paths)]
+    print("\n".join(json.dumps(r) for r in rows) if ns.json else format_status(rows))
+    return 0
+
+
 def _demo(ns: argparse.Namespace) -> int:
     """A roll-out of the scripted controller: a GIF and the episode metrics."""
     from flockrl.baselines import PotentialFieldController
@@ -260,6 +268,12 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("--out", help="the .onnx file (default RUN_DIR/policy.onnx)")
     x.add_argument("--checkpoint", help="export this checkpoint of the run instead of its final one")
     x.set_defaults(func=_export)
+
+    st = sub.add_parser("status", help="where runs stand: episodes, finished or not, speed, time left",
+                        description="Run folders, sweep folders (their trials) or folders of runs.")
+    st.add_argument("paths", nargs="+")
+    st.add_argument("--json", action="store_true", help="one JSON object per run instead of a table")
+    st.set_defaults(func=_status)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")
     m.add_argument("--out", default="runs/main")

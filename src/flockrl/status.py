@@ -1,0 +1,134 @@
+"""Where runs stand: episodes logged of those configured, finished or not, speed and time left.
+
+``flockrl status PATH ...`` takes run folders, sweep folders (their trials) and folders of run
+folders (``runs/``). For each run it reads only what is cheap to read while the run trains:
+
+* the episodes logged, from the last line of ``metrics.csv`` (read from the end of the file);
+* the episodes configured, from ``config.yaml``;
+* the state: ``done`` (``checkpoints/final.pt``), ``training`` (``metrics.csv`` written in the
+  last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it);
+* the speed, in episodes per minute between the newest checkpoint and the newest log row (the
+  checkpoint's own counters, read memory-mapped, so a checkpoint holding the replay buffer
+  costs nothing to look at), and the time left at that speed.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import pickle
+import time
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+__all__ = ["find_runs", "format_status", "run_status"]
+
+ACTIVE_S = 120.0
+"""A run whose metrics.csv changed within this many seconds counts as training."""
+
+
+def find_runs(paths: Iterable[Path | str]) -> list[Path]:
+    """Run folders under ``paths``: a run folder itself, a sweep folder's trials, or the run
+    folders one level inside a folder. FileNotFoundError naming a path that holds none."""
+    runs: list[Path] = []
+    for p in map(Path, paths):
+        if (p / "config.yaml").is_file():
+            runs.append(p)
+        elif (p / "sweep.yaml").is_file():
+            from flockrl.sweep import trial_dirs
+
+            runs.extend(trial_dirs(p))
+        else:
+            inside = sorted(d for d in p.iterdir() if (d / "config.yaml").is_file()) if p.is_dir() else []
+            if not inside:
+                raise FileNotFoundError(f"{p} is not a run folder, a sweep folder or a folder of runs")
+            runs.extend(inside)
+    return runs
+
+
+def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
+    """The complete rows in the last ``block`` bytes of a CSV file, as {column: text}."""
+    try:
+        with path.open("rb") as f:
+            header = f.readline().decode().strip().split(",")
+            size = f.seek(0, os.SEEK_END)
+            f.seek(max(0, size - block))
+            lines = f.read().decode(errors="replace").splitlines()
+    except OSError:
+        return []
+    rows = []
+    for line in lines[1:] if size > block else lines:  # the first line may be cut
+        cells = line.split(",")
+        if len(cells) == len(header) and cells != header:
+            rows.append(dict(zip(header, cells, strict=True)))
+    return rows
+
+
+def _checkpoint_point(run: Path) -> tuple[float, float] | None:
+    """(mtime, episodes) of the run's newest checkpoint, or None."""
+    cks = [p for p in (run / "checkpoints").glob("*.pt") if p.is_file()] if (run / "checkpoints").is_dir() else []
+    if not cks:
+        return None
+    newest = max(cks, key=lambda p: p.stat().st_mtime)
+    try:
+        ck = torch.load(newest, map_location="cpu", weights_only=True, mmap=True)
+        return newest.stat().st_mtime, float(ck["counters"]["episodes"])
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
+        return None  # being written, or not a flockrl checkpoint: no speed, and no error
+
+
+def run_status(run: Path | str, now: float | None = None, active_s: float = ACTIVE_S) -> dict[str, Any]:
+    """The state of one run folder (see the module docstring).
+
+    Returns ``{"run", "algo", "seed", "episodes", "configured", "state", "episodes_per_min",
+    "minutes_left", "recent_return", "recent_episodes"}``: ``recent_return`` is the mean return
+    of the last ``recent_episodes`` logged episodes (those in the file's last 16 kB); numbers
+    are None where they cannot be known yet.
+    """
+    run = Path(run)
+    now = time.time() if now is None else now
+    cfg = yaml.safe_load((run / "config.yaml").read_text()) or {}
+    train = cfg.get("train", {}) if isinstance(cfg, dict) else {}
+    metrics = run / "metrics.csv"
+    tail = _tail_rows(metrics) if metrics.is_file() else []
+    episodes = int(float(tail[-1]["episode"])) if tail else 0
+    configured = train.get("episodes")
+    if (run / "checkpoints" / "final.pt").is_file():
+        state = "done"
+    elif metrics.is_file() and now - metrics.stat().st_mtime <= active_s:
+        state = "training"
+    else:
+        state = "stopped"
+    rate = left = None
+    point = _checkpoint_point(run) if state == "training" else None
+    if point is not None and metrics.is_file():
+        dt = metrics.stat().st_mtime - point[0]
+        if dt > 1.0 and episodes > point[1]:
+            rate = (episodes - point[1]) / dt * 60.0
+            if isinstance(configured, (int, float)):
+                left = max(0.0, configured - episodes) / rate
+    returns = [float(r["reward_total"]) for r in tail if r.get("reward_total")]
+    recent = float(sum(returns) / len(returns)) if returns else math.nan
+    return {"run": str(run), "algo": train.get("algo"), "seed": train.get("seed"),
+            "episodes": episodes, "configured": configured, "state": state,
+            "episodes_per_min": rate, "minutes_left": left,
+            "recent_return": None if math.isnan(recent) else recent, "recent_episodes": len(returns)}
+
+
+def format_status(rows: Sequence[dict[str, Any]]) -> str:
+    """A plain-text table of :func:`run_status` rows."""
+    def cell(v: Any, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    head = ["run", "algo", "seed", "episodes", "state", "ep/min", "left", "recent return"]
+    body = [[r["run"], str(r["algo"]), str(r["seed"]), f"{r['episodes']}/{r['configured']}", r["state"],
+             cell(r["episodes_per_min"], ".0f"),
+             "-" if r["minutes_left"] is None else f"{r['minutes_left']:.0f} min",
+             cell(r["recent_return"], ".1f")] for r in rows]
+    widths = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
+    return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
+                     for line in [head, *body])

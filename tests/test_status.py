@@ -1,0 +1,86 @@
+"""flockrl status: episodes, state, speed and time left from run folders, against hand-made ones."""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+import yaml
+
+from flockrl.cli import main
+from flockrl.status import find_runs, format_status, run_status
+from flockrl.train import METRIC_COLUMNS
+
+
+def _run(root: Path, name: str, logged: int, configured: int = 1000) -> Path:
+    """A run folder with config.yaml and ``logged`` rows of metrics.csv (return = -episode)."""
+    run = root / name
+    (run / "checkpoints").mkdir(parents=True)
+    (run / "config.yaml").write_text(yaml.safe_dump({"train": {"algo": "matd3", "seed": 3,
+                                                               "episodes": configured}, "env": {}}))
+    rows = [",".join(METRIC_COLUMNS)]
+    for e in range(1, logged + 1):
+        cells = {c: "0" for c in METRIC_COLUMNS} | {"episode": str(e), "reward_total": str(-e)}
+        rows.append(",".join(cells[c] for c in METRIC_COLUMNS))
+    (run / "metrics.csv").write_text("\n".join(rows) + "\n")
+    return run
+
+
+def _checkpoint(run: Path, name: str, episodes: int, mtime: float) -> None:
+    path = run / "checkpoints" / name
+    torch.save({"counters": {"episodes": episodes, "env_steps": 0, "updates": 0}}, path)
+    os.utime(path, (mtime, mtime))
+
+
+def test_a_training_run_gets_its_speed_and_time_left(tmp_path: Path) -> None:
+    run = _run(tmp_path, "a", logged=3000, configured=9000)
+    t = (run / "metrics.csv").stat().st_mtime
+    _checkpoint(run, "ep0001000.pt", 1000, t - 600)
+    _checkpoint(run, "latest.pt", 2000, t - 120)  # the newest: 1000 episodes in the last 2 min
+    s = run_status(run, now=t + 5)
+    assert s["state"] == "training" and s["episodes"] == 3000 and s["configured"] == 9000
+    assert s["episodes_per_min"] == pytest.approx(500.0)
+    assert s["minutes_left"] == pytest.approx(12.0)  # 6000 episodes at 500 a minute
+    # the return is the mean over the rows in the file's last 16 kB, which end at episode 3000
+    n = s["recent_episodes"]
+    assert 10 < n < 3000 and s["recent_return"] == pytest.approx(-(3000 + 3001 - n) / 2)
+    assert s["algo"] == "matd3" and s["seed"] == 3
+
+
+def test_stopped_and_done_runs(tmp_path: Path) -> None:
+    run = _run(tmp_path, "b", logged=50)
+    t = (run / "metrics.csv").stat().st_mtime
+    _checkpoint(run, "latest.pt", 40, t - 10)
+    stopped = run_status(run, now=t + 3600)
+    assert stopped["state"] == "stopped" and stopped["episodes_per_min"] is None
+    _checkpoint(run, "final.pt", 50, t)
+    assert run_status(run, now=t + 1)["state"] == "done"
+    empty = _run(tmp_path, "c", logged=0)
+    s = run_status(empty, now=t)
+    assert s["episodes"] == 0 and s["recent_return"] is None and s["minutes_left"] is None
+
+
+def test_a_checkpoint_being_written_gives_no_speed_and_no_error(tmp_path: Path) -> None:
+    run = _run(tmp_path, "d", logged=100)
+    t = (run / "metrics.csv").stat().st_mtime
+    (run / "checkpoints" / "latest.pt").write_bytes(b"half a file")
+    s = run_status(run, now=t)
+    assert s["state"] == "training" and s["episodes_per_min"] is None
+
+
+def test_paths_and_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    a, b = _run(tmp_path / "runs", "a", 10), _run(tmp_path / "runs", "b", 20)
+    assert find_runs([tmp_path / "runs"]) == [a, b]
+    assert find_runs([b]) == [b]
+    with pytest.raises(FileNotFoundError, match="not a run folder"):
+        find_runs([tmp_path / "nothing"])
+    assert main(["status", str(tmp_path / "runs")]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert table[0].split()[:5] == ["run", "algo", "seed", "episodes", "state"]
+    assert "10/1000" in table[1] and "20/1000" in table[2]
+    assert main(["status", str(b), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["episodes"] == 20
+    assert main(["status", str(tmp_path / "nothing")]) == 2
+    assert "not a run folder" in capsys.readouterr().err
+    assert format_status([]) .startswith("run")
