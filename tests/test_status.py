@@ -46,6 +46,10 @@ def test_a_training_run_gets_its_speed_and_time_left(tmp_path: Path) -> None:
     n = s["recent_episodes"]
     assert 10 < n < 3000 and s["recent_return"] == pytest.approx(-(3000 + 3001 - n) / 2)
     assert s["algo"] == "matd3" and s["seed"] == 3
+    # a checkpoint written seconds ago is not a base for the speed: the one before it is
+    _checkpoint(run, "latest.pt", 2990, t - 2)
+    _checkpoint(run, "ep0002000.pt", 2000, t - 120)
+    assert run_status(run, now=t + 5)["episodes_per_min"] == pytest.approx(500.0)
 
 
 def test_stopped_and_done_runs(tmp_path: Path) -> None:

@@ -7,9 +7,9 @@ folders (``runs/``). For each run it reads only what is cheap to read while the 
 * the episodes configured, from ``config.yaml``;
 * the state: ``done`` (``checkpoints/final.pt``), ``training`` (``metrics.csv`` written in the
   last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it);
-* the speed, in episodes per minute between the newest checkpoint and the newest log row (the
-  checkpoint's own counters, read memory-mapped, so a checkpoint holding the replay buffer
-  costs nothing to look at), and the time left at that speed.
+* the speed, in episodes per minute between the newest checkpoint at least a minute older than
+  the newest log row and that row (the checkpoint's own counters, read memory-mapped, so a
+  checkpoint holding the replay buffer costs nothing to look at), and the time left at it.
 """
 
 from __future__ import annotations
@@ -68,17 +68,21 @@ def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
     return rows
 
 
-def _checkpoint_point(run: Path) -> tuple[float, float] | None:
-    """(mtime, episodes) of the run's newest checkpoint, or None."""
-    cks = [p for p in (run / "checkpoints").glob("*.pt") if p.is_file()] if (run / "checkpoints").is_dir() else []
-    if not cks:
-        return None
-    newest = max(cks, key=lambda p: p.stat().st_mtime)
-    try:
-        ck = torch.load(newest, map_location="cpu", weights_only=True, mmap=True)
-        return newest.stat().st_mtime, float(ck["counters"]["episodes"])
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
-        return None  # being written, or not a flockrl checkpoint: no speed, and no error
+def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[float, float] | None:
+    """(mtime, episodes) of the newest checkpoint written at least ``span_s`` seconds before
+    ``until`` (else the oldest one), so the speed is not taken over a few seconds; None when
+    there is none that reads."""
+    folder = run / "checkpoints"
+    cks = sorted((p for p in folder.glob("*.pt") if p.is_file()), key=lambda p: -p.stat().st_mtime) \
+        if folder.is_dir() else []
+    old_enough = [p for p in cks if until - p.stat().st_mtime >= span_s]
+    for path in old_enough[:1] or cks[-1:]:
+        try:
+            ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+            return path.stat().st_mtime, float(ck["counters"]["episodes"])
+        except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
+            return None  # being written, or not a flockrl checkpoint: no speed, and no error
+    return None
 
 
 def run_status(run: Path | str, now: float | None = None, active_s: float = ACTIVE_S) -> dict[str, Any]:
@@ -104,8 +108,8 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
     else:
         state = "stopped"
     rate = left = None
-    point = _checkpoint_point(run) if state == "training" else None
-    if point is not None and metrics.is_file():
+    point = _checkpoint_point(run, metrics.stat().st_mtime) if state == "training" else None
+    if point is not None:
         dt = metrics.stat().st_mtime - point[0]
         if dt > 1.0 and episodes > point[1]:
             rate = (episodes - point[1]) / dt * 60.0
