@@ -171,7 +171,7 @@ def test_seed_table_hand_computed() -> None:
     evals = [{"return": {"mean": v}, "success_rate": {"mean": v / 10}} for v in (1.0, 2.0, 4.0)]
     table = seed_table({"A": evals, "B": evals[:1]}, ["return", "success_rate"]).splitlines()
     # mean 7/3, sd sqrt(7/3), t_{0.975, 2} = 4.303: 2.333 +- 3.795; fractions cut at 0
-    assert table[0] == "| metric | A (3 seeds) | B (1 seeds) |"
+    assert table[0] == "| metric | A (3 seeds) | B (1 seed) |"
     assert table[2] == "| return | 2.33 [-1.46, 6.13] | 1 |"
     assert table[3] == "| success_rate | 0.233 [0, 0.613] | 0.1 |"
 

@@ -78,7 +78,11 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> 
     one seed gets no interval.
     """
     names = list(groups)
-    lines = ["| metric | " + " | ".join(f"{n} ({len(groups[n])} seeds)" for n in names) + " |",
+    def head(n: str) -> str:
+        k = len(groups[n])
+        return f"{n} ({k} seed{'s' if k != 1 else ''})"
+
+    lines = ["| metric | " + " | ".join(head(n) for n in names) + " |",
              "|---|" + "---|" * len(names)]
     for k in keys:
         cells = []
