@@ -73,13 +73,14 @@ def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[fl
     ``until`` (else the oldest one), so the speed is not taken over a few seconds; None when
     there is none that reads."""
     folder = run / "checkpoints"
-    cks = sorted((p for p in folder.glob("*.pt") if p.is_file()), key=lambda p: -p.stat().st_mtime) \
+    # (mtime, path), newest first: each file is stat'ed once
+    cks = sorted(((p.stat().st_mtime, p) for p in folder.glob("*.pt") if p.is_file()), reverse=True) \
         if folder.is_dir() else []
-    old_enough = [p for p in cks if until - p.stat().st_mtime >= span_s]
-    for path in old_enough[:1] or cks[-1:]:
+    old_enough = [c for c in cks if until - c[0] >= span_s]
+    for mtime, path in old_enough[:1] or cks[-1:]:
         try:
             ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            return path.stat().st_mtime, float(ck["counters"]["episodes"])
+            return mtime, float(ck["counters"]["episodes"])
         except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
             return None  # being written, or not a flockrl checkpoint: no speed, and no error
     return None
@@ -98,19 +99,20 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
     cfg = yaml.safe_load((run / "config.yaml").read_text()) or {}
     train = cfg.get("train", {}) if isinstance(cfg, dict) else {}
     metrics = run / "metrics.csv"
-    tail = _tail_rows(metrics) if metrics.is_file() else []
+    logged_at = metrics.stat().st_mtime if metrics.is_file() else None
+    tail = _tail_rows(metrics) if logged_at is not None else []
     episodes = int(float(tail[-1]["episode"])) if tail else 0
     configured = train.get("episodes")
     if (run / "checkpoints" / "final.pt").is_file():
         state = "done"
-    elif metrics.is_file() and now - metrics.stat().st_mtime <= active_s:
+    elif logged_at is not None and now - logged_at <= active_s:
         state = "training"
     else:
         state = "stopped"
     rate = left = None
-    point = _checkpoint_point(run, metrics.stat().st_mtime) if state == "training" else None
-    if point is not None:
-        dt = metrics.stat().st_mtime - point[0]
+    point = _checkpoint_point(run, logged_at) if state == "training" and logged_at is not None else None
+    if point is not None and logged_at is not None:
+        dt = logged_at - point[0]
         if dt > 1.0 and episodes > point[1]:
             rate = (episodes - point[1]) / dt * 60.0
             if isinstance(configured, (int, float)):
