@@ -248,3 +248,33 @@ def test_synthetic_batch_is_laid_out_like_a_replay_sample() -> None:
     for f in ("obs", "actions", "rewards", "next_obs", "terminated", "weights", "indices"):
         assert torch.equal(getattr(s, f), getattr(plain, f)), f
     assert not hasattr(plain, "joint")
+
+
+def test_compile_critic_times_the_eager_critic_step(capsys: pytest.CaptureFixture) -> None:
+    mod = _load("compile_critic")
+    res = mod.main(["--modes", "eager", "--batch", "16", "--in-dim", "12", "--units", "8",
+                    "--steps", "2", "--repeats", "1", "--warmup", "0", "--json"])
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == res
+    assert res["eager"]["ms_median"] > 0 and res["shapes"]["batch"] == 16
+
+
+def test_compile_critic_loss_is_the_twin_critics_weighted_error() -> None:
+    """The benchmarked function against a per-agent, per-critic loop."""
+    mod = _load("compile_critic")
+    import torch
+
+    g = torch.Generator().manual_seed(1)
+    n, b, d, h = 3, 7, 5, 4
+    x, y, w = torch.randn(n, b, d, generator=g), torch.randn(2, n, b, generator=g), torch.rand(n, b, generator=g)
+    w1, b1 = torch.randn(n, d, 2 * h, generator=g), torch.randn(n, 1, 2 * h, generator=g)
+    w2, b2 = torch.randn(2 * n, h, h, generator=g), torch.randn(2 * n, 1, h, generator=g)
+    w3, b3 = torch.randn(2 * n, h, 1, generator=g), torch.randn(2 * n, 1, 1, generator=g)
+    want = torch.zeros(())
+    for i in range(n):
+        for k in range(2):
+            h1 = torch.relu(x[i] @ w1[i, :, k * h:(k + 1) * h] + b1[i, 0, k * h:(k + 1) * h])
+            h2 = torch.relu(h1 @ w2[k * n + i] + b2[k * n + i, 0])
+            q = (h2 @ w3[k * n + i] + b3[k * n + i, 0]).squeeze(-1)
+            want = want + (w[i] * (q - y[k, i]) ** 2).mean()
+    got = mod.critic_loss(x, y, w, w1, b1, w2, b2, w3, b3)
+    assert torch.allclose(got, want, rtol=1e-5, atol=1e-5)
