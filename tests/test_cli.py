@@ -66,3 +66,15 @@ def test_render_and_demo_write_gifs(tmp_path: Path) -> None:
     assert iio.imread(gif, index=None).shape[0] == 51
     assert main(["demo", "--out", str(tmp_path / "demo"), "--obstacles", "4"]) == 0
     assert (tmp_path / "demo" / "demo.gif").stat().st_size > 1000
+
+
+def test_a_replay_buffer_that_does_not_fit_is_a_clear_error(
+        tmp_path: Path, capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    from flockrl.buffers import memory
+
+    monkeypatch.setattr(memory, "available_bytes", lambda device: 1 << 20)  # 1 MiB free
+    out = tmp_path / "big"
+    assert main(["train", *TINY, "--buffer-size", "100000", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert "100,000 joint transitions of 3 agents" in err and "--buffer-size" in err
+    assert not out.exists()  # no run folder left behind

@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         ns.policy = "baseline"
     try:
         return int(ns.func(ns))
-    except (ValueError, FileNotFoundError) as exc:
+    except (ValueError, FileNotFoundError, MemoryError) as exc:
         print(f"flockrl {ns.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as exc:

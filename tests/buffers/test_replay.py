@@ -303,3 +303,30 @@ def test_add_ring_matches_naive_model(device, capacity):
         assert torch.equal(
             tree.tree[:, parents], tree.tree[:, 2 * parents] + tree.tree[:, 2 * parents + 1]
         )
+
+
+@pytest.mark.parametrize("prioritized", [True, False])
+@pytest.mark.parametrize("capacity", [1, 100, 1024, 1025])
+def test_storage_bytes_is_what_the_buffer_allocates(prioritized: bool, capacity: int) -> None:
+    buf = ReplayBuffer(capacity, 3, 7, 2, prioritized=prioritized)
+    tensors = [buf._joint, buf._next_joint, buf.rewards, buf.terminated]
+    if prioritized:
+        tensors.append(buf.tree.tree)
+    allocated = sum(t.numel() * t.element_size() for t in tensors)
+    assert ReplayBuffer.storage_bytes(capacity, 3, 7, 2, prioritized) == allocated
+
+
+def test_a_buffer_too_large_for_memory_is_refused_before_allocating(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    from flockrl.buffers import memory
+
+    need = ReplayBuffer.storage_bytes(1_000_000, 33, 90, 2)  # 33 agents observing 10 obstacles
+    assert need > 23 << 30  # 23.4 GiB: more than a 24 GiB machine has free
+    monkeypatch.setattr(memory, "available_bytes", lambda device: need - 1)
+
+    def no_alloc(*args, **kwargs):
+        raise AssertionError("allocated before the check")
+
+    monkeypatch.setattr(memory, "zeros", no_alloc)
+    with pytest.raises(MemoryError, match=r"1,000,000 joint transitions of 33 agents .*--buffer-size"):
+        ReplayBuffer(1_000_000, 33, 90, 2)

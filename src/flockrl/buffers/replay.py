@@ -123,6 +123,12 @@ class ReplayBuffer:
         if not (math.isfinite(eps) and eps > 0):
             raise ValueError(f"eps must be finite and > 0, got {eps!r}")
 
+        memory.check_fits(
+            self.storage_bytes(capacity, n_agents, obs_dim, act_dim, prioritized), device,
+            f"a replay buffer of {int(capacity):,} joint transitions of {int(n_agents)} agents "
+            f"(obs_dim {int(obs_dim)}, act_dim {int(act_dim)})",
+            "lower its capacity (flockrl train --buffer-size)",
+        )
         self.capacity = int(capacity)
         self.n_agents = int(n_agents)
         self.obs_dim = int(obs_dim)
@@ -163,6 +169,17 @@ class ReplayBuffer:
             SumTree(n, self.capacity, self.device) if self.prioritized else None
         )
         self._agent_ids = torch.arange(n, device=self.device).unsqueeze(1)  # (N, 1)
+
+    @staticmethod
+    def storage_bytes(capacity: int, n_agents: int, obs_dim: int, act_dim: int,
+                      prioritized: bool = True) -> int:
+        """Bytes the buffer's preallocated storage takes: the two joint tables, rewards and
+        terminal flags (float32), and with ``prioritized`` the sum-trees (float64, ``N``
+        trees of ``2P`` nodes, ``P`` the next power of two >= ``capacity``)."""
+        c, n = int(capacity), int(n_agents)
+        table = 2 * c * n * (int(obs_dim) + int(act_dim)) + 2 * c * n
+        tree = n * 2 * (1 << (c - 1).bit_length()) if prioritized else 0
+        return 4 * table + 8 * tree
 
     def __len__(self) -> int:
         return self.size
