@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from flockrl.algos import algo_label
 from flockrl.envs.flocking import PARTS
 from flockrl.runlog import atomic_write_bytes, read_csv
 
@@ -294,7 +295,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     labels: dict[str, str] = {}
     for algo, keys in by_algo.items():
         if len(keys) == 1:
-            labels[keys[0]] = algo.upper()
+            labels[keys[0]] = algo_label(algo)
             continue
         flats = {k: _flatten(groups[k][0][1]) for k in keys}
         fields = sorted({f for fl in flats.values() for f in fl} - IGNORED_FIELDS)
@@ -316,7 +317,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
             shown = [f for f in differing
                      if common.get(f) != json.dumps(flats[k].get(f), default=str)]
             desc = ", ".join(_field_label(names[f], flats[k].get(f)) for f in shown)
-            labels[k] = f"{algo.upper()} ({desc})" if desc else algo.upper()
+            labels[k] = f"{algo_label(algo)} ({desc})" if desc else algo_label(algo)
 
     def seed_of(item: tuple[Path, dict[str, Any]]) -> tuple[Any, str]:
         s = item[1]["train"].get("seed", 0)
@@ -860,7 +861,7 @@ def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], o
     unique = {t: chain_algos.count(algo_of[t]) == 1 for t in roots}
     chain_color = {t: ALGO_COLORS.get(algo_of[t], colors[t]) if unique[t] else colors[t]
                    for t in roots}
-    chain_name = {t: (algo_of[t].upper() if unique[t] else t)
+    chain_name = {t: (algo_label(algo_of[t]) if unique[t] else t)
                   + (f" (mean of {nseeds} seeds)" if nseeds > 1 else "") for t in roots}
     scale = 1000.0 if max(x0_of.values()) >= 5000 else 1.0
 

@@ -165,7 +165,7 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
         train, env = {**base_train, "algo": algo}, dict(base_env)
         point = [*variant.items(), *zip(keys, values, strict=True)]
         names = _apply(point, train, env)
-        parts = [algo, *(f"{name}={_slug(v)}" for name, (_, v) in zip(names, point, strict=True))]
+        parts = [_slug(algo), *(f"{name}={_slug(v)}" for name, (_, v) in zip(names, point, strict=True))]
         for seed in seeds:
             before = None
             for index, (stage, overrides) in enumerate(stages):

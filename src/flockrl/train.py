@@ -18,7 +18,7 @@ from typing import Any, Literal, Self
 import torch
 import yaml
 
-from flockrl.algos import MATD3, learner_config, make_learner
+from flockrl.algos import MATD3, learner_class, learner_config, make_learner
 from flockrl.algos.matd3 import PRECISIONS
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
@@ -180,7 +180,10 @@ def validate_train_config(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(f"TrainConfig.{name}: {rule} (got {getattr(c, name)!r})")
 
-    need(c.algo in ("matd3", "maddpg"), "algo", "must be 'matd3' or 'maddpg'")
+    try:
+        learner_class(c.algo)
+    except ValueError as e:
+        raise ValueError(f"TrainConfig.{e}") from None
     for name in ("episodes", "num_envs", "batch_size", "buffer_size", "train_every",
                  "checkpoint_every", "log_updates_every", "bias_worlds"):
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
@@ -539,7 +542,8 @@ class Trainer:
 def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
                  device: str | torch.device = "cpu", tail: int = 100,
                  env_class: type[FlockingEnv] = FlockingEnv) -> dict[str, list[float]]:
-    """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and the min over critics) at the
+    """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and, as 'q_min', the value the TD target
+    bootstraps from: the min over critics, ``learner.target_value``) at the
     states the deterministic policy visits in an episode, against the discounted return
     actually obtained from those states. The episode is run ``tail`` steps longer so the
     Monte Carlo return of every visited state is complete up to gamma**tail.
@@ -557,7 +561,7 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
         if t < t_eval:
             q = learner.q_values(obs, act)  # (K, N, E)
             qs.append(q[0])
-            qmins.append(q.amin(0))
+            qmins.append(learner.target_value(q))  # what the TD target bootstraps from
         obs, r, _, _, _ = env.step(act)
         rewards.append(r)
     r = torch.stack(rewards)  # (T, E, N)

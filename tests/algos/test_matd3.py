@@ -67,8 +67,9 @@ def hand_critic(learner, net, i, k, x, a):
     return mlp(net, s, net_in(learner, i, z), None)[:, 0]
 
 
-def hand_update(learner, batch, noise=None):
-    """Critic loss, targets, td_abs and Q_i^1 of agent by agent (nets before the update)."""
+def hand_update(learner, batch, noise=None, combine=lambda q: q.min(0).values):
+    """Critic loss, targets, td_abs and Q_i^1 of agent by agent (nets before the update);
+    ``combine`` turns the target critics' ``(K, B)`` values into the bootstrapped ``(B,)``."""
     cfg, n = learner.config, learner.n_agents
     out = {k: [] for k in ("critic_loss", "target_mean", "q_mean", "td_abs")}
     for i in range(n):
@@ -84,15 +85,13 @@ def hand_update(learner, batch, noise=None):
             a_next = (a_next + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(
                 -1, 1
             )
-        q_next = (
+        q_next = combine(
             torch.stack(
                 [
                     hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
                     for k in range(cfg.n_critics)
                 ]
             )
-            .min(0)
-            .values
         )
         y = batch.rewards[i] + cfg.gamma * (1 - batch.terminated[i]) * q_next
         qs = [
@@ -157,6 +156,38 @@ def test_update_matches_hand_computation(algo, share, reg):
         [hand_actor_loss(learner, before.actor, learner.critic, batch, i) for i in range(N)]
     )
     torch.testing.assert_close(out["actor_loss"], exp_actor)
+
+
+class MeanTwin(MATD3):
+    """Bootstraps from the mean of its critics instead of their minimum."""
+
+    def target_value(self, next_q):
+        return next_q.mean(0)
+
+
+class ThreeCriticMADDPG(MADDPG):
+    """MADDPG's defaults, with the max over three critics (an overestimating learner)."""
+
+    def target_value(self, next_q):
+        return next_q.amax(0)
+
+
+@pytest.mark.parametrize("cls, combine", [
+    (MeanTwin, lambda q: q.mean(0)),
+    (ThreeCriticMADDPG, lambda q: q.max(0).values),
+])
+def test_a_subclass_target_value_changes_the_td_target_and_nothing_else(cls, combine):
+    torch.manual_seed(0)
+    learner = cls(N, O, A, cls.default_config(target_noise=0.0, policy_delay=1, n_critics=3))
+    assert learner.config.n_critics == 3
+    batch = make_batch()
+    before = view_of(learner, snapshot(learner))
+    expected = hand_update(before, batch, combine=combine)
+    plain = hand_update(before, batch)  # the min over critics
+    assert not torch.allclose(expected["target_mean"], plain["target_mean"])
+    out = learner.update(batch)
+    for key, value in expected.items():
+        torch.testing.assert_close(out[key], value, msg=key)
 
 
 def test_update_with_target_smoothing_matches_hand_computation():

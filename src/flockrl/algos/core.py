@@ -10,7 +10,7 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["polyak_update", "smoothed_actions", "td_target", "weighted_mse"]
+__all__ = ["bootstrap_target", "polyak_update", "smoothed_actions", "td_target", "weighted_mse"]
 
 
 @torch.no_grad()
@@ -45,8 +45,23 @@ def td_target(
         ``(N, B)`` targets (no gradient flows to ``next_q`` only if the caller built it
         under ``no_grad``; this function does not detach).
     """
-    min_q = next_q.amin(dim=0)
-    return rewards + gamma * (1.0 - terminated) * min_q
+    return bootstrap_target(rewards, terminated, next_q.amin(dim=0), gamma)
+
+
+def bootstrap_target(
+    rewards: torch.Tensor, terminated: torch.Tensor, next_value: torch.Tensor, gamma: float
+) -> torch.Tensor:
+    """One-step TD target from a bootstrapped value: ``y = r + gamma * (1 - d) * V'``.
+
+    Args:
+        rewards, terminated: ``(N, B)``, as in :func:`td_target`.
+        next_value: ``(N, B)`` the value at the next state (e.g. the min over target critics).
+        gamma: discount factor.
+
+    Returns:
+        ``(N, B)`` targets.
+    """
+    return rewards + gamma * (1.0 - terminated) * next_value
 
 
 def smoothed_actions(

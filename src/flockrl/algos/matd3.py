@@ -39,7 +39,7 @@ from typing import Any, ClassVar, Protocol
 
 import torch
 
-from flockrl.algos.core import polyak_update, smoothed_actions, td_target, weighted_mse
+from flockrl.algos.core import bootstrap_target, polyak_update, smoothed_actions, weighted_mse
 from flockrl.nets import (
     StackedMLP,
     bf16_matmuls,
@@ -206,7 +206,8 @@ class MATD3:
             RNG at construction, so ``torch.manual_seed`` makes a run reproducible).
     """
 
-    default_config: ClassVar[Callable[[], MATD3Config]] = MATD3Config
+    default_config: ClassVar[Callable[..., MATD3Config]] = MATD3Config
+    """The config a learner of this class starts from; called with field overrides."""
 
     def __init__(
         self,
@@ -413,7 +414,18 @@ class MATD3:
             joint[..., n * self.obs_dim:].view(n, b, n, self.act_dim).copy_(next_actions)
         z_next = self._critic_input(batch.next_obs, next_actions, joint)
         next_q = self._critic_values(self.critic_target, z_next)
-        return td_target(batch.rewards, batch.terminated, next_q, self.config.gamma)
+        return bootstrap_target(batch.rewards, batch.terminated, self.target_value(next_q),
+                                self.config.gamma)
+
+    def target_value(self, next_q: torch.Tensor) -> torch.Tensor:
+        """The value the TD target bootstraps from, given every target critic's estimate.
+
+        ``next_q (K, N, B)`` -> ``(N, B)``. MATD3 takes the minimum over its ``K`` critics
+        (clipped double Q); with ``K = 1`` (MADDPG) that is the one critic's value. This is the
+        hook for learners that combine their critics otherwise (a subclass named by
+        ``TrainConfig.algo = 'module:Class'``); the bias measurement reports the same value.
+        """
+        return next_q.amin(dim=0)
 
     def _actor_loss(self, batch: BatchLike, z: torch.Tensor | None = None) -> torch.Tensor:
         """``-mean_b Q_i^1(x, a_1 .. mu_i(o_i) .. a_N) + action_reg * mean(pre_i^2)`` per

@@ -19,22 +19,23 @@ from flockrl.envs.flocking import FlockingEnv
 __all__ = ["flocking_class", "import_attr"]
 
 
-def import_attr(spec: str) -> Any:
+def import_attr(spec: str, what: str = "env") -> Any:
     """``'module:attr'`` -> the object; ``attr`` may also name a submodule of ``module``.
-    Raises ValueError naming the part that is missing."""
+    Raises ValueError naming ``what`` (the config field) and the part that is missing."""
     if ":" not in spec:
-        raise ValueError(f"env must be 'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4), got {spec!r}")
+        hint = "'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4)" if what == "env" else "'module:attr'"
+        raise ValueError(f"{what} must be {hint}, got {spec!r}")
     mod_name, attr = spec.split(":", 1)
     try:
         mod = importlib.import_module(mod_name)
     except ImportError as exc:
-        raise ValueError(f"env {spec!r}: cannot import {mod_name!r} ({exc})") from exc
+        raise ValueError(f"{what} {spec!r}: cannot import {mod_name!r} ({exc})") from exc
     obj = getattr(mod, attr, None)
     if obj is None:
         try:
             obj = importlib.import_module(f"{mod_name}.{attr}")
         except ImportError as exc:
-            raise ValueError(f"env {spec!r}: {mod_name!r} has no {attr!r}") from exc
+            raise ValueError(f"{what} {spec!r}: {mod_name!r} has no {attr!r}") from exc
     return obj
 
 
