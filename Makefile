@@ -25,7 +25,7 @@ test: $(STAMP)
 # static checks (not part of `make test`)
 lint: $(STAMP)
 	$(BIN)/pip install -q -e '.[lint]' 'torch==2.13.0'
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/ruff check src tests benchmarks examples
 	$(BIN)/mypy src
 
 bench: $(STAMP)

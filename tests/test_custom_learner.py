@@ -119,3 +119,13 @@ def test_the_command_line_trains_exports_and_refuses_by_name(
     err = capsys.readouterr().err
     assert "TrainConfig.algo" in err and "is not a subclass of flockrl.algos.MATD3" in err
     assert not (tmp_path / "x").exists()
+
+
+def test_the_shipped_example_learner_is_a_valid_algo(monkeypatch: pytest.MonkeyPatch) -> None:
+    examples = Path(__file__).resolve().parents[1] / "examples"
+    monkeypatch.syspath_prepend(str(examples))
+    cls = learner_class("mean_twin:MeanTwin")
+    learner = cls(2, 3, 2)
+    next_q = torch.tensor([[[1.0, 4.0]], [[3.0, 0.0]]]).expand(2, 2, 2)  # (K=2, N=2, B=2)
+    assert torch.equal(learner.target_value(next_q), torch.tensor([[2.0, 2.0], [2.0, 2.0]]))
+    assert learner.config == learner_config("matd3")  # MATD3's defaults
