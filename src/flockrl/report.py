@@ -681,7 +681,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     algos = {r.label: r.algo for r in runs}
     nseeds = max((sum(r.label == lab and r.bias is not None for r in runs) for lab in labels), default=0)
     cap = ("Overestimation, measured: the critic's estimate Q_i(x, mu(x)) (solid; MATD3's min over its "
-           "two critics dashed) against the discounted Monte Carlo return actually obtained from the "
+           "two critics, or a custom learner's bootstrapped value, dashed) against the discounted Monte Carlo return actually obtained from the "
            "same states by the deterministic policy (dotted), both averaged over agents and visited "
            "states; lower panel: bias = Q - MC return (above zero = overestimation; MATD3's "
            f"min-critic bias dashed). {_band_text(nseeds)}")
@@ -698,8 +698,11 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
         c = colors[lab]
         drew |= _draw_band(ax, x, q, c, f"{lab}: Q", marker="o")
         twin = algos[lab] == "matd3" or (qmin and not np.allclose(_stack(qmin), _stack(q), equal_nan=True))
+        # q_min logs what the TD target bootstraps from: the min over critics, or a custom
+        # learner's own target_value
+        tq = "bootstrapped Q" if ":" in algos[lab] else "min-critic Q"
         if twin and qmin:
-            _draw_band(ax, x, qmin, c, f"{lab}: min-critic Q", linestyle="--")
+            _draw_band(ax, x, qmin, c, f"{lab}: {tq}", linestyle="--")
         _draw_band(ax, x, mc, c, f"{lab}: MC return", linestyle=":", marker="s")
         qs, ms = _stack(q), _stack(mc)
         t = min(qs.shape[1], ms.shape[1])
@@ -708,7 +711,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
         if twin and qmin:
             qm = _stack(qmin)
             t2 = min(t, qm.shape[1])
-            _draw_band(bx, x, [b for b in qm[:, :t2] - ms[:, :t2]], c, f"{lab}: min-critic Q - MC",
+            _draw_band(bx, x, [b for b in qm[:, :t2] - ms[:, :t2]], c, f"{lab}: {tq} - MC",
                        linestyle="--")
         # headline: mean bias over the last quarter of the measurements
         per_seed = np.stack(bias)  # (seeds, measurements)
