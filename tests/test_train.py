@@ -176,6 +176,23 @@ def test_a_kept_checkpoint_survives_the_next_save(tmp_path: Path, monkeypatch: p
     assert kept.read_bytes() == b"episode 4" and latest.read_bytes() == b"episode 8"
 
 
+def test_a_checkpoint_that_fails_to_save_leaves_the_last_one(tmp_path: Path) -> None:
+    from flockrl.runlog import load_checkpoint, save_checkpoint
+
+    path = tmp_path / "checkpoints" / "latest.pt"
+    save_checkpoint(path, {"episodes": 4, "w": torch.ones(3)})
+
+    class Unsaveable:  # torch.save fails on it half-way through the payload
+        def __reduce__(self):
+            raise RuntimeError("cannot save this")
+
+    with pytest.raises(RuntimeError, match="cannot save this"):
+        save_checkpoint(path, {"episodes": 8, "w": torch.zeros(3), "x": Unsaveable()})
+    ck = load_checkpoint(path)
+    assert ck["episodes"] == 4 and torch.equal(ck["w"], torch.ones(3))
+    assert [p.name for p in path.parent.iterdir()] == ["latest.pt"]  # no temporary file left
+
+
 def test_compile_env_is_for_the_flocking_world_only() -> None:
     from flockrl.config import FlockingConfig
     from flockrl.train import make_env, validate_train_config

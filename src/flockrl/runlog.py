@@ -13,19 +13,24 @@ import io
 import os
 import pickle
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and a rename (never half a file)."""
+@contextmanager
+def atomic_open(path: Path) -> Iterator[BinaryIO]:
+    """A binary file to write that appears at ``path`` only when the block ends without an
+    error: a temporary file beside it, synced and renamed (never half a file at ``path``; on an
+    error, or a kill, the old file stays and the temporary one is removed or left hidden)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
-            f.write(data)
+            yield f
             f.flush()
             os.fsync(f.fileno())
         umask = os.umask(0)
@@ -37,11 +42,18 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename (never half a file)."""
+    with atomic_open(path) as f:
+        f.write(data)
+
+
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
-    """``torch.save`` atomically; the payload must hold only tensors and plain containers."""
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    atomic_write_bytes(path, buf.getvalue())
+    """``torch.save`` atomically; the payload must hold only tensors and plain containers.
+    Streamed to the temporary file, so a checkpoint holding the replay buffer does not need a
+    second copy of it in memory."""
+    with atomic_open(path) as f:
+        torch.save(payload, f)
 
 
 def keep_copy(src: Path, dst: Path) -> None:
