@@ -37,7 +37,8 @@ class TrainConfig:
     """One training run. Every field can be set on the command line as ``--field-name``."""
 
     algo: str = "matd3"
-    """'matd3' or 'maddpg'."""
+    """'matd3', 'maddpg', or 'module:Class' for a subclass of flockrl.algos.MATD3 (e.g. one that
+    bootstraps from another combination of its critics, MATD3.target_value)."""
     env: str = "flocking"
     """'flocking' (the batched world), 'module:Class' for a subclass of FlockingEnv (e.g. another
     reward), or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v4'."""
