@@ -36,12 +36,10 @@ def learner_class(algo: Algo | str) -> type[MATD3]:
         raise ValueError(f"algo must be a string, got {algo!r}")
     if algo.lower() in BUILTIN:
         return BUILTIN[algo.lower()]
-    if ":" not in algo:
-        raise ValueError(f"algo must be 'matd3', 'maddpg' or 'module:Class' (a subclass of "
-                         f"flockrl.algos.MATD3), got {algo!r}")
     from flockrl.envs.spec import import_attr
 
-    cls = import_attr(algo, what="algo")
+    cls = import_attr(algo, what="algo", forms="'matd3', 'maddpg' or 'module:Class' (a subclass "
+                      "of flockrl.algos.MATD3)")
     if not (isinstance(cls, type) and issubclass(cls, MATD3)):
         raise ValueError(f"algo {algo!r}: {cls!r} is not a subclass of flockrl.algos.MATD3")
     return cls

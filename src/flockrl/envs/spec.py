@@ -19,12 +19,13 @@ from flockrl.envs.flocking import FlockingEnv
 __all__ = ["flocking_class", "import_attr"]
 
 
-def import_attr(spec: str, what: str = "env") -> Any:
+def import_attr(spec: str, what: str = "env",
+                forms: str = "'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4)") -> Any:
     """``'module:attr'`` -> the object; ``attr`` may also name a submodule of ``module``.
-    Raises ValueError naming ``what`` (the config field) and the part that is missing."""
+    Raises ValueError naming ``what`` (the config field) and the part that is missing, or,
+    for a spec without a colon, the ``forms`` the field accepts."""
     if ":" not in spec:
-        hint = "'flocking' or 'module:attr' (e.g. mpe2:simple_spread_v4)" if what == "env" else "'module:attr'"
-        raise ValueError(f"{what} must be {hint}, got {spec!r}")
+        raise ValueError(f"{what} must be {forms}, got {spec!r}")
     mod_name, attr = spec.split(":", 1)
     try:
         mod = importlib.import_module(mod_name)
