@@ -66,7 +66,7 @@ def make_learner(
         ValueError: unknown ``algo`` or an invalid config value.
     """
     cls = learner_class(algo)
-    return cls(n_agents, obs_dim, act_dim, learner_config(algo, **overrides), device)
+    return cls(n_agents, obs_dim, act_dim, cls.default_config(**overrides), device)
 
 
 def learner_config(algo: Algo | str, **overrides: Any) -> MATD3Config:
