@@ -32,17 +32,9 @@ class Constant(FlockingEnv):
         return torch.full((4, *f.slot_dist.shape), 0.25)
 '''
 
-TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,
-        "train_every": 10, "tensorboard": False, "progress": False, "bias_every": 4,
-        "bias_worlds": 2, "num_units": 16, "checkpoint_every": 4}
-ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
-
-
 @pytest.fixture
-def module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
-    (tmp_path / "myflock.py").write_text(MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    return "myflock"
+def module(write_module) -> str:
+    return write_module("myflock", MODULE)
 
 
 def test_a_subclass_changes_the_reward_and_nothing_else(module: str) -> None:
@@ -67,17 +59,17 @@ def test_a_subclass_changes_the_reward_and_nothing_else(module: str) -> None:
             assert torch.equal(i1["events"][k], i2["events"][k])
 
 
-def test_the_pettingzoo_adapter_steps_a_subclass(module: str) -> None:
+def test_the_pettingzoo_adapter_steps_a_subclass(module: str, tiny_env: dict) -> None:
     from pettingzoo.test import parallel_api_test
 
     from flockrl.envs.pettingzoo import FlockingParallelEnv
 
     cls = flocking_class(f"{module}:Constant")
-    env = FlockingParallelEnv(FlockingConfig(**ENV), env_class=cls)
+    env = FlockingParallelEnv(FlockingConfig(**tiny_env), env_class=cls)
     env.reset(seed=0)
     _, rewards, *_ = env.step({a: np.zeros(2, np.float32) for a in env.agents})
     assert rewards == {a: pytest.approx(1.0) for a in env.possible_agents}
-    parallel_api_test(FlockingParallelEnv(FlockingConfig(**ENV), env_class=cls), num_cycles=20)
+    parallel_api_test(FlockingParallelEnv(FlockingConfig(**tiny_env), env_class=cls), num_cycles=20)
     with pytest.raises(TypeError, match="env_class must be FlockingEnv or a subclass"):
         FlockingParallelEnv(env_class=dict)  # type: ignore[arg-type]
 
@@ -91,12 +83,12 @@ def test_the_compiled_step_refuses_a_class_with_its_own_reward(module: str) -> N
         flocking_class("nosuchmodule:Env")
 
 
-def test_bias_is_measured_against_the_classes_own_reward(module: str) -> None:
+def test_bias_is_measured_against_the_classes_own_reward(module: str, tiny_env: dict) -> None:
     from flockrl.algos import make_learner
     from flockrl.train import measure_bias
 
     cls = flocking_class(f"{module}:Constant")
-    cfg = FlockingConfig(**ENV)
+    cfg = FlockingConfig(**tiny_env)
     learner = make_learner("matd3", 3, cfg.obs_dim, 2)
     row = measure_bias(learner, cfg, worlds=2, seed=0, tail=5, env_class=cls)
     # reward 1 every step: the return from step t sums gamma^k over the T + tail - t steps left
@@ -105,14 +97,15 @@ def test_bias_is_measured_against_the_classes_own_reward(module: str) -> None:
     assert row["mc_return"] == pytest.approx([expected] * 3, rel=1e-5)
 
 
-def test_train_evaluate_and_report_use_the_runs_class(module: str, tmp_path: Path) -> None:
+def test_train_evaluate_and_report_use_the_runs_class(module: str, tmp_path: Path, tiny_train: dict,
+                                                     tiny_env: dict) -> None:
     import csv
 
     from flockrl.evaluate import evaluate
     from flockrl.report import make_report
     from flockrl.train import load_run_config, resolve_config, train
 
-    cfg, env = resolve_config(None, {**TINY, "env": f"{module}:Constant"}, ENV)
+    cfg, env = resolve_config(None, {**tiny_train, "env": f"{module}:Constant"}, tiny_env)
     run = tmp_path / "run"
     train(cfg, env, run)
     assert load_run_config(run)[0].env == "myflock:Constant"

@@ -31,17 +31,9 @@ class Shifted(MADDPG):
 NOT_A_LEARNER = 3
 '''
 
-TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,
-        "train_every": 10, "tensorboard": False, "progress": False, "bias_every": 4,
-        "bias_worlds": 2, "num_units": 16, "checkpoint_every": 4}
-ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
-
-
 @pytest.fixture
-def module(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> str:
-    (tmp_path / "myalgos.py").write_text(MODULE)
-    monkeypatch.syspath_prepend(str(tmp_path))
-    return "myalgos"
+def module(write_module) -> str:
+    return write_module("myalgos", MODULE)
 
 
 def test_algo_names_a_builtin_or_a_subclass(module: str) -> None:
@@ -65,24 +57,25 @@ def test_algo_names_a_builtin_or_a_subclass(module: str) -> None:
             learner_class(spec)
 
 
-def test_the_bias_log_reports_the_value_the_subclass_bootstraps_from(module: str) -> None:
+def test_the_bias_log_reports_the_value_the_subclass_bootstraps_from(module: str, tiny_env: dict) -> None:
     from flockrl.config import FlockingConfig
     from flockrl.train import measure_bias
 
-    cfg = FlockingConfig(**ENV)
+    cfg = FlockingConfig(**tiny_env)
     learner = make_learner(f"{module}:Shifted", 3, cfg.obs_dim, 2)
     row = measure_bias(learner, cfg, worlds=2, seed=0, tail=3)
     assert row["q_min"] == pytest.approx([q + 100.0 for q in row["q"]], rel=1e-6)
 
 
-def test_train_resume_evaluate_report_and_sweep_use_the_subclass(module: str, tmp_path: Path) -> None:
+def test_train_resume_evaluate_report_and_sweep_use_the_subclass(module: str, tmp_path: Path,
+                                                                 tiny_train: dict, tiny_env: dict) -> None:
     from flockrl.evaluate import evaluate, load_learner
     from flockrl.report import make_report
     from flockrl.sweep import expand
     from flockrl.train import load_run_config, resolve_config, train
 
     spec = f"{module}:MeanTwin"
-    cfg, env = resolve_config(None, {**TINY, "algo": spec}, ENV)
+    cfg, env = resolve_config(None, {**tiny_train, "algo": spec}, tiny_env)
     run = tmp_path / "run"
     train(cfg, env, run)
     assert load_run_config(run)[0].algo == spec
@@ -94,7 +87,7 @@ def test_train_resume_evaluate_report_and_sweep_use_the_subclass(module: str, tm
     assert not torch.allclose(q, q_min)  # the mean of two critics, not critic 1's value
 
     # a longer run resumes from the checkpoint as the same class
-    cfg2, env2 = resolve_config(None, {**TINY, "algo": spec, "episodes": 12}, ENV)
+    cfg2, env2 = resolve_config(None, {**tiny_train, "algo": spec, "episodes": 12}, tiny_env)
     train(cfg2, env2, run, resume=True)
     assert type(load_learner(run)[0]).__name__ == "MeanTwin"
     assert evaluate(run, episodes=4, num_envs=2)["return"]["mean"] < 0
