@@ -114,8 +114,10 @@ def _render(ns: argparse.Namespace) -> int:
     if ns.policy == "learned":
         if ns.run_dir is None:
             raise ValueError("render --policy learned needs a RUN_DIR")
-        learner, env_cfg, _, _ = load_learner(ns.run_dir)
+        learner, env_cfg, _, _ = load_learner(ns.run_dir, ns.checkpoint)
     else:
+        if ns.checkpoint is not None:
+            raise ValueError("render --checkpoint applies to a learned policy")
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
@@ -218,7 +220,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--agents", type=int)
     e.add_argument("--obstacles", type=int)
     e.add_argument("--device", default="cpu")
-    e.add_argument("--checkpoint", help="evaluate this checkpoint of the run instead of its final one")
+    e.add_argument("--checkpoint", help="evaluate this checkpoint of the run instead of its final one: "
+                   "a file, or a name in its checkpoints/ folder (best, latest, ep0050000)")
     e.add_argument("--onnx", help="evaluate a model written by flockrl export (alone, in the env "
                    "its metadata names; written only where --out says)")
     e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json; with "
@@ -239,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--seed", type=int, default=10_000)
     g.add_argument("--agents", type=int)
     g.add_argument("--obstacles", type=int)
+    g.add_argument("--checkpoint", help="render this checkpoint of the run instead of its final one "
+                   "(a file, or a name in its checkpoints/ folder: best, latest, ep0050000)")
     g.set_defaults(func=_render)
 
     d = sub.add_parser("demo", help="scripted-controller roll-out: GIF + metrics")
@@ -266,7 +271,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "(B, N, A), as ONNX, verified in onnxruntime (needs the [export] extra).")
     x.add_argument("run_dir")
     x.add_argument("--out", help="the .onnx file (default RUN_DIR/policy.onnx)")
-    x.add_argument("--checkpoint", help="export this checkpoint of the run instead of its final one")
+    x.add_argument("--checkpoint", help="export this checkpoint of the run instead of its final one "
+                   "(a file, or a name in its checkpoints/ folder: best, latest, ep0050000)")
     x.set_defaults(func=_export)
 
     st = sub.add_parser("status", help="where runs stand: episodes, finished or not, speed, time left",

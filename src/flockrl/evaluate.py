@@ -20,7 +20,7 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
-from flockrl.runlog import atomic_write_bytes, load_checkpoint, run_checkpoint
+from flockrl.runlog import atomic_write_bytes, load_checkpoint, named_checkpoint, run_checkpoint
 from flockrl.train import TrainConfig, learner_overrides, load_run_config
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
@@ -108,10 +108,11 @@ def _load_learner(run_dir: Path, cfg: TrainConfig, env_cfg: FlockingConfig,
 
 def restore_learner(learner: MATD3, run_dir: Path | str, checkpoint: Path | str | None = None
                     ) -> tuple[Path, dict[str, int]]:
-    """Load ``checkpoint`` (default: the run folder's final, else latest) into ``learner``;
+    """Load ``checkpoint`` (default: the run folder's final, else latest; a bare name such as
+    ``best`` is ``checkpoints/best.pt``, :func:`flockrl.runlog.named_checkpoint`) into ``learner``;
     returns its path and training counters (episodes, env_steps, updates). ValueError naming
     the file when it does not fit the learner."""
-    path = run_checkpoint(run_dir) if checkpoint is None else Path(checkpoint)
+    path = run_checkpoint(run_dir) if checkpoint is None else named_checkpoint(run_dir, checkpoint)
     ck = load_checkpoint(path, map_location=learner.device)
     try:
         learner.load_state_dict(ck["learner"])

@@ -74,6 +74,15 @@ def run_checkpoint(run_dir: Path | str) -> Path:
     return final if final.is_file() else final.with_name("latest.pt")
 
 
+def named_checkpoint(run_dir: Path | str, checkpoint: Path | str) -> Path:
+    """The checkpoint a ``--checkpoint`` value names: a file path as given, or a bare name such
+    as ``best``, ``final``, ``latest`` or ``ep0050000`` for ``run_dir/checkpoints/<name>.pt``."""
+    path = Path(checkpoint)
+    if path.is_file() or len(path.parts) != 1 or path.suffix == ".pt":
+        return path
+    return Path(run_dir) / "checkpoints" / f"{path.name}.pt"
+
+
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling).
 

@@ -24,12 +24,13 @@ from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
-from flockrl.rollout import episode_metrics
+from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
 
 METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p in PARTS),
                   "collisions", "obstacle_hits", "lost_links", "agents_in_slot",
                   "final_slot_distance", "in_formation", "success"]
+assert len(METRIC_COLUMNS) == 2 + len(EPISODE_KEYS)  # the same per-episode metrics, in order
 
 
 @dataclass(frozen=True)
@@ -128,11 +129,31 @@ class TrainConfig:
     """Episodes between overestimation-bias measurements; 0 = 20 times per run."""
     bias_worlds: int = 32
     """Worlds (episodes) per bias measurement."""
+    val_every: int = 0
+    """Episodes between validations of the greedy policy; 0 = 20 times per run (and once more at
+    the end if the last one fell earlier). Each runs the same ``val_episodes`` episodes,
+    logs their means to val.csv (and TensorBoard ``val/``), and keeps the best policy so far
+    as ``checkpoints/best.pt`` (by ``best_metric``). Flocking envs only."""
+    val_episodes: int = 100
+    """Episodes per validation; 0 switches validation and best.pt off. Validating does not touch
+    the training's random streams: a run trains the same with it on or off."""
+    val_seed: int = 20_000
+    """Seed of the validation episodes. flockrl evaluate's default test episodes (seed 10000)
+    are other episodes, so a policy picked on these is measured without selection bias there."""
+    best_metric: Literal["success", "in_formation", "reward_total"] = "success"
+    """What checkpoints/best.pt maximises over the validations; ties go to the higher
+    reward_total, then to the earlier validation."""
     tensorboard: bool = True
     """Write TensorBoard logs to tb/."""
     progress: bool = True
     """Show a progress bar."""
 
+
+BEST_METRICS = ("success", "in_formation", "reward_total")
+"""The val.csv columns :attr:`TrainConfig.best_metric` may select on."""
+VAL_COLUMNS = [*METRIC_COLUMNS, "best"]
+"""val.csv: the training episodes and env steps at the validation, the means over the
+validation episodes of metrics.csv's per-episode columns, and 1 where it made a new best.pt."""
 
 PRESETS: dict[str, dict[str, Any]] = {
     # The paper's Tables I/II (every TrainConfig default), collected with 100 worlds: one
@@ -188,6 +209,9 @@ def validate_train_config(c: TrainConfig) -> None:
     for name in ("episodes", "num_envs", "batch_size", "buffer_size", "train_every",
                  "checkpoint_every", "log_updates_every", "bias_worlds"):
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
+    for name in ("val_every", "val_episodes", "bias_every"):
+        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 0, name, "must be an int >= 0")
+    need(c.best_metric in BEST_METRICS, "best_metric", f"must be one of {list(BEST_METRICS)}")
     need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
     need(c.noise_std >= 0, "noise_std", "must be >= 0")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
@@ -321,6 +345,11 @@ class Trainer:
         self.bias_every = cfg.bias_every or max(1, cfg.episodes // 20)
         self.episodes = self.env_steps = self.updates = self.pending = 0
         self.next_bias = self.bias_every
+        self.validating = self.is_flocking and cfg.val_episodes > 0
+        self.val_every = cfg.val_every or max(1, cfg.episodes // 20)
+        self.next_val, self.last_val = self.val_every, -1
+        self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
+        self._val_env: FlockingEnv | None = None
         self.obs = self.env.reset(seed=cfg.seed)
         if resume:
             self._restore()
@@ -338,6 +367,10 @@ class Trainer:
         bcols = ["episode", "env_steps"] + [f"{k}_{i}" for k in ("q", "q_min", "mc_return", "bias")
                                             for i in range(n)]
         self.bias_log = CsvLog(self.out / "bias.csv", bcols, key, lim)
+        self.logs = [self.metrics, self.update_log, self.bias_log]
+        if self.validating:
+            self.val_log = CsvLog(self.out / "val.csv", VAL_COLUMNS, key, lim)
+            self.logs.append(self.val_log)
         self.tb = None
         if self.cfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
@@ -350,20 +383,23 @@ class Trainer:
             "algo": self.cfg.algo,
             "learner": self.learner.state_dict(),
             "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
-                         "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias},
+                         "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias,
+                         "next_val": self.next_val, "last_val": self.last_val},
             "rng": {"torch": torch.get_rng_state(), "explore": self.explore_gen.get_state(),
                     "sample": self.sample_gen.get_state()},
             "obs": self.obs,
         }
         if self.is_flocking:
             payload["env"] = self.env.state_dict()
+        if self.best is not None:
+            payload["best"] = self.best
         if self.cfg.checkpoint_buffer:
             payload["buffer"] = self.buffer.state_dict()
         return payload
 
     def save(self, name: str = "latest") -> Path:
         """Flush the logs, then write ``checkpoints/<name>.pt`` atomically."""
-        for log in (self.metrics, self.update_log, self.bias_log):
+        for log in self.logs:
             log.flush()
         if self.tb is not None:
             self.tb.flush()
@@ -379,6 +415,14 @@ class Trainer:
         c = ck["counters"]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
         self.pending, self.next_bias = c["pending"], c["next_bias"]
+        # checkpoints written before validation existed: the next multiple of val_every
+        self.next_val = c.get("next_val", (self.episodes // self.val_every + 1) * self.val_every)
+        self.last_val = c.get("last_val", -1)
+        # best.pt is the best policy validated so far, in this timeline or in one cut off by a
+        # kill after it was written (its own record says what it scored), so it is the bar.
+        best_path = self.out / "checkpoints" / "best.pt"
+        if self.validating and best_path.is_file():
+            self.best = load_checkpoint(best_path).get("best")
         torch.set_rng_state(ck["rng"]["torch"])
         self.explore_gen.set_state(ck["rng"]["explore"])
         self.sample_gen.set_state(ck["rng"]["sample"])
@@ -500,9 +544,13 @@ class Trainer:
                     if self.episodes != before:
                         bar.update(self.episodes - before)
                         bar.set_postfix(reward=f"{self.last_reward:.1f}", updates=self.updates, refresh=False)
+                        # each at most once per step, and next at the following multiple
                         if self.is_flocking and self.episodes >= self.next_bias:
                             self.measure_bias()
-                            self.next_bias += self.bias_every
+                            self.next_bias = (self.episodes // self.bias_every + 1) * self.bias_every
+                        if self.validating and self.episodes >= self.next_val:
+                            self.validate()
+                            self.next_val = (self.episodes // self.val_every + 1) * self.val_every
                         if self.episodes >= next_ckpt:
                             latest = self.save("latest")
                             if cfg.keep_checkpoints:
@@ -515,14 +563,46 @@ class Trainer:
                         self.save("latest")
                         raise KeyboardInterrupt(f"stopped by signal {stop.signum} at episode "
                                                 f"{self.episodes}; resume with --resume {self.out}")
+            if self.validating and self.last_val != self.episodes:  # the final policy is a candidate
+                self.validate()
             self.save("latest")
             return self.save("final")
         finally:
             bar.close()
-            for log in (self.metrics, self.update_log, self.bias_log):
+            for log in self.logs:
                 log.close()
             if self.tb is not None:
                 self.tb.close()
+
+    # ------------------------------------------------------------------ validation
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Run the greedy policy on the validation episodes (always the same ones: ``val_seed``),
+        log their means to val.csv, and save ``checkpoints/best.pt`` when they beat the best so
+        far by ``(best_metric, reward_total)``. Returns the row as {column: value}.
+
+        The episodes run in a separate env with its own generator, and the policy acts without
+        noise, so the training's env, generators and global RNG are untouched.
+        """
+        cfg = self.cfg
+        if self._val_env is None:
+            self._val_env = type(self.env)(self.env_cfg.replace(terminate_on_success=False),
+                                           num_envs=min(cfg.val_episodes, 500), device=self.device)
+        ep = run_episodes(self._val_env, self.learner.act, cfg.val_episodes, seed=cfg.val_seed)
+        # metrics.csv's names for rollout's per-episode keys ('return' is 'reward_total')
+        means = dict(zip(METRIC_COLUMNS[2:], torch.stack([ep[k].float().mean() for k in EPISODE_KEYS])
+                         .tolist(), strict=True))
+        score = [means[cfg.best_metric], means["reward_total"]]
+        improved = self.best is None or score > list(self.best["score"])
+        self.last_val = self.episodes
+        self.val_log.write([[self.episodes, self.env_steps, *means.values(), int(improved)]])
+        if self.tb is not None:
+            for k, v in means.items():
+                self.tb.add_scalar(f"val/{k}", v, self.episodes)
+        if improved:
+            self.best = {"episode": self.episodes, "score": score}  # best.pt records itself
+            self.save("best")
+        return {"episode": self.episodes, "env_steps": self.env_steps, **means, "best": int(improved)}
 
     # ------------------------------------------------------------------ overestimation bias
     @torch.no_grad()
