@@ -150,3 +150,30 @@ def test_a_copy_of_a_run_resumes_from_a_checkpoint_without_validation_counters(
     (tmp_path / "a" / "val.csv").unlink()
     r = Trainer(cfg, env, tmp_path / "a", resume=True)
     assert r.next_val == 12 and r.best is None
+
+
+def test_report_draws_the_validation_curves(tmp_path: Path, tiny_train: dict, tiny_env: dict) -> None:
+    from flockrl.report import make_report
+
+    on = _run(tmp_path / "on", tiny_train, tiny_env)
+    off = _run(tmp_path / "off", tiny_train, tiny_env, val_episodes=0)
+    md = make_report([on], tmp_path / "rep", episodes=4, gifs=False).read_text()
+    assert (tmp_path / "rep" / "validation.png").stat().st_size > 1000
+    assert "## Validation during training" in md and "![validation](validation.png)" in md
+    # validating or not is bookkeeping, not another experiment: the two runs form one group
+    md = make_report([on, off], tmp_path / "rep2", episodes=4, gifs=False).read_text()
+    assert md.count("| MATD3 | matd3 | 0 |") == 2
+    md = make_report([off], tmp_path / "rep3", episodes=4, gifs=False).read_text()
+    assert "Validation during training" not in md and not (tmp_path / "rep3" / "validation.png").exists()
+
+
+def test_status_names_the_validation_kept_as_best(tmp_path: Path, tiny_train: dict,
+                                                  tiny_env: dict) -> None:
+    from flockrl.status import format_status, run_status
+
+    run = _run(tmp_path, tiny_train, tiny_env, best_metric="reward_total")
+    best = load_checkpoint(run / "checkpoints" / "best.pt")["best"]
+    row = run_status(run)
+    assert row["best_metric"] == "reward_total" and row["best_episode"] == best["episode"]
+    assert row["best_value"] == pytest.approx(best["score"][0])
+    assert f"reward_total {best['score'][0]:.3g} at {best['episode']}" in format_status([row])

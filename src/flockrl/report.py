@@ -34,7 +34,8 @@ from flockrl.runlog import atomic_write_bytes, read_csv
 IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
                   ("train", "tensorboard"), ("train", "log_updates_every"),
                   ("train", "checkpoint_every"), ("train", "keep_checkpoints"),
-                  ("train", "checkpoint_buffer")}
+                  ("train", "checkpoint_buffer"), ("train", "val_every"),
+                  ("train", "val_episodes"), ("train", "val_seed"), ("train", "best_metric")}
 ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
 PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
            "tab:cyan", "tab:gray"]
@@ -340,6 +341,7 @@ class Run:
     metrics: dict[str, np.ndarray] | None
     updates: dict[str, np.ndarray] | None
     bias: dict[str, np.ndarray] | None
+    val: dict[str, np.ndarray] | None = None
     eval: dict[str, Any] | None = None
     eval_note: str | None = None
 
@@ -390,7 +392,8 @@ def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
     for label, paths in groups.items():
         for p in paths:
             runs.append(Run(p, _load_config(p), label, _read_table(p / "metrics.csv"),
-                            _read_table(p / "updates.csv"), _read_table(p / "bias.csv")))
+                            _read_table(p / "updates.csv"), _read_table(p / "bias.csv"),
+                            _read_table(p / "val.csv")))
     return runs
 
 
@@ -650,14 +653,15 @@ def _training_figures(runs: list[Run], labels: list[str], colors: dict[str, str]
 
 
 def _aligned(rs: list[Run], table: Callable[[Run], dict[str, np.ndarray] | None], xcol: str,
-             prefix: str) -> tuple[np.ndarray, list[np.ndarray]]:
-    """x values common to all runs of a group and each run's agent-mean of ``prefix`` there."""
+             prefix: str, per_agent: bool = True) -> tuple[np.ndarray, list[np.ndarray]]:
+    """x values common to all runs of a group and each run's agent-mean of ``prefix`` there
+    (with ``per_agent=False``, the column ``prefix`` itself)."""
     rows: list[tuple[np.ndarray, np.ndarray]] = []
     for r in rs:
         t = table(r)
         if t is None or xcol not in t:
             continue
-        y = r.agent_mean(t, prefix)
+        y = r.agent_mean(t, prefix) if per_agent else t.get(prefix)
         if y is not None:
             rows.append((t[xcol], y))
     if not rows:
@@ -736,6 +740,55 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     bx.set_title("Bias = Q - MC return (> 0: overestimation)")
     bx.set_ylabel("bias (return units)")
     bx.set_xlabel("training episode at measurement")
+    _save(fig, out / file)
+    return FigureEntry(file, cap)
+
+
+VAL_PANELS = (
+    # (val.csv column, panel title, y label, clip)
+    ("success", "Success (in formation, no collision, no hit)", "fraction of episodes", (0.0, 1.0)),
+    ("in_formation", "In formation at the goal", "fraction of episodes", (0.0, 1.0)),
+    ("reward_total", "Return", "reward per episode\n(sum over steps, mean over agents)",
+     (-math.inf, math.inf)),
+)
+
+
+def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path
+                       ) -> FigureEntry | None:
+    """The val.csv curves; None (no section) when no run has one (runs made before validation,
+    or with ``val_episodes=0``)."""
+    if all(r.val is None for r in runs):
+        return None
+    file = "validation.png"
+    nseeds = max((sum(r.label == lab and r.val is not None for r in runs) for lab in labels), default=0)
+    cap = ("The greedy policy (no exploration noise) on the same validation episodes at every "
+           "validation (val.csv; seed val_seed, not the evaluation's), against the training "
+           "episodes so far; open circles: the validation each run kept as checkpoints/best.pt. "
+           + _band_text(nseeds))
+    fig, axes = _new_figure(len(VAL_PANELS), (7.5, 8.5))
+    drew = False
+    for lab in labels:
+        rs = [r for r in runs if r.label == lab and r.val is not None]
+        for ax, (col, _, _, clip) in zip(axes, VAL_PANELS, strict=True):
+            x, ys = _aligned(rs, lambda r: r.val, "episode", col, per_agent=False)
+            drew |= _draw_band(ax, x, ys, colors[lab], lab, marker="o", clip=clip)
+            for r in rs:  # the best.pt of each run
+                assert r.val is not None
+                if "best" in r.val and col in r.val and r.val["best"].any():
+                    i = int(np.flatnonzero(r.val["best"] > 0)[-1])
+                    ax.plot(r.val["episode"][i], r.val[col][i], marker="o", markersize=8,
+                            markerfacecolor="none", color=colors[lab], linestyle="none")
+    if not drew:
+        fig.clear()
+        return FigureEntry(file, cap, "skipped: no run has a val.csv with rows")
+    for ax, (_, title, ylabel, clip) in zip(axes, VAL_PANELS, strict=True):
+        if clip == (0.0, 1.0):
+            ax.set_ylim(-0.03, 1.03)
+        ax.set_title(title)
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+    _legend(axes[0])
+    axes[-1].set_xlabel("training episode at validation")
     _save(fig, out / file)
     return FigureEntry(file, cap)
 
@@ -1023,6 +1076,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     bias_summary: list[str] = []
     figures.append(_bias_figure(loaded, labels, colors, out, bias_summary))
     figures.append(_loss_figure(loaded, labels, colors, out))
+    if (val_fig := _validation_figure(loaded, labels, colors, out)) is not None:
+        figures.append(val_fig)
     baseline_of: dict[str, dict[str, Any]] = {}  # a group's env is its first run's
     for i, e in run_env.items():
         baseline_of.setdefault(loaded[i].label, refs[e]["baseline"])
@@ -1045,7 +1100,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         md.append("")
 
     md += ["## Training curves", "", BAND_EXPLAINED, ""]
-    sections = {"overestimation.png": "## Overestimation bias", "losses.png": "## Critic training"}
+    sections = {"overestimation.png": "## Overestimation bias", "losses.png": "## Critic training",
+                "validation.png": "## Validation during training"}
     for f in figures:
         if f.file in sections:
             md += [sections[f.file], ""]

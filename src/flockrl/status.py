@@ -7,6 +7,8 @@ folders (``runs/``). For each run it reads only what is cheap to read while the 
 * the episodes configured, from ``config.yaml``;
 * the state: ``done`` (``checkpoints/final.pt``), ``training`` (``metrics.csv`` written in the
   last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it);
+* the validation that made ``checkpoints/best.pt``, from ``val.csv`` (its episode and the value
+  of the run's ``best_metric``);
 * the speed, in episodes per minute between the newest checkpoint at least a minute older than
   the newest log row and that row (the checkpoint's own counters, read memory-mapped, so a
   checkpoint holding the replay buffer costs nothing to look at), and the time left at it.
@@ -90,9 +92,10 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
     """The state of one run folder (see the module docstring).
 
     Returns ``{"run", "algo", "seed", "episodes", "configured", "state", "episodes_per_min",
-    "minutes_left", "recent_return", "recent_episodes"}``: ``recent_return`` is the mean return
-    of the last ``recent_episodes`` logged episodes (those in the file's last 16 kB); numbers
-    are None where they cannot be known yet.
+    "minutes_left", "recent_return", "recent_episodes", "best_metric", "best_value",
+    "best_episode", "best_return"}``: ``recent_return`` is the mean return of the last ``recent_episodes``
+    logged episodes (those in the file's last 16 kB); ``best_*`` describe the validation kept as
+    best.pt; numbers are None where they cannot be known yet.
     """
     run = Path(run)
     now = time.time() if now is None else now
@@ -117,12 +120,25 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
             rate = (episodes - point[1]) / dt * 60.0
             if isinstance(configured, (int, float)):
                 left = max(0.0, configured - episodes) / rate
+    metric = str(train.get("best_metric", "success"))
+    best = [r for r in _tail_rows(run / "val.csv") if r.get("best") == "1" and r.get(metric)]
     returns = [float(r["reward_total"]) for r in tail if r.get("reward_total")]
     recent = float(sum(returns) / len(returns)) if returns else math.nan
     return {"run": str(run), "algo": train.get("algo"), "seed": train.get("seed"),
             "episodes": episodes, "configured": configured, "state": state,
             "episodes_per_min": rate, "minutes_left": left,
-            "recent_return": None if math.isnan(recent) else recent, "recent_episodes": len(returns)}
+            "recent_return": None if math.isnan(recent) else recent, "recent_episodes": len(returns),
+            "best_metric": metric, "best_value": float(best[-1][metric]) if best else None,
+            "best_episode": int(float(best[-1]["episode"])) if best else None,
+            "best_return": float(best[-1]["reward_total"]) if best else None}
+
+
+def _best_cell(r: dict[str, Any]) -> str:
+    """'success 0.98 (return 141.2) at 50000', or '-' before the first validation."""
+    if r.get("best_value") is None:
+        return "-"
+    ret = "" if r["best_metric"] == "reward_total" else f" (return {r['best_return']:.1f})"
+    return f"{r['best_metric']} {r['best_value']:.3g}{ret} at {r['best_episode']}"
 
 
 def format_status(rows: Sequence[dict[str, Any]]) -> str:
@@ -130,11 +146,13 @@ def format_status(rows: Sequence[dict[str, Any]]) -> str:
     def cell(v: Any, fmt: str) -> str:
         return "-" if v is None else format(v, fmt)
 
-    head = ["run", "algo", "seed", "episodes", "state", "ep/min", "left", "recent return"]
+    head = ["run", "algo", "seed", "episodes", "state", "ep/min", "left", "recent return",
+            "best.pt (validation)"]
     body = [[r["run"], str(r["algo"]), str(r["seed"]), f"{r['episodes']}/{r['configured']}", r["state"],
              cell(r["episodes_per_min"], ".0f"),
              "-" if r["minutes_left"] is None else f"{r['minutes_left']:.0f} min",
-             cell(r["recent_return"], ".1f")] for r in rows]
+             cell(r["recent_return"], ".1f"),
+             _best_cell(r)] for r in rows]
     widths = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
                      for line in [head, *body])
