@@ -1,5 +1,6 @@
 """Sweeps: grid expansion, the seed statistics, a local Ray Tune sweep end to end, resume."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -145,6 +146,8 @@ def test_local_sweep_end_to_end_and_resume(tmp_path: Path, ray_local) -> None:
     assert [d.name for d in dirs] == ["matd3-s0", "matd3-s1"]
     for d in dirs:
         assert (d / "checkpoints" / "final.pt").exists() and (d / "eval.json").exists()
+        best = json.loads((d / "eval_best.json").read_text())  # the validated best.pt, too
+        assert best["checkpoint"].endswith("best.pt") and best["episodes"] == 8
         eps = [int(line.split(",")[0]) for line in (d / "metrics.csv").read_text().splitlines()[1:]]
         assert eps == list(range(1, 9)), d.name  # every episode once, the resumed trial too
     assert "matd3" in (out / "summary.md").read_text()

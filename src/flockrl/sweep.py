@@ -241,7 +241,8 @@ def _trial_done(run_dir: Path) -> bool:
 
 
 def run_trial(config: dict[str, Any]) -> dict[str, Any]:
-    """Train (or resume) and evaluate one trial; the Ray Tune function trainable."""
+    """Train (or resume) and evaluate one trial, its final policy into eval.json and its
+    best.pt, when it validated, into eval_best.json; the Ray Tune function trainable."""
     import torch
 
     from flockrl.evaluate import evaluate
@@ -259,7 +260,11 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
             cfg, env_cfg = resolve_config(None, {**t["train"], "progress": False}, t["env"])
             train(cfg, env_cfg, run_dir, callback=report)
     ev = config.get("evaluate", {})
-    res = evaluate(run_dir, episodes=int(ev.get("episodes", 1000)), seed=int(ev.get("seed", 10_000)))
+    episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 10_000))
+    best = run_dir / "checkpoints" / "best.pt"
+    if best.is_file():  # before eval.json, which marks the trial done
+        evaluate(run_dir, episodes=episodes, seed=seed, checkpoint=best, out=run_dir / "eval_best.json")
+    res = evaluate(run_dir, episodes=episodes, seed=seed)
     final = {k: v["mean"] for k, v in res.items() if isinstance(v, dict) and "mean" in v}
     if report is not None:
         report({"done": 1, **final})
