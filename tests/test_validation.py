@@ -177,3 +177,21 @@ def test_status_names_the_validation_kept_as_best(tmp_path: Path, tiny_train: di
     assert row["best_metric"] == "reward_total" and row["best_episode"] == best["episode"]
     assert row["best_value"] == pytest.approx(best["score"][0])
     assert f"reward_total {best['score'][0]:.3g} at {best['episode']}" in format_status([row])
+
+
+def test_train_command_names_best_pt_and_flags_reach_the_config(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]
+                                                                 ) -> None:
+    out = tmp_path / "run"
+    args = ["train", "--episodes", "8", "--num-envs", "4", "--batch-size", "16", "--buffer-size",
+            "500", "--learning-starts", "40", "--train-every", "10", "--no-progress",
+            "--no-tensorboard", "--num-units", "16", "--agents", "3", "--obstacles", "2",
+            "--max-steps", "10", "--val-every", "4", "--val-episodes", "3", "--best-metric",
+            "in_formation", "--out", str(out)]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "best.pt: in_formation" in err and f"flockrl evaluate {out} --checkpoint best" in err
+    assert read_csv(out / "val.csv")["episode"] == [4.0, 8.0]
+    with pytest.raises(SystemExit):  # argparse's choices, from the Literal
+        main([*args[:-2], "--best-metric", "collisions", "--out", str(tmp_path / "bad")])
+    assert "invalid choice: 'collisions'" in capsys.readouterr().err

@@ -53,6 +53,7 @@ def _train(ns: argparse.Namespace) -> int:
         if train_over or env_over:
             raise ValueError("--resume takes no other options: the run's config.yaml is used")
         train(cfg, env_cfg, run, resume=True)
+        _print_best(run)
         return 0
     base_train: dict[str, Any] = {}
     base_env: dict[str, Any] = {}
@@ -67,7 +68,18 @@ def _train(ns: argparse.Namespace) -> int:
         raise ValueError(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
+    _print_best(out)
     return 0
+
+
+def _print_best(run: Path) -> None:
+    """After training: which validation best.pt holds, and how to test it."""
+    from flockrl.status import best_cell, run_status
+
+    cell = best_cell(run_status(run))
+    if cell != "-":
+        print(f"best.pt: {cell} (validation); test it with: flockrl evaluate {run} --checkpoint best",
+              file=sys.stderr)
 
 
 def _evaluate(ns: argparse.Namespace) -> int:

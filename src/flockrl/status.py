@@ -27,7 +27,7 @@ from typing import Any
 import torch
 import yaml
 
-__all__ = ["find_runs", "format_status", "run_status"]
+__all__ = ["best_cell", "find_runs", "format_status", "run_status"]
 
 ACTIVE_S = 120.0
 """A run whose metrics.csv changed within this many seconds counts as training."""
@@ -133,7 +133,7 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
             "best_return": float(best[-1]["reward_total"]) if best else None}
 
 
-def _best_cell(r: dict[str, Any]) -> str:
+def best_cell(r: dict[str, Any]) -> str:
     """'success 0.98 (return 141.2) at 50000', or '-' before the first validation."""
     if r.get("best_value") is None:
         return "-"
@@ -152,7 +152,7 @@ def format_status(rows: Sequence[dict[str, Any]]) -> str:
              cell(r["episodes_per_min"], ".0f"),
              "-" if r["minutes_left"] is None else f"{r['minutes_left']:.0f} min",
              cell(r["recent_return"], ".1f"),
-             _best_cell(r)] for r in rows]
+             best_cell(r)] for r in rows]
     widths = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
     return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
                      for line in [head, *body])
