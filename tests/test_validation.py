@@ -123,6 +123,11 @@ def test_named_checkpoints_and_the_cli(tmp_path: Path, tiny_train: dict, tiny_en
     assert out.is_file() and "best.pt" in out.read_text()
     assert main(["evaluate", str(run), "--checkpoint", "nope", "--episodes", "4"]) == 2
     assert "nope.pt" in capsys.readouterr().err
+    assert main(["render", str(run), "--checkpoint", "best", "--out", str(tmp_path / "b.gif")]) == 0
+    assert (tmp_path / "b.gif").stat().st_size > 0
+    assert main(["render", "--policy", "baseline", "--checkpoint", "best",
+                 "--out", str(tmp_path / "c.gif")]) == 2
+    assert "applies to a learned policy" in capsys.readouterr().err
 
 
 def test_bad_validation_options_name_the_field() -> None:
