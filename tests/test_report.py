@@ -338,7 +338,7 @@ def test_group_runs_groups_curriculum_stages_across_seeds(tmp_path: Path) -> Non
 def test_env_headings_name_what_differs() -> None:
     """A report's evaluation sections are titled by N, M and any other env field in which
     its runs' env configs differ (a curriculum's stages differ only in their penalties)."""
-    from flockrl.report import _env_heading
+    from flockrl.report.groups import _env_heading
 
     soft, paper = FlockingConfig(penalty_value=1.0), FlockingConfig()
     three = FlockingConfig(n_obstacles=3)
@@ -352,7 +352,7 @@ def test_long_legends_go_beside_the_axes(tmp_path: Path) -> None:
     entries it goes beside the axes and the saved figure grows to hold it."""
     import imageio.v3 as iio
 
-    from flockrl.report import DPI, LEGEND_INSIDE_MAX, _legend, _new_figure, _save
+    from flockrl.report.plotting import DPI, LEGEND_INSIDE_MAX, _legend, _new_figure, _save
 
     widths = {}
     for n in (3, LEGEND_INSIDE_MAX + 4):
@@ -370,7 +370,8 @@ def test_curriculum_reports_plot_each_stages_evaluation(tmp_path: Path) -> None:
     """A report over a curriculum's stages draws stages.png: per stage, the mean over seeds of
     the evaluations with a t-interval, at the episodes trained in all; a report without stages
     draws none."""
-    from flockrl.report import _load_runs, _stage_parents, _stage_points
+    from flockrl.report.runs import _load_runs
+    from flockrl.report.stages import _stage_parents, _stage_points
 
     runs = []
     for algo in ("matd3", "maddpg"):

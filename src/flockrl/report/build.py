@@ -1,0 +1,233 @@
+"""report.md: the runs table, the figures in their sections, the evaluation tables (per run,
+over seeds, against the references), GIFs, notes and the configurations."""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
+from flockrl.report.groups import IGNORED_FIELDS, _env_heading, _load_config, group_runs
+from flockrl.report.plotting import BAND_EXPLAINED
+from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
+from flockrl.report.stages import _stages_figure
+from flockrl.report.stats import seed_table
+from flockrl.runlog import atomic_write_bytes
+
+
+def _safe(name: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.=-]+", "_", name).strip("_")
+
+
+def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, notes: list[str]
+          ) -> list[tuple[str, str]]:
+    """One GIF per run and one of the baseline per ``(env class, FlockingConfig)`` of ``envs``."""
+    from flockrl.evaluate import load_learner, make_policy
+    from flockrl.render import record_episode
+
+    gifs: list[tuple[str, str]] = []
+    for r in runs:
+        if (env_class := _env_class(r)) is None:
+            continue
+        name = f"{_safe(r.label)}-s{r.seed}.gif"
+        try:
+            learner, env_cfg, _, _ = load_learner(r.path)
+            m = record_episode(env_class(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
+                               out / name, seed=seed)
+        except (FileNotFoundError, ValueError) as exc:
+            notes.append(f"no GIF for `{r.path}`: {exc}")
+            continue
+        gifs.append((name, (f"{r.name}: one deterministic evaluation episode (seed {seed}); "
+                            f"return {m['return']:.1f}, {m['collisions']} collisions, "
+                            f"{m['obstacle_hits']} obstacle hits, {m['agents_in_slot']}/"
+                            f"{env_cfg.n_agents} agents in their slot at the end.")))
+    for k, (env_class, env_cfg) in enumerate(envs):
+        name = "baseline.gif" if len(envs) == 1 else f"baseline-{k + 1}.gif"
+        m = record_episode(env_class(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
+                           out / name, seed=seed)
+        gifs.append((name, (f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
+                            f"{env_cfg.n_obstacles}), same seed {seed}; "
+                            f"return {m['return']:.1f}, {m['collisions']} collisions, "
+                            f"{m['obstacle_hits']} obstacle hits.")))
+    return gifs
+
+
+# ---------------------------------------------------------------------------------- report
+def _wall_time(run: Path) -> str:
+    p = run / "wall_time.txt"
+    try:
+        s = float(p.read_text().strip())
+    except (OSError, ValueError):
+        return "-"
+    return f"{s:.0f} s ({s / 60:.1f} min)" if s >= 60 else f"{s:.1f} s"
+
+
+def _episodes_trained(r: Run) -> str:
+    want = r.config["train"].get("episodes", "?")
+    got = 0
+    if r.metrics is not None and "episode" in r.metrics and len(r.metrics["episode"]):
+        got = int(np.nanmax(r.metrics["episode"]))
+    elif r.eval is not None and "episodes" in r.eval.get("trained", {}):
+        got = int(r.eval["trained"]["episodes"])  # a folder kept without its metrics.csv
+    return f"{got} / {want}"
+
+
+def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 1000, gifs: bool = True,
+                eval_seed: int = 10_000) -> Path:
+    """Figures, evaluation table and GIFs of ``runs`` in ``out``; returns ``out/report.md``.
+
+    Args:
+        runs: run folders of :func:`flockrl.train.train`.
+        out: the report folder (created).
+        episodes: evaluation episodes per policy; a run's eval.json is recomputed when it was
+            made with another number of episodes or seed, or before the run's last checkpoint.
+        gifs: also write one GIF per run and one of the scripted baseline.
+        eval_seed: first evaluation seed (training uses small seeds).
+
+    Raises:
+        FileNotFoundError naming the folder when a run has no config.yaml.
+    """
+    from flockrl.evaluate import EVAL_KEYS, evaluate, format_table
+    from flockrl.train import load_run_config
+
+    if not runs:
+        raise ValueError("make_report needs at least one run folder")
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    groups = group_runs(runs)
+    labels = list(groups)
+    loaded = _load_runs(groups)
+    algos = {r.label: r.algo for r in loaded}
+    colors = _colors(labels, algos)
+    notes: list[str] = []
+
+    # ---- evaluation: every run, and the references once per distinct env config
+    for r in loaded:
+        _run_eval(r, episodes, eval_seed)
+        if r.eval_note:
+            notes.append(f"`{r.path}`: {r.eval_note}")
+    envs: list[tuple[Any, Any]] = []  # distinct (env class, FlockingConfig) of the runs
+    run_env: dict[int, int] = {}
+    for i, r in enumerate(loaded):
+        if (env_class := _env_class(r)) is None:
+            continue
+        key = (env_class, load_run_config(r.path)[1])
+        if key not in envs:
+            envs.append(key)
+        run_env[i] = envs.index(key)
+    env_cfgs = [cfg for _, cfg in envs]
+    refs: list[dict[str, dict[str, Any]]] = []
+    for k, (env_class, cfg) in enumerate(envs):
+        suffix = "" if len(envs) == 1 else f"_{k + 1}"
+        refs.append({p: evaluate(None, policy=p, env_cfg=cfg, env_class=env_class, episodes=episodes,
+                                 seed=eval_seed, out=out / f"eval_{p}{suffix}.json")
+                     for p in ("baseline", "random")})
+    baseline_ref = refs[0]["baseline"] if len(refs) == 1 else None
+
+    # ---- figures
+    figures = _training_figures(loaded, labels, colors, out, baseline_ref, notes)
+    bias_summary: list[str] = []
+    figures.append(_bias_figure(loaded, labels, colors, out, bias_summary))
+    figures.append(_loss_figure(loaded, labels, colors, out))
+    if (val_fig := _validation_figure(loaded, labels, colors, out)) is not None:
+        figures.append(val_fig)
+    baseline_of: dict[str, dict[str, Any]] = {}  # a group's env is its first run's
+    for i, e in run_env.items():
+        baseline_of.setdefault(loaded[i].label, refs[e]["baseline"])
+    stages = _stages_figure(loaded, labels, colors, out, baseline_of)
+    gif_list = _gifs(loaded, envs, out, eval_seed, notes) if gifs else []
+
+    # ---- report.md
+    md: list[str] = ["# flockrl report: MATD3 vs MADDPG flocking", ""]
+    md += ["## Runs", "", "| group | algo | seed | path | episodes trained / configured | wall time |",
+           "|---|---|---|---|---|---|"]
+    for r in loaded:
+        md.append(f"| {r.label} | {r.algo} | {r.seed} | `{r.path}` | {_episodes_trained(r)} | "
+                  f"{_wall_time(r.path)} |")
+    md.append("")
+    if len(labels) > 1 or any(len(v) > 1 for v in groups.values()):
+        ignored = ", ".join(k for s, k in sorted(IGNORED_FIELDS) if k != "seed")
+        md.append("Runs with equal config.yaml except for `train.seed` (and the bookkeeping fields "
+                  f"{ignored}) form one group, a field missing from an older config.yaml counting "
+                  "as the value that run trained with; the figures show one line per group.")
+        md.append("")
+
+    md += ["## Training curves", "", BAND_EXPLAINED, ""]
+    sections = {"overestimation.png": "## Overestimation bias", "losses.png": "## Critic training",
+                "validation.png": "## Validation during training"}
+    for f in figures:
+        if f.file in sections:
+            md += [sections[f.file], ""]
+            if f.file == "overestimation.png" and bias_summary and f.note is None:
+                md += [f"- {s}" for s in bias_summary] + [""]
+        if f.note is None:
+            md += [f"![{f.file[:-4]}]({f.file})", "", f"*{f.caption}*", ""]
+        else:
+            md += [f"*{f.file}: {f.note}.* {f.caption}", ""]
+
+    md += ["## Evaluation", ""]
+    if stages is not None:
+        md += ["### Along the curriculum", "", f"![{stages.file[:-4]}]({stages.file})", "",
+               f"*{stages.caption}*", ""]
+    md.append(f"Every policy is run for {episodes} episodes on the same held-out seeds (from "
+              f"{eval_seed}); learned policies act without exploration noise. Columns: each run "
+              "(group label and training seed), the scripted potential-field baseline, and "
+              "uniformly random actions. Cells: mean over evaluation episodes [95% percentile-"
+              "bootstrap confidence interval over evaluation episodes]. Rates are per 1000 "
+              "episodes; rewards are summed over an episode and averaged over agents; success = "
+              "every agent in its slot at the end with no collision and no obstacle hit.")
+    md.append("")
+    for k, cfg in enumerate(env_cfgs):
+        cols: dict[str, Any] = {}
+        for i, e in run_env.items():
+            if e == k and loaded[i].eval is not None:
+                name = loaded[i].name
+                cols[name if name not in cols else f"{name} ({loaded[i].path.name})"] = loaded[i].eval
+        cols.update(refs[k])
+        if len(env_cfgs) > 1:
+            named = len({c for c, _ in envs}) > 1  # runs on more than one env class
+            md += [f"### {_env_heading(cfg, env_cfgs)}"
+                   + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
+        md += [format_table(cols), ""]  # type: ignore[arg-type]
+        seeded: dict[str, list[dict[str, Any]]] = {}
+        for i, e in run_env.items():
+            if e == k and loaded[i].eval is not None:
+                seeded.setdefault(loaded[i].label, []).append(loaded[i].eval)  # type: ignore[arg-type]
+        if any(len(v) > 1 for v in seeded.values()):
+            md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
+                    "Student-t interval of that mean over seeds, cut to the metric's range]. With "
+                    "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
+                    "for 3)."), "",
+                   seed_table(seeded, EVAL_KEYS), ""]
+    if not env_cfgs:
+        md += ["*No flocking-env run: nothing evaluated.*", ""]
+
+    if gif_list:
+        md += ["## Episodes", ""]
+        for name, cap in gif_list:
+            md += [f"![{name[:-4]}]({name})", "", f"*{cap}*", ""]
+
+    if notes:
+        md += ["## Notes", ""] + [f"- {n}" for n in notes] + [""]
+
+    md += ["## Configuration", ""]
+    for k, cfg in enumerate(env_cfgs):
+        title = "Environment" if len(env_cfgs) == 1 else f"Environment {k + 1}"
+        md += [f"{title} (also of the baseline and random evaluations):", "", "```yaml",
+               yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False).rstrip(), "```", ""]
+    for lab, paths in groups.items():
+        train_cfg = {k: v for k, v in _load_config(paths[0])["train"].items()
+                     if ("train", k) not in IGNORED_FIELDS}
+        md += [(f"Training config of {lab} (seeds: "
+                f"{', '.join(str(_load_config(p)['train'].get('seed')) for p in paths)}):"), "",
+               "```yaml", yaml.safe_dump(train_cfg, sort_keys=False).rstrip(), "```", ""]
+
+    path = out / "report.md"
+    atomic_write_bytes(path, "\n".join(md).encode())
+    return path

@@ -1,0 +1,202 @@
+"""Which runs are one experiment: config.yaml read with the package defaults and the lineage of
+curriculum stages, grouped by everything but the seed and bookkeeping, and labelled."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from flockrl.algos import algo_label
+
+# fields of config.yaml that do not make two runs different experiments: the seed, where the
+# run computed, and what it wrote besides its learning (progress, logs, checkpoints)
+IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
+                  ("train", "tensorboard"), ("train", "log_updates_every"),
+                  ("train", "checkpoint_every"), ("train", "keep_checkpoints"),
+                  ("train", "checkpoint_buffer"), ("train", "val_every"),
+                  ("train", "val_episodes"), ("train", "val_seed"), ("train", "best_metric")}
+
+def _load_config(run: Path) -> dict[str, Any]:
+    path = Path(run) / "config.yaml"
+    if not path.is_file():
+        raise FileNotFoundError(f"run folder {run} has no config.yaml (is it a flockrl run folder?)")
+    data = yaml.safe_load(path.read_text())
+    if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+        raise ValueError(f"{path}: expected a mapping with 'train' (and 'env')")
+    data.setdefault("env", {})
+    return _with_defaults(data)
+
+
+def _with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
+    """``cfg`` with the fields its config.yaml lacks filled in as the run trained with them: a
+    field added after the run was saved has the package default (or, for the few fields whose
+    default has changed since, ``flockrl.train.LEGACY_DEFAULTS``), as ``load_run_config`` reads
+    it. Runs saved before and after a field was added then group together."""
+    from flockrl.config import FlockingConfig
+    from flockrl.train import LEGACY_DEFAULTS, TrainConfig
+
+    train = {**dataclasses.asdict(TrainConfig()), **LEGACY_DEFAULTS, **cfg["train"]}
+    env = {**dataclasses.asdict(FlockingConfig()), **(cfg.get("env") or {})}
+    return {**cfg, "train": train, "env": env}
+
+
+def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
+    out = {}
+    for section in ("train", "env"):
+        for k, v in (cfg.get(section) or {}).items():
+            out[(section, k)] = v
+    return out
+
+
+def _defaults() -> dict[tuple[str, str], str]:
+    """The package defaults of every config field, flattened like :func:`_flatten` and as JSON."""
+    from flockrl.config import FlockingConfig
+    from flockrl.train import TrainConfig
+
+    cfg = {"train": dataclasses.asdict(TrainConfig()), "env": dataclasses.asdict(FlockingConfig())}
+    return {f: json.dumps(v, default=str) for f, v in _flatten(cfg).items()}
+
+
+def _reference_value(values: list[str], default: str | None) -> str | None:
+    """The value a group is *not* labelled with (JSON strings): the strictly most common one;
+    on a tie, the package default if it is among the tied; otherwise None (every group shows
+    the field: a grid's values are equally common, and none is the plain algorithm)."""
+    counts = {v: values.count(v) for v in values}
+    top = max(counts.values())
+    tied = [v for v, c in counts.items() if c == top]
+    if len(tied) == 1:
+        return tied[0]
+    return default if default in tied else None
+
+
+def _source_run(init_from: str) -> Path | None:
+    """The run folder that a ``TrainConfig.init_from`` value names (a run folder or one of its
+    checkpoints; relative paths as typed, i.e. from the working directory), if it has a
+    config.yaml."""
+    path = Path(init_from)
+    if path.suffix == ".pt" and path.parent.name == "checkpoints":
+        path = path.parent.parent
+    return path if (path / "config.yaml").is_file() else None
+
+
+def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
+    """The config of the run whose learner ``cfg``'s run started from (``train.init_from``),
+    or None when it has none, the source cannot be read, or ``depth`` links were followed
+    already (32: a guard against a cycle of links)."""
+    source = str(cfg["train"].get("init_from") or "")
+    src = _source_run(source) if source and depth < 32 else None
+    return None if src is None else _load_config(src)
+
+
+def _with_lineage(cfg: dict[str, Any], depth: int = 0) -> dict[str, Any]:
+    """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
+    key>}`` when the source run can be read: the stages of a curriculum then group across seeds
+    (their init_from paths differ per seed) and apart from each other (their configs may be
+    equal). An unreadable source keeps the path."""
+    source = _source_config(cfg, depth)
+    if source is None:
+        return cfg
+    parent = _with_lineage(source, depth + 1)
+    init = parent["train"].get("init_from")
+    stage = (init["stage"] if isinstance(init, dict) else 1) + 1
+    return {**cfg, "train": {**cfg["train"],
+                             "init_from": {"stage": stage, "from": _group_key(parent)}}}
+
+
+def _group_key(cfg: dict[str, Any]) -> str:
+    flat = {f"{s}.{k}": v for (s, k), v in _flatten(cfg).items() if (s, k) not in IGNORED_FIELDS}
+    return json.dumps(flat, sort_keys=True, default=str)
+
+
+def _short(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def _field_label(name: str, value: Any) -> str:
+    """``name=value`` in a group label; ``init_from`` reads "stage N" (:func:`_with_lineage`),
+    and "stage 1" where it is empty."""
+    if isinstance(value, dict) and "stage" in value:
+        return f"stage {value['stage']}"
+    if name.endswith("init_from") and not value:
+        return "stage 1"
+    return f"{name}={_short(value)}"
+
+
+def _env_heading(cfg: Any, all_cfgs: Sequence[Any]) -> str:
+    """"N = 5 agents, M = 10 obstacles", plus every other FlockingConfig field in which the
+    report's env configs differ (e.g. "penalty_value = 1" for a curriculum's soft stage)."""
+    rows = [dataclasses.asdict(c) for c in all_cfgs]
+    mine = dataclasses.asdict(cfg)
+    other = [f"{f} = {_short(mine[f])}" for f in mine
+             if f not in ("n_agents", "n_obstacles") and len({json.dumps(r[f]) for r in rows}) > 1]
+    return ", ".join([f"N = {cfg.n_agents} agents, M = {cfg.n_obstacles} obstacles", *other])
+
+
+def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
+    """Runs whose config.yaml agree except for the :data:`IGNORED_FIELDS` (seed, device, progress,
+    logging and checkpointing), fields a config lacks counting as the package default.
+
+    Labels are the algorithm in upper case ("MATD3"); when two groups share an algorithm, the
+    fields on which they differ are appended, e.g. "MATD3 (lr_actor=0.001)"; with three or
+    more, each group shows only the fields where it departs from the value most groups share,
+    e.g. "MATD3" and "MATD3 (per=False)" in an ablation. Where values are equally common (a
+    grid), the package default is the one left unnamed, and where no default is among them
+    every group names the field. The stages of a curriculum (runs started with ``init_from``
+    from another run's learner) group across seeds and are labelled "stage N". Groups keep the
+    order of their first run; runs inside a group are sorted by seed.
+
+    Raises:
+        FileNotFoundError naming the folder when a run has no config.yaml.
+    """
+    groups: dict[str, list[tuple[Path, dict[str, Any]]]] = {}
+    seen: set[Path] = set()
+    for r in run_dirs:
+        run = Path(r)
+        if run.resolve() in seen:
+            continue
+        seen.add(run.resolve())
+        cfg = _with_lineage(_load_config(run))
+        groups.setdefault(_group_key(cfg), []).append((run, cfg))
+
+    by_algo: dict[str, list[str]] = {}
+    for key, members in groups.items():
+        by_algo.setdefault(str(members[0][1]["train"].get("algo", "?")), []).append(key)
+    labels: dict[str, str] = {}
+    for algo, keys in by_algo.items():
+        if len(keys) == 1:
+            labels[keys[0]] = algo_label(algo)
+            continue
+        flats = {k: _flatten(groups[k][0][1]) for k in keys}
+        fields = sorted({f for fl in flats.values() for f in fl} - IGNORED_FIELDS)
+        differing = [f for f in fields if len({json.dumps(fl.get(f), default=str)
+                                                for fl in flats.values()}) > 1]
+        names = {f: f[1] if sum(g[1] == f[1] for g in differing) == 1 else f"{f[0]}.{f[1]}"
+                 for f in differing}
+        # Two groups: name both by every field they differ in. More (an ablation, a grid):
+        # name each group only by where it departs from a field's reference value
+        # (_reference_value), so a one-at-a-time ablation reads "MATD3", "MATD3 (per=False)", ...
+        # and a grid over n_obstacles "MATD3 (n_obstacles=0)", ..., "MATD3" for the default 10.
+        common: dict[tuple[str, str], str | None] = {}
+        if len(keys) > 2:
+            defaults = _defaults()
+            for f in differing:
+                values = [json.dumps(flats[k].get(f), default=str) for k in keys]
+                common[f] = _reference_value(values, defaults.get(f))
+        for k in keys:
+            shown = [f for f in differing
+                     if common.get(f) != json.dumps(flats[k].get(f), default=str)]
+            desc = ", ".join(_field_label(names[f], flats[k].get(f)) for f in shown)
+            labels[k] = f"{algo_label(algo)} ({desc})" if desc else algo_label(algo)
+
+    def seed_of(item: tuple[Path, dict[str, Any]]) -> tuple[Any, str]:
+        s = item[1]["train"].get("seed", 0)
+        return (s if isinstance(s, (int, float)) else 0, str(item[0]))
+
+    return {labels[k]: [p for p, _ in sorted(m, key=seed_of)] for k, m in groups.items()}
+
+

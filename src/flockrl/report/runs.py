@@ -1,0 +1,151 @@
+"""A run folder's logs as arrays (:class:`Run`), group colours, and its evaluation, recomputed when
+stale."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from flockrl.report.groups import _load_config
+from flockrl.runlog import read_csv
+
+ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
+PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
+           "tab:cyan", "tab:gray"]
+
+
+@dataclasses.dataclass
+class Run:
+    path: Path
+    config: dict[str, Any]
+    label: str
+    metrics: dict[str, np.ndarray] | None
+    updates: dict[str, np.ndarray] | None
+    bias: dict[str, np.ndarray] | None
+    val: dict[str, np.ndarray] | None = None
+    eval: dict[str, Any] | None = None
+    eval_note: str | None = None
+
+    @property
+    def algo(self) -> str:
+        return str(self.config["train"].get("algo", "?"))
+
+    @property
+    def seed(self) -> Any:
+        return self.config["train"].get("seed", "?")
+
+    @property
+    def name(self) -> str:
+        return f"{self.label} s{self.seed}"
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.config["env"].get("n_agents", 0))
+
+    def agent_mean(self, table: dict[str, np.ndarray] | None, prefix: str) -> np.ndarray | None:
+        """Mean over agents of the columns ``<prefix>_<i>``."""
+        if table is None:
+            return None
+        cols = sorted((int(k.rsplit("_", 1)[1]), v) for k, v in table.items()
+                      if k.startswith(prefix + "_") and k[len(prefix) + 1:].isdigit())
+        if not cols:
+            return None
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            return np.nanmean(np.stack([v for _, v in cols]), axis=0)
+
+
+def _read_table(path: Path) -> dict[str, np.ndarray] | None:
+    """A run's CSV as arrays, or None when missing, unreadable or without rows."""
+    if not path.is_file():
+        return None
+    try:
+        cols = read_csv(path)
+    except (StopIteration, ValueError, OSError):
+        return None
+    if not cols or not next(iter(cols.values())):
+        return None
+    return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
+
+
+def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
+    runs = []
+    for label, paths in groups.items():
+        for p in paths:
+            runs.append(Run(p, _load_config(p), label, _read_table(p / "metrics.csv"),
+                            _read_table(p / "updates.csv"), _read_table(p / "bias.csv"),
+                            _read_table(p / "val.csv")))
+    return runs
+
+
+def _colors(labels: Sequence[str], algos: dict[str, str]) -> dict[str, str]:
+    """matd3 tab:blue, maddpg tab:orange (first group of each); the rest from PALETTE."""
+    out: dict[str, str] = {}
+    used: set[str] = set()
+    spare = iter(PALETTE * (1 + len(labels) // len(PALETTE)))
+    for lab in labels:
+        c = ALGO_COLORS.get(algos[lab])
+        if c is None or c in used:
+            c = next(spare)
+        out[lab] = c
+        used.add(c)
+    return out
+
+
+# ---------------------------------------------------------------------------------- evaluation
+def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int) -> bool:
+    from flockrl.evaluate import EVAL_KEYS
+
+    if not isinstance(res, dict):
+        return False
+    return (res.get("episodes") == episodes and res.get("seed", seed) == seed
+            and all(k in res for k in EVAL_KEYS))
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def _env_class(run: Run) -> Any:
+    """The flocking env class of a run (FlockingEnv or the subclass its config names), or None
+    for a run on a PettingZoo env or on a class that cannot be imported here."""
+    from flockrl.evaluate import env_class_of
+
+    try:
+        return env_class_of(run.config["train"].get("env", "flocking"))
+    except ValueError:
+        return None
+
+
+def _run_eval(run: Run, episodes: int, seed: int) -> None:
+    from flockrl.evaluate import evaluate
+
+    path = run.path / "eval.json"
+    res = _read_json(path) if path.is_file() else None
+    if _eval_ok(res, episodes, seed):
+        ck = [run.path / "checkpoints" / n for n in ("final.pt", "latest.pt")]
+        newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
+        if newest <= path.stat().st_mtime:  # not trained further since
+            run.eval = res
+            return
+    if _env_class(run) is None:
+        run.eval_note = (f"trained on {run.config['train']['env']!r}, which is not a flocking env "
+                         "importable here: not evaluated")
+        return
+    try:
+        run.eval = evaluate(run.path, episodes=episodes, seed=seed)
+    except (FileNotFoundError, ValueError) as exc:
+        run.eval_note = f"not evaluated: {exc}"
+
+
+# ---------------------------------------------------------------------------------- figures

@@ -1,0 +1,124 @@
+"""Seed statistics of the report: Student-t intervals over seeds, the table over seeds, and the
+windows training curves are averaged over."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+# two-sided 95% Student-t quantiles t_{0.975, df} for df <= 30 (scipy is not a runtime dependency)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def t975(df: int) -> float:
+    """t_{0.975, df}: tabulated up to df = 30, Cornish-Fisher expansion beyond (error < 1e-4)."""
+    if df < 1:
+        return math.nan
+    if df <= len(_T975):
+        return _T975[df - 1]
+    z = 1.959964
+    return z + (z**3 + z) / (4 * df) + (5 * z**5 + 16 * z**3 + 3 * z) / (96 * df**2)
+
+# ---------------------------------------------------------------------------------- helpers
+def metric_range(key: str) -> tuple[float, float]:
+    """The possible range of an evaluation metric: [0, 1] for fractions, [0, inf) for counts
+    and distances, unbounded for rewards."""
+    if key.endswith("_rate") or key.startswith("episodes_with"):
+        return 0.0, 1.0
+    if key.endswith(("_per_1000", "distance")):
+        return 0.0, math.inf
+    return -math.inf, math.inf
+
+
+def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> str:
+    """A Markdown table over seeds: one column per group, one row per metric of ``keys``.
+
+    Args:
+        groups: label -> the eval.json results of the group's runs (one per training seed).
+        keys: the metrics (each result's ``[k]["mean"]`` is the run's evaluation mean).
+
+    Cells: the mean over seeds of the runs' evaluation means [95% Student-t interval of that
+    mean over seeds (:func:`seed_band`), cut to the metric's :func:`metric_range`]; a group of
+    one seed gets no interval.
+    """
+    names = list(groups)
+    def head(n: str) -> str:
+        k = len(groups[n])
+        return f"{n} ({k} seed{'s' if k != 1 else ''})"
+
+    lines = ["| metric | " + " | ".join(head(n) for n in names) + " |",
+             "|---|" + "---|" * len(names)]
+    for k in keys:
+        cells = []
+        for n in names:
+            mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
+            low, high = metric_range(k)
+            cells.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
+                         f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Means of ``x`` over consecutive, non-overlapping windows of ``window`` items.
+
+    ``x[k]`` is taken to be episode ``k + 1``. Returns ``(centers, means)``: the mean episode
+    number and the mean value (NaNs ignored; NaN where a window is all NaN) of every complete
+    window. An incomplete last window is dropped, unless there is no complete one: then the
+    single window holds all of ``x``. Empty ``x`` gives two empty arrays.
+    """
+    if window < 1:
+        raise ValueError(f"window must be >= 1, got {window}")
+    a = np.asarray(x, dtype=float).ravel()
+    if a.size == 0:
+        return np.empty(0), np.empty(0)
+    n = a.size // window
+    if n == 0:
+        blocks = a[None, :]
+        idx = np.arange(1, a.size + 1, dtype=float)[None, :]
+    else:
+        blocks = a[: n * window].reshape(n, window)
+        idx = np.arange(1, n * window + 1, dtype=float).reshape(n, window)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN windows
+        means = np.nanmean(blocks, axis=1)
+    return idx.mean(1), means
+
+
+def seed_band(curves: Sequence[Sequence[float]] | np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mean over seeds and its 95% Student-t interval, point by point.
+
+    Args:
+        curves: (S, T) values of S seeds (equal lengths; NaN = missing).
+
+    Returns:
+        ``(mean, lo, hi)``, each (T,): mean +- t_{0.975, n-1} * sd / sqrt(n) with n the seeds
+        that have a value there (sd with ddof=1); lo = hi = mean where n < 2.
+    """
+    c = np.asarray(curves, dtype=float)
+    if c.ndim == 1:
+        c = c[None, :]
+    if c.ndim != 2:
+        raise ValueError(f"curves must be (seeds, points), got shape {c.shape}")
+    n = np.sum(~np.isnan(c), axis=0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        mean = np.nanmean(c, axis=0)
+        sd = np.where(n >= 2, np.nanstd(c, axis=0, ddof=1) if c.shape[0] >= 2 else 0.0, 0.0)
+    t = np.array([t975(int(k) - 1) if k >= 2 else 0.0 for k in n])
+    half = np.where(n >= 2, t * sd / np.sqrt(np.maximum(n, 1)), 0.0)
+    return mean, mean - half, mean + half
+
+
+
+def training_window(n_episodes: int) -> int:
+    """Episodes per averaging window: 1000, fewer for short runs (about 20 points at least)."""
+    return min(1000, max(1, n_episodes // 20))
+
+
