@@ -120,7 +120,7 @@ def _render(ns: argparse.Namespace) -> int:
     from flockrl.envs.flocking import FlockingEnv
     from flockrl.evaluate import load_learner, make_policy, run_env_class, with_counts
     from flockrl.render import record_episode
-    from flockrl.train import load_run_config
+    from flockrl.run_config import load_run_config
 
     learner = None
     if ns.policy == "learned":
@@ -205,7 +205,7 @@ def _run(ns: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from flockrl.train import TrainConfig
+    from flockrl.run_config import TrainConfig
 
     p = argparse.ArgumentParser(prog="flockrl", description="MATD3 / MADDPG for UAV flocking")
     sub = p.add_subparsers(dest="command", required=True)

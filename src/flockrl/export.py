@@ -209,7 +209,7 @@ class OnnxPolicy:
         onnx = _require("onnx")
         ort = _require("onnxruntime")
         from flockrl.envs.spec import flocking_class
-        from flockrl.train import resolve_config
+        from flockrl.run_config import resolve_config
 
         self.path = Path(path)
         if not self.path.is_file():

@@ -68,7 +68,7 @@ class Trial:
 
 
 def _route(key: str) -> tuple[str, str]:
-    from flockrl.train import TrainConfig
+    from flockrl.run_config import TrainConfig
 
     key = FIELD_ALIASES.get(key, key)
     if key in {f.name for f in dataclasses.fields(TrainConfig)}:
@@ -143,7 +143,7 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     becomes one per stage, named ``<config>-<stage>-s<seed>``, stage ``k + 1`` starting from the
     learner of stage ``k`` (see :attr:`Trial.after`).
     """
-    from flockrl.train import preset_values
+    from flockrl.run_config import preset_values
 
     base_train = {**preset_values(spec.get("preset")), **spec.get("train", {})}
     base_env = {FIELD_ALIASES.get(k, k): v for k, v in spec.get("env", {}).items()}

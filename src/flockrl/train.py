@@ -6,266 +6,50 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 import signal
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Literal, Self
+from typing import Any, Self
 
 import torch
 import yaml
 
-from flockrl.algos import MATD3, learner_class, learner_config, make_learner
-from flockrl.algos.matd3 import PRECISIONS
+from flockrl.algos import MATD3, make_learner
+from flockrl.bias import measure_bias
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
+from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
+    BEST_METRICS,
+    LEGACY_DEFAULTS,
+    PRESETS,
+    TrainConfig,
+    config_to_dict,
+    learner_overrides,
+    load_run_config,
+    preset_values,
+    resolve_config,
+    validate_train_config,
+)
 from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
+
+__all__ = ["BEST_METRICS", "LEGACY_DEFAULTS", "METRIC_COLUMNS", "PRESETS", "VAL_COLUMNS",
+           "TrainConfig", "Trainer", "config_to_dict", "init_checkpoint_path", "learner_overrides",
+           "load_run_config", "make_env", "measure_bias", "preset_values", "resolve_config",
+           "train", "validate_train_config"]
 
 METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p in PARTS),
                   "collisions", "obstacle_hits", "lost_links", "agents_in_slot",
                   "final_slot_distance", "in_formation", "success"]
 assert len(METRIC_COLUMNS) == 2 + len(EPISODE_KEYS)  # the same per-episode metrics, in order
 
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run. Every field can be set on the command line as ``--field-name``."""
-
-    algo: str = "matd3"
-    """'matd3', 'maddpg', or 'module:Class' for a subclass of flockrl.algos.MATD3 (e.g. one that
-    bootstraps from another combination of its critics, MATD3.target_value)."""
-    env: str = "flocking"
-    """'flocking' (the batched world), 'module:Class' for a subclass of FlockingEnv (e.g. another
-    reward), or a PettingZoo factory 'module:attr', e.g. 'mpe2:simple_spread_v4'."""
-    env_kwargs: dict[str, Any] = field(default_factory=dict)
-    """Keyword arguments of a PettingZoo factory (e.g. {continuous_actions: true})."""
-    episodes: int = 300_000
-    """Episodes to train (summed over all parallel worlds)."""
-    num_envs: int = 16
-    """Parallel worlds collecting experience."""
-    seed: int = 0
-    """Seed of networks, exploration, replay sampling and the worlds."""
-    device: str = "cpu"
-    """Torch device of everything ('cpu', 'cuda', 'cuda:1')."""
-    compile_env: bool = False
-    """Step the flocking worlds with the torch.compile'd kernel (FlockingEnv(compile=True):
-    same results up to float32 rounding, faster with many worlds, some seconds to compile)."""
-
-    batch_size: int = 1024
-    """Minibatch per agent and update."""
-    buffer_size: int = 1_000_000
-    """Replay capacity in joint transitions."""
-    learning_starts: int = 0
-    """Transitions collected (with uniform random actions) before the first update;
-    0 means batch_size * episode length."""
-    train_every: int = 100
-    """Environment transitions collected per update of every agent (openai/maddpg: 100)."""
-    noise_std: float = 0.1
-    """Gaussian exploration noise added to the actor's actions."""
-
-    per: bool = True
-    """Per-agent TD-error prioritized replay (False: uniform, for ablation)."""
-    per_alpha: float = 0.6
-    """Priority exponent alpha."""
-    per_beta0: float = 0.4
-    """Importance-weight exponent at the start; annealed linearly to 1 over training."""
-    per_eps: float = 1e-6
-    """Added to |TD error| so no transition gets zero priority."""
-
-    lr_actor: float = 1e-2
-    """Adam learning rate of the actors (the paper: 1e-2)."""
-    lr_critic: float = 1e-2
-    """Adam learning rate of the critics (the paper: 1e-2)."""
-    gamma: float = 0.95
-    """Discount factor."""
-    tau: float = 0.01
-    """Polyak rate of the target networks."""
-    grad_clip: float = 0.5
-    """Max gradient norm per network."""
-    num_units: int = 64
-    """Hidden width of every network (in -> units -> units -> out)."""
-    share_params: bool = False
-    """One actor and one critic (pair) for all agents, with a one-hot agent id appended."""
-    n_critics: int = 0
-    """Critics per agent; 0 = the algorithm's default (MATD3 2, MADDPG 1)."""
-    policy_delay: int = 0
-    """Critic updates per actor update; 0 = the algorithm's default (MATD3 2, MADDPG 1)."""
-    target_noise: float = -1.0
-    """Target policy smoothing std; < 0 = the algorithm's default (MATD3 0.2, MADDPG 0)."""
-    target_noise_clip: float = 0.5
-    """Clip c of the smoothing noise (the paper's 'epsilon = 0.5')."""
-    action_reg: float = 1e-3
-    """Weight of the mean squared pre-tanh actor output in the actor loss (openai/maddpg's and
-    the MATD3 authors' 1e-3; 0 disables)."""
-    precision: Literal["fp32", "bf16"] = "fp32"
-    """Matmul precision of the updates: 'fp32' or 'bf16' (bf16 products, float32 tensors:
-    :attr:`flockrl.algos.MATD3Config.precision`; about 1.3x faster MATD3 updates on the AMX
-    development CPU; see docs/benchmarks.md for its effect on learning)."""
-
-    init_from: str = ""
-    """Start the learner (networks, targets and optimiser states) from this checkpoint, or from
-    this run folder's ``checkpoints/final.pt`` (else ``latest.pt``): fine-tuning, or a
-    curriculum in stages, e.g. a lighter penalty first. The learning rates are this run's; the
-    counters, RNGs, replay buffer and worlds start fresh, and the loaded policy (with
-    exploration noise) collects from the first step. Ignored on ``--resume``."""
-
-    checkpoint_every: int = 5000
-    """Episodes between checkpoints (also written at the end and on SIGINT/SIGTERM)."""
-    checkpoint_buffer: bool = False
-    """Include the replay buffer (large) in checkpoints, for an exact resume."""
-    keep_checkpoints: bool = False
-    """Also keep every periodic checkpoint as ``checkpoints/ep<episodes>.pt`` (a hard link to
-    that moment's ``latest.pt``, so no extra write), e.g. to evaluate a run's progress on
-    held-out episodes (``benchmarks/checkpoint_curve.py``)."""
-    log_updates_every: int = 100
-    """Updates between rows of updates.csv."""
-    bias_every: int = 0
-    """Episodes between overestimation-bias measurements; 0 = 20 times per run."""
-    bias_worlds: int = 32
-    """Worlds (episodes) per bias measurement."""
-    val_every: int = 0
-    """Episodes between validations of the greedy policy; 0 = 20 times per run (and once more at
-    the end if the last one fell earlier). Each runs the same ``val_episodes`` episodes,
-    logs their means to val.csv (and TensorBoard ``val/``), and keeps the best policy so far
-    as ``checkpoints/best.pt`` (by ``best_metric``). Flocking envs only."""
-    val_episodes: int = 100
-    """Episodes per validation; 0 switches validation and best.pt off. Validating does not touch
-    the training's random streams: a run trains the same with it on or off."""
-    val_seed: int = 20_000
-    """Seed of the validation episodes. flockrl evaluate's default test episodes (seed 10000)
-    are other episodes, so a policy picked on these is measured without selection bias there."""
-    best_metric: Literal["success", "in_formation", "reward_total"] = "success"
-    """What checkpoints/best.pt maximises over the validations; ties go to the higher
-    reward_total, then to the earlier validation."""
-    tensorboard: bool = True
-    """Write TensorBoard logs to tb/."""
-    progress: bool = True
-    """Show a progress bar."""
-
-
-BEST_METRICS = ("success", "in_formation", "reward_total")
-"""The val.csv columns :attr:`TrainConfig.best_metric` may select on."""
 VAL_COLUMNS = [*METRIC_COLUMNS, "best"]
 """val.csv: the training episodes and env steps at the validation, the means over the
 validation episodes of metrics.csv's per-episode columns, and 1 where it made a new best.pt."""
-
-PRESETS: dict[str, dict[str, Any]] = {
-    # The paper's Tables I/II (every TrainConfig default), collected with 100 worlds: one
-    # vector step is then exactly one update at 100 transitions per update. On three seeds
-    # this learned as well as 16 worlds at 10k episodes (docs/results.md) and ran 1.4-1.8x
-    # faster; the published 300k reproduction used it. Results made before 2026-12-14 used
-    # 16 worlds (their config.yaml says so).
-    "paper-matd3": {"algo": "matd3", "num_envs": 100},
-    "paper-maddpg": {"algo": "maddpg", "num_envs": 100},
-    # the paper's hyper-parameters and schedule with a budget of minutes on 2 cores: 5000
-    # episodes (about 2000 updates). Measured (2026-12-13, seed 0): MATD3 reaches a held-out
-    # return of -464 (random actions: -819) in 2.5 minutes on a loaded machine. A smaller
-    # batch or an earlier start learned nothing.
-    "quick": {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16},
-}
-
-
-def _field_names(cls: type) -> set[str]:
-    return {f.name for f in dataclasses.fields(cls)}
-
-
-def preset_values(preset: str | None) -> dict[str, Any]:
-    """The overrides of a named preset ({} for None); an unknown name raises ValueError."""
-    if preset is None:
-        return {}
-    if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose from {sorted(PRESETS)}")
-    return dict(PRESETS[preset])
-
-
-def resolve_config(preset: str | None = None, train: dict[str, Any] | None = None,
-                   env: dict[str, Any] | None = None) -> tuple[TrainConfig, FlockingConfig]:
-    """Preset, then explicit overrides; unknown names raise ValueError naming them."""
-    values = {**preset_values(preset), **(train or {})}
-    unknown = set(values) - _field_names(TrainConfig)
-    if unknown:
-        raise ValueError(f"unknown training option(s): {sorted(unknown)}")
-    cfg = TrainConfig(**values)
-    validate_train_config(cfg)
-    env_cfg = FlockingConfig(**(env or {}))
-    return cfg, env_cfg
-
-
-def validate_train_config(c: TrainConfig) -> None:
-    def need(ok: bool, name: str, rule: str) -> None:
-        if not ok:
-            raise ValueError(f"TrainConfig.{name}: {rule} (got {getattr(c, name)!r})")
-
-    try:
-        learner_class(c.algo)
-    except ValueError as e:
-        raise ValueError(f"TrainConfig.{e}") from None
-    for name in ("episodes", "num_envs", "batch_size", "buffer_size", "train_every",
-                 "checkpoint_every", "log_updates_every", "bias_worlds"):
-        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
-    for name in ("val_every", "val_episodes", "bias_every"):
-        need(isinstance(getattr(c, name), int) and getattr(c, name) >= 0, name, "must be an int >= 0")
-    need(c.best_metric in BEST_METRICS, "best_metric", f"must be one of {list(BEST_METRICS)}")
-    need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
-    need(c.noise_std >= 0, "noise_std", "must be >= 0")
-    need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
-    need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
-    need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
-    need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
-    if c.compile_env and c.env != "flocking":
-        try:
-            flocking = flocking_class(c.env) is not None
-        except ValueError:  # not importable here: make_env names the problem
-            flocking = False
-        need(flocking, "compile_env", "applies to the flocking env (or a subclass of it) only")
-    try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
-        learner_config(c.algo, **learner_overrides(c))
-    except ValueError as e:
-        raise ValueError(f"TrainConfig: {e}") from None
-
-
-def learner_overrides(c: TrainConfig) -> dict[str, Any]:
-    """The learner's config fields taken from a TrainConfig (algorithm defaults where unset)."""
-    out: dict[str, Any] = {"gamma": c.gamma, "tau": c.tau, "lr_actor": c.lr_actor,
-                           "lr_critic": c.lr_critic, "grad_clip": c.grad_clip,
-                           "num_units": c.num_units, "share_params": c.share_params,
-                           "target_noise_clip": c.target_noise_clip, "precision": c.precision,
-                           "action_reg": c.action_reg}
-    if c.n_critics > 0:
-        out["n_critics"] = c.n_critics
-    if c.policy_delay > 0:
-        out["policy_delay"] = c.policy_delay
-    if c.target_noise >= 0:
-        out["target_noise"] = c.target_noise
-    return out
-
-
-LEGACY_DEFAULTS: dict[str, Any] = {"action_reg": 0.0}
-"""Values of TrainConfig fields added after runs were already saved, as those runs trained:
-a config.yaml without ``action_reg`` (written before 2026-12-13) trained without the
-regulariser, so resuming or re-running it must not switch it on."""
-
-
-def config_to_dict(cfg: TrainConfig, env_cfg: FlockingConfig) -> dict[str, Any]:
-    return {"train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
-
-
-def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
-    """The resolved config saved in a run folder."""
-    path = Path(run_dir) / "config.yaml"
-    if not path.is_file():
-        raise FileNotFoundError(f"no config.yaml in run folder {run_dir}")
-    data = yaml.safe_load(path.read_text())
-    if not isinstance(data, dict) or "train" not in data:
-        raise ValueError(f"{path}: expected mappings 'train' and 'env'")
-    train_values = {**LEGACY_DEFAULTS, **data["train"]}
-    return resolve_config(None, train_values, data.get("env", {}))
 
 
 def init_checkpoint_path(source: str | Path) -> Path:
@@ -619,43 +403,6 @@ class Trainer:
         return row
 
 
-@torch.no_grad()
-def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
-                 device: str | torch.device = "cpu", tail: int = 100,
-                 env_class: type[FlockingEnv] = FlockingEnv) -> dict[str, list[float]]:
-    """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and, as 'q_min', the value the TD target
-    bootstraps from: the min over critics, ``learner.target_value``) at the
-    states the deterministic policy visits in an episode, against the discounted return
-    actually obtained from those states. The episode is run ``tail`` steps longer so the
-    Monte Carlo return of every visited state is complete up to gamma**tail.
-
-    ``env_class``: the run's flocking env (a subclass has its own reward).
-    Returns lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
-    """
-    gamma = learner.config.gamma
-    env = env_class(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
-    obs = env.reset(seed=seed)
-    t_eval = env_cfg.max_steps
-    qs, qmins, rewards = [], [], []
-    for t in range(t_eval + tail):
-        act = learner.act(obs)
-        if t < t_eval:
-            q = learner.q_values(obs, act)  # (K, N, E)
-            qs.append(q[0])
-            qmins.append(learner.target_value(q))  # what the TD target bootstraps from
-        obs, r, _, _, _ = env.step(act)
-        rewards.append(r)
-    r = torch.stack(rewards)  # (T, E, N)
-    ret = torch.zeros_like(r[0])
-    returns = []
-    for t in range(r.shape[0] - 1, -1, -1):
-        ret = r[t] + gamma * ret
-        if t < t_eval:
-            returns.append(ret)
-    mc = torch.stack(returns[::-1]).mean((0, 1))  # (N,)
-    q = torch.stack(qs).mean((0, 2))
-    qmin = torch.stack(qmins).mean((0, 2))
-    return {"q": q.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (q - mc).tolist()}
 
 
 def train(cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path | str, resume: bool = False,

@@ -94,7 +94,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
     from flockrl.evaluate import EVAL_KEYS, evaluate, format_table
-    from flockrl.train import load_run_config
+    from flockrl.run_config import load_run_config
 
     if not runs:
         raise ValueError("make_report needs at least one run folder")

@@ -38,7 +38,7 @@ def _with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
     default has changed since, ``flockrl.train.LEGACY_DEFAULTS``), as ``load_run_config`` reads
     it. Runs saved before and after a field was added then group together."""
     from flockrl.config import FlockingConfig
-    from flockrl.train import LEGACY_DEFAULTS, TrainConfig
+    from flockrl.run_config import LEGACY_DEFAULTS, TrainConfig
 
     train = {**dataclasses.asdict(TrainConfig()), **LEGACY_DEFAULTS, **cfg["train"]}
     env = {**dataclasses.asdict(FlockingConfig()), **(cfg.get("env") or {})}
@@ -56,7 +56,7 @@ def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
 def _defaults() -> dict[tuple[str, str], str]:
     """The package defaults of every config field, flattened like :func:`_flatten` and as JSON."""
     from flockrl.config import FlockingConfig
-    from flockrl.train import TrainConfig
+    from flockrl.run_config import TrainConfig
 
     cfg = {"train": dataclasses.asdict(TrainConfig()), "env": dataclasses.asdict(FlockingConfig())}
     return {f: json.dumps(v, default=str) for f, v in _flatten(cfg).items()}
