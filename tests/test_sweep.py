@@ -106,6 +106,20 @@ def test_summary_aggregates_seeds(tmp_path: Path) -> None:
     assert r["mean"] == pytest.approx(2.0) and r["iqm"] == pytest.approx(2.0)
     assert 1.0 <= r["ci95"][0] <= 2.0 <= r["ci95"][1] <= 3.0
     assert "| 1 | matd3-lr_actor=0.01 | 3 |" in text
+    assert "best" not in agg and "best.pt" not in text  # no trial validated
+
+    # trials with a best.pt: a second table over their eval_best.json, in the first one's order
+    for t in expand(spec):
+        base = 5.0 if t.train["lr_actor"] == 0.001 else 0.0
+        ev = {k: {"mean": base + t.train["seed"], "ci95": [0, 0]} for k in EVAL_KEYS}
+        (tmp_path / "trials" / t.name / "eval_best.json").write_text(json.dumps(ev))
+    text = summary(tmp_path, n_boot=200)
+    agg = json.loads((tmp_path / "summary.json").read_text())
+    assert agg["best"]["matd3-lr_actor=0.001"]["return"]["mean"] == pytest.approx(6.0)
+    assert agg["configs"]["matd3-lr_actor=0.001"]["return"]["mean"] == pytest.approx(0.0)
+    final_table, best_table = text.split("best.pt")
+    assert "| 1 | matd3-lr_actor=0.01 | 3 |" in final_table
+    assert best_table.index("| 1 | matd3-lr_actor=0.01 | 3 | 1 [") < best_table.index("| 2 | matd3-lr_actor=0.001 | 3 | 6 [")
 
 
 TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,

@@ -20,8 +20,8 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
-from flockrl.runlog import atomic_write_bytes, load_checkpoint, named_checkpoint, run_checkpoint
 from flockrl.run_config import TrainConfig, learner_overrides, load_run_config
+from flockrl.runlog import atomic_write_bytes, load_checkpoint, named_checkpoint, run_checkpoint
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
              "obstacle_hits_per_1000", "lost_links_per_1000", "episodes_with_collision",

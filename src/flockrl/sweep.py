@@ -360,19 +360,17 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     return dirs
 
 
-def summary(out: Path | str, n_boot: int = 2000) -> str:
-    """Per config: mean, 95% stratified-bootstrap CI and IQM over seeds of every evaluation
-    metric, configs ranked by mean return. Writes ``summary.md`` and ``summary.json``."""
+SUMMARY_SHOWN = ("return", "success_rate", "in_formation_rate", "collisions_per_1000",
+                 "obstacle_hits_per_1000")
+"""The metrics of summary.md's tables (summary.json has every evaluation metric)."""
+
+
+def _over_seeds(by_cfg: dict[str, list[dict[str, Any]]], n_boot: int) -> dict[str, dict[str, Any]]:
+    """Per config, each evaluation metric's mean, 95% stratified-bootstrap CI and IQM over the
+    config's seeds (one eval.json-like dict per seed)."""
     from flockrl.evaluate import EVAL_KEYS
     from flockrl.stats import iqm, stratified_bootstrap_ci
 
-    out = Path(out)
-    trials = expand(load_spec(out / "sweep.yaml"))
-    by_cfg: dict[str, list[dict[str, Any]]] = {}
-    for t in trials:
-        ev = out / "trials" / t.name / "eval.json"
-        if ev.exists():
-            by_cfg.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
     rows: dict[str, dict[str, Any]] = {}
     for cfg, evals in by_cfg.items():
         rows[cfg] = {"seeds": len(evals)}
@@ -380,19 +378,50 @@ def summary(out: Path | str, n_boot: int = 2000) -> str:
             v = np.array([e[k]["mean"] for e in evals])
             lo, hi = stratified_bootstrap_ci({"flocking": v}, np.mean, n_boot=n_boot)
             rows[cfg][k] = {"mean": float(v.mean()), "ci95": [lo, hi], "iqm": iqm(v)}
+    return rows
+
+
+def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[str]:
+    lines = ["| rank | config | seeds | " + " | ".join(SUMMARY_SHOWN) + " |",
+             "|---|---|---|" + "---|" * len(SUMMARY_SHOWN)]
+    for i, c in enumerate(ranked, 1):
+        cells = [f"{rows[c][k]['mean']:.3g} [{rows[c][k]['ci95'][0]:.3g}, {rows[c][k]['ci95'][1]:.3g}] "
+                 f"({rows[c][k]['iqm']:.3g})" for k in SUMMARY_SHOWN]
+        lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def summary(out: Path | str, n_boot: int = 2000) -> str:
+    """Per config: mean, 95% stratified-bootstrap CI and IQM over seeds of every evaluation
+    metric of the trials' final policies (eval.json), configs ranked by mean return; and the
+    same for their best.pt (eval_best.json) where the trials validated. Writes ``summary.md``
+    and ``summary.json`` (``configs``, and ``best`` when there is one)."""
+    out = Path(out)
+    trials = expand(load_spec(out / "sweep.yaml"))
+    final: dict[str, list[dict[str, Any]]] = {}
+    best: dict[str, list[dict[str, Any]]] = {}
+    for t in trials:
+        for name, into in (("eval.json", final), ("eval_best.json", best)):
+            ev = out / "trials" / t.name / name
+            if ev.exists():
+                into.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
+    rows = _over_seeds(final, n_boot)
     ranked = sorted(rows, key=lambda c: -rows[c]["return"]["mean"])
-    show = ("return", "success_rate", "in_formation_rate", "collisions_per_1000", "obstacle_hits_per_1000")
     lines = ["## Sweep summary", "",
              ("Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
               "configs ranked by mean return. All metrics are in `summary.json`."), "",
-             "| rank | config | seeds | " + " | ".join(show) + " |", "|---|---|---|" + "---|" * len(show)]
-    for i, c in enumerate(ranked, 1):
-        cells = [f"{rows[c][k]['mean']:.3g} [{rows[c][k]['ci95'][0]:.3g}, {rows[c][k]['ci95'][1]:.3g}] "
-                 f"({rows[c][k]['iqm']:.3g})" for k in show]
-        lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
+             *_summary_table(rows, ranked)]
+    data: dict[str, Any] = {"ranked": ranked, "configs": rows}
+    if best:
+        best_rows = _over_seeds(best, n_boot)
+        order = [c for c in ranked if c in best_rows] + sorted(set(best_rows) - set(ranked))
+        lines += ["", ("The same for each trial's `best.pt`, the policy it kept on its validation "
+                       "episodes (`eval_best.json`, the same test episodes as above), in the order "
+                       "above:"), "", *_summary_table(best_rows, order)]
+        data["best"] = best_rows
     text = "\n".join(lines) + "\n"
     atomic_write_bytes(out / "summary.md", text.encode())
-    atomic_write_bytes(out / "summary.json", json.dumps({"ranked": ranked, "configs": rows}, indent=2).encode())
+    atomic_write_bytes(out / "summary.json", json.dumps(data, indent=2).encode())
     return text
 
 
