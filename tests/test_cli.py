@@ -78,3 +78,21 @@ def test_a_replay_buffer_that_does_not_fit_is_a_clear_error(
     err = capsys.readouterr().err
     assert "100,000 joint transitions of 3 agents" in err and "--buffer-size" in err
     assert not out.exists()  # no run folder left behind
+
+
+def test_train_help_documents_every_field_with_its_default(capsys: pytest.CaptureFixture) -> None:
+    import dataclasses
+
+    from flockrl.cli import field_docs
+    from flockrl.config import FlockingConfig
+    from flockrl.train import TrainConfig
+
+    for cls in (TrainConfig, FlockingConfig):
+        docs = field_docs(cls)
+        assert set(docs) == {f.name for f in dataclasses.fields(cls)}, cls  # every field has one
+    assert field_docs(FlockingConfig)["n_agents"].startswith("Number of UAVs N")
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--val-episodes INT Episodes per validation; 0 switches validation and best.pt off." in text
+    assert "(default: 100)" in text and "--comm-range FLOAT rho_c:" in text

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import sys
 import typing
@@ -17,24 +18,52 @@ def _flag(name: str) -> str:
     return "--" + name.replace("_", "-")
 
 
+def field_docs(cls: type) -> dict[str, str]:
+    """The docstrings written under a dataclass's fields (a string literal right after ``x: int = 1``),
+    whitespace collapsed; {} when the source cannot be read."""
+    import ast
+    import inspect
+    import textwrap
+
+    try:
+        body = ast.parse(textwrap.dedent(inspect.getsource(cls))).body[0].body  # type: ignore[attr-defined]
+    except (OSError, TypeError, IndexError, AttributeError):
+        return {}
+    docs = {}
+    for node, after in itertools.pairwise(body):
+        if (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)
+                and isinstance(after, ast.Expr) and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)):
+            docs[node.target.id] = " ".join(after.value.value.split())
+    return docs
+
+
 def _add_dataclass_flags(p: argparse.ArgumentParser, cls: type, dest_prefix: str,
                          skip: set[str] = frozenset()) -> None:  # type: ignore[assignment]
-    """One ``--field-name`` per dataclass field, typed from its annotation, default None."""
+    """One ``--field-name`` per dataclass field, typed from its annotation, default None (so only
+    the flags given override), with the field's docstring and default as its help."""
     hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    group = p.add_argument_group(f"{cls.__name__} fields")
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
         t = hints[f.name]
         dest = f"{dest_prefix}{f.name}"
         flags = [_flag(f.name)] + [_flag(a) for a, full in FIELD_ALIASES.items() if full == f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc,operator]
+        text = f"{docs.get(f.name, '')} (default: {default!r})".strip().replace("%", "%%")
         if t is bool:
-            p.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=None)
+            group.add_argument(*flags, dest=dest, action=argparse.BooleanOptionalAction, default=None,
+                               help=text)
         elif t in (int, float, str):
-            p.add_argument(*flags, dest=dest, type=t, default=None, metavar=t.__name__.upper())
+            group.add_argument(*flags, dest=dest, type=t, default=None, metavar=t.__name__.upper(),
+                               help=text)
         elif typing.get_origin(t) is typing.Literal:
-            p.add_argument(*flags, dest=dest, choices=typing.get_args(t), default=None)
+            group.add_argument(*flags, dest=dest, choices=typing.get_args(t), default=None, help=text)
         else:  # dicts: JSON
-            p.add_argument(*flags, dest=dest, type=json.loads, default=None, metavar="JSON")
+            group.add_argument(*flags, dest=dest, type=json.loads, default=None, metavar="JSON",
+                               help=text)
 
 
 def _collect(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
