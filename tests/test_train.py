@@ -286,3 +286,36 @@ def test_init_from_refuses_what_does_not_fit(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="init_from: .* does not fit this run's learner"):
         Trainer(_cfg(init_from=str(tmp_path / "matd3"))[0], more, tmp_path / "c")
     assert not any((tmp_path / d).exists() for d in "abc")  # no empty run folders left behind
+
+
+def test_a_log_written_before_a_column_was_added_resumes_with_it_empty(tmp_path: Path) -> None:
+    from flockrl.runlog import CsvLog
+
+    path = tmp_path / "updates.csv"
+    path.write_text("update,episode,q_mean_0\n1,4,-3.5\n2,8,-3.0\n3,12,-2.5\n")
+    log = CsvLog(path, ["update", "episode", "q_mean_0", "target_spread_0"], "episode", 8)
+    log.write([[3, 12, -2.0, 0.25]])
+    log.close()
+    assert _rows(path) == [
+        {"update": "1", "episode": "4", "q_mean_0": "-3.5", "target_spread_0": ""},
+        {"update": "2", "episode": "8", "q_mean_0": "-3.0", "target_spread_0": ""},
+        {"update": "3", "episode": "12", "q_mean_0": "-2.0", "target_spread_0": "0.25"},
+    ]
+    with pytest.raises(ValueError, match="differs"):  # a column the new header lacks: refused
+        CsvLog(path, ["update", "episode"], "episode", 8)
+
+
+def test_updates_log_the_target_critics_spread(tmp_path: Path) -> None:
+    train(*_cfg(), tmp_path / "matd3")
+    train(*_cfg(algo="maddpg"), tmp_path / "maddpg")
+    twin = read_csv(tmp_path / "matd3" / "updates.csv")
+    one = read_csv(tmp_path / "maddpg" / "updates.csv")
+    assert all(v > 0 for v in twin["target_spread_0"])  # two critics disagree somewhere
+    assert all(v == 0 for v in one["target_spread_0"])  # one critic: no spread
+    from flockrl.report import make_report
+
+    md = make_report([tmp_path / "matd3", tmp_path / "maddpg"], tmp_path / "rep", episodes=2,
+                     gifs=False).read_text()
+    assert "how far the target critics disagree where the TD target bootstraps" in md
+    md = make_report([tmp_path / "maddpg"], tmp_path / "rep1", episodes=2, gifs=False).read_text()
+    assert "target critics disagree" not in md  # one critic: no such panel

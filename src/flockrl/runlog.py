@@ -131,7 +131,9 @@ class CsvLog:
         path: the CSV file.
         columns: header, in order.
         resume_key, resume_limit: on resume keep only rows whose ``resume_key`` column is
-            ``<= resume_limit`` (the rest were written after the last checkpoint).
+            ``<= resume_limit`` (the rest were written after the last checkpoint). A file whose
+            header lacks some of ``columns`` (written by an older version) keeps its rows with
+            those cells empty; one with columns that ``columns`` lacks is refused.
     """
 
     def __init__(self, path: Path, columns: list[str], resume_key: str | None = None,
@@ -144,12 +146,14 @@ class CsvLog:
                 reader = csv.reader(f)
                 header = next(reader, None)
                 if header is not None and resume_key in header:
+                    if header != columns and not set(header) <= set(columns):
+                        raise ValueError(f"{self.path}: header {header} differs from {columns}")
                     k = header.index(resume_key)
+                    # a log written before columns were added: its rows get them empty
+                    at = [header.index(c) if c in header else None for c in columns]
                     for row in reader:
                         if len(row) == len(header) and row[k] and float(row[k]) <= (resume_limit or 0):
-                            kept.append(row)
-                    if header != columns:
-                        raise ValueError(f"{self.path}: header {header} differs from {columns}")
+                            kept.append([row[j] if j is not None else "" for j in at])
         text = io.StringIO()
         w = csv.writer(text)
         w.writerow(columns)

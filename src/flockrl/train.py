@@ -47,6 +47,9 @@ METRIC_COLUMNS = ["episode", "env_steps", "reward_total", *(f"reward_{p}" for p 
                   "final_slot_distance", "in_formation", "success"]
 assert len(METRIC_COLUMNS) == 2 + len(EPISODE_KEYS)  # the same per-episode metrics, in order
 
+UPDATE_STATS = ("critic_loss", "actor_loss", "q_mean", "target_mean", "target_spread")
+"""The learner's per-agent statistics logged to updates.csv as ``<stat>_<agent>`` (every
+``log_updates_every`` updates); :meth:`flockrl.algos.MATD3.update` documents each."""
 VAL_COLUMNS = [*METRIC_COLUMNS, "best"]
 """val.csv: the training episodes and env steps at the validation, the means over the
 validation episodes of metrics.csv's per-episode columns, and 1 where it made a new best.pt."""
@@ -146,7 +149,7 @@ class Trainer:
         self.metrics = CsvLog(self.out / "metrics.csv", METRIC_COLUMNS, key, lim)
         n = self.n_agents
         ucols = ["update", "env_steps", "episode"] + [
-            f"{k}_{i}" for k in ("critic_loss", "actor_loss", "q_mean", "target_mean") for i in range(n)]
+            f"{k}_{i}" for k in UPDATE_STATS for i in range(n)]
         self.update_log = CsvLog(self.out / "updates.csv", ucols, "episode" if resume else None, lim)
         bcols = ["episode", "env_steps"] + [f"{k}_{i}" for k in ("q", "q_min", "mc_return", "bias")
                                             for i in range(n)]
@@ -253,12 +256,12 @@ class Trainer:
         self.buffer.update_priorities(batch.indices, stats["td_abs"])
         self.updates += 1
         if self.updates % self.cfg.log_updates_every == 0:
-            vals = torch.stack([stats[k] for k in ("critic_loss", "actor_loss", "q_mean", "target_mean")])
+            vals = torch.stack([stats[k] for k in UPDATE_STATS])
             row = vals.cpu().tolist()
             self.update_log.write([[self.updates, self.env_steps, self.episodes,
                                      *itertools.chain.from_iterable(row)]])
             if self.tb is not None:
-                for k, v in zip(("critic_loss", "actor_loss", "q_mean", "target_mean"), row, strict=True):
+                for k, v in zip(UPDATE_STATS, row, strict=True):
                     self.tb.add_scalar(f"train/{k}", sum(v) / len(v), self.updates)
 
     def _log_episodes(self, info: dict[str, Any], done: torch.Tensor) -> None:

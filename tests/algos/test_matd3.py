@@ -71,7 +71,7 @@ def hand_update(learner, batch, noise=None, combine=lambda q: q.min(0).values):
     """Critic loss, targets, td_abs and Q_i^1 of agent by agent (nets before the update);
     ``combine`` turns the target critics' ``(K, B)`` values into the bootstrapped ``(B,)``."""
     cfg, n = learner.config, learner.n_agents
-    out = {k: [] for k in ("critic_loss", "target_mean", "q_mean", "td_abs")}
+    out = {k: [] for k in ("critic_loss", "target_mean", "q_mean", "td_abs", "target_spread")}
     for i in range(n):
         a_next = torch.stack(
             [
@@ -85,14 +85,14 @@ def hand_update(learner, batch, noise=None, combine=lambda q: q.min(0).values):
             a_next = (a_next + eps.clamp(-cfg.target_noise_clip, cfg.target_noise_clip)).clamp(
                 -1, 1
             )
-        q_next = combine(
-            torch.stack(
-                [
-                    hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
-                    for k in range(cfg.n_critics)
-                ]
-            )
-        )
+        q_all = torch.stack(
+            [
+                hand_critic(learner, learner.critic_target, i, k, batch.next_obs[i], a_next)
+                for k in range(cfg.n_critics)
+            ]
+        )  # (K, B)
+        out["target_spread"].append((q_all.max(0).values - q_all.min(0).values).mean())
+        q_next = combine(q_all)
         y = batch.rewards[i] + cfg.gamma * (1 - batch.terminated[i]) * q_next
         qs = [
             hand_critic(learner, learner.critic, i, k, batch.obs[i], batch.actions[i])

@@ -352,7 +352,10 @@ class MATD3:
             ``critic_loss (N,)``: ``sum_k mean_b w (Q_i^k - y_i)^2`` before the step;
             ``actor_loss (N,)``: ``-mean_b Q_i^1(x, .., mu_i(o_i), ..)`` of the last actor
             update (NaN before the first one); ``q_mean (N,)``: mean ``Q_i^1``;
-            ``target_mean (N,)``: mean ``y_i``; ``td_abs (N, B)``: ``max_k |Q_i^k - y_i|``
+            ``target_mean (N,)``: mean ``y_i``; ``target_spread (N,)``: mean over the batch of
+            ``max_k Q'_i^k - min_k Q'_i^k`` at the TD targets' ``(x', a')``, how far the target
+            critics disagree where the target bootstraps (0 with one critic);
+            ``td_abs (N, B)``: ``max_k |Q_i^k - y_i|``
             for the buffer priorities; ``actor_updated``: python bool. All tensors are
             detached; nothing here calls ``.item()`` (``check_finite`` syncs once per loss).
 
@@ -368,7 +371,7 @@ class MATD3:
         self.n_updates += 1
 
         with self._autocast():
-            y = self._td_targets(batch)  # (N, B), no grad
+            y, spread = self._td_targets(batch)  # (N, B), (N,); no grad
             z = self._critic_input(batch.obs, batch.actions, getattr(batch, "joint", None))
             # (G, R, D), reused by the actor loss
             q = self._critic_values(self.critic, z)  # (K, N, B), float32 in any precision
@@ -393,6 +396,7 @@ class MATD3:
             "actor_loss": self._last_actor_loss,
             "q_mean": q[0].mean(1),
             "target_mean": y.mean(1),
+            "target_spread": spread,
             "td_abs": (q - y).abs_().amax(0),
             "actor_updated": actor_updated,
         }
@@ -405,17 +409,19 @@ class MATD3:
         return torch.autocast(self.device.type, dtype=dtype, enabled=enabled)
 
     @torch.no_grad()
-    def _td_targets(self, batch: BatchLike) -> torch.Tensor:
-        """``y_i = r_i + gamma (1 - d_i) min_k Q'_i^k(x', a')``, ``(N, B)``."""
+    def _td_targets(self, batch: BatchLike) -> tuple[torch.Tensor, torch.Tensor]:
+        """``y_i = r_i + gamma (1 - d_i) min_k Q'_i^k(x', a')``, ``(N, B)``, and the target
+        critics' spread ``mean_b (max_k - min_k) Q'_i^k``, ``(N,)``."""
         next_actions = self._target_actions(batch.next_obs)  # (N, B, N, A)
         joint = getattr(batch, "next_joint", None)  # [o'_1 .. o'_N, scratch], see ReplaySample
         if joint is not None:  # the target actions go into the scratch columns: no concatenation
             n, b = next_actions.shape[:2]
             joint[..., n * self.obs_dim:].view(n, b, n, self.act_dim).copy_(next_actions)
         z_next = self._critic_input(batch.next_obs, next_actions, joint)
-        next_q = self._critic_values(self.critic_target, z_next)
-        return bootstrap_target(batch.rewards, batch.terminated, self.target_value(next_q),
-                                self.config.gamma)
+        next_q = self._critic_values(self.critic_target, z_next)  # (K, N, B)
+        y = bootstrap_target(batch.rewards, batch.terminated, self.target_value(next_q),
+                             self.config.gamma)
+        return y, (next_q.amax(0) - next_q.amin(0)).mean(1)
 
     def target_value(self, next_q: torch.Tensor) -> torch.Tensor:
         """The value the TD target bootstraps from, given every target critic's estimate.

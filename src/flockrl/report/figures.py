@@ -266,13 +266,25 @@ def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str
     return FigureEntry(file, cap)
 
 
+def _has_spread(r: Run) -> bool:
+    """Whether a run logged its target critics' spread with more than one critic (runs made
+    before it was logged have no, or empty, ``target_spread_*`` columns; MADDPG's is 0)."""
+    y = r.agent_mean(r.updates, "target_spread")
+    return y is not None and bool(np.isfinite(y).any() and np.nanmax(y) > 0)
+
+
 def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path) -> FigureEntry:
     file = "losses.png"
     nseeds = max((sum(r.label == lab and r.updates is not None for r in runs) for lab in labels), default=0)
+    spread = any(_has_spread(r) for r in runs)
     cap = ("Critic loss (TD error, importance-weighted, mean over agents; log scale when positive) and "
-           "the critic's mean Q on the sampled minibatch, against the number of updates. "
-           + _band_text(nseeds))
-    fig, (ax, bx) = _new_figure(2, (7.5, 6.5))
+           "the critic's mean Q on the sampled minibatch"
+           + ("; bottom: how far the target critics disagree where the TD target bootstraps, "
+              "max_k Q'_k - min_k Q'_k at (x', a') averaged over the minibatch and the agents (the "
+              "most the minimum can lower a target below the other critics)" if spread else "")
+           + ", against the number of updates. " + _band_text(nseeds))
+    fig, axes = _new_figure(3 if spread else 2, (7.5, 9.0 if spread else 6.5))
+    ax, bx = axes[0], axes[1]
     drew = False
     positive = True
     for lab in labels:
@@ -285,6 +297,10 @@ def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
         x, q = _aligned(rs, tu, "update", "q_mean")
         if q:
             drew |= _draw_band(bx, x, q, colors[lab], lab)
+        twin = [r for r in rs if _has_spread(r)]
+        if spread and twin:
+            x, sp = _aligned(twin, tu, "update", "target_spread")
+            _draw_band(axes[2], x, sp, colors[lab], lab, clip=(0.0, math.inf))
     if not drew:
         fig.clear()
         return FigureEntry(file, cap, "skipped: no rows in any run's updates.csv")
@@ -294,8 +310,11 @@ def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     ax.set_ylabel("critic loss (squared return units)")
     bx.set_title("Mean Q on the minibatch")
     bx.set_ylabel("Q (return units)")
-    bx.set_xlabel("update (gradient steps per agent)")
-    for a in (ax, bx):
+    if spread:
+        axes[2].set_title("Target critics' spread at the TD targets")
+        axes[2].set_ylabel("max - min over critics\n(return units)")
+    axes[-1].set_xlabel("update (gradient steps per agent)")
+    for a in axes:
         a.grid(alpha=0.3)
         _legend(a)
     _save(fig, out / file)
