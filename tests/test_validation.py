@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from flockrl.algos import make_learner
 from flockrl.cli import main
 from flockrl.evaluate import evaluate
 from flockrl.runlog import load_checkpoint, named_checkpoint, read_csv
@@ -200,3 +201,44 @@ def test_train_command_names_best_pt_and_flags_reach_the_config(tmp_path: Path,
     with pytest.raises(SystemExit):  # argparse's choices, from the Literal
         main([*args[:-2], "--best-metric", "collisions", "--out", str(tmp_path / "bad")])
     assert "invalid choice: 'collisions'" in capsys.readouterr().err
+
+
+def test_a_pettingzoo_run_validates_its_return_and_trains_the_same(tmp_path: Path,
+                                                                   tiny_train: dict) -> None:
+    over = {**tiny_train, "episodes": 12, "env": "flockrl.envs:parallel_env",
+            "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10},
+            "val_every": 4, "val_episodes": 3}
+    on, off = tmp_path / "on", tmp_path / "off"
+    train(*resolve_config(None, over), on)
+    train(*resolve_config(None, {**over, "val_episodes": 0}), off)
+    assert (on / "metrics.csv").read_text() == (off / "metrics.csv").read_text()
+    val = read_csv(on / "val.csv")
+    assert val["episode"] == [4.0, 8.0, 12.0]
+    assert all(math.isfinite(v) for v in val["reward_total"])
+    assert all(math.isnan(v) for v in val["success"])  # only the return is known there
+    best = load_checkpoint(on / "checkpoints" / "best.pt")["best"]
+    top = max(range(3), key=lambda i: (val["reward_total"][i], -i))
+    assert best["episode"] == val["episode"][top]
+    # oracle for the last row (the final policy): its three episodes run by hand, one plain
+    # ParallelEnv per world, seeded as the validation's vector env seeds its worlds
+    import numpy as np
+
+    from flockrl.envs import parallel_env
+    from flockrl.evaluate import restore_learner
+    from flockrl.run_config import learner_overrides, load_run_config
+
+    cfg, _ = load_run_config(on)
+    learner = make_learner(cfg.algo, 2, 6 + 2 * 1, 2, "cpu", **learner_overrides(cfg))
+    restore_learner(learner, on, on / "checkpoints" / "final.pt")
+    returns = []
+    for k in range(3):
+        env = parallel_env(n_agents=2, n_obstacles=0, max_steps=10)
+        obs, _ = env.reset(seed=cfg.val_seed + k)
+        total = np.zeros(2)
+        while env.agents:
+            o = torch.as_tensor(np.stack([obs[a] for a in env.possible_agents]), dtype=torch.float32)
+            act = learner.act(o).numpy()
+            obs, rew, _, _, _ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
+            total += [rew[a] for a in env.possible_agents]
+        returns.append(total.mean())
+    assert val["reward_total"][-1] == pytest.approx(float(np.mean(returns)), rel=1e-5)

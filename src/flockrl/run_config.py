@@ -117,7 +117,8 @@ class TrainConfig:
     """Episodes between validations of the greedy policy; 0 = 20 times per run (and once more at
     the end if the last one fell earlier). Each runs the same ``val_episodes`` episodes,
     logs their means to val.csv (and TensorBoard ``val/``), and keeps the best policy so far
-    as ``checkpoints/best.pt`` (by ``best_metric``). Flocking envs only."""
+    as ``checkpoints/best.pt`` (by ``best_metric``). On a PettingZoo env only the return is
+    measured, and best.pt keeps the highest."""
     val_episodes: int = 100
     """Episodes per validation; 0 switches validation and best.pt off. Validating does not touch
     the training's random streams: a run trains the same with it on or off."""

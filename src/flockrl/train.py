@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import signal
@@ -37,7 +38,7 @@ from flockrl.run_config import (  # the run's config API, re-exported: flockrl.t
 )
 from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
 
-__all__ = ["BEST_METRICS", "LEGACY_DEFAULTS", "METRIC_COLUMNS", "PRESETS", "VAL_COLUMNS",
+__all__ = ["BEST_METRICS", "LEGACY_DEFAULTS", "METRIC_COLUMNS", "PRESETS", "UPDATE_STATS", "VAL_COLUMNS",
            "TrainConfig", "Trainer", "config_to_dict", "init_checkpoint_path", "learner_overrides",
            "load_run_config", "make_env", "measure_bias", "preset_values", "resolve_config",
            "train", "validate_train_config"]
@@ -132,11 +133,11 @@ class Trainer:
         self.bias_every = cfg.bias_every or max(1, cfg.episodes // 20)
         self.episodes = self.env_steps = self.updates = self.pending = 0
         self.next_bias = self.bias_every
-        self.validating = self.is_flocking and cfg.val_episodes > 0
+        self.validating = cfg.val_episodes > 0
         self.val_every = cfg.val_every or max(1, cfg.episodes // 20)
         self.next_val, self.last_val = self.val_every, -1
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
-        self._val_env: FlockingEnv | None = None
+        self._val_env: Any = None  # built at the first validation
         self.obs = self.env.reset(seed=cfg.seed)
         if resume:
             self._restore()
@@ -369,17 +370,13 @@ class Trainer:
         far by ``(best_metric, reward_total)``. Returns the row as {column: value}.
 
         The episodes run in a separate env with its own generator, and the policy acts without
-        noise, so the training's env, generators and global RNG are untouched.
+        noise, so the training's env, generators and global RNG are untouched. On a PettingZoo
+        env only ``reward_total`` is known (the other columns are empty), and best.pt maximises it.
         """
         cfg = self.cfg
-        if self._val_env is None:
-            self._val_env = type(self.env)(self.env_cfg.replace(terminate_on_success=False),
-                                           num_envs=min(cfg.val_episodes, 500), device=self.device)
-        ep = run_episodes(self._val_env, self.learner.act, cfg.val_episodes, seed=cfg.val_seed)
-        # metrics.csv's names for rollout's per-episode keys ('return' is 'reward_total')
-        means = dict(zip(METRIC_COLUMNS[2:], torch.stack([ep[k].float().mean() for k in EPISODE_KEYS])
-                         .tolist(), strict=True))
-        score = [means[cfg.best_metric], means["reward_total"]]
+        means = self._flocking_validation() if self.is_flocking else self._pettingzoo_validation()
+        metric = means[cfg.best_metric]
+        score = [metric if math.isfinite(metric) else means["reward_total"], means["reward_total"]]
         improved = self.best is None or score > list(self.best["score"])
         self.last_val = self.episodes
         self.val_log.write([[self.episodes, self.env_steps, *means.values(), int(improved)]])
@@ -390,6 +387,40 @@ class Trainer:
             self.best = {"episode": self.episodes, "score": score}  # best.pt records itself
             self.save("best")
         return {"episode": self.episodes, "env_steps": self.env_steps, **means, "best": int(improved)}
+
+    def _flocking_validation(self) -> dict[str, float]:
+        """Means of metrics.csv's per-episode columns over the validation episodes."""
+        cfg = self.cfg
+        if self._val_env is None:
+            self._val_env = type(self.env)(self.env_cfg.replace(terminate_on_success=False),
+                                           num_envs=min(cfg.val_episodes, 500), device=self.device)
+        ep = run_episodes(self._val_env, self.learner.act, cfg.val_episodes, seed=cfg.val_seed)
+        # metrics.csv's names for rollout's per-episode keys ('return' is 'reward_total')
+        return dict(zip(METRIC_COLUMNS[2:], torch.stack([ep[k].float().mean() for k in EPISODE_KEYS])
+                        .tolist(), strict=True))
+
+    def _pettingzoo_validation(self, max_steps: int = 1_000_000) -> dict[str, float]:
+        """The mean return (over agents, then episodes) of the first ``val_episodes`` episodes
+        that end in a separate copy of the run's PettingZoo env, the rest of the columns NaN."""
+        cfg = self.cfg
+        if self._val_env is None:
+            self._val_env = make_env(dataclasses.replace(cfg, num_envs=min(cfg.val_episodes, 16)),
+                                     self.env_cfg)
+        env = self._val_env
+        obs = env.reset(seed=cfg.val_seed)
+        returns: list[float] = []
+        for _ in range(max_steps):
+            obs, _, terminated, truncated, info = env.step(self.learner.act(obs))
+            if "episode" in info:
+                returns += info["episode"]["reward"].mean(1)[terminated | truncated].tolist()
+            if len(returns) >= cfg.val_episodes:
+                break
+        else:
+            raise RuntimeError(f"TrainConfig.val_episodes: {cfg.val_episodes} validation episodes "
+                               f"did not end within {max_steps} steps of {cfg.env}")
+        means = dict.fromkeys(METRIC_COLUMNS[2:], math.nan)
+        means["reward_total"] = sum(returns[: cfg.val_episodes]) / cfg.val_episodes
+        return means
 
     # ------------------------------------------------------------------ overestimation bias
     @torch.no_grad()
