@@ -242,3 +242,9 @@ def test_a_pettingzoo_run_validates_its_return_and_trains_the_same(tmp_path: Pat
             total += [rew[a] for a in env.possible_agents]
         returns.append(total.mean())
     assert val["reward_total"][-1] == pytest.approx(float(np.mean(returns)), rel=1e-5)
+
+
+def test_best_pt_leaves_the_replay_buffer_out(tmp_path: Path, tiny_train: dict, tiny_env: dict) -> None:
+    run = _run(tmp_path, tiny_train, tiny_env, checkpoint_buffer=True, keep_checkpoints=False)
+    assert "buffer" in load_checkpoint(run / "checkpoints" / "latest.pt")
+    assert "buffer" not in load_checkpoint(run / "checkpoints" / "best.pt")

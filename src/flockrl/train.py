@@ -165,7 +165,7 @@ class Trainer:
 
             self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.episodes if resume else None)
 
-    def _payload(self) -> dict[str, Any]:
+    def _payload(self, with_buffer: bool = True) -> dict[str, Any]:
         payload: dict[str, Any] = {
             "format": 1,
             "algo": self.cfg.algo,
@@ -181,18 +181,20 @@ class Trainer:
             payload["env"] = self.env.state_dict()
         if self.best is not None:
             payload["best"] = self.best
-        if self.cfg.checkpoint_buffer:
+        if self.cfg.checkpoint_buffer and with_buffer:
             payload["buffer"] = self.buffer.state_dict()
         return payload
 
     def save(self, name: str = "latest") -> Path:
-        """Flush the logs, then write ``checkpoints/<name>.pt`` atomically."""
+        """Flush the logs, then write ``checkpoints/<name>.pt`` atomically. ``best.pt`` never
+        holds the replay buffer (``checkpoint_buffer``): it is for evaluation, not resuming,
+        and may be written many times."""
         for log in self.logs:
             log.flush()
         if self.tb is not None:
             self.tb.flush()
         path = self.out / "checkpoints" / f"{name}.pt"
-        save_checkpoint(path, self._payload())
+        save_checkpoint(path, self._payload(with_buffer=name != "best"))
         return path
 
     def _restore(self) -> None:
