@@ -1,6 +1,7 @@
 """Validation during training: val.csv against an independent evaluation of the same
 checkpoints, best.pt is the argmax, training is unchanged by it, and resume keeps both right."""
 
+import json
 import math
 from pathlib import Path
 
@@ -122,6 +123,11 @@ def test_named_checkpoints_and_the_cli(tmp_path: Path, tiny_train: dict, tiny_en
     out = tmp_path / "best.json"
     assert main(["evaluate", str(run), "--checkpoint", "best", "--episodes", "4", "--out", str(out)]) == 0
     assert out.is_file() and "best.pt" in out.read_text()
+    assert main(["evaluate", str(run), "--checkpoint", "best", "--episodes", "4"]) == 0
+    assert json.loads((run / "eval_best.json").read_text())["checkpoint"].endswith("best.pt")
+    before = sorted(run.glob("*.json"))
+    assert main(["evaluate", str(run), "--checkpoint", "ep0000008", "--episodes", "4"]) == 0
+    assert sorted(run.glob("*.json")) == before  # other checkpoints: only where --out says
     assert main(["evaluate", str(run), "--checkpoint", "nope", "--episodes", "4"]) == 2
     assert "nope.pt" in capsys.readouterr().err
     assert main(["render", str(run), "--checkpoint", "best", "--out", str(tmp_path / "b.gif")]) == 0

@@ -265,8 +265,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "a file, or a name in its checkpoints/ folder (best, latest, ep0050000)")
     e.add_argument("--onnx", help="evaluate a model written by flockrl export (alone, in the env "
                    "its metadata names; written only where --out says)")
-    e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json; with "
-                   "--checkpoint, written only where --out says)")
+    e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json, and "
+                   "RUN_DIR/eval_best.json for --checkpoint best; with another --checkpoint, "
+                   "written only where --out says)")
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("report", help="figures and report.md from run folders")

@@ -167,9 +167,10 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
     run's env config). Evaluation seeds start at ``seed`` (training uses small seeds).
-    ``checkpoint`` picks another checkpoint of the run (e.g. a copy of an earlier
-    ``latest.pt``); the result then records its path and training counters, and is not
-    written into the run folder unless ``out`` says so. The episodes run in ``env_class``,
+    ``checkpoint`` picks another checkpoint of the run (a file, or a name in its checkpoints/
+    folder such as ``best`` or ``ep0050000``); the result then records its path and training
+    counters, and is not written into the run folder unless ``out`` says so, except that
+    ``best.pt``'s goes to ``eval_best.json`` there, as a sweep writes it. The episodes run in ``env_class``,
     by default the run's (FlockingEnv or the subclass its config names; FlockingEnv without
     a run).
 
@@ -214,6 +215,10 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     if out is None and run_dir is not None and checkpoint is None:
         name = "eval.json" if policy == "learned" else f"eval_{policy}.json"
         out = Path(run_dir) / name
+    elif out is None and run_dir is not None and checkpoint is not None and (
+            named_checkpoint(run_dir, checkpoint).resolve()
+            == (Path(run_dir) / "checkpoints" / "best.pt").resolve()):
+        out = Path(run_dir) / "eval_best.json"  # as a sweep writes it
     if out is not None:
         atomic_write_bytes(Path(out), json.dumps(result, indent=2).encode())
     return result
