@@ -254,3 +254,14 @@ def test_best_pt_leaves_the_replay_buffer_out(tmp_path: Path, tiny_train: dict, 
     run = _run(tmp_path, tiny_train, tiny_env, checkpoint_buffer=True, keep_checkpoints=False)
     assert "buffer" in load_checkpoint(run / "checkpoints" / "latest.pt")
     assert "buffer" not in load_checkpoint(run / "checkpoints" / "best.pt")
+
+
+def test_status_of_a_pettingzoo_run_shows_the_best_return(tmp_path: Path, tiny_train: dict) -> None:
+    from flockrl.status import format_status, run_status
+
+    over = {**tiny_train, "episodes": 8, "env": "flockrl.envs:parallel_env",
+            "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10}, "val_episodes": 2}
+    train(*resolve_config(None, over), tmp_path)
+    row = run_status(tmp_path)
+    assert row["best_metric"] == "reward_total" and math.isfinite(row["best_value"])
+    assert "nan" not in format_status([row])

@@ -122,6 +122,8 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
                 left = max(0.0, configured - episodes) / rate
     metric = str(train.get("best_metric", "success"))
     best = [r for r in _tail_rows(run / "val.csv") if r.get("best") == "1" and r.get(metric)]
+    if best and math.isnan(float(best[-1][metric])):  # a PettingZoo run: only the return is known
+        metric = "reward_total"
     returns = [float(r["reward_total"]) for r in tail if r.get("reward_total")]
     recent = float(sum(returns) / len(returns)) if returns else math.nan
     return {"run": str(run), "algo": train.get("algo"), "seed": train.get("seed"),
