@@ -153,8 +153,8 @@ def test_a_copy_of_a_run_resumes_from_a_checkpoint_without_validation_counters(
     while t.episodes < 8:
         t.step()
     payload = t._payload()
-    for k in ("next_val", "last_val"):
-        del payload["counters"][k]
+    assert "next_val" not in payload["counters"]  # derived from the episodes on resume
+    del payload["counters"]["last_val"]
     from flockrl.runlog import save_checkpoint
 
     save_checkpoint(tmp_path / "a" / "checkpoints" / "latest.pt", payload)

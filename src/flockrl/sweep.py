@@ -261,9 +261,8 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
             train(cfg, env_cfg, run_dir, callback=report)
     ev = config.get("evaluate", {})
     episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 10_000))
-    best = run_dir / "checkpoints" / "best.pt"
-    if best.is_file():  # before eval.json, which marks the trial done
-        evaluate(run_dir, episodes=episodes, seed=seed, checkpoint=best, out=run_dir / "eval_best.json")
+    if (run_dir / "checkpoints" / "best.pt").is_file():  # eval_best.json, before eval.json marks done
+        evaluate(run_dir, episodes=episodes, seed=seed, checkpoint="best")
     res = evaluate(run_dir, episodes=episodes, seed=seed)
     final = {k: v["mean"] for k, v in res.items() if isinstance(v, dict) and "mean" in v}
     if report is not None:

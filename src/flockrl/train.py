@@ -136,6 +136,8 @@ class Trainer:
         self.validating = cfg.val_episodes > 0
         self.val_every = cfg.val_every or max(1, cfg.episodes // 20)
         self.next_val, self.last_val = self.val_every, -1
+        # a PettingZoo env measures only the return (TrainConfig.val_every)
+        self.best_metric = cfg.best_metric if self.is_flocking else "reward_total"
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
         self._val_env: Any = None  # built at the first validation
         self.obs = self.env.reset(seed=cfg.seed)
@@ -172,7 +174,7 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
                          "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias,
-                         "next_val": self.next_val, "last_val": self.last_val},
+                         "last_val": self.last_val},
             "rng": {"torch": torch.get_rng_state(), "explore": self.explore_gen.get_state(),
                     "sample": self.sample_gen.get_state()},
             "obs": self.obs,
@@ -205,9 +207,9 @@ class Trainer:
         c = ck["counters"]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
         self.pending, self.next_bias = c["pending"], c["next_bias"]
-        # checkpoints written before validation existed: the next multiple of val_every
-        self.next_val = c.get("next_val", (self.episodes // self.val_every + 1) * self.val_every)
-        self.last_val = c.get("last_val", -1)
+        # validation is checked at every step, so the next one is always the next multiple
+        self.next_val = (self.episodes // self.val_every + 1) * self.val_every
+        self.last_val = c.get("last_val", -1)  # -1: a checkpoint from before validation
         # best.pt is the best policy validated so far, in this timeline or in one cut off by a
         # kill after it was written (its own record says what it scored), so it is the bar.
         best_path = self.out / "checkpoints" / "best.pt"
@@ -375,10 +377,8 @@ class Trainer:
         noise, so the training's env, generators and global RNG are untouched. On a PettingZoo
         env only ``reward_total`` is known (the other columns are empty), and best.pt maximises it.
         """
-        cfg = self.cfg
         means = self._flocking_validation() if self.is_flocking else self._pettingzoo_validation()
-        metric = means[cfg.best_metric]
-        score = [metric if math.isfinite(metric) else means["reward_total"], means["reward_total"]]
+        score = [means[self.best_metric], means["reward_total"]]
         improved = self.best is None or score > list(self.best["score"])
         self.last_val = self.episodes
         self.val_log.write([[self.episodes, self.env_steps, *means.values(), int(improved)]])
