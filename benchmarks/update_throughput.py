@@ -49,6 +49,7 @@ import torch
 import flockrl
 from flockrl.algos import make_learner
 from flockrl.buffers import ReplaySample
+from flockrl.nets import bf16_matmuls_available, narrow_kernel
 
 # Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
 Batch = namedtuple("Batch", "indices weights obs actions rewards next_obs terminated")
@@ -162,7 +163,10 @@ def update_flops(
     trained; on every ``policy_delay``-th call the actors trained, critic 1's first layer
     forward without gradient, its own-action columns (``act_dim -> units``, forward and input
     gradient), and its other layers forward and input gradient (its weights are detached).
-    ``tests/test_benchmarks.py`` checks this against the products the update really runs.
+    ``tests/test_benchmarks.py`` checks this against the products the update really runs with
+    the narrow layers' ``bmm`` kernels; the ``transposed`` ones (``flockrl.nets.narrow_kernel``)
+    compute each 64 -> 1 layer's rank-1 input gradient as a broadcast multiply, still counted
+    here as the product it replaces (0.1% of the count at the paper's shapes).
     (Until 2026-12-15 the count used the common convention backward = 2x forward everywhere,
     which counted the first layers' unneeded input gradients: 1.87 instead of 1.57 GFLOP for
     MATD3 at the paper's shapes.)
@@ -424,6 +428,14 @@ def add_shape_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--buffer-fill", type=int, default=200_000)
 
 
+def default_precisions(device: torch.device) -> str:
+    """'fp32,bf16' where bf16 products are native (CUDA; CPUs with AVX512-BF16 or AMX), else
+    'fp32': elsewhere autocast emulates bf16 matmuls far slower than fp32, and timing them
+    would take most of the run (an AVX2 EPYC VM, eleventh session)."""
+    native = device.type == "cuda" or bf16_matmuls_available(device)
+    return "fp32,bf16" if native else "fp32"
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--device", default="cpu")
@@ -440,8 +452,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--num-envs", type=int, default=100,
                    help="parallel worlds of the training loop (the paper presets' 100)")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
-    p.add_argument("--precisions", default="fp32,bf16",
-                   help="comma-separated update precisions to time (fp32 first is the reference)")
+    p.add_argument("--peak-size", type=int, default=4096,
+                   help="side of the square matmul that measures the peak GFLOP/s")
+    p.add_argument("--precisions", default=None,
+                   help="comma-separated update precisions to time (fp32 first is the reference; "
+                        "default fp32,bf16 where the device multiplies bf16 natively, else fp32)")
     return p.parse_args(argv)
 
 
@@ -453,7 +468,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     # Peak = median of samples taken before and after the updates: on a shared machine
     # the load drifts, and this brackets the period the updates ran in.
-    peak_samples = matmul_gflops(device)
+    peak_samples = matmul_gflops(device, args.peak_size)
     res: dict[str, Any] = {
         "device": str(device),
         "threads": torch.get_num_threads(),
@@ -469,14 +484,17 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
             "units": args.units,
         },
     }
-    precisions = [p.strip() for p in args.precisions.split(",") if p.strip()]
+    precisions = [p.strip() for p in (args.precisions or default_precisions(device)).split(",")
+                  if p.strip()]
     res["precisions"] = precisions
+    res["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
+    res["narrow_kernel"] = narrow_kernel() if device.type == "cpu" else None
     timings = {(algo, prec): time_update(algo, args, device, prec)
                for prec in precisions for algo in ("matd3", "maddpg")}
-    peak_samples += matmul_gflops(device)
+    peak_samples += matmul_gflops(device, args.peak_size)
     res["peak_gflops"] = peak = statistics.median(peak_samples)
     if "bf16" in precisions:
-        res["peak_bf16_gflops"] = statistics.median(matmul_gflops(device, dtype=torch.bfloat16))
+        res["peak_bf16_gflops"] = statistics.median(matmul_gflops(device, args.peak_size, dtype=torch.bfloat16))
     for (algo, prec), t in timings.items():
         key = result_key(algo, prec)
         res[f"{key}_update_ms"] = t["ms"]

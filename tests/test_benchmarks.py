@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import torch
 
 BENCH = Path(__file__).resolve().parents[1] / "benchmarks"
 
@@ -34,12 +35,17 @@ def test_env_throughput_runs(capsys: pytest.CaptureFixture, monkeypatch: pytest.
 def test_update_throughput_runs() -> None:
     mod = _load("update_throughput")
     res = mod.main(["--json", "--batch", "32", "--calls", "2", "--repeats", "1", "--warmup", "0",
-                    "--no-buffer", "--no-agilerl", "--train-transitions", "0"])
+                    "--no-buffer", "--no-agilerl", "--train-transitions", "0", "--peak-size", "512"])
     for key in ("matd3_update_ms", "maddpg_update_ms", "peak_gflops", "matd3_update_gflops",
                 "agilerl_matd3_learn_ms", "train_env_steps_per_s", "projected_paper_run_min"):
         assert key in res
     assert res["matd3_update_ms"] > 0 and res["agilerl_matd3_learn_ms"] is None
-    assert res["matd3_bf16_update_ms"] > 0 and res["peak_bf16_gflops"] > 0  # both precisions by default
+    # bf16 is timed by default where the CPU multiplies bf16 natively
+    if mod.default_precisions(torch.device("cpu")) == "fp32,bf16":
+        assert res["matd3_bf16_update_ms"] > 0 and res["peak_bf16_gflops"] > 0
+    else:
+        assert res["precisions"] == ["fp32"] and "matd3_bf16_update_ms" not in res
+    assert res["narrow_kernel"] in ("bmm", "transposed")
 
 
 def test_buffer_throughput_runs(capsys: pytest.CaptureFixture) -> None:
@@ -202,9 +208,15 @@ def test_update_profile_times_every_stage() -> None:
 
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
-def test_flop_count_matches_the_products_the_update_runs(algo: str, share: bool) -> None:
+def test_flop_count_matches_the_products_the_update_runs(algo: str, share: bool,
+                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     """The analytic FLOP count behind the GFLOP/s and peak fractions equals the sum over the
-    matrix products two real updates dispatch (backward included), recorded op by op."""
+    matrix products two real updates dispatch (backward included), recorded op by op.
+
+    With the narrow layers' plain bmm kernels: the transposed ones (the default on AVX2 CPUs)
+    turn the rank-1 input gradient of each 64 -> 1 layer into a broadcast multiply, which is
+    not a dispatched product but is still counted (0.1% of the paper-sized update)."""
+    monkeypatch.setenv("FLOCKRL_NARROW_MATMUL", "bmm")
     thr, prof = _load("update_throughput"), _load("update_profile")
     torch = thr.torch
     n, o, a, b = 3, 7, 2, 16
@@ -220,7 +232,8 @@ def test_flop_count_matches_the_products_the_update_runs(algo: str, share: bool)
     assert thr.learner_flops(learner, b) == pytest.approx(executed / 2, rel=1e-12)
 
 
-def test_update_profile_matmul_floor() -> None:
+def test_update_profile_matmul_floor(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLOCKRL_NARROW_MATMUL", "bmm")  # every counted product dispatched
     mod = _load("update_profile")
     args = mod.parse_args(["--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
                            "--warmup", "1"])

@@ -3,12 +3,21 @@
 from pathlib import Path
 
 import pytest
+import torch
 
 from flockrl.evaluate import evaluate
+from flockrl.nets import bf16_matmuls_available
 from flockrl.train import resolve_config, train
 
+NATIVE_BF16 = bf16_matmuls_available(torch.device("cpu"))
 
-@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+
+@pytest.mark.parametrize("precision", [
+    "fp32",
+    # without native bf16 products autocast emulates them: a 2.5x longer test (AVX2 EPYC)
+    pytest.param("bf16", marks=pytest.mark.skipif(
+        not NATIVE_BF16, reason="this CPU has no native bf16 matmuls (AVX512-BF16 or AMX)")),
+])
 def test_quick_matd3_beats_random_on_two_agents(tmp_path: Path, precision: str) -> None:
     # the quick preset's algorithm and schedule, a smaller budget: ~20 s on one core
     cfg, env = resolve_config("quick", {"episodes": 800, "learning_starts": 2000, "train_every": 20,

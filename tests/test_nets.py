@@ -8,12 +8,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from flockrl.nets import (
+    NARROW_KERNEL_ENV,
     StackedLinear,
     StackedMLP,
     bf16_matmuls,
     bf16_matmuls_available,
     clip_grad_norm_per_stack_,
     mlp_forward_shared_input,
+    narrow_kernel,
     stacked_linear,
 )
 
@@ -109,9 +111,13 @@ def test_clip_grad_norm_per_stack_rejects_mixed_stacks():
         clip_grad_norm_per_stack_([a, b], 1.0)
 
 
+@pytest.mark.parametrize("kernel", ["bmm", "transposed"])
 @pytest.mark.parametrize("out_dim", [1, 2, 9])
-def test_stacked_linear_forward_and_gradients(out_dim):
-    """bmm + in-place bias add matches baddbmm's values and passes gradcheck."""
+def test_stacked_linear_forward_and_gradients(out_dim, kernel, monkeypatch):
+    """Both narrow-layer kernels (and bmm + in-place bias add for wide layers) match
+    baddbmm's values and pass gradcheck."""
+    monkeypatch.setenv(NARROW_KERNEL_ENV, kernel)
+    assert narrow_kernel() == kernel
     torch.manual_seed(4)
     x = torch.randn(3, 5, 4, dtype=torch.double, requires_grad=True)
     w = torch.randn(3, 4, out_dim, dtype=torch.double, requires_grad=True)
@@ -183,3 +189,22 @@ def test_bf16_matmuls_disabled_is_a_no_op():
         assert _precision() != "bf16"
         out = torch.bmm(x, w)
     torch.testing.assert_close(out, torch.bmm(x, w), rtol=0, atol=0)
+
+
+def test_narrow_kernel_default_follows_the_cpu_and_rejects_unknown_values(monkeypatch):
+    monkeypatch.delenv(NARROW_KERNEL_ENV, raising=False)
+    capability = torch.backends.cpu.get_cpu_capability()
+    assert narrow_kernel() == ("bmm" if capability.startswith("AVX512") else "transposed")
+    monkeypatch.setenv(NARROW_KERNEL_ENV, "fast")
+    with pytest.raises(ValueError, match="FLOCKRL_NARROW_MATMUL='fast'"):
+        narrow_kernel()
+
+
+def test_transposed_narrow_kernel_computes_only_the_gradients_asked_for(monkeypatch):
+    """A detached weight (the actor loss's critic) gets no gradient, the input does."""
+    monkeypatch.setenv(NARROW_KERNEL_ENV, "transposed")
+    torch.manual_seed(7)
+    x = torch.randn(2, 6, 5, requires_grad=True)
+    w, b = torch.randn(2, 5, 1), torch.randn(2, 1, 1)
+    stacked_linear(x, w, b).sum().backward()
+    torch.testing.assert_close(x.grad, w.transpose(1, 2).expand(2, 6, 5))

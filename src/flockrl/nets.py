@@ -14,7 +14,9 @@ batch ``B`` of rows.
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
+import os
 from collections.abc import Iterable, Iterator, Sequence
 from itertools import pairwise
 from typing import Any, Literal, cast
@@ -30,6 +32,7 @@ __all__ = [
     "clip_grad_norm_per_stack_",
     "mlp_forward",
     "mlp_forward_shared_input",
+    "narrow_kernel",
     "stacked_linear",
 ]
 
@@ -129,32 +132,112 @@ def _bf16_matmuls_on() -> bool:
     return mm is not None and getattr(mm, "fp32_precision", "none") == "bf16"
 
 
+NARROW_KERNEL_ENV = "FLOCKRL_NARROW_MATMUL"
+"""Environment variable that forces the narrow layers' CPU kernels: ``bmm`` or ``transposed``
+(default: chosen by :func:`narrow_kernel` from the CPU's vector extensions)."""
+
+
+def narrow_kernel() -> Literal["bmm", "transposed"]:
+    """Which kernels the narrow float32 CPU layers (``out_dim <= NARROW_MAX``) use.
+
+    ``bmm``: the plain product and autograd's backward. ``transposed``: :class:`_NarrowLinear`,
+    the same products with the narrow dimension as the GEMM's ``M`` and a broadcast multiply
+    for the rank-1 input gradient. Which is faster depends on the CPU's BLAS kernels, so the
+    default is a fixed rule by the CPU's widest vector extension, measured on one CPU of each
+    kind (docs/benchmarks.md, eleventh session): ``bmm`` on AVX-512 CPUs (a 4-11% faster
+    update on the Intel development VM with torch 2.13), ``transposed`` elsewhere (on an AVX2
+    AMD EPYC VM the narrow products ran 2-9x faster). A fixed rule rather than timing at start
+    keeps a seeded run bit-reproducible on a given machine. ``FLOCKRL_NARROW_MATMUL`` overrides it.
+    """
+    forced = os.environ.get(NARROW_KERNEL_ENV, "").strip().lower()
+    if forced in ("bmm", "transposed"):
+        return cast('Literal["bmm", "transposed"]', forced)
+    if forced:
+        raise ValueError(
+            f"{NARROW_KERNEL_ENV}={forced!r}: expected 'bmm' or 'transposed' (or unset)"
+        )
+    return "bmm" if _cpu_capability().startswith("AVX512") else "transposed"
+
+
+@functools.cache
+def _cpu_capability() -> str:
+    """torch's CPU vector capability ('AVX512', 'AVX2', 'DEFAULT', ...), read once."""
+    get = getattr(torch.backends.cpu, "get_cpu_capability", None)
+    return str(get()) if get is not None else "DEFAULT"
+
+
+class _NarrowLinear(torch.autograd.Function):
+    """``y = x @ W + b`` for a narrow output (``out_dim <= NARROW_MAX``), with the products
+    turned around.
+
+    Some BLAS libraries handle ``(B, in) @ (in, 1 or 2)`` (a GEMM with a tiny ``N``) and the
+    default backward products (``x^T g`` with a tiny ``N``, ``g W^T`` with ``K = 1``) poorly.
+    The same products with the small dimension as ``M`` (``W^T x^T``, ``g^T x``) and, for one
+    output, a broadcast multiply for the input gradient give the same values up to float
+    rounding. Shapes as in :func:`stacked_linear`.
+    """
+
+    @staticmethod
+    def forward(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        # (S, out, in) @ (S, in, B) -> (S, out, B), returned as (S, B, out)
+        y_t = torch.bmm(w.transpose(1, 2), x.transpose(1, 2)).add_(b.transpose(1, 2))
+        return y_t.transpose(1, 2).contiguous()
+
+    @staticmethod
+    def setup_context(ctx: Any, inputs: tuple[Any, ...], output: Any) -> None:
+        x, w, _ = inputs
+        ctx.save_for_backward(x, w)
+
+    @staticmethod
+    def backward(ctx: Any, *grads: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        (g,) = grads  # (S, B, out)
+        x, w = ctx.saved_tensors
+        dx = dw = db = None
+        if ctx.needs_input_grad[0]:
+            if w.shape[-1] == 1:  # an outer product, not a K = 1 GEMM
+                dx = g * w.transpose(1, 2)
+            else:
+                dx = torch.bmm(g, w.transpose(1, 2))
+        if ctx.needs_input_grad[1]:
+            dw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)  # (S, in, out)
+        if ctx.needs_input_grad[2]:
+            db = g.sum(1, keepdim=True)
+        return dx, dw, db
+
+
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """``x (S, B, in) @ w (S, in, out) + b (S, 1, out)``, picking the fastest kernels.
 
     On the CPU in float32 this is ``bmm`` followed by an in-place bias add. ``baddbmm``
-    first copies the broadcast bias into its whole output and then accumulates into it;
-    the narrow 64 -> 1 and 64 -> 2 layers once had their own transposed kernels. With
-    torch 2.13 both were slower: replacing them made the paper-sized MATD3 and MADDPG
-    updates 4% and 11% faster (``benchmarks/ab_revisions.py``, docs/benchmarks.md).
-    Under ``torch.autocast`` (e.g. bf16 matmuls, see ``MATD3Config.precision``) and on
-    other devices ``baddbmm`` is used: there it was the faster one (autocast), or it folds
-    the bias into the GEMM (cuBLAS). Narrow output layers (Q-values, actions) are always
-    computed in float32: they cost little, and Q-values of a few hundred would otherwise
-    be rounded to bf16's 3 significant digits; the same holds inside :func:`bf16_matmuls`
-    (their forward products are float32, their backward ones bf16).
+    first copies the broadcast bias into its whole output and then accumulates into it,
+    which made the paper-sized MATD3 and MADDPG updates 4% and 11% slower with torch 2.13
+    (``benchmarks/ab_revisions.py``, docs/benchmarks.md). The narrow 64 -> 1 and 64 -> 2
+    layers use :func:`narrow_kernel`'s choice for this CPU. Under ``torch.autocast`` (e.g.
+    bf16 matmuls, see ``MATD3Config.precision``) and on other devices ``baddbmm`` is used:
+    there it was the faster one (autocast), or it folds the bias into the GEMM (cuBLAS).
+    Narrow output layers (Q-values, actions) are always computed in float32: they cost
+    little, and Q-values of a few hundred would otherwise be rounded to bf16's 3
+    significant digits; the same holds inside :func:`bf16_matmuls` (their forward products
+    are float32, their backward ones bf16).
     """
     autocast = torch.is_autocast_enabled(x.device.type)
     if autocast and w.shape[-1] <= NARROW_MAX:
         with torch.autocast(x.device.type, enabled=False):
             return torch.baddbmm(b.float(), x.float(), w.float())
     if not autocast and x.device.type == "cpu":
-        if w.shape[-1] <= NARROW_MAX and _bf16_matmuls_on():
-            with _onednn_fp32_precision("none"):  # Q-values and actions: float32 products
-                return torch.bmm(x, w).add_(b)
-        # in place is safe: bmm's backward needs its inputs, not its output
-        return torch.bmm(x, w).add_(b)
+        if w.shape[-1] <= NARROW_MAX:
+            narrow = _NarrowLinear.apply if narrow_kernel() == "transposed" else _bmm_add
+            if _bf16_matmuls_on():
+                with _onednn_fp32_precision("none"):  # Q-values and actions: float32 products
+                    return narrow(x, w, b)
+            return narrow(x, w, b)
+        return _bmm_add(x, w, b)
     return torch.baddbmm(b, x, w)
+
+
+def _bmm_add(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    # in place is safe: bmm's backward needs its inputs, not its output
+    return torch.bmm(x, w).add_(b)
 
 
 def mlp_forward(

@@ -7,6 +7,7 @@ loop -- the "obviously correct" version of the batched update.
 
 import copy
 import io
+import warnings
 from collections import namedtuple
 
 import pytest
@@ -14,7 +15,7 @@ import torch
 import torch.nn.functional as F
 
 from flockrl.algos import MADDPG, MATD3, MATD3Config, maddpg_config, make_learner
-from flockrl.nets import clip_grad_norm_per_stack_
+from flockrl.nets import bf16_matmuls_available, clip_grad_norm_per_stack_
 
 # Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
 Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
@@ -375,7 +376,9 @@ def test_nonfinite_loss_raises_naming_agent():
 
 
 def test_bf16_update_restores_the_matmul_precision_after_an_error():
-    learner = make_learner("matd3", N, O, A, precision="bf16")
+    with warnings.catch_warnings():  # CPUs without native bf16 warn (next test)
+        warnings.simplefilter("ignore", RuntimeWarning)
+        learner = make_learner("matd3", N, O, A, precision="bf16")
     batch = make_batch()
     batch.rewards[0, 0] = float("nan")
     mm = getattr(torch.backends.mkldnn, "matmul", None)
@@ -383,6 +386,21 @@ def test_bf16_update_restores_the_matmul_precision_after_an_error():
     with pytest.raises(FloatingPointError):
         learner.update(batch)
     assert getattr(mm, "fp32_precision", None) == before
+
+
+def test_bf16_warns_where_the_cpu_would_emulate_it():
+    """precision='bf16' without native bf16 products warns, naming the field; with them (and
+    for fp32) nothing is said."""
+    native = bf16_matmuls_available(torch.device("cpu"))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        make_learner("matd3", N, O, A, precision="fp32")
+        make_learner("matd3", N, O, A, precision="bf16")
+    said = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
+    if native:
+        assert said == []
+    else:
+        assert len(said) == 1 and "precision='bf16'" in said[0] and "precision='fp32'" in said[0]
 
 
 def test_batch_shape_validation():
