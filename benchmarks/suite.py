@@ -88,6 +88,7 @@ def plots(results: dict[str, Any], stem: Path) -> list[Path]:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib import ticker
 
     out = []
     env = results["env"]
@@ -97,7 +98,7 @@ def plots(results: dict[str, Any], stem: Path) -> list[Path]:
                                                      for k in names])
     ax.set_xscale("log")
     ax.set_xlabel("agent-steps per second (log scale)")
-    ax.set_title(f"Environment throughput, {results['machine']['device']}")
+    ax.set_title(f"Environment throughput, {results['machine']['description'].split(',')[0]}")
     fig.tight_layout()
     path = stem.with_name(stem.name + "-env.png")
     fig.savefig(path, dpi=110)
@@ -122,8 +123,15 @@ def plots(results: dict[str, Any], stem: Path) -> list[Path]:
     axes[2].set_xlabel("agents N (M=10)")
     axes[2].set_ylabel("env step, 1024 worlds (ms)")
     axes[2].legend(fontsize=8)
-    for a in axes:
+    plain = ticker.FuncFormatter(lambda v, _: f"{v:g}")
+    for a, xs in zip(axes, (ns, sc["batch"], ns), strict=True):
         a.grid(alpha=0.3, which="both")
+        a.set_xticks(xs)  # the measured sizes, in plain numbers (log axes crowd them otherwise)
+        a.xaxis.set_major_formatter(plain)
+        a.xaxis.set_minor_formatter(ticker.NullFormatter())
+        a.yaxis.set_major_formatter(plain)
+        lo, hi = a.get_ylim()  # about a decade: the minor ticks carry the labels, keep them plain
+        a.yaxis.set_minor_formatter(plain if hi / lo < 30 else ticker.NullFormatter())
     fig.suptitle("Scaling (log-log, fitted power law in the legend)")
     fig.tight_layout()
     path = stem.with_name(stem.name + "-scaling.png")

@@ -291,3 +291,11 @@ def test_compile_critic_loss_is_the_twin_critics_weighted_error() -> None:
             want = want + (w[i] * (q - y[k, i]) ** 2).mean()
     got = mod.critic_loss(x, y, w, w1, b1, w2, b2, w3, b3)
     assert torch.allclose(got, want, rtol=1e-5, atol=1e-5)
+
+
+def test_narrow_kernels_runs_both_kernels() -> None:
+    res = _load("narrow_kernels").main(["--json", "--calls", "1", "--repeats", "1",
+                                        "--rows-scale", "0.01"])
+    assert res["default_kernel"] in ("bmm", "transposed") and len(res["layers"]) == 4
+    for layer in res["layers"]:
+        assert all(layer[f"{k}_forward_backward_ms"] > 0 for k in ("bmm", "transposed"))
