@@ -144,10 +144,11 @@ def narrow_kernel() -> Literal["bmm", "transposed"]:
     the same products with the narrow dimension as the GEMM's ``M`` and a broadcast multiply
     for the rank-1 input gradient. Which is faster depends on the CPU's BLAS kernels, so the
     default is a fixed rule by the CPU's widest vector extension, measured on one CPU of each
-    kind (docs/benchmarks.md, eleventh session): ``bmm`` on AVX-512 CPUs (a 4-11% faster
-    update on the Intel development VM with torch 2.13), ``transposed`` elsewhere (on an AVX2
-    AMD EPYC VM the narrow products ran 2-9x faster). A fixed rule rather than timing at start
-    keeps a seeded run bit-reproducible on a given machine. ``FLOCKRL_NARROW_MATMUL`` overrides it.
+    kind (docs/benchmarks.md, eleventh session): ``bmm`` on AVX-512 CPUs (the faster one on the
+    Intel development VM with torch 2.13), ``transposed`` elsewhere (on an AVX2 AMD EPYC VM
+    these layers ran 1.1-3x faster forward and backward, the whole update about 4%). A fixed
+    rule rather than timing at start keeps a seeded run bit-reproducible on a given machine.
+    ``FLOCKRL_NARROW_MATMUL`` overrides it.
     """
     forced = os.environ.get(NARROW_KERNEL_ENV, "").strip().lower()
     if forced in ("bmm", "transposed"):

@@ -218,12 +218,13 @@ def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple
 
 @pytest.mark.needs_compiler
 def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
-    env = FlockingEnv(FlockingConfig(), num_envs=3, compile=True)
+    # the worlds of the compiled 'paper' oracle test: the same kernels, compiled once per run
+    env = FlockingEnv(FlockingConfig(), num_envs=12, compile=True)
     env.reset(seed=0)
-    env.step(torch.full((3, 5, 2), 0.5))
+    env.step(torch.full((12, 5, 2), 0.5))
     before, flags = env.state.clone(), env._in_sep.clone()
     for value in (math.nan, math.inf):
-        bad = torch.zeros(3, 5, 2)
+        bad = torch.zeros(12, 5, 2)
         bad[1, 2, 0] = value
         with pytest.raises(ValueError, match="NaN or inf"):
             env.step(bad)
