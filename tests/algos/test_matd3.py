@@ -375,10 +375,9 @@ def test_nonfinite_loss_raises_naming_agent():
         learner.update(batch)
 
 
+@pytest.mark.filterwarnings("ignore:precision='bf16'")  # CPUs without native bf16 (next test)
 def test_bf16_update_restores_the_matmul_precision_after_an_error():
-    with warnings.catch_warnings():  # CPUs without native bf16 warn (next test)
-        warnings.simplefilter("ignore", RuntimeWarning)
-        learner = make_learner("matd3", N, O, A, precision="bf16")
+    learner = make_learner("matd3", N, O, A, precision="bf16")
     batch = make_batch()
     batch.rewards[0, 0] = float("nan")
     mm = getattr(torch.backends.mkldnn, "matmul", None)
@@ -389,13 +388,18 @@ def test_bf16_update_restores_the_matmul_precision_after_an_error():
 
 
 def test_bf16_warns_where_the_cpu_would_emulate_it():
-    """precision='bf16' without native bf16 products warns, naming the field; with them (and
-    for fp32) nothing is said."""
+    """precision='bf16' without native bf16 products warns once, at the first update (acting
+    says nothing), naming the field; with them (and for fp32) nothing is said."""
     native = bf16_matmuls_available(torch.device("cpu"))
+    batch = make_batch()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
-        make_learner("matd3", N, O, A, precision="fp32")
-        make_learner("matd3", N, O, A, precision="bf16")
+        make_learner("matd3", N, O, A, precision="fp32").update(batch)
+        learner = make_learner("matd3", N, O, A, precision="bf16")
+        learner.act(torch.zeros(N, O))
+        assert not [w for w in caught if issubclass(w.category, RuntimeWarning)]
+        learner.update(batch)
+        learner.update(batch)
     said = [str(w.message) for w in caught if issubclass(w.category, RuntimeWarning)]
     if native:
         assert said == []

@@ -130,7 +130,7 @@ class MATD3Config:
     CPUs) autocast runs those matmuls in bfloat16. Weights, optimiser state, Q-values, targets
     and losses stay float32 in both, and acting (``act``) is always float32. On the 2-core
     development CPU (AMX) 'bf16' makes the MATD3 update about 1.35x faster; on CPUs without
-    native bf16 products (AVX2) autocast emulates them, 13x slower, and the learner warns."""
+    native bf16 products (AVX2) autocast emulates them, 13x slower, and the first update warns."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, rule: str) -> None:
@@ -243,12 +243,9 @@ class MATD3:
 
         # 'bf16': oneDNN's bf16 products where the CPU has them, autocast elsewhere
         self._bf16_matmuls = cfg.precision == "bf16" and bf16_matmuls_available(dev)
-        if cfg.precision == "bf16" and dev.type == "cpu" and not self._bf16_matmuls:
-            warnings.warn(
-                "precision='bf16': this CPU has no native bf16 matmuls (AVX512-BF16 or AMX), so "
-                "autocast emulates them; the MATD3 update measured 13x slower than with "
-                "precision='fp32' on an AVX2 CPU. Use precision='fp32' here.",
-                RuntimeWarning, stacklevel=2)
+        # said at the first update (acting and evaluation never multiply in bf16)
+        self._warn_emulated_bf16 = (cfg.precision == "bf16" and dev.type == "cpu"
+                                    and not self._bf16_matmuls)
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
@@ -371,6 +368,13 @@ class MATD3:
             FloatingPointError: a loss is non-finite (with ``config.check_finite``).
         """
         self._validate(batch)
+        if self._warn_emulated_bf16:
+            self._warn_emulated_bf16 = False
+            warnings.warn(
+                "precision='bf16': this CPU has no native bf16 matmuls (AVX512-BF16 or AMX), so "
+                "autocast emulates them; the MATD3 update measured 13x slower than with "
+                "precision='fp32' on an AVX2 CPU. Use precision='fp32' here.",
+                RuntimeWarning, stacklevel=2)
         with bf16_matmuls(self._bf16_matmuls):  # forward and backward passes
             return self._update(batch)
 
