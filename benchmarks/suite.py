@@ -179,6 +179,12 @@ def table(results: dict[str, Any]) -> str:
             continue  # results from before the MADDPG comparison existed
         lines.append(f"| AgileRL {label}.learn | "
                      f"{'n/a (' + str(upd.get('agilerl_note')) + ')' if ag is None else f'{ag:.1f} ms'} |")
+        mflop = upd.get(f"agilerl_{algo}_learn_mflop")
+        if ag and mflop:  # AgileRL's networks are its own: the work differs from flockrl's
+            ours = upd.get(f"{algo}_update_mflop")
+            lines.append(f"| AgileRL {label}.learn products | {mflop / 1e3:.3f} GFLOP per call, "
+                         f"{mflop / ag:.1f} GFLOP/s"
+                         + (f" (flockrl's update: {ours / 1e3:.3f} GFLOP)" if ours else "") + " |")
         if ag:
             for prec in precisions:
                 key = algo if prec == "fp32" else f"{algo}_{prec}"

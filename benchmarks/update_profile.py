@@ -37,30 +37,27 @@ import functools
 import json
 import sys
 import time
-from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
-from torch.utils._python_dispatch import TorchDispatchMode
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
 from update_throughput import (
+    RecordMatmuls,
     add_shape_args,
     cycle_fn,
     even_calls,
     make_buffer,
     median_ms,
+    product_flop,
     synth_batch,
 )
 
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
 from flockrl.nets import bf16_matmuls
-
-MATMULS = ("mm", "bmm", "addmm", "baddbmm")
-"""The aten products that ``--floor`` records (the update's layers are ``bmm``)."""
 
 STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input", "step",
           "actor_loss", "update_targets")
@@ -141,29 +138,6 @@ def heaviest_ops(args: argparse.Namespace, n: int) -> list[dict[str, Any]]:
             for e in events]
 
 
-class _RecordMatmuls(TorchDispatchMode):
-    """Counts every aten product of :data:`MATMULS` by (op, shapes, strides, dtypes)."""
-
-    def __init__(self) -> None:
-        super().__init__()
-        self.counts: Counter[tuple[Any, ...]] = Counter()
-
-    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
-        name = func.overloadpacket.__name__
-        if name in MATMULS:
-            self.counts[(name, *((tuple(a.shape), a.stride(), a.dtype)
-                                 for a in args if isinstance(a, torch.Tensor)))] += 1
-        return func(*args, **(kwargs or {}))
-
-
-def _product_flop(name: str, *tensors: tuple[Any, ...]) -> float:
-    """FLOPs of one product from its operands' (shape, stride, dtype); the additive operand
-    of ``addmm``/``baddbmm`` comes first and is skipped."""
-    a, b = [t[0] for t in tensors][-2:]
-    batch = a[0] if len(a) == 3 else 1
-    return 2.0 * batch * a[-2] * a[-1] * b[-1]
-
-
 def _laid_out(shape: tuple[int, ...], stride: tuple[int, ...], dtype: torch.dtype,
               device: torch.device) -> torch.Tensor:
     """Random values viewed with exactly these shape and strides (overlapping, e.g. expanded,
@@ -179,7 +153,7 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
     learner, batch = learner_and_batch(args)
     for _ in range(args.warmup):
         learner.update(batch)
-    rec = _RecordMatmuls()
+    rec = RecordMatmuls()
     with rec:
         learner.update(batch)
         learner.update(batch)
@@ -189,7 +163,7 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
             fn = getattr(torch, name)
             ts = [_laid_out(shape, stride, dtype, device) for shape, stride, dtype in operands]
             ms = median_ms(functools.partial(fn, *ts), calls, repeats, 1, device)
-            flop = _product_flop(name, *operands)
+            flop = product_flop(name, *operands)
             rows.append({"op": name, "shapes": [list(o[0]) for o in operands],
                          "calls_per_update": count / 2, "ms_each": ms, "gflop_each": flop / 1e9,
                          "ms_per_update": ms * count / 2, "gflops": flop / ms / 1e6})

@@ -39,12 +39,13 @@ import os
 import statistics
 import sys
 import time
-from collections import namedtuple
+from collections import Counter, namedtuple
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import torch
+from torch.utils._python_dispatch import TorchDispatchMode
 
 import flockrl
 from flockrl.algos import make_learner
@@ -144,6 +145,35 @@ def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5,
         sync(device)
         out.append(2 * size**3 / (time.perf_counter() - t0) / 1e9)
     return out
+
+
+MATMULS = ("mm", "bmm", "addmm", "baddbmm")
+"""The aten products :class:`RecordMatmuls` counts (flockrl's layers are ``bmm``, AgileRL's
+``addmm`` and ``mm``)."""
+
+
+class RecordMatmuls(TorchDispatchMode):
+    """Counts every aten product of :data:`MATMULS` by (op, shapes, strides, dtypes), backward
+    passes included; ``update_profile.py --floor`` and AgileRL's FLOP count use it."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.counts: Counter[tuple[Any, ...]] = Counter()
+
+    def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
+        name = func.overloadpacket.__name__
+        if name in MATMULS:
+            self.counts[(name, *((tuple(a.shape), a.stride(), a.dtype)
+                                 for a in args if isinstance(a, torch.Tensor)))] += 1
+        return func(*args, **(kwargs or {}))
+
+
+def product_flop(name: str, *tensors: tuple[Any, ...]) -> float:
+    """FLOPs of one product from its operands' (shape, stride, dtype); the additive operand
+    of ``addmm``/``baddbmm`` comes first and is skipped."""
+    a, b = [t[0] for t in tensors][-2:]
+    batch = a[0] if len(a) == 3 else 1
+    return 2.0 * batch * a[-2] * a[-1] * b[-1]
 
 
 def mlp_flops(rows: int, dims: list[int]) -> int:
@@ -346,7 +376,8 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
     (precision -> learner) and, if given, with the sampling-included cycles of ``cycles``
     (precision -> :func:`cycle_fn`), see :func:`interleaved`.
 
-    Returns ``{"ms": AgileRL's median ms or None, "note": why None, "speedup": {precision:
+    Returns ``{"ms": AgileRL's median ms or None, "mflop": the products one call of it runs
+    (counted by :class:`RecordMatmuls`, backward included), "note": why None, "speedup": {precision:
     median over rounds of AgileRL ms / flockrl update ms}, "ours_ms": {precision: median ms},
     "speedup_with_sampling": {precision: likewise for the cycle}, "cycle_ms": {...}}``.
     """
@@ -365,8 +396,14 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
     def ratio(name: str) -> float:
         return statistics.median(a / o for a, o in zip(t["agilerl"], t[name], strict=True))
 
+    rec = RecordMatmuls()  # AgileRL's networks are not flockrl's: count the work it does
+    with rec:
+        for _ in range(calls):
+            learn()
+    flops = sum(c * product_flop(name, *ops) for (name, *ops), c in rec.counts.items()) / calls
     return {
         "ms": statistics.median(t["agilerl"]),
+        "mflop": flops / 1e6,
         "note": None,
         "speedup": {p: ratio(p) for p in ours},
         "ours_ms": {p: statistics.median(t[p]) for p in ours},
@@ -515,6 +552,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         agile = (no_agilerl("skipped") if args.no_agilerl
                  else time_agilerl(args, device, algo, ours, mine))
         res[f"agilerl_{algo}_learn_ms"] = agile["ms"]
+        res[f"agilerl_{algo}_learn_mflop"] = agile.get("mflop")
         res["agilerl_note"] = res.get("agilerl_note") or agile["note"]
         for prec in precisions:
             key = result_key(algo, prec)

@@ -162,12 +162,20 @@ def test_update_throughput_times_a_peer_in_turn_with_flockrl(monkeypatch: pytest
                            "--calls", "2", "--repeats", "3", "--warmup", "1"])
     learner = mod.make_learner("matd3", 2, 4, 2, num_units=8)
     calls = []
-    monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (lambda: calls.append(1), None))
+    x, w = mod.torch.ones(4, 3), mod.torch.ones(3, 5)
+
+    def fake_learn() -> None:  # one 4x3 @ 3x5 product per call: 120 FLOPs
+        calls.append(1)
+        mod.torch.mm(x, w)
+
+    monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (fake_learn, None))
     cycles: list[int] = []
     res = mod.time_agilerl(args, mod.torch.device("cpu"), "matd3", {"fp32": learner},
                            {"fp32": lambda: cycles.append(1)})
-    assert len(calls) == 2 * (1 + 3) and res["note"] is None  # warm-up + 3 rounds of 2 calls
-    assert len(cycles) == len(calls)  # the sampling-included cycle is timed in the same rounds
+    # warm-up + 3 rounds of 2 calls, then 2 calls counting its products
+    assert len(calls) == 2 * (1 + 3) + 2 and res["note"] is None
+    assert len(cycles) == 2 * (1 + 3)  # the sampling-included cycle is timed in the same rounds
+    assert res["mflop"] == pytest.approx(120 / 1e6)
     assert res["speedup"]["fp32"] > 0 and res["ours_ms"]["fp32"] > 0 and res["ms"] > 0
     assert res["speedup_with_sampling"]["fp32"] > 0 and res["cycle_ms"]["fp32"] > 0
     monkeypatch.setattr(mod, "agilerl_learn", lambda *a, **k: (None, "agilerl not installed (agilerl)"))
@@ -217,17 +225,17 @@ def test_flop_count_matches_the_products_the_update_runs(algo: str, share: bool,
     turn the rank-1 input gradient of each 64 -> 1 layer into a broadcast multiply, which is
     not a dispatched product but is still counted (0.1% of the paper-sized update)."""
     monkeypatch.setenv("FLOCKRL_NARROW_MATMUL", "bmm")
-    thr, prof = _load("update_throughput"), _load("update_profile")
+    thr = _load("update_throughput")
     torch = thr.torch
     n, o, a, b = 3, 7, 2, 16
     learner = thr.make_learner(algo, n, o, a, torch.device("cpu"), num_units=8, share_params=share)
     batch = thr.synth_batch(n, b, o, a, torch.device("cpu"))
     learner.update(batch)  # MATD3's actor step comes on the 2nd call, inside the recording
-    rec = prof._RecordMatmuls()
+    rec = thr.RecordMatmuls()
     with rec:
         learner.update(batch)
         learner.update(batch)
-    executed = sum(count * prof._product_flop(name, *ops) for (name, *ops), count in rec.counts.items())
+    executed = sum(count * thr.product_flop(name, *ops) for (name, *ops), count in rec.counts.items())
     assert executed > 0
     assert thr.learner_flops(learner, b) == pytest.approx(executed / 2, rel=1e-12)
 
