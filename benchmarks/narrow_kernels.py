@@ -14,12 +14,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import statistics
-import time
-from collections.abc import Callable
+import sys
+from pathlib import Path
 from typing import Any
 
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
+from update_throughput import median_ms
 
 from flockrl.nets import NARROW_KERNEL_ENV, narrow_kernel, stacked_linear
 
@@ -28,19 +30,6 @@ KERNELS = ("bmm", "transposed")
 # (stacks, rows, in, out) of the paper-sized update's narrow layers (N=5, B=1024, 64 units):
 # target actors on every agent's batch, twin critics, one critic (actor loss), actors.
 SHAPES = [(5, 5120, 64, 2), (10, 1024, 64, 1), (5, 1024, 64, 1), (5, 1024, 64, 2)]
-
-
-def median_ms(fn: Callable[[], Any], calls: int, repeats: int) -> float:
-    """Median over ``repeats`` of the mean wall ms of ``calls`` calls (after ``calls`` warm-up)."""
-    for _ in range(calls):
-        fn()
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        for _ in range(calls):
-            fn()
-        out.append((time.perf_counter() - t0) / calls * 1e3)
-    return statistics.median(out)
 
 
 def time_shape(shape: tuple[int, int, int, int], calls: int, repeats: int) -> dict[str, Any]:
@@ -61,12 +50,13 @@ def time_shape(shape: tuple[int, int, int, int], calls: int, repeats: int) -> di
         x.grad = w.grad = b.grad = None
 
     res: dict[str, Any] = {"shape": list(shape)}
+    cpu = torch.device("cpu")
     before = os.environ.get(NARROW_KERNEL_ENV)
     try:
         for kernel in KERNELS:
             os.environ[NARROW_KERNEL_ENV] = kernel
-            res[f"{kernel}_forward_ms"] = median_ms(forward, calls, repeats)
-            res[f"{kernel}_forward_backward_ms"] = median_ms(both, calls, repeats)
+            res[f"{kernel}_forward_ms"] = median_ms(forward, calls, repeats, 1, cpu)
+            res[f"{kernel}_forward_backward_ms"] = median_ms(both, calls, repeats, 1, cpu)
     finally:
         if before is None:
             os.environ.pop(NARROW_KERNEL_ENV, None)

@@ -397,10 +397,11 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
         return statistics.median(a / o for a, o in zip(t["agilerl"], t[name], strict=True))
 
     rec = RecordMatmuls()  # AgileRL's networks are not flockrl's: count the work it does
+    schedule = even_calls(1)  # one whole policy-delay schedule is enough to count
     with rec:
-        for _ in range(calls):
+        for _ in range(schedule):
             learn()
-    flops = sum(c * product_flop(name, *ops) for (name, *ops), c in rec.counts.items()) / calls
+    flops = sum(c * product_flop(name, *ops) for (name, *ops), c in rec.counts.items()) / schedule
     return {
         "ms": statistics.median(t["agilerl"]),
         "mflop": flops / 1e6,

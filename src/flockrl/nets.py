@@ -228,10 +228,10 @@ def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.T
     if not autocast and x.device.type == "cpu":
         if w.shape[-1] <= NARROW_MAX:
             narrow = _NarrowLinear.apply if narrow_kernel() == "transposed" else _bmm_add
-            if _bf16_matmuls_on():
-                with _onednn_fp32_precision("none"):  # Q-values and actions: float32 products
-                    return narrow(x, w, b)
-            return narrow(x, w, b)
+            # Q-values and actions: float32 products even inside bf16_matmuls
+            exact = _onednn_fp32_precision("none") if _bf16_matmuls_on() else contextlib.nullcontext()
+            with exact:
+                return narrow(x, w, b)
         return _bmm_add(x, w, b)
     return torch.baddbmm(b, x, w)
 
