@@ -7,6 +7,11 @@ the CPU's vector extensions. This script times both on one machine, forward alon
 plus backward (input and weight gradients), so the rule can be checked on a new CPU:
 
     OMP_WAIT_POLICY=ACTIVE python benchmarks/narrow_kernels.py [--json]
+
+With ``--update-rounds K`` it also times whole MATD3 and MADDPG updates at the paper's shapes
+under each kernel, alternating blocks of updates in one process for ``K`` rounds (the VM's
+speed drifts over minutes, so only ratios from the same round are compared), and prints the
+median ratio bmm / transposed with a bootstrap 95% interval of that median over the rounds.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import sys
 from pathlib import Path
 from typing import Any
@@ -21,15 +27,63 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_throughput.py
-from update_throughput import median_ms
+from update_throughput import interleaved, median_ms, synth_batch
+
+from flockrl.algos import make_learner
 
 from flockrl.nets import NARROW_KERNEL_ENV, narrow_kernel, stacked_linear
+from flockrl.stats import stratified_bootstrap_ci
 
 KERNELS = ("bmm", "transposed")
 
 # (stacks, rows, in, out) of the paper-sized update's narrow layers (N=5, B=1024, 64 units):
 # target actors on every agent's batch, twin critics, one critic (actor loss), actors.
 SHAPES = [(5, 5120, 64, 2), (10, 1024, 64, 1), (5, 1024, 64, 1), (5, 1024, 64, 2)]
+
+
+class _kernel_env:
+    """Inside the block ``FLOCKRL_NARROW_MATMUL`` is ``kernel``; the old value comes back after."""
+
+    def __init__(self, kernel: str) -> None:
+        self.kernel, self.before = kernel, os.environ.get(NARROW_KERNEL_ENV)
+
+    def __enter__(self) -> None:
+        os.environ[NARROW_KERNEL_ENV] = self.kernel
+
+    def __exit__(self, *exc: object) -> None:
+        if self.before is None:
+            os.environ.pop(NARROW_KERNEL_ENV, None)
+        else:
+            os.environ[NARROW_KERNEL_ENV] = self.before
+
+
+def time_updates(algo: str, rounds: int, calls: int, batch_size: int = 1024) -> dict[str, Any]:
+    """Whole updates of ``algo`` (N=5, obs 34, 64 units) under each kernel, in turn per round.
+
+    Two learners with the same seed run the same batch, one per kernel, so both do the same
+    work; ``ratio`` is each round's bmm ms / transposed ms (> 1: transposed is faster).
+    """
+    cpu = torch.device("cpu")
+    batch = synth_batch(5, batch_size, 34, 2, cpu)
+    fns = {}
+    for kernel in KERNELS:
+        torch.manual_seed(0)
+        learner = make_learner(algo, 5, 34, 2, cpu)
+
+        def call(learner: Any = learner, kernel: str = kernel) -> None:
+            with _kernel_env(kernel):
+                learner.update(batch)
+
+        fns[kernel] = call
+    ms = interleaved(fns, calls, rounds, 1, cpu)
+    ratios = [b / t for b, t in zip(ms["bmm"], ms["transposed"], strict=True)]
+    lo, hi = stratified_bootstrap_ci({"rounds": ratios}, statistics.median)
+    return {
+        "algo": algo,
+        **{f"{k}_ms": statistics.median(ms[k]) for k in KERNELS},
+        "ratio": statistics.median(ratios),
+        "ratio_ci95": [lo, hi],
+    }
 
 
 def time_shape(shape: tuple[int, int, int, int], calls: int, repeats: int) -> dict[str, Any]:
@@ -51,17 +105,10 @@ def time_shape(shape: tuple[int, int, int, int], calls: int, repeats: int) -> di
 
     res: dict[str, Any] = {"shape": list(shape)}
     cpu = torch.device("cpu")
-    before = os.environ.get(NARROW_KERNEL_ENV)
-    try:
-        for kernel in KERNELS:
-            os.environ[NARROW_KERNEL_ENV] = kernel
+    for kernel in KERNELS:
+        with _kernel_env(kernel):
             res[f"{kernel}_forward_ms"] = median_ms(forward, calls, repeats, 1, cpu)
             res[f"{kernel}_forward_backward_ms"] = median_ms(both, calls, repeats, 1, cpu)
-    finally:
-        if before is None:
-            os.environ.pop(NARROW_KERNEL_ENV, None)
-        else:
-            os.environ[NARROW_KERNEL_ENV] = before
     return res
 
 
@@ -70,6 +117,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     p.add_argument("--calls", type=int, default=100)
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--rows-scale", type=float, default=1.0, help="scale the rows (smoke tests)")
+    p.add_argument("--update-rounds", type=int, default=0,
+                   help="also time whole updates under each kernel for this many rounds (0: skip)")
+    p.add_argument("--update-calls", type=int, default=10, help="updates per kernel per round")
+    p.add_argument("--update-batch", type=int, default=1024, help="batch of the timed updates")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     args = p.parse_args(argv)
     shapes = [(s, max(1, int(r * args.rows_scale)), i, o) for s, r, i, o in SHAPES]
@@ -81,6 +132,9 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     }
     fb = {k: sum(layer[f"{k}_forward_backward_ms"] for layer in res["layers"]) for k in KERNELS}
     res["faster_forward_backward"] = min(fb, key=fb.__getitem__)
+    if args.update_rounds > 0:
+        res["updates"] = [time_updates(algo, args.update_rounds, args.update_calls,
+                                       args.update_batch) for algo in ("matd3", "maddpg")]
     if args.json:
         print(json.dumps(res))
         return res
@@ -93,6 +147,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"{layer['transposed_forward_ms']:.3f} | {layer['bmm_forward_backward_ms']:.3f} | "
               f"{layer['transposed_forward_backward_ms']:.3f} |")
     print(f"faster over all layers, forward + backward: {res['faster_forward_backward']}")
+    for u in res.get("updates", []):
+        lo, hi = u["ratio_ci95"]
+        print(f"{u['algo']:6s} update: bmm {u['bmm_ms']:.2f} ms, transposed {u['transposed_ms']:.2f}"
+              f" ms; bmm / transposed {u['ratio']:.3f} [{lo:.3f}, {hi:.3f}] over "
+              f"{args.update_rounds} rounds")
     return res
 
 

@@ -7,6 +7,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from flockrl import nets
 from flockrl.nets import (
     NARROW_KERNEL_ENV,
     StackedLinear,
@@ -194,7 +195,17 @@ def test_bf16_matmuls_disabled_is_a_no_op():
 def test_narrow_kernel_default_follows_the_cpu_and_rejects_unknown_values(monkeypatch):
     monkeypatch.delenv(NARROW_KERNEL_ENV, raising=False)
     capability = torch.backends.cpu.get_cpu_capability()
-    assert narrow_kernel() == ("bmm" if capability.startswith("AVX512") else "transposed")
+    intel = nets._cpu_vendor() == "GenuineIntel"
+    assert narrow_kernel() == ("bmm" if capability.startswith("AVX512") and intel else "transposed")
+    for cap, vendor, want in [("AVX512", "GenuineIntel", "bmm"), ("AVX512", "AuthenticAMD",
+                              "transposed"), ("AVX2", "GenuineIntel", "transposed"),
+                              ("AVX2", "AuthenticAMD", "transposed"), ("DEFAULT", "", "transposed")]:
+        monkeypatch.setattr(nets, "_cpu_capability", lambda cap=cap: cap)
+        monkeypatch.setattr(nets, "_cpu_vendor", lambda vendor=vendor: vendor)
+        assert narrow_kernel() == want, (cap, vendor)
+        monkeypatch.setenv(NARROW_KERNEL_ENV, "BMM")  # the variable wins, in any case
+        assert narrow_kernel() == "bmm"
+        monkeypatch.delenv(NARROW_KERNEL_ENV)
     monkeypatch.setenv(NARROW_KERNEL_ENV, "fast")
     with pytest.raises(ValueError, match="FLOCKRL_NARROW_MATMUL='fast'"):
         narrow_kernel()

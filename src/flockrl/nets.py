@@ -17,6 +17,7 @@ import contextlib
 import functools
 import math
 import os
+import platform
 from collections.abc import Iterable, Iterator, Sequence
 from itertools import pairwise
 from typing import Any, Literal, cast
@@ -143,11 +144,13 @@ def narrow_kernel() -> Literal["bmm", "transposed"]:
     ``bmm``: the plain product and autograd's backward. ``transposed``: :class:`_NarrowLinear`,
     the same products with the narrow dimension as the GEMM's ``M`` and a broadcast multiply
     for the rank-1 input gradient. Which is faster depends on the CPU's BLAS kernels, so the
-    default is a fixed rule by the CPU's widest vector extension, measured on one CPU of each
-    kind (docs/benchmarks.md, eleventh session): ``bmm`` on AVX-512 CPUs (the faster one on the
-    Intel development VM with torch 2.13), ``transposed`` elsewhere (on an AVX2 AMD EPYC VM
-    these layers ran 1.1-3x faster forward and backward, the whole update about 4%). A fixed
-    rule rather than timing at start keeps a seeded run bit-reproducible on a given machine.
+    default is a fixed rule by the CPU's vendor and widest vector extension, measured on one CPU
+    of each kind (docs/benchmarks.md, eleventh and twelfth sessions): ``bmm`` on Intel CPUs with
+    AVX-512 (the faster one on the Intel development VM with torch 2.13), ``transposed``
+    elsewhere. On an AVX2 AMD EPYC (Zen 1) VM these layers ran 1.1-3x faster turned around and
+    the whole update about 4%; on an AVX-512 AMD EPYC (Zen 4) VM 1.4-3x and the update 5-7%.
+    A fixed rule rather than timing at start keeps a seeded run bit-reproducible on a given
+    machine.
     ``FLOCKRL_NARROW_MATMUL`` overrides it.
     """
     forced = os.environ.get(NARROW_KERNEL_ENV, "").strip().lower()
@@ -157,7 +160,8 @@ def narrow_kernel() -> Literal["bmm", "transposed"]:
         raise ValueError(
             f"{NARROW_KERNEL_ENV}={forced!r}: expected 'bmm' or 'transposed' (or unset)"
         )
-    return "bmm" if _cpu_capability().startswith("AVX512") else "transposed"
+    intel_avx512 = _cpu_capability().startswith("AVX512") and _cpu_vendor() == "GenuineIntel"
+    return "bmm" if intel_avx512 else "transposed"
 
 
 @functools.cache
@@ -165,6 +169,21 @@ def _cpu_capability() -> str:
     """torch's CPU vector capability ('AVX512', 'AVX2', 'DEFAULT', ...), read once."""
     get = getattr(torch.backends.cpu, "get_cpu_capability", None)
     return str(get()) if get is not None else "DEFAULT"
+
+
+@functools.cache
+def _cpu_vendor() -> str:
+    """The CPU's vendor string ('GenuineIntel', 'AuthenticAMD', ...; '' when unknown), read once:
+    from /proc/cpuinfo on Linux, else from :func:`platform.processor` (Windows names it there)."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith("vendor_id"):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    text = platform.processor()
+    return next((v for v in ("GenuineIntel", "AuthenticAMD") if v in text), "")
 
 
 class _NarrowLinear(torch.autograd.Function):
