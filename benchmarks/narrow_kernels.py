@@ -30,7 +30,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # the sibling update_t
 from update_throughput import interleaved, median_ms, synth_batch
 
 from flockrl.algos import make_learner
-
 from flockrl.nets import NARROW_KERNEL_ENV, narrow_kernel, stacked_linear
 from flockrl.stats import stratified_bootstrap_ci
 
