@@ -207,17 +207,6 @@ def table(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def cpu_model() -> str:
-    """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--quick", action="store_true", help="one small repeat of everything (smoke test)")
@@ -227,12 +216,15 @@ def main() -> None:
 
     import torch
 
+    from flockrl.machine import cpu_model, machine_info
+
     dev = args.device
     desc = (f"{platform.machine()} {cpu_model()} ({torch.backends.cpu.get_cpu_capability()}), "
             f"{os.cpu_count()} cores, torch {torch.__version__}, {dev}")
     if dev.startswith("cuda"):
         desc += f" ({torch.cuda.get_device_name(0)})"
-    results: dict[str, Any] = {"machine": {"node": platform.node(), "device": dev, "description": desc},
+    results: dict[str, Any] = {"machine": {"node": platform.node(), "device": dev, "description": desc,
+                                           "info": machine_info(dev)},
                                "date": dt.date.today().isoformat()}
     q = args.quick
     env_args = ["--num-envs", "1", "16", "256", "4096", "--device", dev]

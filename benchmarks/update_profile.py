@@ -57,7 +57,6 @@ from update_throughput import (
 
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
-from flockrl.nets import bf16_matmuls
 
 STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input", "step",
           "actor_loss", "update_targets")
@@ -158,7 +157,7 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
         learner.update(batch)
         learner.update(batch)
     rows = []
-    with bf16_matmuls(getattr(learner, "_bf16_matmuls", False)):
+    with learner.matmul_mode():  # the update's oneDNN switch, if any
         for (name, *operands), count in rec.counts.items():
             fn = getattr(torch, name)
             ts = [_laid_out(shape, stride, dtype, device) for shape, stride, dtype in operands]

@@ -50,7 +50,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import flockrl
 from flockrl.algos import make_learner
 from flockrl.buffers import ReplaySample
-from flockrl.nets import bf16_matmuls_available, narrow_kernel
+from flockrl.nets import fp32_matmul_route, narrow_kernel, native_bf16
 
 # Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
 Batch = namedtuple("Batch", "indices weights obs actions rewards next_obs terminated")
@@ -470,7 +470,7 @@ def default_precisions(device: torch.device) -> str:
     """'fp32,bf16' where bf16 products are native (CUDA; CPUs with AVX512-BF16 or AMX), else
     'fp32': elsewhere autocast emulates bf16 matmuls far slower than fp32, and timing them
     would take most of the run (an AVX2 EPYC VM, eleventh session)."""
-    native = device.type == "cuda" or bf16_matmuls_available(device)
+    native = native_bf16(device)
     return "fp32,bf16" if native else "fp32"
 
 
@@ -527,6 +527,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["precisions"] = precisions
     res["cpu_capability"] = torch.backends.cpu.get_cpu_capability()
     res["narrow_kernel"] = narrow_kernel() if device.type == "cpu" else None
+    res["fp32_matmul_route"] = fp32_matmul_route() if device.type == "cpu" else None
     timings = {(algo, prec): time_update(algo, args, device, prec)
                for prec in precisions for algo in ("matd3", "maddpg")}
     peak_samples += matmul_gflops(device, args.peak_size)

@@ -6,10 +6,10 @@ import pytest
 import torch
 
 from flockrl.evaluate import evaluate
-from flockrl.nets import bf16_matmuls_available
+from flockrl.nets import native_bf16
 from flockrl.train import resolve_config, train
 
-NATIVE_BF16 = bf16_matmuls_available(torch.device("cpu"))
+NATIVE_BF16 = native_bf16(torch.device("cpu"))
 
 
 @pytest.mark.parametrize("precision", [

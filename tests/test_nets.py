@@ -9,14 +9,18 @@ from torch import nn
 
 from flockrl import nets
 from flockrl.nets import (
+    FP32_MATMUL_ENV,
     NARROW_KERNEL_ENV,
     StackedLinear,
     StackedMLP,
     bf16_matmuls,
     bf16_matmuls_available,
     clip_grad_norm_per_stack_,
+    fp32_matmul_route,
     mlp_forward_shared_input,
     narrow_kernel,
+    onednn_fp32_matmuls,
+    onednn_switch_rounds,
     stacked_linear,
 )
 
@@ -161,7 +165,7 @@ def _precision() -> str:
 
 
 @pytest.mark.skipif(not bf16_matmuls_available(torch.device("cpu")),
-                    reason="this CPU (or torch) has no oneDNN bf16 matmuls")
+                    reason="oneDNN does not round float32 products to bf16 on this CPU (or torch)")
 def test_bf16_matmuls_round_wide_products_and_keep_narrow_ones_exact():
     """Inside bf16_matmuls a float32 bmm has bf16 products (relative error ~2^-9, float32
     output); stacked_linear's narrow layers (Q-values, actions) stay float32 products; the
@@ -182,6 +186,70 @@ def test_bf16_matmuls_round_wide_products_and_keep_narrow_ones_exact():
     with pytest.raises(RuntimeError, match="inside"), bf16_matmuls():
         raise RuntimeError("inside")
     assert _precision() == before
+
+
+def _rel_err(got: torch.Tensor, exact: torch.Tensor) -> float:
+    return ((got.double() - exact).norm() / exact.norm()).item()
+
+
+@pytest.mark.skipif(onednn_switch_rounds() is None, reason="no oneDNN float32-precision switch")
+def test_onednn_switch_probe_tells_what_the_switch_does_to_other_products():
+    """The probe's verdict holds for a product it did not try: bf16 inputs (~3e-3 relative
+    error) where it says the switch rounds, float32 accuracy where it says it does not."""
+    g = torch.Generator().manual_seed(11)
+    a, b = torch.randn(3, 640, 96, generator=g), torch.randn(3, 96, 80, generator=g)
+    with nets._onednn_fp32_precision("bf16"):
+        rel = _rel_err(torch.bmm(a, b), torch.bmm(a.double(), b.double()))
+    assert (1e-4 < rel < 1e-2) if onednn_switch_rounds() else rel < 1e-6, rel
+
+
+@pytest.mark.skipif(onednn_switch_rounds() is not False,
+                    reason="oneDNN's switch rounds to bf16 here (or does not exist)")
+def test_onednn_fp32_matmuls_keep_float32_products_and_restore_the_switch():
+    torch.manual_seed(8)
+    x, b = torch.randn(2, 300, 64), torch.randn(2, 1, 64)
+    w_wide, w_narrow = torch.randn(2, 64, 64), torch.randn(2, 64, 1)
+    before = _precision()
+    with onednn_fp32_matmuls():
+        wide = stacked_linear(x, w_wide, b)
+        narrow = stacked_linear(x, w_narrow, b[..., :1])
+    assert _precision() == before
+    assert _rel_err(wide, torch.baddbmm(b.double(), x.double(), w_wide.double())) < 1e-6
+    torch.testing.assert_close(narrow, torch.bmm(x, w_narrow) + b[..., :1])
+
+
+def test_onednn_fp32_matmuls_refuse_a_switch_that_rounds(monkeypatch):
+    monkeypatch.setattr(nets, "onednn_switch_rounds", lambda: True)
+    before = _precision()
+    with pytest.raises(RuntimeError, match="does not keep float32"), onednn_fp32_matmuls():
+        pass
+    assert _precision() == before
+    with onednn_fp32_matmuls(enabled=False):  # disabled: nothing checked, nothing set
+        assert _precision() == before
+
+
+def test_fp32_matmul_route_rule_and_variable(monkeypatch):
+    """oneDNN's float32 kernels only where its switch keeps float32 on a non-Intel CPU; the
+    variable forces either route, and refuses 'onednn' where it would round or is missing."""
+    monkeypatch.delenv(FP32_MATMUL_ENV, raising=False)
+    for rounds, vendor, want in [(False, "AuthenticAMD", "onednn"), (False, "", "onednn"),
+                                 (False, "GenuineIntel", "default"), (True, "AuthenticAMD",
+                                 "default"), (None, "AuthenticAMD", "default")]:
+        monkeypatch.setattr(nets, "onednn_switch_rounds", lambda rounds=rounds: rounds)
+        monkeypatch.setattr(nets, "_cpu_vendor", lambda vendor=vendor: vendor)
+        assert fp32_matmul_route() == want, (rounds, vendor)
+        monkeypatch.setenv(FP32_MATMUL_ENV, "Default")
+        assert fp32_matmul_route() == "default"
+        monkeypatch.setenv(FP32_MATMUL_ENV, "onednn")
+        if rounds is False:
+            assert fp32_matmul_route() == "onednn"
+        else:
+            with pytest.raises(ValueError, match="FLOCKRL_FP32_MATMUL=onednn: this CPU"):
+                fp32_matmul_route()
+        monkeypatch.delenv(FP32_MATMUL_ENV)
+    monkeypatch.setenv(FP32_MATMUL_ENV, "mkl")
+    with pytest.raises(ValueError, match="FLOCKRL_FP32_MATMUL='mkl'"):
+        fp32_matmul_route()
 
 
 def test_bf16_matmuls_disabled_is_a_no_op():

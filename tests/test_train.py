@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import math
 import shutil
 from pathlib import Path
@@ -70,6 +71,25 @@ def test_resume_gives_the_same_next_update(tmp_path: Path) -> None:
         for (n1, p1), (_, p2) in zip(sa[k].items(), sb[k].items(), strict=True):
             assert torch.equal(p1, p2), (k, n1)
     assert torch.equal(a.obs, b.obs)
+    # system.json: one entry per start, the resume's at the episode it continued from
+    starts = json.loads((tmp_path / "b" / "system.json").read_text())
+    assert [s["episode"] for s in starts] == [0, 24]
+    assert starts[1]["torch"] == torch.__version__ and starts[1]["device"] == "cpu"
+    assert starts[1]["kernels"]["narrow_layers"] in ("bmm", "transposed")
+    assert starts[1]["kernels"]["fp32_matmul_route"] in ("default", "onednn")
+
+
+def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
+    from flockrl.machine import record_start
+
+    path = tmp_path / "system.json"
+    path.write_text('[{"episode": 0')  # cut off
+    starts = record_start(path, 5, "cpu", "bf16")
+    assert [s["episode"] for s in starts] == [5] and json.loads(path.read_text()) == starts
+    assert (tmp_path / "system.json.corrupt").read_text() == '[{"episode": 0'
+    assert starts[0]["kernels"]["bf16"] in ("onednn-switch", "autocast", "autocast-emulated")
+    assert "fp32_matmul_route" in starts[0]["kernels"]
+    assert [s["episode"] for s in record_start(path, 9, "cpu", "fp32")] == [5, 9]
 
 
 def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:

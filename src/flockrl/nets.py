@@ -31,9 +31,13 @@ __all__ = [
     "bf16_matmuls",
     "bf16_matmuls_available",
     "clip_grad_norm_per_stack_",
+    "fp32_matmul_route",
     "mlp_forward",
     "mlp_forward_shared_input",
     "narrow_kernel",
+    "native_bf16",
+    "onednn_fp32_matmuls",
+    "onednn_switch_rounds",
     "stacked_linear",
 ]
 
@@ -89,13 +93,111 @@ def _onednn_matmul() -> Any:
     return getattr(torch.backends.mkldnn, "matmul", None)
 
 
-def bf16_matmuls_available(device: torch.device) -> bool:
-    """Whether :func:`bf16_matmuls` runs on ``device``: a CPU with native bf16 products
-    (AVX512-BF16 or AMX) and a torch with oneDNN's fp32-precision switch (2.7 and later)."""
-    mm = _onednn_matmul()
-    return (device.type == "cpu" and mm is not None and hasattr(mm, "fp32_precision")
-            and torch.backends.mkldnn.is_available()
+def native_bf16(device: torch.device) -> bool:
+    """Whether bf16 products run natively on ``device``: CUDA, or a CPU on which oneDNN has
+    bf16 kernels (AVX512-BF16 or AMX). Elsewhere autocast emulates them, far slower."""
+    if device.type == "cuda":
+        return True
+    return (device.type == "cpu" and torch.backends.mkldnn.is_available()
             and bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()))
+
+
+def _onednn_switch_available() -> bool:
+    """Whether torch has oneDNN's float32-precision switch (2.7 and later) and routes float32
+    CPU matmuls through oneDNN when it is set (only where oneDNN has bf16 kernels)."""
+    mm = _onednn_matmul()
+    return (mm is not None and hasattr(mm, "fp32_precision")
+            and native_bf16(torch.device("cpu")))
+
+
+@functools.cache
+def onednn_switch_rounds() -> bool | None:
+    """What oneDNN's ``fp32_precision = 'bf16'`` switch does to float32 CPU products here.
+
+    ``True``: it rounds their inputs to bf16 (measured on the Intel AMX development VM).
+    ``False``: the products stay float32, computed by oneDNN's float32 kernels instead of
+    torch's default BLAS (measured on an AVX512-BF16 AMD EPYC without AMX: oneDNN has no
+    implicit-bf16 kernels there). ``None``: no such switch. Found once per process by
+    multiplying random matrices of the update's shapes inside the switch and comparing with
+    float64 (bf16 inputs err ~3e-3 relative, float32 ones ~1e-7); deterministic on a machine.
+    """
+    if not _onednn_switch_available():
+        return None
+    g = torch.Generator().manual_seed(0)
+    worst = 0.0
+    for shape_a, shape_b in (((2, 256, 64), (2, 64, 64)), ((2, 1024, 180), (2, 180, 128)),
+                             ((2, 128, 1024), (2, 1024, 64))):
+        a, b = torch.randn(shape_a, generator=g), torch.randn(shape_b, generator=g)
+        with _onednn_fp32_precision("bf16"):
+            got = torch.bmm(a, b)
+        exact = torch.bmm(a.double(), b.double())
+        worst = max(worst, ((got.double() - exact).norm() / exact.norm()).item())
+    return worst > 1e-5  # anything short of float32 accuracy counts as rounding
+
+
+def bf16_matmuls_available(device: torch.device) -> bool:
+    """Whether :func:`bf16_matmuls` multiplies in bf16 on ``device``: a CPU on which oneDNN's
+    float32-precision switch really rounds to bf16 (:func:`onednn_switch_rounds`; AMX CPUs)."""
+    return device.type == "cpu" and onednn_switch_rounds() is True
+
+
+FP32_MATMUL_ENV = "FLOCKRL_FP32_MATMUL"
+"""Environment variable that forces the route of float32 CPU matmuls in the update: ``default``
+(torch's BLAS) or ``onednn`` (default: chosen by :func:`fp32_matmul_route`)."""
+
+
+def fp32_matmul_route() -> Literal["default", "onednn"]:
+    """Which kernels the update's float32 CPU matmuls use: torch's default BLAS or oneDNN's.
+
+    torch 2.13 sends float32 ``bmm`` to oneDNN only under oneDNN's bf16 precision switch. On
+    CPUs where that switch keeps float32 products (:func:`onednn_switch_rounds` is False)
+    oneDNN's float32 kernels can be the faster ones: on an AVX-512 AMD EPYC (Zen 4) VM the
+    update's wide products ran 1.2-1.9x faster and a whole fp32 MATD3 update 17% (MADDPG 22%;
+    docs/benchmarks.md, twelfth session). So the default is ``onednn`` where the switch keeps
+    float32 on a non-Intel CPU (Intel's own BLAS is not second to oneDNN there, and no such
+    Intel CPU was measured), ``default`` elsewhere. ``FLOCKRL_FP32_MATMUL`` overrides it.
+
+    Raises:
+        ValueError: the variable is set to an unknown value, or to ``onednn`` on a machine
+            where that switch would round the products to bf16 or does not exist.
+    """
+    forced = os.environ.get(FP32_MATMUL_ENV, "").strip().lower()
+    if forced not in ("", "default", "onednn"):
+        raise ValueError(
+            f"{FP32_MATMUL_ENV}={forced!r}: expected 'default' or 'onednn' (or unset)")
+    if forced == "default":
+        return "default"
+    keeps_fp32 = onednn_switch_rounds() is False
+    if forced == "onednn":
+        if not keeps_fp32:
+            why = ("has no oneDNN float32-precision switch" if onednn_switch_rounds() is None
+                   else "would round the products to bf16 under oneDNN's switch")
+            raise ValueError(f"{FP32_MATMUL_ENV}=onednn: this CPU (or torch) {why}; "
+                             "unset it or use 'default'")
+        return "onednn"
+    return "onednn" if keeps_fp32 and _cpu_vendor() != "GenuineIntel" else "default"
+
+
+@contextlib.contextmanager
+def onednn_fp32_matmuls(enabled: bool = True) -> Iterator[None]:
+    """Inside the block, float32 CPU matmuls run on oneDNN's float32 kernels (the
+    ``fp32_matmul_route() == 'onednn'`` case; wide layers only, see :func:`stacked_linear`).
+
+    Only valid where :func:`onednn_switch_rounds` is False: the route is oneDNN's bf16 switch,
+    which on those CPUs keeps float32 products. Process-wide while the block runs, restored
+    afterwards; ``enabled=False`` makes it a no-op.
+
+    Raises:
+        RuntimeError: entered (enabled) on a CPU where the switch would round to bf16.
+    """
+    if not enabled:
+        yield
+        return
+    if onednn_switch_rounds() is not False:
+        raise RuntimeError("onednn_fp32_matmuls: oneDNN's switch does not keep float32 "
+                           "products on this CPU (see flockrl.nets.onednn_switch_rounds)")
+    with _onednn_fp32_precision("bf16"):
+        yield
 
 
 @contextlib.contextmanager
@@ -247,7 +349,8 @@ def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.T
     if not autocast and x.device.type == "cpu":
         if w.shape[-1] <= NARROW_MAX:
             narrow = _NarrowLinear.apply if narrow_kernel() == "transposed" else _bmm_add
-            # Q-values and actions: float32 products even inside bf16_matmuls
+            # Q-values and actions: float32 products even inside bf16_matmuls, and the
+            # default BLAS with the chosen narrow kernel inside onednn_fp32_matmuls
             exact = _onednn_fp32_precision("none") if _bf16_matmuls_on() else contextlib.nullcontext()
             with exact:
                 return narrow(x, w, b)

@@ -23,6 +23,7 @@ from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
+from flockrl.machine import record_start
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
     BEST_METRICS,
@@ -36,7 +37,14 @@ from flockrl.run_config import (  # the run's config API, re-exported: flockrl.t
     resolve_config,
     validate_train_config,
 )
-from flockrl.runlog import CsvLog, keep_copy, load_checkpoint, run_checkpoint, save_checkpoint
+from flockrl.runlog import (
+    CsvLog,
+    atomic_write_bytes,
+    keep_copy,
+    load_checkpoint,
+    run_checkpoint,
+    save_checkpoint,
+)
 
 __all__ = ["BEST_METRICS", "LEGACY_DEFAULTS", "METRIC_COLUMNS", "PRESETS", "UPDATE_STATS", "VAL_COLUMNS",
            "TrainConfig", "Trainer", "config_to_dict", "init_checkpoint_path", "learner_overrides",
@@ -125,7 +133,8 @@ class Trainer:
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
         # that does not fit) leaves no empty run behind.
         self.out.mkdir(parents=True, exist_ok=True)
-        (self.out / "config.yaml").write_text(yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False))
+        atomic_write_bytes(self.out / "config.yaml",
+                           yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
         self.explore_gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
         self.sample_gen = torch.Generator(self.device).manual_seed(cfg.seed + 2)
         steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
@@ -144,6 +153,8 @@ class Trainer:
         if resume:
             self._restore()
         self._open_logs(resume)
+        # which machine and kernels computed this stretch of the run (flockrl.machine)
+        record_start(self.out / "system.json", self.episodes, self.device, cfg.precision)
 
     # ------------------------------------------------------------------ logs and checkpoints
     def _open_logs(self, resume: bool) -> None:

@@ -15,7 +15,11 @@ import torch
 import torch.nn.functional as F
 
 from flockrl.algos import MADDPG, MATD3, MATD3Config, maddpg_config, make_learner
-from flockrl.nets import bf16_matmuls_available, clip_grad_norm_per_stack_
+from flockrl.nets import (
+    clip_grad_norm_per_stack_,
+    native_bf16,
+    onednn_switch_rounds,
+)
 
 # Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
 Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
@@ -390,7 +394,7 @@ def test_bf16_update_restores_the_matmul_precision_after_an_error():
 def test_bf16_warns_where_the_cpu_would_emulate_it():
     """precision='bf16' without native bf16 products warns once, at the first update (acting
     says nothing), naming the field; with them (and for fp32) nothing is said."""
-    native = bf16_matmuls_available(torch.device("cpu"))
+    native = native_bf16(torch.device("cpu"))
     batch = make_batch()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -461,6 +465,30 @@ def test_q_values_match_the_update_critic_on_the_same_states() -> None:
         if j < len(layers) - 1:
             h = torch.relu(h)
     assert torch.allclose(q[0, i], h.squeeze(-1), atol=1e-5)
+
+
+@pytest.mark.skipif(onednn_switch_rounds() is not False,
+                    reason="oneDNN's float32 route needs a switch that keeps float32 here")
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+def test_fp32_update_on_onednn_kernels_matches_the_default_route(algo, monkeypatch):
+    """The oneDNN float32 route changes only float32 rounding: two updates (one with MATD3's
+    actors) give the same losses, priorities and weights as on torch's default BLAS."""
+    batch = make_batch(n=3, b=64, o=5, seed=4)
+    learners = {}
+    for route in ("default", "onednn"):
+        monkeypatch.setenv("FLOCKRL_FP32_MATMUL", route)
+        torch.manual_seed(6)
+        learners[route] = make_learner(algo, 3, 5, A)
+    assert learners["onednn"]._onednn_fp32 and not learners["default"]._onednn_fp32
+    for _ in range(2):
+        a, b = (learners[r].update(batch) for r in ("default", "onednn"))
+        for key in ("critic_loss", "actor_loss", "q_mean", "target_mean", "td_abs"):
+            torch.testing.assert_close(a[key], b[key], rtol=1e-5, atol=1e-5, equal_nan=True,
+                                       msg=key)
+    for net in ("actor", "critic"):
+        for p, q in zip(getattr(learners["default"], net).parameters(),
+                        getattr(learners["onednn"], net).parameters(), strict=True):
+            torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-4)
 
 
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])

@@ -30,6 +30,7 @@ took ~40 s to compile), so the update is plain eager PyTorch.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
@@ -46,8 +47,11 @@ from flockrl.nets import (
     bf16_matmuls,
     bf16_matmuls_available,
     clip_grad_norm_per_stack_,
+    fp32_matmul_route,
     mlp_forward,
     mlp_forward_shared_input,
+    native_bf16,
+    onednn_fp32_matmuls,
     stacked_linear,
 )
 
@@ -124,13 +128,16 @@ class MATD3Config:
     check_finite: bool = True
     """Raise FloatingPointError from update() on a non-finite loss (one host sync per loss)."""
     precision: str = "fp32"
-    """Matmul precision of the update: 'fp32', or 'bf16': on CPUs with native bf16 products
-    (AVX512-BF16, AMX) the hidden layers' matmuls multiply in bf16 and accumulate in float32,
-    with every tensor float32 (:func:`flockrl.nets.bf16_matmuls`); elsewhere (GPUs, older
-    CPUs) autocast runs those matmuls in bfloat16. Weights, optimiser state, Q-values, targets
-    and losses stay float32 in both, and acting (``act``) is always float32. On the 2-core
-    development CPU (AMX) 'bf16' makes the MATD3 update about 1.35x faster; on CPUs without
-    native bf16 products (AVX2) autocast emulates them, 13x slower, and the first update warns."""
+    """Matmul precision of the update: 'fp32', or 'bf16': on CPUs where oneDNN rounds float32
+    products to bf16 (AMX) the hidden layers' matmuls multiply in bf16 and accumulate in
+    float32, with every tensor float32 (:func:`flockrl.nets.bf16_matmuls`); elsewhere (GPUs,
+    AVX512-BF16 CPUs without AMX, older CPUs) autocast runs those matmuls in bfloat16.
+    Weights, optimiser state, Q-values, targets and losses stay float32 in both, and acting
+    (``act``) is always float32. On the 2-core development CPU (AMX) 'bf16' makes the MATD3
+    update about 1.35x faster, on an AVX512-BF16 AMD EPYC about 1.1x faster than its fp32
+    update on oneDNN; on CPUs without native bf16 products (AVX2) autocast emulates them, 13x
+    slower, and the first update warns. 'fp32' runs the CPU matmuls on the kernels
+    :func:`flockrl.nets.fp32_matmul_route` picks for the CPU, float32 either way."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, rule: str) -> None:
@@ -241,11 +248,13 @@ class MATD3:
         self.actor_optim = _adam(list(self.actor.parameters()), cfg.lr_actor)
         self.critic_optim = _adam(list(self.critic.parameters()), cfg.lr_critic)
 
-        # 'bf16': oneDNN's bf16 products where the CPU has them, autocast elsewhere
+        # 'bf16': oneDNN's bf16 products where its switch rounds (AMX CPUs), autocast elsewhere
         self._bf16_matmuls = cfg.precision == "bf16" and bf16_matmuls_available(dev)
+        # 'fp32' on the CPU: oneDNN's float32 kernels where they are the faster ones
+        self._onednn_fp32 = (cfg.precision == "fp32" and dev.type == "cpu"
+                             and fp32_matmul_route() == "onednn")
         # said at the first update (acting and evaluation never multiply in bf16)
-        self._warn_emulated_bf16 = (cfg.precision == "bf16" and dev.type == "cpu"
-                                    and not self._bf16_matmuls)
+        self._warn_emulated_bf16 = cfg.precision == "bf16" and not native_bf16(dev)
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
@@ -375,8 +384,16 @@ class MATD3:
                 "autocast emulates them; the MATD3 update measured 13x slower than with "
                 "precision='fp32' on an AVX2 CPU. Use precision='fp32' here.",
                 RuntimeWarning, stacklevel=2)
-        with bf16_matmuls(self._bf16_matmuls):  # forward and backward passes
+        with self.matmul_mode():  # forward and backward passes
             return self._update(batch)
+
+    def matmul_mode(self) -> contextlib.AbstractContextManager[None]:
+        """The context the update's passes run in: oneDNN's bf16 products (``precision='bf16'``
+        on AMX CPUs), oneDNN's float32 kernels (``fp32`` where
+        :func:`~flockrl.nets.fp32_matmul_route` picks them), or nothing."""
+        if self._bf16_matmuls:
+            return bf16_matmuls()
+        return onednn_fp32_matmuls(self._onednn_fp32)
 
     def _update(self, batch: BatchLike) -> dict[str, Any]:
         cfg = self.config

@@ -1,0 +1,98 @@
+"""What a run was computed on: the software, the CPU or GPU, and the kernels flockrl picked.
+
+Float rounding depends on the kernels, and :mod:`flockrl.nets` picks some of them by the CPU
+(:func:`~flockrl.nets.narrow_kernel`, :func:`~flockrl.nets.fp32_matmul_route`, oneDNN's bf16
+switch), so a seeded run is bit-reproducible only on the same kind of machine. Training
+records :func:`machine_info` in the run folder's ``system.json``, one entry per start or
+resume, so a reader can tell which machines (and kernels) produced a run.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+import flockrl
+from flockrl.nets import bf16_matmuls_available, fp32_matmul_route, narrow_kernel, native_bf16
+from flockrl.runlog import atomic_write_bytes
+
+__all__ = ["cpu_model", "machine_info", "record_start"]
+
+
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") -> dict[str, Any]:
+    """The software versions, the machine and the update's kernels for ``device``.
+
+    ``kernels`` holds what a learner of this ``precision`` uses there: the narrow layers'
+    kernel and the float32 matmul route on the CPU, and how bf16 products are made
+    ('onednn-switch', 'autocast', or 'autocast-emulated' where the CPU has no bf16).
+    """
+    device = torch.device(device)
+    info: dict[str, Any] = {
+        "flockrl": flockrl.__version__,
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "cpu": cpu_model(),
+        "cpu_capability": str(torch.backends.cpu.get_cpu_capability()),
+        "cpu_count": os.cpu_count(),
+        "torch_threads": torch.get_num_threads(),
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "device": str(device),
+    }
+    if device.type == "cuda":
+        info["gpu"] = torch.cuda.get_device_name(device)
+    kernels: dict[str, Any] = {}
+    if device.type == "cpu":
+        kernels["narrow_layers"] = narrow_kernel()
+        kernels["fp32_matmul_route"] = fp32_matmul_route() if precision == "fp32" else "default"
+    if precision == "bf16":
+        if bf16_matmuls_available(device):
+            kernels["bf16"] = "onednn-switch"
+        else:
+            kernels["bf16"] = "autocast" if native_bf16(device) else "autocast-emulated"
+    info["kernels"] = kernels
+    return info
+
+
+def record_start(path: Path, episode: int, device: torch.device | str,
+                 precision: str) -> list[dict[str, Any]]:
+    """Append this start's :func:`machine_info` (with the time and the episode it starts at) to
+    the JSON list in ``path``, written atomically; returns the list.
+
+    An unreadable file (cut off by a crash before atomic writes, edited by hand) is kept as
+    ``path.corrupt`` and the list starts again, rather than stopping the run.
+    """
+    starts: list[dict[str, Any]] = []
+    if path.is_file():
+        try:
+            loaded = json.loads(path.read_text())
+            if not isinstance(loaded, list):
+                raise ValueError("not a list")
+            starts = loaded
+        except (ValueError, UnicodeDecodeError) as exc:
+            print(f"{path}: unreadable ({exc}); kept as {path.name}.corrupt, starting a new list",
+                  file=sys.stderr)
+            path.replace(path.with_name(path.name + ".corrupt"))
+    entry = {"started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+             "episode": episode, **machine_info(device, precision)}
+    starts.append(entry)
+    atomic_write_bytes(path, (json.dumps(starts, indent=1) + "\n").encode())
+    return starts
