@@ -303,7 +303,15 @@ def test_compile_critic_loss_is_the_twin_critics_weighted_error() -> None:
 
 def test_narrow_kernels_runs_both_kernels() -> None:
     res = _load("narrow_kernels").main(["--json", "--calls", "1", "--repeats", "1",
-                                        "--rows-scale", "0.01"])
+                                        "--rows-scale", "0.01", "--update-rounds", "1",
+                                        "--route-rounds", "1", "--update-calls", "2",
+                                        "--update-batch", "16"])
     assert res["default_kernel"] in ("bmm", "transposed") and len(res["layers"]) == 4
     for layer in res["layers"]:
         assert all(layer[f"{k}_forward_backward_ms"] > 0 for k in ("bmm", "transposed"))
+    switches = [(u["algo"], u["switch"]) for u in res["updates"]]
+    want = [("matd3", "narrow"), ("maddpg", "narrow")]
+    if res["onednn_switch_rounds"] is False:  # the route A/B only where oneDNN keeps float32
+        want += [("matd3", "fp32-route"), ("maddpg", "fp32-route")]
+    assert switches == want
+    assert all(u["ratio"] > 0 and u["ratio_ci95"][0] <= u["ratio_ci95"][1] for u in res["updates"])

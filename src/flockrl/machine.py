@@ -96,3 +96,19 @@ def record_start(path: Path, episode: int, device: torch.device | str,
     starts.append(entry)
     atomic_write_bytes(path, (json.dumps(starts, indent=1) + "\n").encode())
     return starts
+
+
+def main(argv: list[str] | None = None) -> None:
+    """``python -m flockrl.machine [--device D] [--precision P]``: print :func:`machine_info`
+    as one JSON line (what a bug report or a benchmark's machine line should carry)."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m flockrl.machine", description=main.__doc__)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    args = p.parse_args(argv)
+    print(json.dumps(machine_info(args.device, args.precision)))
+
+
+if __name__ == "__main__":
+    main()
