@@ -134,8 +134,8 @@ class MATD3Config:
     AVX512-BF16 CPUs without AMX, older CPUs) autocast runs those matmuls in bfloat16.
     Weights, optimiser state, Q-values, targets and losses stay float32 in both, and acting
     (``act``) is always float32. On the 2-core development CPU (AMX) 'bf16' makes the MATD3
-    update about 1.35x faster, on an AVX512-BF16 AMD EPYC about 1.1x faster than its fp32
-    update on oneDNN; on CPUs without native bf16 products (AVX2) autocast emulates them, 13x
+    update about 1.35x faster, on an AVX512-BF16 AMD EPYC (autocast) only 1.03-1.05x faster
+    than its fp32 update on oneDNN; on CPUs without native bf16 products (AVX2) autocast emulates them, 13x
     slower, and the first update warns. 'fp32' runs the CPU matmuls on the kernels
     :func:`flockrl.nets.fp32_matmul_route` picks for the CPU, float32 either way."""
 
