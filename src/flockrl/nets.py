@@ -152,7 +152,7 @@ def fp32_matmul_route() -> Literal["default", "onednn"]:
     torch 2.13 sends float32 ``bmm`` to oneDNN only under oneDNN's bf16 precision switch. On
     CPUs where that switch keeps float32 products (:func:`onednn_switch_rounds` is False)
     oneDNN's float32 kernels can be the faster ones: on an AVX-512 AMD EPYC (Zen 4) VM the
-    update's wide products ran 1.2-1.9x faster and a whole fp32 MATD3 update 17% (MADDPG 22%;
+    update's wide products ran 1.2-1.9x faster and a whole fp32 MATD3 update 16% (MADDPG 15%;
     docs/benchmarks.md, twelfth session). So the default is ``onednn`` where the switch keeps
     float32 on a non-Intel CPU (Intel's own BLAS is not second to oneDNN there, and no such
     Intel CPU was measured), ``default`` elsewhere. ``FLOCKRL_FP32_MATMUL`` overrides it.
@@ -250,7 +250,7 @@ def narrow_kernel() -> Literal["bmm", "transposed"]:
     of each kind (docs/benchmarks.md, eleventh and twelfth sessions): ``bmm`` on Intel CPUs with
     AVX-512 (the faster one on the Intel development VM with torch 2.13), ``transposed``
     elsewhere. On an AVX2 AMD EPYC (Zen 1) VM these layers ran 1.1-3x faster turned around and
-    the whole update about 4%; on an AVX-512 AMD EPYC (Zen 4) VM 1.4-3x and the update 5-7%.
+    the whole update about 4%; on an AVX-512 AMD EPYC (Zen 4) VM 1.3-3.4x and the update 5-7%.
     A fixed rule rather than timing at start keeps a seeded run bit-reproducible on a given
     machine.
     ``FLOCKRL_NARROW_MATMUL`` overrides it.

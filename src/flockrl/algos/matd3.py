@@ -135,9 +135,9 @@ class MATD3Config:
     Weights, optimiser state, Q-values, targets and losses stay float32 in both, and acting
     (``act``) is always float32. On the 2-core development CPU (AMX) 'bf16' makes the MATD3
     update about 1.35x faster, on an AVX512-BF16 AMD EPYC (autocast) only 1.03-1.05x faster
-    than its fp32 update on oneDNN; on CPUs without native bf16 products (AVX2) autocast emulates them, 13x
-    slower, and the first update warns. 'fp32' runs the CPU matmuls on the kernels
-    :func:`flockrl.nets.fp32_matmul_route` picks for the CPU, float32 either way."""
+    than its fp32 update on oneDNN; on CPUs without native bf16 products (AVX2) autocast
+    emulates them, 13x slower, and the first update warns. 'fp32' runs the CPU matmuls on the
+    kernels :func:`flockrl.nets.fp32_matmul_route` picks for the CPU, float32 either way."""
 
     def __post_init__(self) -> None:
         def need(ok: bool, field: str, rule: str) -> None:
@@ -254,7 +254,8 @@ class MATD3:
         self._onednn_fp32 = (cfg.precision == "fp32" and dev.type == "cpu"
                              and fp32_matmul_route() == "onednn")
         # said at the first update (acting and evaluation never multiply in bf16)
-        self._warn_emulated_bf16 = cfg.precision == "bf16" and not native_bf16(dev)
+        self._warn_emulated_bf16 = (cfg.precision == "bf16" and dev.type == "cpu"
+                                    and not native_bf16(dev))
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
