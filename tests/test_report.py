@@ -218,6 +218,9 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
         assert f"| {k} |" in md
     assert "bootstrap" in md and "n_obstacles: 2" in md and "1.2 min" in md
     assert "200 / 200" in md  # episodes trained / configured
+    # system.json: fake runs have none ('-'), so no note about different machines
+    assert "| 1.2 min) | - |" not in md and "75 s (1.2 min) | - |" in md
+    assert "more than one machine" not in md
     assert "MADDPG: mean bias" in md and "MATD3: mean bias" in md
     # the fake MATD3 bias is Q - MC = 0.7 k at measurement k on both seeds: the last 2 of 10
     # give 0.7 * 9.5 = 6.65, with a zero-width interval over the two seeds
@@ -230,6 +233,25 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     assert "| return | 1 [-5.35, 7.35] | 1 [-5.35, 7.35] |" in md
     assert "| success_rate | 1 [0, 1] | 1 [0, 1] |" in md
     assert "| collisions_per_1000 | 1 [0, 7.35] | 1 [0, 7.35] |" in md
+
+
+def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:
+    """The Runs table says, from system.json, where each run was computed, a resume on another
+    machine too, and the report warns when the runs' machines or kernels differ."""
+    from flockrl.machine import machine_info, record_start
+
+    runs = [fake_run(tmp_path, "matd3", s) for s in (0, 1)]
+    record_start(runs[0] / "system.json", 0, "cpu", "fp32")
+    record_start(runs[0] / "system.json", 100, "cpu", "fp32")  # a resume on the same machine
+    other = {"episode": 0, **machine_info("cpu"), "cpu": "Other CPU"}
+    (runs[1] / "system.json").write_text(json.dumps(
+        [other, {**other, "episode": 100, "gpu": "NVIDIA H100"}, "junk"]))
+    md = make_report(runs, tmp_path / "report", episodes=EVAL_EPISODES, gifs=False).read_text()
+    rows = [line for line in md.splitlines() if line.startswith("| MATD3 |")]
+    mine = rows[0].split(" | ")[-1]
+    assert mine.count("threads") == 1 and "then" not in mine  # one stretch, one label
+    assert "Other CPU (" in rows[1] and " then NVIDIA H100, " in rows[1]
+    assert "more than one machine" in md
 
 
 def _checkpoint(run: Path) -> None:

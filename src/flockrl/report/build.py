@@ -4,6 +4,7 @@ over seeds, against the references), GIFs, notes and the configurations."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -66,6 +67,26 @@ def _wall_time(run: Path) -> str:
     except (OSError, ValueError):
         return "-"
     return f"{s:.0f} s ({s / 60:.1f} min)" if s >= 60 else f"{s:.1f} s"
+
+
+def _machines(run: Path) -> list[str]:
+    """The machines and kernels a run was computed on, one label per distinct stretch, from its
+    ``system.json`` (``flockrl.machine``; empty for runs from before it, or unreadable)."""
+    try:
+        starts = json.loads((run / "system.json").read_text())
+    except (OSError, ValueError):
+        return []
+    labels: list[str] = []
+    for s in starts if isinstance(starts, list) else []:
+        if not isinstance(s, dict):
+            continue
+        where = s.get("gpu") or f"{s.get('cpu', '?')} ({s.get('cpu_capability', '?')})"
+        kernels = ", ".join(f"{k} {v}" for k, v in sorted((s.get("kernels") or {}).items()))
+        label = f"{where}, {s.get('torch_threads', '?')} threads, torch {s.get('torch', '?')}" + (
+            f"; {kernels}" if kernels else "")
+        if not labels or labels[-1] != label:
+            labels.append(label)
+    return labels
 
 
 def _episodes_trained(r: Run) -> str:
@@ -145,12 +166,18 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
 
     # ---- report.md
     md: list[str] = ["# flockrl report: MATD3 vs MADDPG flocking", ""]
-    md += ["## Runs", "", "| group | algo | seed | path | episodes trained / configured | wall time |",
-           "|---|---|---|---|---|---|"]
+    header = "| group | algo | seed | path | episodes trained / configured | wall time | machine |"
+    md += ["## Runs", "", header, "|---|---|---|---|---|---|---|"]
+    machines = {r.path: _machines(r.path) for r in loaded}
     for r in loaded:
         md.append(f"| {r.label} | {r.algo} | {r.seed} | `{r.path}` | {_episodes_trained(r)} | "
-                  f"{_wall_time(r.path)} |")
+                  f"{_wall_time(r.path)} | {' then '.join(machines[r.path]) or '-'} |")
     md.append("")
+    if len({m for ms in machines.values() for m in ms}) > 1:
+        md.append("These runs were computed on more than one machine or choice of kernels "
+                  "(`system.json` in each run folder). Float rounding differs between them, so the "
+                  "same seed does not give the same bits across them; compare them as seeds.")
+        md.append("")
     if len(labels) > 1 or any(len(v) > 1 for v in groups.values()):
         ignored = ", ".join(k for s, k in sorted(IGNORED_FIELDS) if k != "seed")
         md.append("Runs with equal config.yaml except for `train.seed` (and the bookkeeping fields "
