@@ -96,3 +96,18 @@ def test_train_help_documents_every_field_with_its_default(capsys: pytest.Captur
     text = " ".join(capsys.readouterr().out.split())
     assert "--val-episodes INT Episodes per validation; 0 switches validation and best.pt off." in text
     assert "(default: 100)" in text and "--comm-range FLOAT rho_c:" in text
+
+
+def test_system_prints_the_machine_and_names_a_bad_kernel_variable(
+        capsys: pytest.CaptureFixture, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    assert main(["system", "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["torch"] == torch.__version__ and info["kernels"]["fp32_matmul_route"] in (
+        "default", "onednn")
+    assert main(["system", "--precision", "bf16"]) == 0
+    assert "kernel bf16:" in capsys.readouterr().out
+    monkeypatch.setenv("FLOCKRL_FP32_MATMUL", "fastest")
+    assert main(["system"]) == 2
+    assert "FLOCKRL_FP32_MATMUL='fastest'" in capsys.readouterr().err

@@ -184,6 +184,19 @@ def _status(ns: argparse.Namespace) -> int:
     return 0
 
 
+def _system(ns: argparse.Namespace) -> int:
+    from flockrl.machine import machine_info
+
+    info = machine_info(ns.device, ns.precision)
+    if ns.json:
+        print(json.dumps(info))
+        return 0
+    kernels = info.pop("kernels")
+    for k, v in [*info.items(), *((f"kernel {k}", v) for k, v in kernels.items())]:
+        print(f"{k:>26}: {v}")
+    return 0
+
+
 def _demo(ns: argparse.Namespace) -> int:
     """A roll-out of the scripted controller: a GIF and the episode metrics."""
     from flockrl.baselines import PotentialFieldController
@@ -322,6 +335,15 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("paths", nargs="+")
     st.add_argument("--json", action="store_true", help="one JSON object per run instead of a table")
     st.set_defaults(func=_status)
+
+    sy = sub.add_parser("system", help="this machine: versions, CPU or GPU, the kernels picked",
+                        description="What training records in a run folder's system.json, for "
+                                    "this machine (FLOCKRL_NARROW_MATMUL and FLOCKRL_FP32_MATMUL "
+                                    "applied); worth pasting into a bug report.")
+    sy.add_argument("--device", default="cpu")
+    sy.add_argument("--precision", default="fp32", choices=("fp32", "bf16"))
+    sy.add_argument("--json", action="store_true", help="one JSON object instead of lines")
+    sy.set_defaults(func=_system)
 
     m = sub.add_parser("run", help="the main job: quick MATD3 + MADDPG, evaluation, report")
     m.add_argument("--out", default="runs/main")
