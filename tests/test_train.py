@@ -92,6 +92,15 @@ def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
     assert [s["episode"] for s in record_start(path, 9, "cpu", "fp32")] == [5, 9]
 
 
+def test_a_bad_kernel_variable_fails_before_the_run_folder_exists(tmp_path: Path,
+                                                                   monkeypatch) -> None:
+    monkeypatch.setenv("FLOCKRL_NARROW_MATMUL", "fastest")
+    cfg, env = _cfg()
+    with pytest.raises(ValueError, match="FLOCKRL_NARROW_MATMUL='fastest'"):
+        Trainer(cfg, env, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:
     cfg, env = _cfg()
     t = Trainer(cfg, env, tmp_path)

@@ -23,7 +23,7 @@ from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
-from flockrl.machine import record_start
+from flockrl.machine import machine_info, record_start
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
     BEST_METRICS,
@@ -132,6 +132,9 @@ class Trainer:
         # The run folder is made only once the env and learner exist (and init_from is loaded),
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
         # that does not fit) leaves no empty run behind.
+        # which machine and kernels compute this stretch of the run (flockrl.machine); read here,
+        # so a bad FLOCKRL_*_MATMUL variable fails before the run folder is made
+        self._machine = machine_info(self.device, cfg.precision)
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out / "config.yaml",
                            yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
@@ -153,8 +156,8 @@ class Trainer:
         if resume:
             self._restore()
         self._open_logs(resume)
-        # which machine and kernels computed this stretch of the run (flockrl.machine)
-        record_start(self.out / "system.json", self.episodes, self.device, cfg.precision)
+        record_start(self.out / "system.json", self.episodes, self.device, cfg.precision,
+                     self._machine)
 
     # ------------------------------------------------------------------ logs and checkpoints
     def _open_logs(self, resume: bool) -> None:
