@@ -128,7 +128,8 @@ def onednn_switch_rounds() -> bool | None:
     for shape_a, shape_b in (((2, 256, 64), (2, 64, 64)), ((2, 1024, 180), (2, 180, 128)),
                              ((2, 128, 1024), (2, 1024, 64))):
         a, b = torch.randn(shape_a, generator=g), torch.randn(shape_b, generator=g)
-        with _onednn_fp32_precision("bf16"):
+        # autocast off: called first inside a caller's bf16 autocast, it would see bf16 anyway
+        with torch.autocast("cpu", enabled=False), _onednn_fp32_precision("bf16"):
             got = torch.bmm(a, b)
         exact = torch.bmm(a.double(), b.double())
         worst = max(worst, ((got.double() - exact).norm() / exact.norm()).item())
