@@ -209,8 +209,9 @@ def bf16_matmuls(enabled: bool = True) -> Iterator[None]:
     The CPU's counterpart of TF32 on GPUs: tensors, activations and elementwise work stay
     float32, so there are no casts around the matmuls (autocast's copies and bf16 elementwise
     ops cost more than its faster matmuls saved). The switch is process-wide while the block
-    runs, and restored afterwards. ``enabled=False`` (or unsupported hardware, see
-    :func:`bf16_matmuls_available`) makes it a no-op.
+    runs, and restored afterwards. ``enabled=False`` makes it a no-op. Only where
+    :func:`bf16_matmuls_available` is the product bf16: elsewhere the switch does nothing, or
+    (see :func:`onednn_switch_rounds`) runs float32 products on oneDNN's kernels.
     """
     if not enabled:
         yield
