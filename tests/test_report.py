@@ -249,7 +249,7 @@ def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:
     md = make_report(runs, tmp_path / "report", episodes=EVAL_EPISODES, gifs=False).read_text()
     rows = [line for line in md.splitlines() if line.startswith("| MATD3 |")]
     mine = rows[0].split(" | ")[-1]
-    assert mine.count("threads") == 1 and "then" not in mine  # one stretch, one label
+    assert mine.count(" thread") == 1 and "then" not in mine  # one stretch, one label
     assert "Other CPU (" in rows[1] and " then NVIDIA H100, " in rows[1]
     assert "more than one machine" in md
 

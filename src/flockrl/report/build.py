@@ -82,7 +82,8 @@ def _machines(run: Path) -> list[str]:
             continue
         where = s.get("gpu") or f"{s.get('cpu', '?')} ({s.get('cpu_capability', '?')})"
         kernels = ", ".join(f"{k} {v}" for k, v in sorted((s.get("kernels") or {}).items()))
-        label = f"{where}, {s.get('torch_threads', '?')} threads, torch {s.get('torch', '?')}" + (
+        threads = s.get("torch_threads", "?")
+        label = f"{where}, {threads} thread{'' if threads == 1 else 's'}, torch {s.get('torch', '?')}" + (
             f"; {kernels}" if kernels else "")
         if not labels or labels[-1] != label:
             labels.append(label)
