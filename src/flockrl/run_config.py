@@ -88,9 +88,10 @@ class TrainConfig:
     """Weight of the mean squared pre-tanh actor output in the actor loss (openai/maddpg's and
     the MATD3 authors' 1e-3; 0 disables)."""
     precision: Literal["fp32", "bf16"] = "fp32"
-    """Matmul precision of the updates: 'fp32' or 'bf16' (bf16 products, float32 tensors:
-    :attr:`flockrl.algos.MATD3Config.precision`; about 1.3x faster MATD3 updates on the AMX
-    development CPU; see docs/benchmarks.md for its effect on learning)."""
+    """Matmul precision of the updates: 'fp32' or 'bf16' (bf16 products, with float32 tensors on
+    AMX CPUs and autocast elsewhere: :attr:`flockrl.algos.MATD3Config.precision`; about 1.3x
+    faster MATD3 updates on the AMX development CPU; see docs/benchmarks.md for its effect on
+    learning)."""
 
     init_from: str = ""
     """Start the learner (networks, targets and optimiser states) from this checkpoint, or from
