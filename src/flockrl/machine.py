@@ -20,7 +20,13 @@ from typing import Any
 import torch
 
 import flockrl
-from flockrl.nets import bf16_matmuls_available, fp32_matmul_route, narrow_kernel, native_bf16
+from flockrl.nets import (
+    bf16_matmuls_available,
+    cpuinfo_field,
+    fp32_matmul_route,
+    narrow_kernel,
+    native_bf16,
+)
 from flockrl.runlog import atomic_write_bytes
 
 __all__ = ["cpu_model", "machine_info", "record_start"]
@@ -28,13 +34,7 @@ __all__ = ["cpu_model", "machine_info", "record_start"]
 
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo`` on Linux, else ``platform.processor()``)."""
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
+    return cpuinfo_field("model name") or platform.processor() or "unknown CPU"
 
 
 def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") -> dict[str, Any]:

@@ -31,6 +31,7 @@ __all__ = [
     "bf16_matmuls",
     "bf16_matmuls_available",
     "clip_grad_norm_per_stack_",
+    "cpuinfo_field",
     "fp32_matmul_route",
     "mlp_forward",
     "mlp_forward_shared_input",
@@ -275,17 +276,25 @@ def _cpu_capability() -> str:
     return str(get()) if get is not None else "DEFAULT"
 
 
+def cpuinfo_field(key: str) -> str | None:
+    """The first ``key : value`` line's value in ``/proc/cpuinfo`` (Linux), or None."""
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
+            for line in f:
+                if line.startswith(key):
+                    return line.partition(":")[2].strip()
+    except OSError:
+        pass
+    return None
+
+
 @functools.cache
 def _cpu_vendor() -> str:
     """The CPU's vendor string ('GenuineIntel', 'AuthenticAMD', ...; '' when unknown), read once:
     from /proc/cpuinfo on Linux, else from :func:`platform.processor` (Windows names it there)."""
-    try:
-        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as f:
-            for line in f:
-                if line.startswith("vendor_id"):
-                    return line.partition(":")[2].strip()
-    except OSError:
-        pass
+    vendor = cpuinfo_field("vendor_id")
+    if vendor is not None:
+        return vendor
     text = platform.processor()
     return next((v for v in ("GenuineIntel", "AuthenticAMD") if v in text), "")
 
