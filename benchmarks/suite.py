@@ -214,22 +214,18 @@ def main() -> None:
     p.add_argument("--out", default=str(HERE / "results"))
     args = p.parse_args()
 
-    import torch
-
-    from flockrl.machine import cpu_model
-
-    dev = args.device
-    desc = (f"{platform.machine()} {cpu_model()} ({torch.backends.cpu.get_cpu_capability()}), "
-            f"{os.cpu_count()} cores, torch {torch.__version__}, {dev}")
-    if dev.startswith("cuda"):
-        desc += f" ({torch.cuda.get_device_name(0)})"
     # In a process of its own: machine_info() multiplies matrices (flockrl.nets probes oneDNN), and
     # under OMP_WAIT_POLICY=ACTIVE the OpenMP threads that leaves behind in this process would
     # spin for the whole suite, taking a core from every benchmark (measured: a third of the speed).
-    info = subprocess.run([sys.executable, "-m", "flockrl.machine", "--device", dev],
-                          capture_output=True, text=True, check=True).stdout
+    dev = args.device
+    info = json.loads(subprocess.run([sys.executable, "-m", "flockrl.machine", "--device", dev],
+                                     capture_output=True, text=True, check=True).stdout)
+    desc = (f"{platform.machine()} {info['cpu']} ({info['cpu_capability']}), "
+            f"{info['cpu_count']} cores, torch {info['torch']}, {dev}")
+    if "gpu" in info:
+        desc += f" ({info['gpu']})"
     results: dict[str, Any] = {"machine": {"node": platform.node(), "device": dev, "description": desc,
-                                           "info": json.loads(info)},
+                                           "info": info},
                                "date": dt.date.today().isoformat()}
     q = args.quick
     env_args = ["--num-envs", "1", "16", "256", "4096", "--device", dev]
