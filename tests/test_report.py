@@ -241,8 +241,8 @@ def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:
     from flockrl.machine import machine_info, record_start
 
     runs = [fake_run(tmp_path, "matd3", s) for s in (0, 1)]
-    record_start(runs[0] / "system.json", 0, "cpu", "fp32")
-    record_start(runs[0] / "system.json", 100, "cpu", "fp32")  # a resume on the same machine
+    record_start(runs[0] / "system.json", 0, machine_info("cpu"))
+    record_start(runs[0] / "system.json", 100, machine_info("cpu"))  # a resume on the same machine
     other = {"episode": 0, **machine_info("cpu"), "cpu": "Other CPU"}
     (runs[1] / "system.json").write_text(json.dumps(
         [other, {**other, "episode": 100, "gpu": "NVIDIA H100"}, "junk"]))

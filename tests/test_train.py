@@ -80,16 +80,16 @@ def test_resume_gives_the_same_next_update(tmp_path: Path) -> None:
 
 
 def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
-    from flockrl.machine import record_start
+    from flockrl.machine import machine_info, record_start
 
     path = tmp_path / "system.json"
     path.write_text('[{"episode": 0')  # cut off
-    starts = record_start(path, 5, "cpu", "bf16")
+    starts = record_start(path, 5, machine_info("cpu", "bf16"))
     assert [s["episode"] for s in starts] == [5] and json.loads(path.read_text()) == starts
     assert (tmp_path / "system.json.corrupt").read_text() == '[{"episode": 0'
     assert starts[0]["kernels"]["bf16"] in ("onednn-switch", "autocast", "autocast-emulated")
     assert "fp32_matmul_route" in starts[0]["kernels"]
-    assert [s["episode"] for s in record_start(path, 9, "cpu", "fp32")] == [5, 9]
+    assert [s["episode"] for s in record_start(path, 9, machine_info("cpu", "fp32"))] == [5, 9]
 
 
 def test_a_bad_kernel_variable_fails_before_the_run_folder_exists(tmp_path: Path,

@@ -72,12 +72,11 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     return info
 
 
-def record_start(path: Path, episode: int, device: torch.device | str, precision: str,
-                 info: dict[str, Any] | None = None) -> list[dict[str, Any]]:
-    """Append this start's :func:`machine_info` (with the time and the episode it starts at) to
-    the JSON list in ``path``, written atomically; returns the list. ``info``: that machine
-    info, when the caller read it already (training does, before it makes the run folder, so
-    a bad kernel variable fails before anything is written).
+def record_start(path: Path, episode: int, info: dict[str, Any]) -> list[dict[str, Any]]:
+    """Append this start's :func:`machine_info` ``info`` (with the time and the episode it starts
+    at) to the JSON list in ``path``, written atomically; returns the list. Training reads
+    ``info`` before it makes the run folder, so a bad kernel variable fails before anything is
+    written.
 
     An unreadable file (cut off by a crash before atomic writes, edited by hand) is kept as
     ``path.corrupt`` and the list starts again, rather than stopping the run.
@@ -94,7 +93,7 @@ def record_start(path: Path, episode: int, device: torch.device | str, precision
                   file=sys.stderr)
             path.replace(path.with_name(path.name + ".corrupt"))
     entry = {"started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-             "episode": episode, **(info or machine_info(device, precision))}
+             "episode": episode, **info}
     starts.append(entry)
     atomic_write_bytes(path, (json.dumps(starts, indent=1) + "\n").encode())
     return starts

@@ -134,7 +134,7 @@ class Trainer:
         # that does not fit) leaves no empty run behind.
         # which machine and kernels compute this stretch of the run (flockrl.machine); read here,
         # so a bad FLOCKRL_*_MATMUL variable fails before the run folder is made
-        self._machine = machine_info(self.device, cfg.precision)
+        machine = machine_info(self.device, cfg.precision)
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out / "config.yaml",
                            yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
@@ -156,8 +156,7 @@ class Trainer:
         if resume:
             self._restore()
         self._open_logs(resume)
-        record_start(self.out / "system.json", self.episodes, self.device, cfg.precision,
-                     self._machine)
+        record_start(self.out / "system.json", self.episodes, machine)
 
     # ------------------------------------------------------------------ logs and checkpoints
     def _open_logs(self, resume: bool) -> None:
