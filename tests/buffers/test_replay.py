@@ -5,6 +5,8 @@ import pytest
 import torch
 from scipy.stats import chisquare
 
+from test_sum_tree import assert_consistent  # the sibling test module (pytest puts its folder on sys.path)
+
 from flockrl.buffers import ReplayBuffer, ReplaySample
 
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
@@ -296,13 +298,8 @@ def test_add_ring_matches_naive_model(device, capacity):
         items = torch.tensor([slot_item[s] for s in filled_slots], dtype=torch.float32)
         assert torch.equal(buf.rewards[filled_slots, 0].cpu(), 100.0 * items)
         assert torch.equal(buf.next_obs[filled_slots, 1, 0].cpu(), 100.0 * items + 1.5)
-        tree = buf.tree
-        torch.testing.assert_close(tree.leaves().cpu(), leaf, rtol=1e-12, atol=0)
-        p = tree.padded
-        parents = torch.arange(1, p, device=tree.tree.device)
-        assert torch.equal(
-            tree.tree[:, parents], tree.tree[:, 2 * parents] + tree.tree[:, 2 * parents + 1]
-        )
+        torch.testing.assert_close(buf.tree.leaves().cpu(), leaf, rtol=1e-12, atol=0)
+        assert_consistent(buf.tree)
 
 
 @pytest.mark.parametrize("prioritized", [True, False])
@@ -311,7 +308,7 @@ def test_storage_bytes_is_what_the_buffer_allocates(prioritized: bool, capacity:
     buf = ReplayBuffer(capacity, 3, 7, 2, prioritized=prioritized)
     tensors = [buf._joint, buf._next_joint, buf.rewards, buf.terminated]
     if prioritized:
-        tensors.append(buf.tree.tree)
+        tensors += list(buf.tree.levels().values())
     allocated = sum(t.numel() * t.element_size() for t in tensors)
     assert ReplayBuffer.storage_bytes(capacity, 3, 7, 2, prioritized) == allocated
 

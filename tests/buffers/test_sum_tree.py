@@ -8,17 +8,44 @@ from flockrl.buffers import SumTree
 DEVICES = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
 
 
+def binary_levels(leaves: torch.Tensor) -> list[torch.Tensor]:
+    """Oracle: every level of the full binary sum-tree over ``leaves`` ``(n, P)``, index =
+    depth (root first), each parent exactly ``left + right``."""
+    levels = [leaves]
+    while levels[0].shape[1] > 1:
+        x = levels[0]
+        levels.insert(0, x[:, 0::2] + x[:, 1::2])
+    return levels
+
+
 def assert_consistent(st: SumTree) -> None:
-    """Every internal node equals the sum of its two children; root equals the leaf sum."""
-    tree = st.tree
-    p = st.padded
-    parents = torch.arange(1, p, device=tree.device)
-    torch.testing.assert_close(
-        tree[:, parents], tree[:, 2 * parents] + tree[:, 2 * parents + 1], rtol=0, atol=0
-    )
-    # Padding leaves are never written.
-    assert torch.all(tree[:, p + st.capacity :] == 0)
+    """Every stored level equals the full binary tree's level at that depth, bit for bit;
+    the padding leaves are zero; the root equals the leaf sum."""
+    stored = st.levels()
+    full = stored[st.depth]
+    assert full.shape == (st.n_trees, st.padded)
+    assert torch.all(full[:, st.capacity :] == 0)  # padding leaves are never written
+    oracle = binary_levels(full)
+    assert sorted(stored) == sorted({0, *st.depths})
+    for depth, nodes in stored.items():
+        assert torch.equal(nodes, oracle[depth]), depth
     torch.testing.assert_close(st.total(), st.leaves().sum(dim=1), rtol=1e-12, atol=1e-12)
+
+
+def all_nodes(st: SumTree) -> torch.Tensor:
+    """Everything the tree stores, flattened (for comparing two trees bit for bit)."""
+    return torch.cat([t.reshape(-1) for _, t in sorted(st.levels().items())])
+
+
+def test_only_the_levels_find_reads_are_stored():
+    st = SumTree(2, 1_000_000)
+    assert st.depths == [12, 16, 20]
+    assert {d: tuple(t.shape) for d, t in st.levels().items()} == {
+        0: (2, 1), 12: (2, 4096), 16: (2, 65536), 20: (2, 1 << 20)}
+    assert SumTree.storage_bytes(2, 1_000_000) == 8 * 2 * (1 + 4096 + 65536 + (1 << 20))
+    assert SumTree(1, 9000).depths == [12, 14]  # depth 14: one stage of two levels
+    assert SumTree(1, 4096).depths == [12]
+    assert SumTree(1, 5).depths == [3]
 
 
 @pytest.mark.parametrize("device", DEVICES)
@@ -96,9 +123,32 @@ def test_state_dict_roundtrip_weights_only(tmp_path):
     torch.save(st.state_dict(), path)
     other = SumTree(2, 13, "cpu")
     other.load_state_dict(torch.load(path, weights_only=True))
-    assert torch.equal(other.tree, st.tree)
+    assert torch.equal(all_nodes(other), all_nodes(st))
     with pytest.raises(ValueError, match="capacity"):
         SumTree(2, 14, "cpu").load_state_dict(st.state_dict())
+    bad = {**st.state_dict(), "leaves": torch.zeros(2, 8, dtype=torch.float64)}
+    with pytest.raises(ValueError, match=r"tree: expected leaves of shape \(2, 16\)"):
+        other.load_state_dict(bad)
+    assert torch.equal(all_nodes(other), all_nodes(st))  # a refused state changes nothing
+
+
+@pytest.mark.parametrize("capacity", [13, 5000, 70_000])
+def test_loads_the_earlier_whole_heap_format(capacity):
+    # Checkpoints before 2026-12-19 stored the full binary heap (n, 2P): node 1 the root,
+    # node i's children 2i and 2i + 1, the leaves at [P, 2P).
+    g = torch.Generator().manual_seed(capacity)
+    st = SumTree(2, capacity)
+    st.update(torch.randint(0, capacity, (2, 300), generator=g),
+              torch.rand(2, 300, generator=g, dtype=torch.float64))
+    heap = torch.zeros(2, 2 * st.padded, dtype=torch.float64)
+    for depth, nodes in enumerate(binary_levels(st.levels()[st.depth])):
+        heap[:, 1 << depth : 2 << depth] = nodes
+    other = SumTree(2, capacity)
+    other.load_state_dict({"n_trees": 2, "capacity": capacity, "tree": heap})
+    assert torch.equal(all_nodes(other), all_nodes(st))
+    assert_consistent(other)
+    with pytest.raises(ValueError, match="tree: expected tree of shape"):
+        other.load_state_dict({"n_trees": 2, "capacity": capacity, "tree": heap[:, 1:]})
 
 
 def test_bad_arguments():
@@ -231,7 +281,7 @@ def test_find_guard_inside_a_block():
     pri[0, 8:100] = 1.0  # positive leaves further on, after a zero run [4, 8)
     st = SumTree(1, capacity)
     st.update(torch.arange(capacity).unsqueeze(0), pri)
-    assert st.tree[0, (capacity >> 2)] == 1.0 + 2.0**-52  # the parent of leaves 0..3
+    assert st.levels()[12][0, 0] == 1.0 + 2.0**-52  # the parent of leaves 0..3
     mass = torch.tensor([[1.0, 1.0 + 2.0**-52, 0.0, 1.5, 1e9]], dtype=torch.float64)
     got = st.find(mass)
     assert torch.all(pri.gather(1, got) > 0), got
@@ -271,9 +321,9 @@ def test_update_range_matches_update(device, capacity):
             for j in range(k):
                 c.update(idx[:, j : j + 1].to(device), val[:, j : j + 1].to(device))
         else:
-            c.tree.copy_(b.tree)
-        assert torch.equal(a.tree, b.tree), (step, start, k)
-        assert torch.equal(a.tree, c.tree), (step, start, k)
+            c.load_state_dict(b.state_dict())
+        assert torch.equal(all_nodes(a), all_nodes(b)), (step, start, k)
+        assert torch.equal(all_nodes(a), all_nodes(c)), (step, start, k)
         assert_consistent(a)
 
 
@@ -284,7 +334,7 @@ def test_update_range_bad_arguments():
     with pytest.raises(ValueError, match="capacity"):
         st.update_range(0, torch.zeros(2, 6))
     st.update_range(3, torch.zeros(2, 0))  # no-op
-    assert torch.all(st.tree == 0)
+    assert torch.all(all_nodes(st) == 0)
 
 
 @pytest.mark.parametrize("capacity", [5000, 70_000])

@@ -174,12 +174,13 @@ class ReplayBuffer:
     def storage_bytes(capacity: int, n_agents: int, obs_dim: int, act_dim: int,
                       prioritized: bool = True) -> int:
         """Bytes the buffer's preallocated storage takes: the two joint tables, rewards and
-        terminal flags (float32), and with ``prioritized`` the sum-trees (float64, ``N``
-        trees of ``2P`` nodes, ``P`` the next power of two >= ``capacity``)."""
+        terminal flags (float32), and with ``prioritized`` the ``N`` sum-trees
+        (:meth:`SumTree.storage_bytes`, about ``1.07 P`` float64 nodes each, ``P`` the next
+        power of two >= ``capacity``)."""
         c, n = int(capacity), int(n_agents)
         table = 2 * c * n * (int(obs_dim) + int(act_dim)) + 2 * c * n
-        tree = n * 2 * (1 << (c - 1).bit_length()) if prioritized else 0
-        return 4 * table + 8 * tree
+        tree = SumTree.storage_bytes(n, c) if prioritized else 0
+        return 4 * table + tree
 
     def __len__(self) -> int:
         return self.size
@@ -421,11 +422,7 @@ class ReplayBuffer:
         if self.tree is not None:
             if state["tree"] is None:
                 raise ValueError("tree: missing from state dict of a prioritized buffer")
-            shape = tuple(state["tree"]["tree"].shape)
-            if shape != tuple(self.tree.tree.shape):
-                raise ValueError(
-                    f"tree: expected shape {tuple(self.tree.tree.shape)}, got {shape}"
-                )
+            self.tree.check_state_dict(state["tree"])
 
         # All checks passed: now mutate.
         for name in _FIELDS:

@@ -1,26 +1,32 @@
 """Batched proportional sum-trees (one per agent), all in torch tensor ops.
 
-Layout (per tree, the classic array heap): node 1 is the root, node ``i`` has
-children ``2i`` and ``2i + 1``, and the ``P`` leaves (``P`` = next power of two
->= capacity) live at nodes ``[P, 2P)``. Only leaves ``[P, P + capacity)`` are
-ever written; the padding leaves stay 0 and are therefore never found.
+Each tree is a binary sum-tree over ``P`` leaves (``P`` = next power of two >= capacity):
+a node at depth ``d`` (root at 0, leaves at ``D = log2 P``) holds the sum of the leaves below
+it, computed pairwise, ``parent = left + right``, in float64. Only leaves ``[0, capacity)``
+are ever written; the padding leaves stay 0 and are therefore never found.
 
-The ``n_trees`` trees are stacked into one ``(n_trees, 2P)`` tensor so that an
-update or a search for every agent is a single batched tensor op per tree
-level (``log2 P`` levels, ~20 for a million leaves): no per-sample Python loop
-and no host/device synchronisation.
+Only some depths are stored: the root, the leaves, depth ``F = min(D, 12)`` (at most 4096
+nodes) and every depth where one of :meth:`SumTree.find`'s block stages starts, at most four
+levels apart (``F, F + k_1, ..., D``: 12, 16, 20 for a million leaves). The levels in between
+are never read, so they are not kept: a stored parent is computed from its block of ``2**k``
+descendants by ``k`` rounds of pairwise sums, which gives bit for bit the value the full
+binary tree would hold. Keeping them cost the priority update one random write per level
+and touched leaf, in memory regions far apart; without them an update touches two regions
+(the leaf's block and its ancestor's block), and the tree takes about half the memory.
 
-Hot paths (all keep parents exactly ``left + right`` in float64):
+The ``n_trees`` trees are stacked along a leading axis of every level, so an update or a
+search for every agent is one batched tensor op per stage: no per-sample Python loop and no
+host/device synchronisation.
 
-* :meth:`SumTree.update_range` (used by the replay buffer's ``add``) writes a
-  contiguous, wrapping range of leaves and refreshes the ancestors with one
-  strided-slice add per level.
-* :meth:`SumTree.update` walks the scattered leaves up with index ops only while
-  a level is large, four levels per gather of a 16-node block; the small top levels
-  are recomputed whole with slice adds.
-* :meth:`SumTree.find` descends in a few k-ary stages (one ``searchsorted`` into
-  the cumulative sums of an upper level, then 16-ary block stages) instead of one
-  binary step per level.
+Hot paths:
+
+* :meth:`SumTree.update_range` (used by the replay buffer's ``add``) writes a contiguous,
+  wrapping range of leaves and refreshes the stored ancestors with slice ops only.
+* :meth:`SumTree.update` writes scattered leaves, then per stage gathers the block under
+  each touched ancestor, sums it pairwise and writes the ancestor (levels small against the
+  batch are recomputed whole instead).
+* :meth:`SumTree.find` descends in k-ary stages: one ``searchsorted`` into the cumulative
+  sums of depth ``F``, then a search inside each gathered block of descendants.
 """
 
 from __future__ import annotations
@@ -43,15 +49,11 @@ __all__ = ["SumTree"]
 # (32-wide) blocks were slower, and the cost is mostly the random block gathers.
 _FIND_FIRST = 12
 _FIND_CHUNK = 4
-# update(): levels with at most this many nodes per tree, or at most
-# _DENSE_PER_ITEM nodes per updated leaf, are recomputed whole (one slice add per
-# level) instead of walked with index ops (~6 small ops per level).
+# update(): a stage whose lower level has at most this many nodes per tree, or at most
+# _DENSE_PER_ITEM nodes per updated leaf, recomputes its upper level whole (slice ops)
+# instead of gathering the touched blocks (index ops).
 _DENSE_NODES = 64
 _DENSE_PER_ITEM = 4
-# update(): the sparse levels are refreshed this many at a time, from one gather of the
-# 2**_WALK_BLOCK nodes under each touched ancestor (a binary walk, one level per step, was
-# 23% slower at 1e6 leaves, 5 trees, 1024 updates; 3- and 5-level blocks were slower too).
-_WALK_BLOCK = 4
 
 
 # Reads and writes go through 1-D index_select / scatter_: on CPU these stay
@@ -130,20 +132,44 @@ def _pick(cs: torch.Tensor, mass: torch.Tensor, neg_inf: torch.Tensor):
     return mass.sub_(prev), i
 
 
+
+
+def _layout(depth: int) -> tuple[list[int], list[int]]:
+    """The stored depths of a tree with leaves at ``depth``, top down, and the levels each of
+    ``find``'s block stages spans: ``F = min(depth, _FIND_FIRST)``, then stages of at most
+    ``_FIND_CHUNK`` levels, as even as possible (``[12, 16, 20]`` and ``[4, 4]`` for 2**20)."""
+    first = min(depth, _FIND_FIRST)
+    rest = depth - first
+    n_chunks = math.ceil(rest / _FIND_CHUNK)
+    stage_k = [rest // n_chunks + (j < rest % n_chunks) for j in range(n_chunks)]
+    depths = [first]
+    for k in stage_k:
+        depths.append(depths[-1] + k)
+    return depths, stage_k
+
+
+def _pairwise(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``k`` rounds of ``left + right`` along the last axis: ``(..., W)`` -> ``(..., W >> k)``,
+    the nodes ``k`` levels above the nodes ``x`` of a binary sum-tree."""
+    for _ in range(k):
+        x = x[..., 0::2] + x[..., 1::2]
+    return x
+
+
 class SumTree:
     """``n_trees`` stacked proportional sum-trees of ``capacity`` leaves each.
 
     Attributes:
-        tree: ``(n_trees, 2P)`` float64 node sums (index 0 unused, root at 1).
         n_trees, capacity: as given.
         padded: ``P``, the next power of two >= ``capacity``.
-        depth: ``log2 P``, the number of levels above the leaves.
+        depth: ``D = log2 P``, the leaves' depth.
+        depths: the stored depths, top down (``F, ..., D``; see the module docstring).
 
-    Float64 is used for the sums: parents are always *recomputed* as
-    ``left + right`` (never incrementally updated by deltas), so there is no
-    drift, and float64 keeps the root accurate to ~1e-16 relative even for
-    millions of leaves. Priorities are expected to be finite and >= 0; this is
-    not checked because checking would force a device synchronisation.
+    Float64 is used for the sums: parents are always *recomputed* from their children
+    (never incrementally updated by deltas), so there is no drift, and float64 keeps the
+    root accurate to ~1e-16 relative even for millions of leaves. Priorities are expected to
+    be finite and >= 0; this is not checked because checking would force a device
+    synchronisation.
     """
 
     def __init__(self, n_trees: int, capacity: int, device: torch.device | str = "cpu") -> None:
@@ -155,37 +181,45 @@ class SumTree:
         self.capacity = int(capacity)
         self.device = torch.device(device)
         self.padded = 1 << (self.capacity - 1).bit_length()  # P
-        self.depth = self.padded.bit_length() - 1  # log2(P)
-        self.tree = memory.zeros(  # huge pages when large: find/update read it at random
-            (self.n_trees, 2 * self.padded), dtype=torch.float64, device=self.device
-        )
-        # Row offsets into the flattened tree: reads and writes are index_select, scatter_
-        # and index_copy_ on flat positions or on rows of tree.view(-1, 2**k).
-        self._row_offset = (
-            torch.arange(self.n_trees, device=self.device, dtype=torch.long) * 2 * self.padded
-        ).unsqueeze(1)
-        # find(): levels of the first stage, then the block stages as
-        # (k, (n_trees, 1) row offsets into tree.view(-1, 2**k)).
-        self._find_first = min(self.depth, _FIND_FIRST)
-        rest = self.depth - self._find_first
-        n_chunks = math.ceil(rest / _FIND_CHUNK)
-        sizes = [rest // n_chunks + (j < rest % n_chunks) for j in range(n_chunks)]
+        self.depth = self.padded.bit_length() - 1  # D = log2(P)
+        self.depths, self._stage_k = _layout(self.depth)
+        # One (n_trees, 2**d) tensor per stored depth (huge pages when large: find and update
+        # read the lower ones at random), and the roots.
+        self._levels = [
+            memory.zeros((self.n_trees, 1 << d), dtype=torch.float64, device=self.device)
+            for d in self.depths
+        ]
+        # The roots; a one-leaf tree's root is its leaf.
+        self._root = (self._levels[0].view(-1) if self.depth == 0 else
+                      torch.zeros(self.n_trees, dtype=torch.float64, device=self.device))
+        # (n_trees, 1) offsets of each tree's row in a stored level flattened to 1-D.
         rows = torch.arange(self.n_trees, device=self.device, dtype=torch.long).unsqueeze(1)
-        self._find_stages = [(k, rows * (2 * self.padded >> k)) for k in sizes]
+        self._row_offsets = [rows << d for d in self.depths]
         self._neg_inf = torch.tensor(-math.inf, dtype=torch.float64, device=self.device)
+
+    @staticmethod
+    def storage_bytes(n_trees: int, capacity: int) -> int:
+        """Bytes a ``SumTree(n_trees, capacity)`` allocates: its stored levels and roots."""
+        depths, _ = _layout((int(capacity) - 1).bit_length())
+        return 8 * int(n_trees) * (int(depths[0] > 0) + sum(1 << d for d in depths))
 
     # ------------------------------------------------------------------ views
     def total(self) -> torch.Tensor:
-        """Sum of all leaves per tree, ``(n_trees,)`` float64 (a view of the root)."""
-        return self.tree[:, 1]
+        """Sum of all leaves per tree, ``(n_trees,)`` float64 (kept up to date in place)."""
+        return self._root
 
     def leaves(self) -> torch.Tensor:
         """Leaf values, ``(n_trees, capacity)`` float64 (a view, do not write to it)."""
-        return self.tree[:, self.padded : self.padded + self.capacity]
+        return self._levels[-1][:, : self.capacity]
+
+    def levels(self) -> dict[int, torch.Tensor]:
+        """The stored nodes by depth, ``{0: (n_trees, 1), F: (n_trees, 2**F), ..., D: leaves
+        (n_trees, P)}`` (views, for inspection and tests; do not write to them)."""
+        return {0: self._root.unsqueeze(1), **dict(zip(self.depths, self._levels, strict=True))}
 
     def leaf_values(self, indices: torch.Tensor) -> torch.Tensor:
         """Leaf values at ``indices`` ``(n_trees, B)`` long, as ``(n_trees, B)`` float64."""
-        return _read(self.tree.view(-1), indices + (self.padded + self._row_offset))
+        return _read(self._levels[-1].view(-1), indices + self._row_offsets[-1])
 
     # ---------------------------------------------------------------- updates
     def _check_batch(self, name: str, t: torch.Tensor) -> None:
@@ -223,54 +257,34 @@ class SumTree:
         priorities = priorities.to(device=self.device, dtype=torch.float64)
         if not assume_unique:
             indices, priorities = _dedupe_keep_last(indices, priorities)
-
-        flat = self.tree.view(-1)
-        pos = indices + (self.padded + self._row_offset)  # flat positions of the leaves
-        _write(flat, pos, priorities)
-        # The top `n_dense` levels (small, or dense in touched nodes) are recomputed
-        # whole afterwards; below them, the touched ancestors are recomputed from their
-        # children's current values, a few levels per stage (_walk_up). Recomputing
-        # instead of adding deltas means no drift, and duplicates (equal values after
-        # dedupe) give bit-identical parents.
+        _write(self._levels[-1].view(-1), indices + self._row_offsets[-1], priorities)
         dense_nodes = max(_DENSE_NODES, _DENSE_PER_ITEM * indices.shape[1])
-        n_dense = min(self.depth, dense_nodes.bit_length())  # levels 0 .. n_dense - 1
-        self._walk_up(pos, self.depth - n_dense)
-        top = 1 << n_dense  # level n_dense is final: refresh everything above it
-        self._pull_up([(top, 2 * top)], n_dense)
+        node = indices  # within-level indices of the touched nodes, (n_trees, B)
+        for s in reversed(range(len(self._stage_k))):  # bottom up
+            k, lower, upper = self._stage_k[s], self._levels[s + 1], self._levels[s]
+            if lower.shape[1] <= dense_nodes:  # a small level: recompute the one above whole
+                upper.copy_(_pairwise(lower.view(self.n_trees, -1, 1 << k), k).squeeze(-1))
+                node = node >> k
+                continue
+            node = node >> k  # the ancestor k levels up; its 2**k descendants are one row
+            rows = (node + self._row_offsets[s]).view(-1)  # of lower.view(-1, 2**k)
+            sums = _pairwise(lower.view(-1, 1 << k).index_select(0, rows), k)
+            # Rows sharing an ancestor write equal values, so duplicates are harmless.
+            upper.view(-1).index_copy_(0, rows, sums.view(-1))
+        self._refresh_root()
 
-    def _walk_up(self, pos: torch.Tensor, n_levels: int) -> None:
-        """Recompute the ``n_levels`` levels of ancestors above the flat node positions ``pos``
-        ``(n_trees, B)``, whose values are final, in stages of up to ``_WALK_BLOCK`` levels.
-
-        A stage reads, for every position, the aligned block of ``2**k`` nodes under its
-        ancestor ``k`` levels up (one ``index_select`` of rows of ``tree.view(-1, 2**k)``),
-        sums it pairwise level by level exactly as the tree does (``parent = left + right``,
-        so the result is bit-identical to a one-level-at-a-time walk), and writes each of
-        those levels back as rows of ``tree.view(-1, width)``. Positions sharing a block
-        write equal values, so duplicates are harmless.
-        """
-        tree = self.tree
-        local = pos - self._row_offset  # node indices within each tree
-        while n_levels > 0:
-            k = min(_WALK_BLOCK, n_levels)
-            anc = local >> k  # the ancestor k levels up
-            # The 2**k nodes below it are one aligned row of tree.view(-1, 2**k).
-            sums = tree.view(-1, 1 << k).index_select(
-                0, (anc + (self._row_offset >> k)).view(-1))
-            for d in range(1, k + 1):  # the levels inside the block, bottom-up
-                sums = sums[:, 0::2] + sums[:, 1::2]  # (n * b, 2**(k - d)): parent = left + right
-                w = 1 << (k - d)
-                tree.view(-1, w).index_copy_(0, (anc + (self._row_offset >> (k - d))).view(-1), sums)
-            local, n_levels = anc, n_levels - k
+    def _refresh_root(self) -> None:
+        if self.depth > 0:
+            self._root.copy_(_pairwise(self._levels[0], self.depths[0]).view(-1))
 
     @torch.no_grad()
     def update_range(self, start: int, values: torch.Tensor) -> None:
         """Set ``K`` consecutive leaves ``start, start + 1, ...`` (mod capacity).
 
-        Bit-identical to ``update`` with those (distinct) indices, but the leaves
-        are written as at most two contiguous slices and their ancestors are
-        refreshed with one strided-slice add per level (the parents of nodes
-        ``[lo, hi)`` are ``[lo >> 1, ((hi - 1) >> 1) + 1)``), no index ops.
+        Bit-identical to ``update`` with those (distinct) indices, but the leaves are written
+        as at most two contiguous slices and their stored ancestors are refreshed with slice
+        ops (the ancestors ``k`` levels above nodes ``[lo, hi)`` are
+        ``[lo >> k, ((hi - 1) >> k) + 1)``), no index ops.
 
         Args:
             start: first leaf, a python int (taken mod ``capacity``).
@@ -285,39 +299,37 @@ class SumTree:
             return
         start = int(start) % self.capacity
         values = values.to(device=self.device, dtype=torch.float64)
-        p = self.padded
         first = min(k, self.capacity - start)  # leaves before the wrap
         segments = [(start, start + first, values[:, :first])]
         if first < k:  # wrapped part [0, k - first), it comes first in leaf order
             segments.insert(0, (0, k - first, values[:, first:]))
+        leaves = self._levels[-1]
         for lo, hi, v in segments:
-            self.tree[:, p + lo : p + hi] = v
-        self._pull_up([(p + lo, p + hi) for lo, hi, _ in segments], self.depth)
+            leaves[:, lo:hi] = v
+        self._pull_up([(lo, hi) for lo, hi, _ in segments])
 
-    def _pull_up(self, ranges: list[tuple[int, int]], n_levels: int) -> None:
-        """Recompute ``n_levels`` levels of ancestors of the node ranges ``[lo, hi)``.
-
-        ``ranges`` (python ints, sorted, disjoint, all on one level) are final;
-        each level above is refreshed as ``tree[:, p] = tree[:, 2p] + tree[:, 2p + 1]``
-        over whole parent ranges with strided slices (ranges that meet are merged).
-        """
-        tree = self.tree
-        for _ in range(n_levels):
+    def _pull_up(self, ranges: list[tuple[int, int]]) -> None:
+        """Recompute the stored ancestors of the leaf ranges ``[lo, hi)`` (python ints, sorted,
+        disjoint), stage by stage, bottom up (ranges that meet after a stage are merged)."""
+        n = self.n_trees
+        for s in reversed(range(len(self._stage_k))):
+            k, lower, upper = self._stage_k[s], self._levels[s + 1], self._levels[s]
             parents: list[tuple[int, int]] = []
             for lo, hi in ranges:
-                lo, hi = lo >> 1, ((hi - 1) >> 1) + 1
+                lo, hi = lo >> k, ((hi - 1) >> k) + 1
                 if parents and lo <= parents[-1][1]:
                     parents[-1] = (parents[-1][0], max(hi, parents[-1][1]))
                 else:
                     parents.append((lo, hi))
             for lo, hi in parents:
-                # Children [2lo, 2hi) and parents [lo, hi) never overlap (hi <= 2lo).
-                torch.add(
-                    tree[:, 2 * lo : 2 * hi : 2],
-                    tree[:, 2 * lo + 1 : 2 * hi : 2],
-                    out=tree[:, lo:hi],
-                )
+                block = lower[:, lo << k : hi << k].view(n, hi - lo, 1 << k)
+                upper[:, lo:hi] = _pairwise(block, k).squeeze(-1)
             ranges = parents
+        self._refresh_root()
+
+    def _rebuild(self) -> None:
+        """Recompute every stored level above the leaves from the leaves."""
+        self._pull_up([(0, self.padded)])
 
     # ----------------------------------------------------------------- search
     @torch.no_grad()
@@ -339,46 +351,64 @@ class SumTree:
         at every stage a residual >= the sum of the node's block, from round-off,
         lands on the block's last positive entry). Negative and NaN masses count as 0.
 
-        The descent is k-ary: one ``searchsorted`` resolves the top ``min(depth,
-        12)`` levels, then each stage of k <= 4 levels gathers the current node's
-        block of 2**k descendants, takes its cumsum and searches it. Sums inside a
-        stage are left-to-right cumsums of the nodes, which can differ from the
-        tree's pairwise sums in the last bit: the result is exact for exactly
-        representable sums and otherwise off only for masses within round-off of
-        a boundary (as is any float search).
+        The descent is k-ary: one ``searchsorted`` into the cumsum of depth ``F`` resolves
+        the top ``F = min(depth, 12)`` levels, then each stage of k <= 4 levels gathers the
+        current node's block of 2**k descendants (one row of the next stored level), takes
+        its cumsum and searches it. Sums inside a stage are left-to-right cumsums of the
+        nodes, which can differ from the tree's pairwise sums in the last bit: the result is
+        exact for exactly representable sums and otherwise off only for masses within
+        round-off of a boundary (as is any float search).
         """
         self._check_batch("mass", mass)
         # NaN -> 0 keeps the result in range (searchsorted puts NaN past the end).
         mass = mass.to(device=self.device, dtype=torch.float64).nan_to_num(0.0).clamp_(min=0.0)
         n, b = mass.shape
-        # Stage 1: the level with 2**first nodes per tree, searched directly in its
-        # cumsum (batched over trees). `mass` becomes the residual within the node.
-        lo = 1 << self._find_first
-        mass, i = _pick(self.tree[:, lo : 2 * lo].cumsum(1), mass, self._neg_inf)
-        node = i + lo
-        # Block stages: the 2**k descendants of `node` k levels down are the
-        # contiguous, aligned nodes [node << k, (node + 1) << k), i.e. row
-        # `row * (2P >> k) + node` of tree.view(-1, 2**k).
-        for k, row_off in self._find_stages:
-            blocks = self.tree.view(-1, 1 << k).index_select(0, (node + row_off).view(-1))
+        # Stage 1: depth F, searched directly in its cumsum (batched over trees). `mass`
+        # becomes the residual within the node found.
+        mass, node = _pick(self._levels[0].cumsum(1), mass, self._neg_inf)
+        # Block stages: the 2**k descendants of `node` k levels down are the contiguous,
+        # aligned nodes [node << k, (node + 1) << k) of the next stored level, i.e. row
+        # `tree * width + node` of that level viewed as (-1, 2**k).
+        for s, k in enumerate(self._stage_k):
+            rows = (node + self._row_offsets[s]).view(-1)
+            blocks = self._levels[s + 1].view(-1, 1 << k).index_select(0, rows)
             mass, i = _pick(blocks.cumsum_(1), mass.view(-1, 1), self._neg_inf)
             node = (node << k) + i.view(n, b)
             mass = mass.view(n, b)
-        return node - self.padded
+        return node
 
     # ------------------------------------------------------------ persistence
     def state_dict(self) -> dict:
-        """Plain-tensor/int state (``torch.load(weights_only=True)`` compatible)."""
-        return {"n_trees": self.n_trees, "capacity": self.capacity, "tree": self.tree}
+        """Plain-tensor/int state (``torch.load(weights_only=True)`` compatible): the leaves,
+        ``(n_trees, P)`` float64 including the zero padding; the rest is recomputed on load."""
+        return {"n_trees": self.n_trees, "capacity": self.capacity, "leaves": self._levels[-1]}
 
-    def load_state_dict(self, state: dict) -> None:
-        """Restore from :meth:`state_dict`; raises ``ValueError`` naming a mismatched field."""
+    def check_state_dict(self, state: dict) -> None:
+        """Raise ``ValueError`` naming the field if ``state`` cannot be loaded into this tree.
+
+        Accepts :meth:`state_dict`'s format and the earlier one, which held the whole binary
+        heap as ``tree`` ``(n_trees, 2P)`` with the leaves at ``[P, 2P)``.
+        """
         for key in ("n_trees", "capacity"):
+            if key not in state:
+                raise ValueError(f"tree: {key} missing from state dict")
             if int(state[key]) != getattr(self, key):
                 raise ValueError(f"{key}: expected {getattr(self, key)}, got {state[key]}")
-        tree = state["tree"]
-        if tuple(tree.shape) != tuple(self.tree.shape):
-            raise ValueError(
-                f"tree: expected shape {tuple(self.tree.shape)}, got {tuple(tree.shape)}"
-            )
-        self.tree.copy_(tree)
+        key, expected = (
+            ("leaves", (self.n_trees, self.padded)) if "leaves" in state
+            else ("tree", (self.n_trees, 2 * self.padded))
+        )
+        if key not in state:
+            raise ValueError("tree: neither leaves nor tree in state dict")
+        if not isinstance(state[key], torch.Tensor) or tuple(state[key].shape) != expected:
+            got = tuple(state[key].shape) if isinstance(state[key], torch.Tensor) else state[key]
+            raise ValueError(f"tree: expected {key} of shape {expected}, got {got}")
+
+    @torch.no_grad()
+    def load_state_dict(self, state: dict) -> None:
+        """Restore from :meth:`state_dict` (or the earlier whole-heap format); raises
+        ``ValueError`` naming a mismatched field, before changing anything."""
+        self.check_state_dict(state)
+        leaves = state["leaves"] if "leaves" in state else state["tree"][:, self.padded :]
+        self._levels[-1].copy_(leaves)
+        self._rebuild()
