@@ -5,7 +5,8 @@ import pytest
 import torch
 from scipy.stats import chisquare
 
-from test_sum_tree import assert_consistent  # the sibling test module (pytest puts its folder on sys.path)
+# the sibling test module (pytest puts its folder on sys.path)
+from test_sum_tree import assert_consistent
 
 from flockrl.buffers import ReplayBuffer, ReplaySample
 
