@@ -77,6 +77,7 @@ def test_resume_gives_the_same_next_update(tmp_path: Path) -> None:
     assert starts[1]["torch"] == torch.__version__ and starts[1]["device"] == "cpu"
     assert starts[1]["kernels"]["narrow_layers"] in ("bmm", "transposed")
     assert starts[1]["kernels"]["fp32_matmul_route"] in ("default", "onednn")
+    assert starts[1]["kernels"] == b.learner.kernels.as_dict()  # what the learner really uses
 
 
 def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
@@ -90,6 +91,29 @@ def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
     assert starts[0]["kernels"]["bf16"] in ("onednn-switch", "autocast", "autocast-emulated")
     assert "fp32_matmul_route" in starts[0]["kernels"]
     assert [s["episode"] for s in record_start(path, 9, machine_info("cpu", "fp32"))] == [5, 9]
+
+
+@pytest.mark.parametrize("precision", ["fp32", "bf16"])
+def test_the_learner_and_system_json_follow_one_kernel_rule(precision: str, monkeypatch) -> None:
+    from flockrl.algos import make_learner
+    from flockrl.machine import machine_info
+    from flockrl.nets import bf16_matmuls_available, native_bf16, update_kernels
+
+    monkeypatch.setenv("FLOCKRL_NARROW_MATMUL", "bmm")
+    learner = make_learner("matd3", 2, 6, 2, "cpu", precision=precision)
+    kernels = update_kernels("cpu", precision)
+    assert learner.kernels == kernels and machine_info("cpu", precision)["kernels"] == kernels.as_dict()
+    assert kernels.narrow_layers == "bmm"
+    cpu = torch.device("cpu")
+    if precision == "fp32":
+        assert kernels.bf16 is None and kernels.fp32_matmul_route in ("default", "onednn")
+        assert learner._onednn_fp32 == (kernels.fp32_matmul_route == "onednn")
+    else:
+        assert kernels.fp32_matmul_route == "default" and not learner._onednn_fp32
+        expected = ("onednn-switch" if bf16_matmuls_available(cpu)
+                    else "autocast" if native_bf16(cpu) else "autocast-emulated")
+        assert kernels.bf16 == expected and learner._bf16_matmuls == (expected == "onednn-switch")
+    assert update_kernels("cuda", precision).narrow_layers is None  # no CPU kernels off the CPU
 
 
 def test_a_bad_kernel_variable_fails_before_the_run_folder_exists(tmp_path: Path,

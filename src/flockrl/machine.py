@@ -20,13 +20,7 @@ from typing import Any
 import torch
 
 import flockrl
-from flockrl.nets import (
-    bf16_matmuls_available,
-    cpuinfo_field,
-    fp32_matmul_route,
-    narrow_kernel,
-    native_bf16,
-)
+from flockrl.nets import cpuinfo_field, update_kernels
 from flockrl.runlog import atomic_write_bytes
 
 __all__ = ["cpu_model", "machine_info", "record_start"]
@@ -59,15 +53,7 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
-    kernels: dict[str, Any] = {}
-    if device.type == "cpu":
-        kernels["narrow_layers"] = narrow_kernel()
-        kernels["fp32_matmul_route"] = fp32_matmul_route() if precision == "fp32" else "default"
-    if precision == "bf16":
-        if bf16_matmuls_available(device):
-            kernels["bf16"] = "onednn-switch"
-        else:
-            kernels["bf16"] = "autocast" if native_bf16(device) else "autocast-emulated"
+    kernels = update_kernels(device, precision).as_dict()
     info["kernels"] = kernels
     return info
 

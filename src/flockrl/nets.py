@@ -14,6 +14,7 @@ batch ``B`` of rows.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import functools
 import math
 import os
@@ -28,6 +29,7 @@ from torch import nn
 __all__ = [
     "StackedLinear",
     "StackedMLP",
+    "UpdateKernels",
     "bf16_matmuls",
     "bf16_matmuls_available",
     "clip_grad_norm_per_stack_",
@@ -40,6 +42,7 @@ __all__ = [
     "onednn_fp32_matmuls",
     "onednn_switch_rounds",
     "stacked_linear",
+    "update_kernels",
 ]
 
 OutAct = Literal["tanh"] | None
@@ -267,6 +270,51 @@ def narrow_kernel() -> Literal["bmm", "transposed"]:
         )
     intel_avx512 = _cpu_capability().startswith("AVX512") and _cpu_vendor() == "GenuineIntel"
     return "bmm" if intel_avx512 else "transposed"
+
+
+@dataclasses.dataclass(frozen=True)
+class UpdateKernels:
+    """How an update of a given precision multiplies on a given device (:func:`update_kernels`).
+
+    Attributes:
+        narrow_layers: the narrow output layers' CPU kernel (:func:`narrow_kernel`); None off
+            the CPU.
+        fp32_matmul_route: the wide float32 products' CPU kernels (:func:`fp32_matmul_route`)
+            for ``precision='fp32'``, ``'default'`` for ``'bf16'``; None off the CPU.
+        bf16: None for ``'fp32'``; for ``'bf16'``, ``'onednn-switch'`` (:func:`bf16_matmuls`,
+            where :func:`bf16_matmuls_available`), else ``'autocast'``, or
+            ``'autocast-emulated'`` where the device has no native bf16 (:func:`native_bf16`).
+    """
+
+    narrow_layers: Literal["bmm", "transposed"] | None
+    fp32_matmul_route: Literal["default", "onednn"] | None
+    bf16: Literal["onednn-switch", "autocast", "autocast-emulated"] | None
+
+    def as_dict(self) -> dict[str, str]:
+        """The fields that apply (not None), e.g. for ``system.json``."""
+        return {k: v for k, v in dataclasses.asdict(self).items() if v is not None}
+
+
+def update_kernels(device: torch.device | str, precision: str) -> UpdateKernels:
+    """The one rule for the kernels a learner of ``precision`` ('fp32' or 'bf16') uses on
+    ``device``; learners follow it and ``flockrl.machine`` reports it.
+
+    Raises:
+        ValueError: a kernel environment variable has a bad value (:func:`narrow_kernel`,
+            :func:`fp32_matmul_route`).
+    """
+    device = torch.device(device)
+    cpu = device.type == "cpu"
+    bf16: Literal["onednn-switch", "autocast", "autocast-emulated"] | None = None
+    if precision == "bf16":
+        if bf16_matmuls_available(device):
+            bf16 = "onednn-switch"
+        else:
+            bf16 = "autocast" if native_bf16(device) else "autocast-emulated"
+    route: Literal["default", "onednn"] | None = None
+    if cpu:
+        route = fp32_matmul_route() if precision == "fp32" else "default"
+    return UpdateKernels(narrow_kernel() if cpu else None, route, bf16)
 
 
 @functools.cache

@@ -45,14 +45,12 @@ from flockrl.algos.core import bootstrap_target, polyak_update, smoothed_actions
 from flockrl.nets import (
     StackedMLP,
     bf16_matmuls,
-    bf16_matmuls_available,
     clip_grad_norm_per_stack_,
-    fp32_matmul_route,
     mlp_forward,
     mlp_forward_shared_input,
-    native_bf16,
     onednn_fp32_matmuls,
     stacked_linear,
+    update_kernels,
 )
 
 __all__ = ["MATD3", "BatchLike", "MATD3Config"]
@@ -248,14 +246,13 @@ class MATD3:
         self.actor_optim = _adam(list(self.actor.parameters()), cfg.lr_actor)
         self.critic_optim = _adam(list(self.critic.parameters()), cfg.lr_critic)
 
+        self.kernels = update_kernels(dev, cfg.precision)
         # 'bf16': oneDNN's bf16 products where its switch rounds (AMX CPUs), autocast elsewhere
-        self._bf16_matmuls = cfg.precision == "bf16" and bf16_matmuls_available(dev)
+        self._bf16_matmuls = self.kernels.bf16 == "onednn-switch"
         # 'fp32' on the CPU: oneDNN's float32 kernels where they are the faster ones
-        self._onednn_fp32 = (cfg.precision == "fp32" and dev.type == "cpu"
-                             and fp32_matmul_route() == "onednn")
+        self._onednn_fp32 = self.kernels.fp32_matmul_route == "onednn"
         # said at the first update (acting and evaluation never multiply in bf16)
-        self._warn_emulated_bf16 = (cfg.precision == "bf16" and dev.type == "cpu"
-                                    and not native_bf16(dev))
+        self._warn_emulated_bf16 = self.kernels.bf16 == "autocast-emulated" and dev.type == "cpu"
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
