@@ -6,6 +6,12 @@ random TD errors. Reports steps/s (median, min, max over repeats after warm-up)
 and sampled transitions/s (steps/s * n_agents * batch).
 
     python benchmarks/buffer_throughput.py [--capacity N] [--device cuda] [--json]
+
+With ``--tree-layouts 12:4,8:4,14:3`` it also times the prioritized step under each sum-tree
+layout ``first_levels:stage_levels`` (``flockrl.buffers.SumTree``; the first one is the
+baseline), on one filled buffer whose tree is swapped between them, in turn for
+``--layout-rounds`` rounds, and prints the median ratio of each to the first with a bootstrap
+95% interval over the rounds. Every layout gives the same samples; only speed differs.
 """
 
 from __future__ import annotations
@@ -18,7 +24,8 @@ import time
 
 import torch
 
-from flockrl.buffers import ReplayBuffer
+from flockrl.buffers import ReplayBuffer, SumTree
+from flockrl.stats import stratified_bootstrap_ci
 
 
 def _sync(device: torch.device) -> None:
@@ -77,6 +84,43 @@ def time_steps(
     }
 
 
+def parse_layouts(text: str) -> list[tuple[int, int]]:
+    """``"12:4,8:4"`` -> ``[(12, 4), (8, 4)]``."""
+    layouts = []
+    for part in text.split(","):
+        first, sep, stage = part.strip().partition(":")
+        if not sep or not first.isdigit() or not stage.isdigit():
+            raise ValueError(f"--tree-layouts: expected FIRST:STAGE pairs like 12:4, got {part!r}")
+        layouts.append((int(first), int(stage)))
+    return layouts
+
+
+def time_layouts(buf: ReplayBuffer, layouts: list[tuple[int, int]], batch: int, steps: int,
+                 rounds: int, warmup: int, seed: int) -> dict:
+    """The prioritized step of ``buf`` under each tree layout, in turn per round."""
+    assert buf.tree is not None
+    state = buf.tree.state_dict()
+    trees = {}
+    for first, stage in layouts:
+        tree = SumTree(buf.n_agents, buf.capacity, buf.device, first, stage)
+        tree.load_state_dict(state)
+        trees[f"{first}:{stage}"] = tree
+    ms: dict[str, list[float]] = {name: [] for name in trees}
+    for _ in range(rounds):
+        for name, tree in trees.items():
+            buf.tree = tree
+            r = time_steps(buf, batch, steps, 1, warmup, seed)
+            ms[name].append(r["ms_per_step_median"])
+    base = next(iter(ms))
+    out = {}
+    for name, values in ms.items():
+        ratios = [v / b for v, b in zip(values, ms[base], strict=True)]
+        lo, hi = stratified_bootstrap_ci({"rounds": ratios}, statistics.median)
+        out[name] = {"depths": trees[name].depths, "ms_per_step_median": statistics.median(values),
+                     "ratio_to_first": statistics.median(ratios), "ratio_ci95": [lo, hi]}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--capacity", type=int, default=1_000_000)
@@ -91,10 +135,19 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None, help="torch intra-op threads")
+    ap.add_argument("--tree-layouts", default=None,
+                    help="sum-tree layouts FIRST:STAGE to time in turn, e.g. 12:4,8:4,14:3")
+    ap.add_argument("--layout-rounds", type=int, default=10)
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     args = ap.parse_args(argv)
-    if args.repeats < 1 or args.steps < 1:
-        ap.error("--repeats and --steps must be >= 1")
+    if args.repeats < 1 or args.steps < 1 or args.layout_rounds < 1:
+        ap.error("--repeats, --steps and --layout-rounds must be >= 1")
+    try:
+        layouts = parse_layouts(args.tree_layouts) if args.tree_layouts else []
+        for first, stage in layouts:
+            SumTree(1, 2, "cpu", first, stage)  # a bad layout fails before the buffers fill
+    except ValueError as e:
+        ap.error(str(e))
 
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -119,6 +172,9 @@ def main(argv: list[str] | None = None) -> int:
             buf.update_priorities(idx, td)
         stats = time_steps(buf, args.batch, args.steps, args.repeats, args.warmup, args.seed)
         result[mode] = {"fill_s": fill_s, "add_per_s": args.capacity / fill_s, **stats}
+        if prioritized and layouts:
+            result["tree_layouts"] = time_layouts(buf, layouts, args.batch, args.steps,
+                                                  args.layout_rounds, args.warmup, args.seed)
         del buf
     result["prioritized_over_uniform_time"] = (
         result["uniform"]["steps_per_s_median"] / result["prioritized"]["steps_per_s_median"]
@@ -141,6 +197,10 @@ def main(argv: list[str] | None = None) -> int:
                 f"fill {r['fill_s']:.1f}s"
             )
         print(f"prioritized step costs {result['prioritized_over_uniform_time']:.2f}x uniform")
+        for name, r in result.get("tree_layouts", {}).items():
+            lo, hi = r["ratio_ci95"]
+            print(f"tree layout {name:>6} (depths {r['depths']}): {r['ms_per_step_median']:.2f} "
+                  f"ms/step, {r['ratio_to_first']:.3f} [{lo:.3f}, {hi:.3f}] x the first")
     return 0
 
 

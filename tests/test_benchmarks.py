@@ -54,6 +54,19 @@ def test_buffer_throughput_runs(capsys: pytest.CaptureFixture) -> None:
               "--warmup", "1", "--chunk", "500", "--device", "cpu"])
     res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert res["prioritized"]["steps_per_s_median"] > 0 and res["uniform"]["steps_per_s_median"] > 0
+    assert "tree_layouts" not in res
+
+
+def test_buffer_throughput_times_tree_layouts(capsys: pytest.CaptureFixture) -> None:
+    mod = _load("buffer_throughput")
+    mod.main(["--capacity", "5000", "--batch", "32", "--steps", "2", "--repeats", "1",
+              "--warmup", "1", "--chunk", "1000", "--device", "cpu",
+              "--tree-layouts", "12:4,4:2", "--layout-rounds", "2"])
+    out = capsys.readouterr().out
+    assert "tree layout   12:4 (depths [12, 13])" in out and "(depths [4, 6, 8, 10, 12, 13])" in out
+    with pytest.raises(SystemExit):
+        mod.main(["--tree-layouts", "12-4"])
+    assert "expected FIRST:STAGE pairs like 12:4, got '12-4'" in capsys.readouterr().err
 
 
 def test_suite_table_fit_and_plots(tmp_path: Path) -> None:

@@ -355,3 +355,32 @@ def test_sparse_and_dense_levels_of_update(capacity):
                 naive[t, idx[t, j]] = val[t, j]
         assert torch.equal(st.leaves(), naive)
         assert_consistent(st)
+
+
+@pytest.mark.parametrize("layout", [(0, 1), (3, 2), (8, 4), (14, 3), (12, 8), (20, 4)])
+def test_every_layout_gives_the_same_tree(layout):
+    # The layout decides which levels are stored and how find descends, never the results:
+    # the same leaves, roots and found leaves as the default layout, bit for bit.
+    capacity, n_trees = 70_000, 2
+    g = torch.Generator().manual_seed(11)
+    ref, st = SumTree(n_trees, capacity), SumTree(n_trees, capacity, "cpu", *layout)
+    assert st.depths[-1] == st.depth == 17 and len(st.depths) > 0
+    for step in range(6):
+        start, k = int(torch.randint(0, capacity, (1,), generator=g)), 20_000
+        val = torch.rand(n_trees, k, generator=g, dtype=torch.float64)
+        idx = torch.randint(0, capacity, (n_trees, 700), generator=g)
+        pri = torch.rand(n_trees, 700, generator=g, dtype=torch.float64) ** 3
+        for tree in (ref, st):
+            tree.update_range(start, val)
+            tree.update(idx, pri)
+        assert_consistent(st)
+        assert torch.equal(st.total(), ref.total()) and torch.equal(st.leaves(), ref.leaves())
+        mass = torch.rand(n_trees, 3000, generator=g, dtype=torch.float64) * ref.total()[:, None]
+        assert torch.equal(st.find(mass), ref.find(mass)), step
+    assert SumTree.storage_bytes(n_trees, capacity, *layout) == sum(
+        t.numel() * 8 for t in st.levels().values())
+
+
+def test_a_bad_layout_is_refused():
+    with pytest.raises(ValueError, match="stage_levels >= 1, got 12 and 0"):
+        SumTree(1, 100, "cpu", 12, 0)

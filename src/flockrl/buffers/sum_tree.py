@@ -47,6 +47,7 @@ __all__ = ["SumTree"]
 # 12 + (4, 4), 8 + (4, 4, 4) and 14 + (3, 3) were about equally fast (~1.7x less
 # CPU time than the binary descent, which does ~11 ops per level); 5-level
 # (32-wide) blocks were slower, and the cost is mostly the random block gathers.
+# The same stages decide which levels are stored (_layout), so update() follows them.
 _FIND_FIRST = 12
 _FIND_CHUNK = 4
 # update(): a stage whose lower level has at most this many nodes per tree, or at most
@@ -134,13 +135,18 @@ def _pick(cs: torch.Tensor, mass: torch.Tensor, neg_inf: torch.Tensor):
 
 
 
-def _layout(depth: int) -> tuple[list[int], list[int]]:
+def _layout(depth: int, first_levels: int = _FIND_FIRST,
+            stage_levels: int = _FIND_CHUNK) -> tuple[list[int], list[int]]:
     """The stored depths of a tree with leaves at ``depth``, top down, and the levels each of
-    ``find``'s block stages spans: ``F = min(depth, _FIND_FIRST)``, then stages of at most
-    ``_FIND_CHUNK`` levels, as even as possible (``[12, 16, 20]`` and ``[4, 4]`` for 2**20)."""
-    first = min(depth, _FIND_FIRST)
+    ``find``'s block stages spans: ``F = min(depth, first_levels)``, then stages of at most
+    ``stage_levels`` levels, as even as possible (``[12, 16, 20]`` and ``[4, 4]`` for 2**20
+    leaves with the defaults)."""
+    if first_levels < 0 or stage_levels < 1:
+        raise ValueError(f"first_levels must be >= 0 and stage_levels >= 1, got "
+                         f"{first_levels} and {stage_levels}")
+    first = min(depth, first_levels)
     rest = depth - first
-    n_chunks = math.ceil(rest / _FIND_CHUNK)
+    n_chunks = math.ceil(rest / stage_levels)
     stage_k = [rest // n_chunks + (j < rest % n_chunks) for j in range(n_chunks)]
     depths = [first]
     for k in stage_k:
@@ -159,6 +165,15 @@ def _pairwise(x: torch.Tensor, k: int) -> torch.Tensor:
 class SumTree:
     """``n_trees`` stacked proportional sum-trees of ``capacity`` leaves each.
 
+    Args:
+        n_trees, capacity: as the attributes.
+        device: where the nodes live.
+        first_levels, stage_levels: the layout (module docstring): :meth:`find` resolves the
+            top ``min(depth, first_levels)`` levels in one search and the rest in stages of at
+            most ``stage_levels`` levels, and those stages' depths are the ones stored. The
+            defaults were the fastest measured; ``benchmarks/buffer_throughput.py
+            --tree-layouts`` times others. Every layout gives the same results.
+
     Attributes:
         n_trees, capacity: as given.
         padded: ``P``, the next power of two >= ``capacity``.
@@ -172,7 +187,8 @@ class SumTree:
     synchronisation.
     """
 
-    def __init__(self, n_trees: int, capacity: int, device: torch.device | str = "cpu") -> None:
+    def __init__(self, n_trees: int, capacity: int, device: torch.device | str = "cpu",
+                 first_levels: int = _FIND_FIRST, stage_levels: int = _FIND_CHUNK) -> None:
         if int(n_trees) < 1:
             raise ValueError(f"n_trees must be >= 1, got {n_trees}")
         if int(capacity) < 1:
@@ -182,7 +198,7 @@ class SumTree:
         self.device = torch.device(device)
         self.padded = 1 << (self.capacity - 1).bit_length()  # P
         self.depth = self.padded.bit_length() - 1  # D = log2(P)
-        self.depths, self._stage_k = _layout(self.depth)
+        self.depths, self._stage_k = _layout(self.depth, first_levels, stage_levels)
         # One (n_trees, 2**d) tensor per stored depth (huge pages when large: find and update
         # read the lower ones at random), and the roots.
         self._levels = [
@@ -198,9 +214,10 @@ class SumTree:
         self._neg_inf = torch.tensor(-math.inf, dtype=torch.float64, device=self.device)
 
     @staticmethod
-    def storage_bytes(n_trees: int, capacity: int) -> int:
-        """Bytes a ``SumTree(n_trees, capacity)`` allocates: its stored levels and roots."""
-        depths, _ = _layout((int(capacity) - 1).bit_length())
+    def storage_bytes(n_trees: int, capacity: int, first_levels: int = _FIND_FIRST,
+                      stage_levels: int = _FIND_CHUNK) -> int:
+        """Bytes a ``SumTree(n_trees, capacity, ...)`` allocates: its stored levels and roots."""
+        depths, _ = _layout((int(capacity) - 1).bit_length(), first_levels, stage_levels)
         return 8 * int(n_trees) * (int(depths[0] > 0) + sum(1 << d for d in depths))
 
     # ------------------------------------------------------------------ views
