@@ -205,8 +205,8 @@ class SumTree:
             memory.zeros((self.n_trees, 1 << d), dtype=torch.float64, device=self.device)
             for d in self.depths
         ]
-        # The roots; a one-leaf tree's root is its leaf.
-        self._root = (self._levels[0].view(-1) if self.depth == 0 else
+        # The roots; where depth 0 is stored (a one-leaf tree, or first_levels=0) it is them.
+        self._root = (self._levels[0].view(-1) if self.depths[0] == 0 else
                       torch.zeros(self.n_trees, dtype=torch.float64, device=self.device))
         # (n_trees, 1) offsets of each tree's row in a stored level flattened to 1-D.
         rows = torch.arange(self.n_trees, device=self.device, dtype=torch.long).unsqueeze(1)
@@ -291,7 +291,7 @@ class SumTree:
         self._refresh_root()
 
     def _refresh_root(self) -> None:
-        if self.depth > 0:
+        if self.depths[0] > 0:
             self._root.copy_(_pairwise(self._levels[0], self.depths[0]).view(-1))
 
     @torch.no_grad()
