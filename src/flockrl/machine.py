@@ -53,8 +53,7 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     }
     if device.type == "cuda":
         info["gpu"] = torch.cuda.get_device_name(device)
-    kernels = update_kernels(device, precision).as_dict()
-    info["kernels"] = kernels
+    info["kernels"] = update_kernels(device, precision).as_dict()
     return info
 
 

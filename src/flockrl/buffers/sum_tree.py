@@ -133,8 +133,6 @@ def _pick(cs: torch.Tensor, mass: torch.Tensor, neg_inf: torch.Tensor):
     return mass.sub_(prev), i
 
 
-
-
 def _layout(depth: int, first_levels: int = _FIND_FIRST,
             stage_levels: int = _FIND_CHUNK) -> tuple[list[int], list[int]]:
     """The stored depths of a tree with leaves at ``depth``, top down, and the levels each of
@@ -279,15 +277,14 @@ class SumTree:
         node = indices  # within-level indices of the touched nodes, (n_trees, B)
         for s in reversed(range(len(self._stage_k))):  # bottom up
             k, lower, upper = self._stage_k[s], self._levels[s + 1], self._levels[s]
+            node = node >> k  # the ancestor k levels up; its 2**k descendants are one row
             if lower.shape[1] <= dense_nodes:  # a small level: recompute the one above whole
                 upper.copy_(_pairwise(lower.view(self.n_trees, -1, 1 << k), k).squeeze(-1))
-                node = node >> k
-                continue
-            node = node >> k  # the ancestor k levels up; its 2**k descendants are one row
-            rows = (node + self._row_offsets[s]).view(-1)  # of lower.view(-1, 2**k)
-            sums = _pairwise(lower.view(-1, 1 << k).index_select(0, rows), k)
-            # Rows sharing an ancestor write equal values, so duplicates are harmless.
-            upper.view(-1).index_copy_(0, rows, sums.view(-1))
+            else:
+                rows = (node + self._row_offsets[s]).view(-1)  # of lower.view(-1, 2**k)
+                sums = _pairwise(lower.view(-1, 1 << k).index_select(0, rows), k)
+                # Rows sharing an ancestor write equal values, so duplicates are harmless.
+                upper.view(-1).index_copy_(0, rows, sums.view(-1))
         self._refresh_root()
 
     def _refresh_root(self) -> None:
