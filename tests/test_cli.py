@@ -25,6 +25,9 @@ def test_train_saves_resolved_config_and_resumes(tmp_path: Path) -> None:
     # a finished run refuses a second start into the same folder, and resumes cleanly
     assert main(["train", *TINY, "--out", str(out)]) == 2
     assert main(["train", "--resume", str(out)]) == 0
+    # --resume takes --device (to go on elsewhere) and nothing else
+    assert main(["train", "--resume", str(out), "--lr-actor", "0.1"]) == 2
+    assert main(["train", "--resume", str(out), "--device", "cpu"]) == 0
     # the saved config restarts a new run
     assert main(["train", "--config", str(out / "config.yaml"), "--out", str(tmp_path / "again")]) == 0
     assert (tmp_path / "again" / "metrics.csv").read_text() == (out / "metrics.csv").read_text()

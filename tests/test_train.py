@@ -372,3 +372,50 @@ def test_updates_log_the_target_critics_spread(tmp_path: Path) -> None:
     assert "how far the target critics disagree where the TD target bootstraps" in md
     md = make_report([tmp_path / "maddpg"], tmp_path / "rep1", episodes=2, gifs=False).read_text()
     assert "target critics disagree" not in md  # one critic: no such panel
+
+
+def _as_if_saved_on_another_device(path: Path) -> None:
+    """Replace a checkpoint's generator states by states of another size, as a run trained on
+    a GPU leaves them (a CUDA generator's state is 16 bytes, a CPU one's 5056)."""
+    ck = load_checkpoint(path)
+    foreign = torch.arange(16, dtype=torch.uint8)
+    ck["learner"]["noise_rng"] = foreign
+    ck["rng"]["explore"], ck["rng"]["sample"] = foreign + 1, foreign + 2
+    ck["env"]["generator"] = foreign + 3
+    torch.save(ck, path)
+
+
+def test_a_run_saved_on_another_device_resumes_and_evaluates_here(tmp_path: Path) -> None:
+    from flockrl.evaluate import load_learner
+
+    cfg, env = _cfg(checkpoint_buffer=True)
+    t = Trainer(cfg, env, tmp_path / "a")
+    while t.updates < 2:
+        t.step()
+    t.save("latest")
+    actor = t.learner.actor.state_dict()
+    del t
+    _as_if_saved_on_another_device(tmp_path / "a" / "checkpoints" / "latest.pt")
+    shutil.copytree(tmp_path / "a", tmp_path / "b")
+    learner, *_ = load_learner(tmp_path / "a", "latest")  # evaluate, render, export load this way
+    for name, p in learner.actor.state_dict().items():
+        assert torch.equal(p, actor[name]), name
+    # the resumed draws are determined by the checkpoint alone: two resumes agree
+    runs = []
+    for folder in ("a", "b"):
+        with pytest.warns(RuntimeWarning, match="saved on another kind of device"):
+            r = Trainer(cfg, env, tmp_path / folder, resume=True)
+        for _ in range(12):
+            r.step()
+        runs.append(r)
+        for log in r.logs:
+            log.close()
+    assert runs[0].updates > 2
+    assert torch.equal(runs[0].obs, runs[1].obs)
+    for (name, p), q in zip(runs[0].learner.critic.state_dict().items(),
+                            runs[1].learner.critic.state_dict().values(), strict=True):
+        assert torch.equal(p, q), name
+    with pytest.warns(RuntimeWarning):
+        train(cfg, env, tmp_path / "b", resume=True)
+    eps = [int(r["episode"]) for r in _rows(tmp_path / "b" / "metrics.csv")]
+    assert eps == list(range(1, 25))

@@ -71,7 +71,7 @@ def _collect(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
 
 
 def _train(ns: argparse.Namespace) -> int:
-    from flockrl.train import load_run_config, resolve_config, train
+    from flockrl.train import load_run_config, resolve_config, train, validate_train_config
 
     train_over, env_over = _collect(ns, "t_"), _collect(ns, "e_")
     if ns.share_params_flag:
@@ -79,8 +79,13 @@ def _train(ns: argparse.Namespace) -> int:
     if ns.resume is not None:
         run = Path(ns.resume)
         cfg, env_cfg = load_run_config(run)
+        device = train_over.pop("device", None)
         if train_over or env_over:
-            raise ValueError("--resume takes no other options: the run's config.yaml is used")
+            raise ValueError("--resume takes no other options than --device: the run's "
+                             "config.yaml is used")
+        if device is not None:  # go on elsewhere, e.g. on the CPU after a GPU was taken away
+            cfg = dataclasses.replace(cfg, device=device)
+            validate_train_config(cfg)
         train(cfg, env_cfg, run, resume=True)
         _print_best(run)
         return 0
@@ -257,7 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--preset", help="paper-matd3, paper-maddpg or quick")
     t.add_argument("--config", help="a config.yaml of an earlier run to start from")
     t.add_argument("--out", help="run folder (default runs/ALGO-sSEED)")
-    t.add_argument("--resume", metavar="RUN_DIR", help="continue a run from its last checkpoint")
+    t.add_argument("--resume", metavar="RUN_DIR",
+                   help="continue a run from its last checkpoint (with --device, on another device)")
     t.add_argument("--no-per", dest="t_per", action="store_false", default=None,
                    help="uniform replay instead of prioritized")
     t.add_argument("--share-params", dest="share_params_flag", action="store_true",

@@ -11,6 +11,7 @@ import itertools
 import math
 import signal
 import time
+import warnings
 from pathlib import Path
 from typing import Any, Self
 
@@ -24,6 +25,7 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.machine import machine_info, record_start
+from flockrl.rng import restore_generator
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
     BEST_METRICS,
@@ -216,7 +218,7 @@ class Trainer:
         ck = load_checkpoint(self.out / "checkpoints" / "latest.pt", map_location=self.device)
         if ck.get("algo") != self.cfg.algo:
             raise ValueError(f"checkpoint is for algo {ck.get('algo')!r}, config says {self.cfg.algo!r}")
-        self.learner.load_state_dict(ck["learner"])
+        exact = [self.learner.load_state_dict(ck["learner"])]
         c = ck["counters"]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
         self.pending, self.next_bias = c["pending"], c["next_bias"]
@@ -228,12 +230,19 @@ class Trainer:
         best_path = self.out / "checkpoints" / "best.pt"
         if self.validating and best_path.is_file():
             self.best = load_checkpoint(best_path).get("best")
-        torch.set_rng_state(ck["rng"]["torch"])
-        self.explore_gen.set_state(ck["rng"]["explore"])
-        self.sample_gen.set_state(ck["rng"]["sample"])
+        # the saved states are CPU byte tensors that map_location moved to self.device
+        exact += [restore_generator(torch.default_generator, ck["rng"]["torch"], "rng.torch"),
+                  restore_generator(self.explore_gen, ck["rng"]["explore"], "rng.explore"),
+                  restore_generator(self.sample_gen, ck["rng"]["sample"], "rng.sample")]
         if self.is_flocking and "env" in ck:
-            self.env.load_state_dict(ck["env"])
+            exact.append(self.env.load_state_dict(ck["env"]))
             self.obs = ck["obs"].to(self.device)
+        if not all(exact):
+            warnings.warn(
+                f"{self.out}: the checkpoint's random streams were saved on another kind of device "
+                f"than {self.device}; they are seeded from the saved states instead, so the run "
+                "goes on from where it stopped but not with the draws an uninterrupted run on the "
+                "first device would have made", RuntimeWarning, stacklevel=2)
         if "buffer" in ck:
             self.buffer.load_state_dict(ck["buffer"])
         else:  # refill before learning again

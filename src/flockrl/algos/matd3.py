@@ -52,6 +52,7 @@ from flockrl.nets import (
     stacked_linear,
     update_kernels,
 )
+from flockrl.rng import restore_generator
 
 __all__ = ["MATD3", "BatchLike", "MATD3Config"]
 
@@ -561,8 +562,15 @@ class MATD3:
         )
         return state
 
-    def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict` output (shapes and network structure must match)."""
+    def load_state_dict(self, state: dict[str, Any]) -> bool:
+        """Restore :meth:`state_dict` output (shapes and network structure must match), from a
+        learner on any device.
+
+        Returns:
+            whether the target smoothing noise continues its saved stream exactly: False for a
+            state saved by a learner on another kind of device (the generator is then seeded
+            from it, :func:`flockrl.rng.restore_generator`).
+        """
         shapes = [self.n_agents, self.obs_dim, self.act_dim]
         if list(state["shapes"]) != shapes:
             raise ValueError(
@@ -579,4 +587,4 @@ class MATD3:
             getattr(self, name).load_state_dict(state[name])
         self.n_updates = int(state["n_updates"])
         self._last_actor_loss = state["last_actor_loss"].to(self.device).clone()
-        self.noise_generator.set_state(state["noise_rng"].cpu())
+        return restore_generator(self.noise_generator, state["noise_rng"], "learner.noise_rng")

@@ -34,6 +34,7 @@ from flockrl.envs.episodes import (
 )
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
 from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep, even_parallel_loops
+from flockrl.rng import restore_generator
 
 PARTS = ("goal", "comm", "obstacle", "separation")
 """Order of the reward parts in ``info["reward_parts"]``."""
@@ -451,8 +452,14 @@ class FlockingEnv:
                    generator=self.generator.get_state())
         return out
 
-    def load_state_dict(self, d: dict[str, torch.Tensor]) -> None:
-        """Restore a :meth:`state_dict` of an env with the same config and num_envs."""
+    def load_state_dict(self, d: dict[str, torch.Tensor]) -> bool:
+        """Restore a :meth:`state_dict` of an env with the same config and num_envs, saved on
+        any device.
+
+        Returns:
+            whether the episode generator continues its saved stream exactly (False for a
+            state saved on another kind of device, see :func:`flockrl.rng.restore_generator`).
+        """
         want = (self.num_envs, self.n_agents, 4)
         if tuple(d["ep_parts"].shape) != want:
             raise ValueError(f"env state is for shape {tuple(d['ep_parts'].shape)} "
@@ -463,7 +470,7 @@ class FlockingEnv:
         self._ep_events = d["ep_events"].to(self.device).long().t().contiguous()
         for name in ("in_sep", "in_obs", "broken"):
             setattr(self, f"_{name}", d[name].to(self.device).float().permute(1, 2, 0).contiguous())
-        self.generator.set_state(d["generator"])
+        return restore_generator(self.generator, d["generator"], "env.generator")
 
     @property
     def compiled(self) -> bool:
