@@ -328,3 +328,24 @@ def test_narrow_kernels_runs_both_kernels() -> None:
         want += [("matd3", "fp32-route"), ("maddpg", "fp32-route")]
     assert switches == want
     assert all(u["ratio"] > 0 and u["ratio_ci95"][0] <= u["ratio_ci95"][1] for u in res["updates"])
+
+
+def test_the_device_check_rehearses_on_the_cpu(tmp_path: Path) -> None:
+    """benchmarks/device_check.sh, the one call a GPU machine gets, run here at tiny sizes: every
+    step succeeds and writes what it promises."""
+    import os
+    import subprocess
+
+    env = {**os.environ, "FLOCKRL_CHECK_DEVICE": "cpu",
+           "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    proc = subprocess.run(["bash", str(BENCH / "device_check.sh"), str(tmp_path)], env=env,
+                          capture_output=True, text=True, timeout=280)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "device check: 0 step(s) failed" in proc.stdout
+    assert json.loads((tmp_path / "system.json").read_text())["device"] == "cpu"
+    assert " passed" in (tmp_path / "tests.txt").read_text()
+    env_res = json.loads((tmp_path / "env.json").read_text().strip().splitlines()[-1])
+    assert env_res["flockrl/num_envs=16"] > 0
+    upd = json.loads((tmp_path / "update.json").read_text().strip().splitlines()[-1])
+    assert upd["device"] == "cpu" and upd["matd3_update_ms"] > 0
+    assert upd["projected_paper_run_min"]["matd3"] > 0
