@@ -338,7 +338,7 @@ def test_the_device_check_rehearses_on_the_cpu(tmp_path: Path) -> None:
 
     env = {**os.environ, "FLOCKRL_CHECK_DEVICE": "cpu",
            "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
-    proc = subprocess.run(["bash", str(BENCH / "device_check.sh"), str(tmp_path)], env=env,
+    proc = subprocess.run(["bash", str(BENCH / "device_check.sh"), str(tmp_path)], env=env, check=False,
                           capture_output=True, text=True, timeout=280)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "device check: 0 step(s) failed" in proc.stdout
