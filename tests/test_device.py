@@ -55,6 +55,34 @@ def test_new_episodes_from_the_same_draws_agree_with_the_cpu() -> None:
     assert _close_fraction(obst_c, obst_d, 1e-5, 1e-5) > 0.99
 
 
+def test_a_seed_gives_the_same_episodes_on_the_device() -> None:
+    """Episodes are drawn on the CPU whatever the device, so a reset's goals and obstacles, and
+    those of the episodes that follow, are the CPU's (up to the placement's rounding)."""
+    cfg = FlockingConfig()
+    cpu, dev = FlockingEnv(cfg, num_envs=256), FlockingEnv(cfg, num_envs=256, device=DEVICE)
+    for episode in range(2):
+        if episode == 0:
+            cpu.reset(seed=7)
+            dev.reset(seed=7)
+        else:  # the time limit starts every world's second episode
+            still = torch.zeros(256, cfg.n_agents, 2)
+            for _ in range(cfg.max_steps):
+                cpu.step(still)
+                dev.step(still.to(dev.device))
+            assert int(cpu.state.step.max()) == int(dev.state.step.max()) < cfg.max_steps
+        assert _close_fraction(cpu.state.goal, dev.state.goal, 1e-5, 1e-5) > 0.995
+        assert _close_fraction(cpu.state.obstacles, dev.state.obstacles, 1e-5, 1e-5) > 0.99
+
+
+def test_held_out_evaluation_plays_the_same_episodes_on_the_device() -> None:
+    for policy in ("baseline", "random"):
+        cpu = evaluate(policy=policy, episodes=60, num_envs=30, device="cpu")
+        dev = evaluate(policy=policy, episodes=60, num_envs=30, device=DEVICE)
+        assert dev["return"]["mean"] == pytest.approx(cpu["return"]["mean"], rel=0.02), policy
+        for key in ("in_formation_rate", "success_rate"):  # a rounding may flip an episode
+            assert abs(dev[key]["mean"] - cpu[key]["mean"]) <= 2 / 60, (policy, key)
+
+
 @pytest.mark.parametrize("n_agents,n_obstacles", [(5, 10), (9, 3)])
 def test_steps_from_the_same_state_agree_with_the_cpu(n_agents: int, n_obstacles: int) -> None:
     cfg = FlockingConfig(n_agents=n_agents, n_obstacles=n_obstacles)

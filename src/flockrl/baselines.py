@@ -126,12 +126,13 @@ class PotentialFieldController:
 
 
 class RandomController:
-    """Uniform random actions in [-1, 1]^2, reproducible through its generator."""
+    """Uniform random actions in [-1, 1]^2, reproducible through its generator: drawn on the
+    CPU and copied to the observations' device, so a seed acts alike on every device."""
 
     def __init__(self, seed: int = 0, device: str | torch.device = "cpu") -> None:
-        self.generator = torch.Generator(device=device).manual_seed(seed)
+        self.generator = torch.Generator().manual_seed(seed)
         self.device = device
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
         shape = (*obs.shape[:-1], 2)
-        return torch.rand(shape, generator=self.generator, device=obs.device) * 2 - 1
+        return (torch.rand(shape, generator=self.generator) * 2 - 1).to(obs.device)

@@ -34,9 +34,12 @@ def draw_words(n_obstacles: int, k_pool: int, k_spill: int) -> int:
 
 
 def episode_bits(n: int, words: int, generator: torch.Generator, device: torch.device) -> torch.Tensor:
-    """(n, words) int64 random words from one generator call (about 2x faster than drawing
-    the same number of floats with ``torch.rand`` on CPU, whose cost is per element)."""
-    return torch.empty(n, words, dtype=torch.int64, device=device).random_(generator=generator)
+    """(n, words) int64 random words from one call of ``generator``, on ``device`` (about 2x
+    faster than drawing the same number of floats with ``torch.rand`` on CPU, whose cost is per
+    element). They are drawn on the generator's device and copied to ``device`` when it is
+    another: a CPU generator gives the same words for every ``device``."""
+    bits = torch.empty(n, words, dtype=torch.int64, device=generator.device).random_(generator=generator)
+    return bits.to(device)
 
 
 def unit_floats(bits: torch.Tensor) -> torch.Tensor:

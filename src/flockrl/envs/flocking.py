@@ -206,7 +206,10 @@ class FlockingEnv:
         # off-diagonal entries of the row-major (N, N) grid
         self._others_flat = (~eye).flatten().nonzero().squeeze(1)  # (N (N - 1),)
         self._wl_cache: dict[str, tuple[torch.Tensor, int, Any]] = {}
-        self.generator = torch.Generator(device=self.device)
+        # Episodes are drawn on the CPU on every device, so a seed gives the same goals and
+        # obstacles on a GPU as here (held-out evaluation episodes included); the words of a
+        # reset are then copied to the device (a few hundred bytes per world).
+        self.generator = torch.Generator()
         self.generator.manual_seed(0)
 
         high = np.full(self.obs_dim, np.inf, dtype=np.float32)
