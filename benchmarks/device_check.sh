@@ -8,6 +8,8 @@
 #
 #   bash benchmarks/device_check.sh --fetch-wheels   # here, once: gymnasium, pettingzoo -> .whl/
 #   bash benchmarks/device_check.sh OUT_DIR          # there (default: $OUT, else ./device-check)
+#   bash benchmarks/device_check.sh --suite OUT_DIR  # there, a second call: benchmarks/suite.py on
+#                                                    # the device (JSON, PNGs, table; no peers there)
 #
 # Each step has its own time limit and a failing step does not stop the others; the exit status
 # is the number of steps that failed. What each step printed is in OUT_DIR: system.json,
@@ -27,6 +29,8 @@ if [[ "${1:-}" == "--fetch-wheels" ]]; then
     exit 0
 fi
 
+SUITE=0
+if [[ "${1:-}" == "--suite" ]]; then SUITE=1; shift; fi
 OUT_DIR=${1:-${OUT:-device-check}}
 DEV=${FLOCKRL_CHECK_DEVICE:-cuda}
 mkdir -p "$OUT_DIR"
@@ -64,6 +68,13 @@ step() {  # step NAME LIMIT_S OUTFILE CMD...: run with a time limit, output to O
 
 if command -v nvidia-smi > /dev/null; then
     nvidia-smi --query-gpu=name,memory.total,driver_version,clocks.max.sm --format=csv >> "$LOG"
+fi
+if [[ $SUITE == 1 ]]; then
+    QUICK=()
+    [[ "$DEV" == cpu ]] && QUICK=(--quick)
+    step suite 540 suite.txt python3 benchmarks/suite.py --device "$DEV" --out "$OUT_DIR" "${QUICK[@]}"
+    echo "device check: $failed step(s) failed" | tee -a "$LOG"
+    exit "$failed"
 fi
 # the limits add up to 9 minutes, inside one call of the device tool (10)
 step system 30 system.json python3 -m flockrl.machine --device "$DEV"
