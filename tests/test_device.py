@@ -144,26 +144,32 @@ def _batch(n: int, b: int, o: int, a: int, device: str) -> Sample:
 
 @pytest.mark.parametrize("algo,share", [("matd3", False), ("maddpg", False), ("matd3", True)])
 def test_updates_agree_with_the_cpu(algo: str, share: bool) -> None:
-    """Two updates (the second also steps the actors and the targets) from the same weights on
-    the same batch: losses, priorities and weights agree to float32 rounding. Target smoothing
-    is off, since its noise would come from each device's own generator."""
+    """One update of critics, actors and targets from the same weights on the same batch.
+    What is computed before a step (losses, TD errors, the critics' gradients) agrees to float32
+    rounding. Adam's first step moves every weight by about lr * sign(gradient), so a gradient
+    within rounding of 0 may move the other way on the other device: the weights, and the actor
+    loss computed after the critics' step, are compared element by element, allowing a few."""
     n, o, a, b = 5, 34, 2, 256
     torch.manual_seed(0)
-    cpu = make_learner(algo, n, o, a, "cpu", target_noise=0.0, share_params=share, num_units=64)
-    dev = make_learner(algo, n, o, a, DEVICE, target_noise=0.0, share_params=share, num_units=64)
+    over = {"target_noise": 0.0, "policy_delay": 1, "share_params": share, "num_units": 64}
+    cpu = make_learner(algo, n, o, a, "cpu", **over)
+    dev = make_learner(algo, n, o, a, DEVICE, **over)
     for name in ("actor", "critic", "actor_target", "critic_target"):
         getattr(dev, name).load_state_dict(getattr(cpu, name).state_dict())
-    for _ in range(2):
-        out_c = cpu.update(_batch(n, b, o, a, "cpu"))
-        out_d = dev.update(_batch(n, b, o, a, DEVICE))
-        for key in ("critic_loss", "q_mean", "target_mean", "td_abs"):
-            torch.testing.assert_close(out_d[key].cpu(), out_c[key], rtol=1e-4, atol=1e-4, msg=key)
-        assert out_d["actor_updated"] == out_c["actor_updated"]
-    torch.testing.assert_close(out_d["actor_loss"].cpu(), out_c["actor_loss"], rtol=1e-4, atol=1e-4)
-    for name in ("actor", "critic", "critic_target"):
-        for (k, p), q in zip(getattr(cpu, name).state_dict().items(),
-                             getattr(dev, name).state_dict().values(), strict=True):
-            torch.testing.assert_close(q.cpu(), p, rtol=1e-4, atol=1e-5, msg=f"{name}.{k}")
+    out_c = cpu.update(_batch(n, b, o, a, "cpu"))
+    out_d = dev.update(_batch(n, b, o, a, DEVICE))
+    assert out_c["actor_updated"] and out_d["actor_updated"]
+    for key in ("critic_loss", "q_mean", "target_mean", "td_abs"):
+        torch.testing.assert_close(out_d[key].cpu(), out_c[key], rtol=1e-4, atol=1e-4, msg=key)
+    torch.testing.assert_close(out_d["actor_loss"].cpu(), out_c["actor_loss"], rtol=1e-3, atol=1e-3)
+    for p, q in zip(cpu.critic.parameters(), dev.critic.parameters(), strict=True):
+        torch.testing.assert_close(q.grad.cpu(), p.grad, rtol=1e-3, atol=1e-6)
+    for name in ("actor", "critic", "actor_target", "critic_target"):
+        for p, q in zip(getattr(cpu, name).parameters(), getattr(dev, name).parameters(), strict=True):
+            assert q.device.type == torch.device(DEVICE).type
+            assert _close_fraction(q, p, 1e-5, 1e-4) > 0.999, name
+            if p.grad is not None:
+                assert _close_fraction(q.grad, p.grad, 1e-6, 1e-3) > 0.999, name
 
 
 def test_a_bf16_update_on_the_device_stays_close_to_fp32() -> None:
