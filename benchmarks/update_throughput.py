@@ -415,9 +415,11 @@ def time_agilerl(args: argparse.Namespace, device: torch.device, algo: str,
 
 # --------------------------------------------------------------------- main
 def time_training(algo: str, args: argparse.Namespace, transitions: int,
-                  precision: str = "fp32") -> float:
+                  precision: str = "fp32", windows: int = 5) -> list[float]:
     """Env steps per second of the real training loop at the paper's settings, measured after
-    learning has started: collection, buffer writes, PER sampling, updates, priority updates."""
+    learning has started: collection, buffer writes, PER sampling, updates, priority updates.
+    One rate per window of ``transitions // windows`` steps, in a row (the median is the
+    figure; one short window moved by 25% between two runs on the noisy VM)."""
     import tempfile
 
     from flockrl.train import Trainer, resolve_config
@@ -432,15 +434,17 @@ def time_training(algo: str, args: argparse.Namespace, transitions: int,
             tr.step()
         for _ in range(20):
             tr.step()
-        sync(torch.device(args.device))
-        start_steps, t0 = tr.env_steps, time.perf_counter()
-        while tr.env_steps - start_steps < transitions:
-            tr.step()
-        sync(torch.device(args.device))
-        rate = (tr.env_steps - start_steps) / (time.perf_counter() - t0)
+        rates = []
+        for _ in range(windows):
+            sync(torch.device(args.device))
+            start_steps, t0 = tr.env_steps, time.perf_counter()
+            while tr.env_steps - start_steps < max(1, transitions // windows):
+                tr.step()
+            sync(torch.device(args.device))
+            rates.append((tr.env_steps - start_steps) / (time.perf_counter() - t0))
         for log in (tr.metrics, tr.update_log, tr.bias_log):
             log.close()
-    return rate
+    return rates
 
 
 def result_key(algo: str, prec: str) -> str:
@@ -485,8 +489,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--warmup", type=int, default=1, help="warm-up repeats")
     p.add_argument("--no-buffer", action="store_true", help="skip the PER cycle timing")
     p.add_argument("--no-agilerl", action="store_true", help="skip the AgileRL timing")
-    p.add_argument("--train-transitions", type=int, default=30_000,
-                   help="env transitions timed in the training loop (0: skip)")
+    p.add_argument("--train-transitions", type=int, default=100_000,
+                   help="env transitions timed in the training loop, in 5 windows whose median "
+                        "rate is the figure (0: skip)")
     p.add_argument("--num-envs", type=int, default=100,
                    help="parallel worlds of the training loop (the paper presets' 100)")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
@@ -569,9 +574,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     for prec in precisions:
         for algo in ("matd3", "maddpg"):
             key = result_key(algo, prec)
-            rate = (time_training(algo, args, args.train_transitions, prec)
-                    if args.train_transitions else None)
+            rates = (time_training(algo, args, args.train_transitions, prec)
+                     if args.train_transitions else [])
+            rate = statistics.median(rates) if rates else None
             res[f"{key}_train_env_steps_per_s"] = rate
+            res[f"{key}_train_env_steps_per_s_min_max"] = [min(rates), max(rates)] if rates else None
             res[f"{key}_projected_paper_run_min"] = paper_transitions / rate / 60 if rate else None
     first = precisions[0]
     res["train_env_steps_per_s"] = res[f"{result_key('matd3', first)}_train_env_steps_per_s"]
