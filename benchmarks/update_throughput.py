@@ -434,11 +434,11 @@ def time_training(algo: str, args: argparse.Namespace, transitions: int,
             tr.step()
         for _ in range(20):
             tr.step()
-        rates = []
+        rates, window = [], max(1, transitions // windows)
         for _ in range(windows):
             sync(torch.device(args.device))
             start_steps, t0 = tr.env_steps, time.perf_counter()
-            while tr.env_steps - start_steps < max(1, transitions // windows):
+            while tr.env_steps - start_steps < window:
                 tr.step()
             sync(torch.device(args.device))
             rates.append((tr.env_steps - start_steps) / (time.perf_counter() - t0))

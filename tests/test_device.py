@@ -18,7 +18,6 @@ import torch
 from flockrl.algos import make_learner
 from flockrl.config import FlockingConfig
 from flockrl.envs import FlockingEnv
-from flockrl.envs.flocking import WorldState
 from flockrl.evaluate import evaluate, load_learner
 from flockrl.runlog import read_csv
 from flockrl.train import Trainer, resolve_config, train
@@ -33,12 +32,6 @@ def _close_fraction(a: torch.Tensor, b: torch.Tensor, atol: float, rtol: float) 
     """The fraction of elements of ``a`` and ``b`` (any devices) within the tolerance."""
     a, b = a.detach().cpu().float(), b.detach().cpu().float()
     return torch.isclose(a, b, atol=atol, rtol=rtol).float().mean().item()
-
-
-def _cpu_state(env: FlockingEnv) -> WorldState:
-    s = env.state
-    return WorldState(positions=s.positions.clone(), velocities=s.velocities.clone(),
-                      obstacles=s.obstacles.clone(), goal=s.goal.clone(), step=s.step.clone())
 
 
 # ------------------------------------------------------------------ the world
@@ -90,8 +83,8 @@ def test_steps_from_the_same_state_agree_with_the_cpu(n_agents: int, n_obstacles
     cpu.reset(seed=0)
     dev = FlockingEnv(cfg, num_envs=256, device=DEVICE)
     dev.reset(seed=0)
-    obs_c = cpu.set_state(_cpu_state(cpu))
-    obs_d = dev.set_state(_cpu_state(cpu))
+    obs_c = cpu.set_state(cpu.state.clone())
+    obs_d = dev.set_state(cpu.state.clone())
     assert _close_fraction(obs_c, obs_d, 1e-5, 1e-5) == 1.0
     gen = torch.Generator().manual_seed(4)
     events = {}
@@ -115,7 +108,7 @@ def test_the_compiled_step_agrees_with_the_eager_one_on_the_device() -> None:
     eager = FlockingEnv(cfg, num_envs=128, device=DEVICE)
     fused = FlockingEnv(cfg, num_envs=128, device=DEVICE, compile=True)
     eager.reset(seed=1)
-    start = _cpu_state(eager)
+    start = eager.state.clone()
     fused.reset(seed=1)
     fused.set_state(start)
     eager.set_state(start)

@@ -129,9 +129,8 @@ class RandomController:
     """Uniform random actions in [-1, 1]^2, reproducible through its generator: drawn on the
     CPU and copied to the observations' device, so a seed acts alike on every device."""
 
-    def __init__(self, seed: int = 0, device: str | torch.device = "cpu") -> None:
+    def __init__(self, seed: int = 0) -> None:
         self.generator = torch.Generator().manual_seed(seed)
-        self.device = device
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
         shape = (*obs.shape[:-1], 2)

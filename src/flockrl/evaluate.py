@@ -153,7 +153,7 @@ def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None
     if kind == "baseline":
         return PotentialFieldController(env_cfg, device=device)
     if kind == "random":
-        return RandomController(seed=seed, device=device)
+        return RandomController(seed=seed)
     raise ValueError(f"policy must be 'learned', 'baseline' or 'random', got {kind!r}")
 
 
