@@ -9,11 +9,11 @@ from the same state and draws what it needs on the CPU.
 """
 
 import os
-from collections import namedtuple
 from pathlib import Path
 
 import pytest
 import torch
+from batches import Sample, random_batch
 
 from flockrl.algos import make_learner
 from flockrl.config import FlockingConfig
@@ -25,7 +25,6 @@ from flockrl.train import Trainer, resolve_config, train
 DEVICE = os.environ.get("FLOCKRL_TEST_DEVICE") or ("cuda" if torch.cuda.is_available() else "cpu")
 ON_CPU = torch.device(DEVICE).type == "cpu"
 
-Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
 
 
 def _close_fraction(a: torch.Tensor, b: torch.Tensor, atol: float, rtol: float) -> float:
@@ -123,16 +122,7 @@ def test_the_compiled_step_agrees_with_the_eager_one_on_the_device() -> None:
 
 # ------------------------------------------------------------------ the updates
 def _batch(n: int, b: int, o: int, a: int, device: str) -> Sample:
-    g = torch.Generator().manual_seed(6)
-    terminated = (torch.rand(n, b, generator=g) < 0.1).float()
-    s = Sample(indices=torch.randint(0, 1000, (n, b), generator=g),
-               weights=torch.rand(n, b, generator=g) + 0.5,
-               obs=torch.randn(n, b, n, o, generator=g),
-               actions=torch.rand(n, b, n, a, generator=g) * 2 - 1,
-               rewards=torch.randn(n, b, generator=g),
-               next_obs=torch.randn(n, b, n, o, generator=g),
-               terminated=terminated)
-    return Sample(*(t.to(device) for t in s))
+    return random_batch(n, b, o, a, seed=6, terminal_rate=0.1, device=device)
 
 
 @pytest.mark.parametrize("algo,share", [("matd3", False), ("maddpg", False), ("matd3", True)])

@@ -8,11 +8,11 @@ loop -- the "obviously correct" version of the batched update.
 import copy
 import io
 import warnings
-from collections import namedtuple
 
 import pytest
 import torch
 import torch.nn.functional as F
+from batches import random_batch
 
 from flockrl.algos import MADDPG, MATD3, MATD3Config, maddpg_config, make_learner
 from flockrl.nets import (
@@ -21,26 +21,12 @@ from flockrl.nets import (
     onednn_switch_rounds,
 )
 
-# Same fields as flockrl.buffers.ReplaySample (kept local: no dependency on the buffer).
-Sample = namedtuple("Sample", "indices weights obs actions rewards next_obs terminated")
-
 N, B, O, A = 2, 3, 3, 2  # agents, batch, obs, act sizes
 
 
 def make_batch(n=N, b=B, o=O, a=A, seed=0):
     """Random batch with ReplaySample's shapes; a few terminals so the mask matters."""
-    g = torch.Generator().manual_seed(seed)
-    terminated = torch.zeros(n, b)
-    terminated[0, 1] = terminated[-1, -1] = 1.0
-    return Sample(
-        indices=torch.randint(0, 100, (n, b), generator=g),
-        weights=torch.rand(n, b, generator=g) + 0.5,
-        obs=torch.randn(n, b, n, o, generator=g),
-        actions=torch.rand(n, b, n, a, generator=g) * 2 - 1,
-        rewards=torch.randn(n, b, generator=g),
-        next_obs=torch.randn(n, b, n, o, generator=g),
-        terminated=terminated,
-    )
+    return random_batch(n, b, o, a, seed=seed)
 
 
 # ------------------------------------------------------------------ hand maths
