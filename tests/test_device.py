@@ -26,7 +26,6 @@ DEVICE = os.environ.get("FLOCKRL_TEST_DEVICE") or ("cuda" if torch.cuda.is_avail
 ON_CPU = torch.device(DEVICE).type == "cpu"
 
 
-
 def _close_fraction(a: torch.Tensor, b: torch.Tensor, atol: float, rtol: float) -> float:
     """The fraction of elements of ``a`` and ``b`` (any devices) within the tolerance."""
     a, b = a.detach().cpu().float(), b.detach().cpu().float()
