@@ -15,7 +15,17 @@ import yaml
 
 from flockrl.config import FlockingConfig
 from flockrl.evaluate import EVAL_KEYS
-from flockrl.report import group_runs, make_report, seed_band, seed_table, t975, windowed
+from flockrl.report import (
+    algorithm_pairs,
+    group_runs,
+    higher_is_better,
+    improvement_table,
+    make_report,
+    seed_band,
+    seed_table,
+    t975,
+    windowed,
+)
 from flockrl.train import METRIC_COLUMNS, TrainConfig, config_to_dict
 
 TINY_ENV = {"n_agents": 3, "n_obstacles": 2, "max_steps": 10}
@@ -176,6 +186,48 @@ def test_seed_table_hand_computed() -> None:
     assert table[3] == "| success_rate | 0.233 [0, 0.613] | 0.1 |"
 
 
+def test_improvement_table_hand_computed() -> None:
+    def evals(*values: float) -> list[dict]:
+        return [{"return": {"mean": v}, "collisions_per_1000": {"mean": v}} for v in values]
+
+    groups = {"A": evals(3.0, 4.0), "B": evals(1.0, 2.0), "C": evals(2.0, 5.0)}
+    table = improvement_table([("A", "B"), ("A", "C")], groups,
+                              ["return", "collisions_per_1000"]).splitlines()
+    assert table[0] == "| metric | P(A better than B) | P(A better than C) |"
+    # A's seeds beat B's in every pair on the return (so does every resample), and lose every
+    # pair on collisions, where fewer is better; against C: 3 > 2, 3 < 5, 4 > 2, 4 < 5
+    assert table[2].startswith("| return | 1.00 [1.00, 1.00] | 0.50 [")
+    assert table[3].startswith("| collisions_per_1000 | 0.00 [0.00, 0.00] | 0.50 [")
+    assert [k for k in EVAL_KEYS if higher_is_better(k)] == [
+        "success_rate", "in_formation_rate", "return", "reward_goal", "reward_comm",
+        "reward_obstacle", "reward_separation"]
+
+
+def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path: Path) -> None:
+    runs = [fake_run(tmp_path, a, s, logs=False) for a in ("matd3", "maddpg") for s in (0, 1)]
+    lr = fake_run(tmp_path, "matd3", 0, logs=False, lr_actor=0.001)
+    g = group_runs([*runs, lr])
+    assert algorithm_pairs(g) == [("MATD3 (lr_actor=0.01)", "MADDPG")]
+    # curriculum stages pair with the same stage of the other algorithm only, although their
+    # own configs (stages 2 and 3 here) are equal
+    stages = []
+    for algo in ("matd3", "maddpg"):
+        s1 = fake_run(tmp_path / "st1", algo, 1, logs=False, env={"penalty_value": 1.0})
+        s2 = fake_run(tmp_path / "st2", algo, 1, logs=False, init_from=str(s1))
+        s3 = fake_run(tmp_path / "st3", algo, 1, logs=False, init_from=str(s2))
+        stages += [s1, s2, s3]
+    g = group_runs(stages)
+    assert algorithm_pairs(g) == [("MATD3 (penalty_value=1)", "MADDPG (penalty_value=1)"),
+                                  ("MATD3 (stage 2)", "MADDPG (stage 2)"),
+                                  ("MATD3 (stage 3)", "MADDPG (stage 3)")]
+    # the algorithm may differ at any stage: MADDPG fine-tuning MATD3's first stage pairs with
+    # MATD3's own second stage; a stage started from elsewhere pairs with nothing
+    mixed = fake_run(tmp_path / "mixed", "maddpg", 1, logs=False, init_from=str(stages[0]))
+    assert algorithm_pairs(group_runs([stages[1], mixed])) == [("MATD3", "MADDPG")]
+    other = fake_run(tmp_path / "other", "maddpg", 1, logs=False, init_from=str(lr))
+    assert algorithm_pairs(group_runs([stages[1], other])) == []
+
+
 def test_missing_config_names_the_folder(tmp_path: Path) -> None:
     good = fake_run(tmp_path, "matd3", 0, logs=False)
     bad = tmp_path / "not-a-run"
@@ -233,6 +285,10 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     assert "| return | 1 [-5.35, 7.35] | 1 [-5.35, 7.35] |" in md
     assert "| success_rate | 1 [0, 1] | 1 [0, 1] |" in md
     assert "| collisions_per_1000 | 1 [0, 7.35] | 1 [0, 7.35] |" in md
+    # the two algorithms' seeds score alike (0.5 and 1.5 each): a probability of improvement
+    # of (0 + 1/2 + 1 + 1/2) / 4 on every metric
+    assert "| metric | P(MATD3 better than MADDPG) |" in md
+    assert "| return | 0.50 [" in md and "| collisions_per_1000 | 0.50 [" in md
 
 
 def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:

@@ -16,8 +16,10 @@ figures), :mod:`.stages` (a curriculum's stages) and :mod:`.build` (report.md).
 """
 
 from flockrl.report.build import make_report
-from flockrl.report.groups import IGNORED_FIELDS, group_runs
+from flockrl.report.groups import IGNORED_FIELDS, algorithm_pairs, group_runs
 from flockrl.report.stats import (
+           higher_is_better,
+           improvement_table,
            metric_range,
            seed_band,
            seed_table,
@@ -26,5 +28,6 @@ from flockrl.report.stats import (
            windowed,
 )
 
-__all__ = ["IGNORED_FIELDS", "group_runs", "make_report", "metric_range", "seed_band", "seed_table",
-           "t975", "training_window", "windowed"]
+__all__ = ["IGNORED_FIELDS", "algorithm_pairs", "group_runs", "higher_is_better", "improvement_table",
+           "make_report", "metric_range", "seed_band", "seed_table", "t975", "training_window",
+           "windowed"]

@@ -14,11 +14,17 @@ import numpy as np
 import yaml
 
 from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
-from flockrl.report.groups import IGNORED_FIELDS, _env_heading, _load_config, group_runs
+from flockrl.report.groups import (
+    IGNORED_FIELDS,
+    _env_heading,
+    _load_config,
+    algorithm_pairs,
+    group_runs,
+)
 from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
 from flockrl.report.stages import _stages_figure
-from flockrl.report.stats import seed_table
+from flockrl.report.stats import improvement_table, seed_table
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -124,6 +130,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     out.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     labels = list(groups)
+    pairs = algorithm_pairs(groups)
     loaded = _load_runs(groups)
     algos = {r.label: r.algo for r in loaded}
     colors = _colors(labels, algos)
@@ -233,6 +240,20 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
                     "for 3)."), "",
                    seed_table(seeded, EVAL_KEYS), ""]
+        compared = [(a, b) for a, b in pairs
+                    if len(seeded.get(a, ())) > 1 and len(seeded.get(b, ())) > 1]
+        if compared:
+            md += [("Algorithm against algorithm, over seeds: groups that differ only in the "
+                    "algorithm (at every curriculum stage behind them). Cells: the probability "
+                    "that a run of the first does better than a run of the second on the metric "
+                    "(higher rewards, return, success and in-formation rates; fewer events, a "
+                    "smaller distance), over every pair of their training seeds, ties counting "
+                    "one half (rliable's probability of improvement, Agarwal et al. 2021) [95% "
+                    "bootstrap interval, each side's seeds resampled separately]. 0.5 is a tie. "
+                    "With 2-3 seeds a side the interval says little: it is wide where the seeds "
+                    "disagree and collapses to 0 or 1 where every pair of seeds agrees, which 2 "
+                    "seeds a side do by chance once in 3 times when the algorithms are alike."), "",
+                   improvement_table(compared, seeded, EVAL_KEYS), ""]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 

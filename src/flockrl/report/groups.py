@@ -108,6 +108,32 @@ def _with_lineage(cfg: dict[str, Any], depth: int = 0) -> dict[str, Any]:
                              "init_from": {"stage": stage, "from": _group_key(parent)}}}
 
 
+def _key_without_algo(cfg: dict[str, Any], depth: int = 0) -> str:
+    """The group key of ``cfg`` with the algorithm left out, at every stage of its lineage: two
+    runs share it when they differ, through the whole curriculum they stand at the end of,
+    only in ``train.algo`` (and the bookkeeping fields)."""
+    source = _source_config(cfg, depth)
+    train = {**cfg["train"], "algo": None}
+    if source is not None:
+        train["init_from"] = {"from": _key_without_algo(source, depth + 1)}
+    return _group_key({**cfg, "train": train})
+
+
+def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
+    """The pairs of groups of :func:`group_runs` that are one experiment run with two
+    algorithms: their configs agree in everything but ``train.algo``, which may differ at any
+    curriculum stage behind them too (MATD3 and MADDPG at the same stage of the same curriculum,
+    say, or MADDPG and MATD3 both fine-tuning the same MATD3 stage). In the groups' order, each
+    pair once.
+
+    Raises:
+        FileNotFoundError naming the folder when a run has no config.yaml.
+    """
+    keys = {label: _key_without_algo(_load_config(paths[0])) for label, paths in groups.items()}
+    labels = list(groups)
+    return [(a, b) for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
+
+
 def _group_key(cfg: dict[str, Any]) -> str:
     flat = {f"{s}.{k}": v for (s, k), v in _flatten(cfg).items() if (s, k) not in IGNORED_FIELDS}
     return json.dumps(flat, sort_keys=True, default=str)

@@ -1,5 +1,6 @@
-"""Seed statistics of the report: Student-t intervals over seeds, the table over seeds, and the
-windows training curves are averaged over."""
+"""Seed statistics of the report: Student-t intervals over seeds, the table over seeds, the
+probability-of-improvement table of two algorithms, and the windows training curves are
+averaged over."""
 
 from __future__ import annotations
 
@@ -9,6 +10,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
+
+from flockrl.stats import probability_of_improvement, probability_of_improvement_ci
 
 # two-sided 95% Student-t quantiles t_{0.975, df} for df <= 30 (scipy is not a runtime dependency)
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
@@ -61,6 +64,42 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> 
             low, high = metric_range(k)
             cells.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
                          f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
+        lines.append(f"| {k} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def higher_is_better(key: str) -> bool:
+    """Whether a larger value of an evaluation metric is the better one: rewards, the return
+    and the success and in-formation rates; not counts, distances or episodes with an event."""
+    return key == "return" or key.startswith("reward_") or key in ("success_rate",
+                                                                    "in_formation_rate")
+
+
+def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[dict[str, Any]]],
+                      keys: Sequence[str], n_boot: int = 2000, seed: int = 0) -> str:
+    """A Markdown table of the probability of improvement over seeds: one column per pair
+    ``(A, B)``, one row per metric of ``keys``.
+
+    Args:
+        pairs: the groups to compare, ``A`` against ``B`` (e.g. :func:`~flockrl.report.groups.
+            algorithm_pairs`).
+        groups: label -> the eval.json results of the group's runs (one per training seed).
+        keys: the metrics (each result's ``[k]["mean"]`` is the run's evaluation mean).
+
+    Cells: P(a run of A does better than a run of B) over all pairs of their seeds, ties
+    counting one half, "better" meaning higher or lower as :func:`higher_is_better` says
+    (:func:`flockrl.stats.probability_of_improvement`) [95% bootstrap interval, each side's
+    seeds resampled separately].
+    """
+    lines = ["| metric | " + " | ".join(f"P({a} better than {b})" for a, b in pairs) + " |",
+             "|---|" + "---|" * len(pairs)]
+    for k in keys:
+        sign = 1.0 if higher_is_better(k) else -1.0
+        cells = []
+        for a, b in pairs:
+            x, y = ([sign * e[k]["mean"] for e in groups[g]] for g in (a, b))
+            lo, hi = probability_of_improvement_ci(x, y, n_boot=n_boot, seed=seed)
+            cells.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}]")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

@@ -1,0 +1,67 @@
+"""flockrl.stats' probability of improvement against a brute-force count over pairs of runs."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from flockrl.stats import probability_of_improvement, probability_of_improvement_ci
+
+
+def _pairs_oracle(x: list[float], y: list[float]) -> float:
+    """P(X > Y) by counting every pair of runs one by one, ties counting one half."""
+    score = {True: 1.0, False: 0.0}
+    total = sum(score[a > b] + 0.5 * (a == b) for a, b in itertools.product(x, y))
+    return total / (len(x) * len(y))
+
+
+def test_probability_of_improvement_hand_computed() -> None:
+    assert probability_of_improvement([3.0, 4.0], [1.0, 2.0]) == 1.0
+    assert probability_of_improvement([1.0, 2.0], [3.0, 4.0]) == 0.0
+    assert probability_of_improvement([2.0, 2.0], [2.0]) == 0.5  # all ties
+    # 1 beats neither of (2, 4), 3 beats 2, 5 beats both: (0 + 1 + 2) / 6
+    assert probability_of_improvement([1.0, 3.0, 5.0], [2.0, 4.0]) == pytest.approx(0.5)
+    # 2 beats 1 and ties 2, 3 beats both: (1 + 0.5 + 1 + 1) / 4
+    assert probability_of_improvement([2.0, 3.0], [1.0, 2.0]) == pytest.approx(0.875)
+    assert math.isnan(probability_of_improvement([], [1.0]))
+
+
+def test_probability_of_improvement_matches_pair_counting() -> None:
+    rng = np.random.default_rng(0)
+    for _ in range(50):
+        m, n = rng.integers(1, 7, 2)
+        x = rng.integers(0, 4, m).astype(float).tolist()  # small integers: many ties
+        y = rng.integers(0, 4, n).astype(float).tolist()
+        assert probability_of_improvement(x, y) == pytest.approx(_pairs_oracle(x, y))
+        # swapping the sides gives the complement
+        assert probability_of_improvement(y, x) == pytest.approx(1.0 - _pairs_oracle(x, y))
+
+
+def test_probability_of_improvement_interval() -> None:
+    # every run of x beats every run of y: every resample says so too
+    assert probability_of_improvement_ci([5.0, 6.0, 7.0], [1.0, 2.0, 3.0]) == (1.0, 1.0)
+    # overlapping seeds: the interval holds the estimate and stays in [0, 1]
+    x, y = [1.0, 3.0, 5.0], [2.0, 4.0, 0.0]
+    lo, hi = probability_of_improvement_ci(x, y, n_boot=4000)
+    p = probability_of_improvement(x, y)
+    assert 0.0 <= lo < p < hi <= 1.0
+    # the same seed gives the same interval; another seed may not
+    assert probability_of_improvement_ci(x, y, seed=3) == probability_of_improvement_ci(x, y, seed=3)
+    # resampling each side separately: with one run a side there is nothing to resample
+    assert probability_of_improvement_ci([2.0], [1.0]) == (1.0, 1.0)
+    assert all(math.isnan(v) for v in probability_of_improvement_ci([1.0], []))
+
+
+def test_bootstrap_resamples_each_side_separately() -> None:
+    """Oracle for the interval: the same resampling written as a loop, one draw at a time."""
+    x, y = [0.0, 1.0, 2.0, 3.0], [1.5, 0.5]
+    n_boot = 300
+    rng = np.random.default_rng(7)
+    ix = rng.integers(0, len(x), (n_boot, len(x)))
+    iy = rng.integers(0, len(y), (n_boot, len(y)))
+    stats = [_pairs_oracle([x[i] for i in ix[b]], [y[j] for j in iy[b]]) for b in range(n_boot)]
+    want = tuple(float(v) for v in np.quantile(stats, [0.025, 0.975]))
+    assert probability_of_improvement_ci(x, y, n_boot=n_boot, seed=7) == pytest.approx(want)
