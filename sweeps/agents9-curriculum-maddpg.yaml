@@ -7,7 +7,7 @@
 #   flockrl sweep sweeps/agents9-curriculum-maddpg.yaml --out sweeps/agents9-curriculum-maddpg --max-concurrent 2
 name: agents9-curriculum-maddpg
 algos: [maddpg]
-seeds: [1, 2]
+seeds: [1, 2, 3]
 stages:
   - {name: soft3, n_obstacles: 3, penalty_value: 1.0}
   - {name: paper3, n_obstacles: 3}

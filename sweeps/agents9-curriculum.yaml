@@ -9,7 +9,7 @@
 #   flockrl sweep sweeps/agents9-curriculum.yaml --out sweeps/agents9-curriculum --max-concurrent 2
 name: agents9-curriculum
 algos: [matd3]
-seeds: [1, 2]
+seeds: [1, 2, 3]
 stages:
   - {name: soft3, n_obstacles: 3, penalty_value: 1.0}
   - {name: paper3, n_obstacles: 3}
