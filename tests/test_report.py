@@ -196,8 +196,10 @@ def test_improvement_table_hand_computed() -> None:
     assert table[0] == "| metric | P(A better than B) | P(A better than C) |"
     # A's seeds beat B's in every pair on the return (so does every resample), and lose every
     # pair on collisions, where fewer is better; against C: 3 > 2, 3 < 5, 4 > 2, 4 < 5
-    assert table[2].startswith("| return | 1.00 [1.00, 1.00] | 0.50 [")
-    assert table[3].startswith("| collisions_per_1000 | 0.00 [0.00, 0.00] | 0.50 [")
+    # (p: 2 of the 6 ways to split four runs into two pairs separate them completely)
+    assert table[2].startswith("| return | 1.00 [1.00, 1.00], p = 0.33 | 0.50 [")
+    assert table[3].startswith("| collisions_per_1000 | 0.00 [0.00, 0.00], p = 0.33 | 0.50 [")
+    assert table[2].endswith("], p = 1 |")
     assert [k for k in EVAL_KEYS if higher_is_better(k)] == [
         "success_rate", "in_formation_rate", "return", "reward_goal", "reward_comm",
         "reward_obstacle", "reward_separation"]

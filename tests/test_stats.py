@@ -1,4 +1,5 @@
-"""flockrl.stats' probability of improvement against a brute-force count over pairs of runs."""
+"""flockrl.stats' probability of improvement and its permutation p-value against brute-force
+counts over pairs of runs and over every split of the pooled runs."""
 
 from __future__ import annotations
 
@@ -8,7 +9,11 @@ import math
 import numpy as np
 import pytest
 
-from flockrl.stats import probability_of_improvement, probability_of_improvement_ci
+from flockrl.stats import (
+    improvement_p_value,
+    probability_of_improvement,
+    probability_of_improvement_ci,
+)
 
 
 def _pairs_oracle(x: list[float], y: list[float]) -> float:
@@ -65,3 +70,50 @@ def test_bootstrap_resamples_each_side_separately() -> None:
     stats = [_pairs_oracle([x[i] for i in ix[b]], [y[j] for j in iy[b]]) for b in range(n_boot)]
     want = tuple(float(v) for v in np.quantile(stats, [0.025, 0.975]))
     assert probability_of_improvement_ci(x, y, n_boot=n_boot, seed=7) == pytest.approx(want)
+
+
+def _p_value_oracle(x: list[float], y: list[float]) -> float:
+    """Every split of the pooled runs into len(x) and len(y), one by one, scored by pair counting."""
+    pooled, m = x + y, len(x)
+    observed = abs(_pairs_oracle(x, y) - 0.5)
+    far = total = 0
+    for chosen in itertools.combinations(range(len(pooled)), m):
+        xs = [pooled[i] for i in chosen]
+        ys = [pooled[i] for i in range(len(pooled)) if i not in chosen]
+        far += abs(_pairs_oracle(xs, ys) - 0.5) >= observed - 1e-12
+        total += 1
+    return far / total
+
+
+def test_p_value_hand_computed() -> None:
+    # a complete separation: 2 of the C(8, 4) = 70 splits (this one and its mirror)
+    assert improvement_p_value([5.0, 6.0, 7.0, 8.0], [1.0, 2.0, 3.0, 4.0]) == pytest.approx(2 / 70)
+    assert improvement_p_value([3.0, 4.0, 5.0], [0.0, 1.0, 2.0]) == pytest.approx(2 / 20)
+    assert improvement_p_value([2.0, 3.0], [0.0, 1.0]) == pytest.approx(2 / 6)
+    assert improvement_p_value([1.0, 2.0, 3.0], [1.0, 2.0, 3.0]) == 1.0
+    assert math.isnan(improvement_p_value([1.0], []))
+
+
+def test_p_value_matches_every_split_with_ties() -> None:
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        m, n = rng.integers(1, 6, 2)
+        x = rng.integers(0, 4, m).astype(float).tolist()
+        y = rng.integers(0, 4, n).astype(float).tolist()
+        assert improvement_p_value(x, y) == pytest.approx(_p_value_oracle(x, y))
+
+
+def test_p_value_matches_scipy_and_its_monte_carlo_estimate() -> None:
+    stats = pytest.importorskip("scipy.stats")
+    rng = np.random.default_rng(2)
+    for m, n in ((3, 4), (6, 5), (8, 8)):
+        x, y = rng.normal(size=m), rng.normal(size=n) + 1.0  # no ties: scipy's exact test
+        assert improvement_p_value(x, y) == pytest.approx(
+            stats.mannwhitneyu(x, y, method="exact").pvalue)
+    # past max_exact, random splits estimate the same p-value
+    x, y = rng.normal(size=8), rng.normal(size=8) + 0.8
+    exact = improvement_p_value(x, y)
+    estimate = improvement_p_value(x, y, max_exact=100, n_perm=40_000)
+    assert estimate == pytest.approx(exact, abs=0.01)
+    assert improvement_p_value(x, y, max_exact=100, seed=5) == improvement_p_value(
+        x, y, max_exact=100, seed=5)

@@ -4,6 +4,7 @@ the probability of improvement of one algorithm over another."""
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Mapping, Sequence
 
@@ -85,3 +86,38 @@ def probability_of_improvement_ci(x: Sequence[float] | np.ndarray, y: Sequence[f
                  b[rng.integers(0, b.size, (n_boot, b.size))])
     lo, hi = np.quantile(stats, [(1 - level) / 2, (1 + level) / 2])
     return float(lo), float(hi)
+
+
+def improvement_p_value(x: Sequence[float] | np.ndarray, y: Sequence[float] | np.ndarray,
+                        max_exact: int = 200_000, n_perm: int = 100_000, seed: int = 0) -> float:
+    """Two-sided permutation p-value of :func:`probability_of_improvement` against 1/2: the
+    share of the ways to split the pooled runs into groups of ``len(x)`` and ``len(y)`` whose
+    probability of improvement is at least as far from 1/2 as the observed one (the exact
+    Mann-Whitney test, ties kept as they fall).
+
+    Every split is enumerated while there are at most ``max_exact`` of them (up to 10 runs a
+    side); beyond that ``n_perm`` random splits estimate it, counting the observed one. Four
+    runs a side that separate completely give 2/70 = 0.029, three a side 2/20 = 0.1, two a
+    side 2/6 = 0.33: with two seeds no outcome is significant. NaN when a side has no run.
+    """
+    a = np.asarray(x, dtype=np.float64).ravel()
+    b = np.asarray(y, dtype=np.float64).ravel()
+    m, n = a.size, b.size
+    if m == 0 or n == 0:
+        return math.nan
+    # P(X > Y) + P(X = Y) / 2 = (rank sum of x - m (m + 1) / 2) / (m n), with midranks for ties
+    _, inverse, counts = np.unique(np.concatenate([a, b]), return_inverse=True, return_counts=True)
+    ranks = (np.cumsum(counts) - (counts - 1) / 2)[inverse]
+    def distance(x_runs: np.ndarray) -> np.ndarray:  # (S, m) indices of x's runs -> (S,)
+        return np.abs((ranks[x_runs].sum(1) - m * (m + 1) / 2) / (m * n) - 0.5)
+
+    observed = distance(np.arange(m)[None, :])[0]
+    if math.comb(m + n, m) <= max_exact:
+        splits = np.array(list(itertools.combinations(range(m + n), m)), dtype=np.int64)
+        extra = 0
+    else:
+        rng = np.random.default_rng(seed)
+        splits = rng.permuted(np.tile(np.arange(m + n), (n_perm, 1)), axis=1)[:, :m]
+        extra = 1  # the observed split counts among the random ones
+    far = distance(splits) >= observed - 1e-12
+    return float((far.sum() + extra) / (len(splits) + extra))

@@ -249,10 +249,12 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                     "(higher rewards, return, success and in-formation rates; fewer events, a "
                     "smaller distance), over every pair of their training seeds, ties counting "
                     "one half (rliable's probability of improvement, Agarwal et al. 2021) [95% "
-                    "bootstrap interval, each side's seeds resampled separately]. 0.5 is a tie. "
-                    "With 2-3 seeds a side the interval says little: it is wide where the seeds "
-                    "disagree and collapses to 0 or 1 where every pair of seeds agrees, which 2 "
-                    "seeds a side do by chance once in 3 times when the algorithms are alike."), "",
+                    "bootstrap interval, each side's seeds resampled separately], and p: how "
+                    "often a split of the pooled seeds into two such groups, all splits equally "
+                    "likely, lies at least as far from 0.5 (the exact two-sided Mann-Whitney "
+                    "test). 0.5 is a tie. The bootstrap interval collapses to 0 or 1 where every "
+                    "pair of seeds agrees; p says how often that happens by chance: 2 seeds a "
+                    "side never give p below 0.33, 3 a side 0.1, 4 a side 0.029."), "",
                    improvement_table(compared, seeded, EVAL_KEYS), ""]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]

@@ -11,7 +11,11 @@ from typing import Any
 
 import numpy as np
 
-from flockrl.stats import probability_of_improvement, probability_of_improvement_ci
+from flockrl.stats import (
+    improvement_p_value,
+    probability_of_improvement,
+    probability_of_improvement_ci,
+)
 
 # two-sided 95% Student-t quantiles t_{0.975, df} for df <= 30 (scipy is not a runtime dependency)
 _T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
@@ -89,7 +93,8 @@ def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[d
     Cells: P(a run of A does better than a run of B) over all pairs of their seeds, ties
     counting one half, "better" meaning higher or lower as :func:`higher_is_better` says
     (:func:`flockrl.stats.probability_of_improvement`) [95% bootstrap interval, each side's
-    seeds resampled separately].
+    seeds resampled separately], and the two-sided permutation p-value of that probability
+    against 1/2 (:func:`flockrl.stats.improvement_p_value`).
     """
     lines = ["| metric | " + " | ".join(f"P({a} better than {b})" for a, b in pairs) + " |",
              "|---|" + "---|" * len(pairs)]
@@ -99,7 +104,8 @@ def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[d
         for a, b in pairs:
             x, y = ([sign * e[k]["mean"] for e in groups[g]] for g in (a, b))
             lo, hi = probability_of_improvement_ci(x, y, n_boot=n_boot, seed=seed)
-            cells.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}]")
+            cells.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}], "
+                         f"p = {improvement_p_value(x, y):.2g}")
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
