@@ -415,6 +415,42 @@ def test_group_runs_groups_curriculum_stages_across_seeds(tmp_path: Path) -> Non
     assert len(group_runs(lost)) == 2
 
 
+def test_curriculum_stages_group_after_the_sweep_folder_moved(tmp_path: Path) -> None:
+    """A sweep's trials copied elsewhere (as into docs/results/) keep their stages: each stage's
+    init_from names a path that is gone, and the trial of that name beside it is its source."""
+    import shutil
+
+    trials = tmp_path / "sweep" / "trials"
+
+    def trial(name: str, seed: int, init_from: str = "", **env: float) -> Path:
+        made = fake_run(tmp_path / "made" / name, "matd3", seed, logs=False, env=env or None)
+        cfg = yaml.safe_load((made / "config.yaml").read_text())
+        cfg["train"]["init_from"] = init_from
+        (made / "config.yaml").write_text(yaml.safe_dump(cfg))
+        trials.mkdir(parents=True, exist_ok=True)
+        return Path(shutil.move(str(made), str(trials / name)))
+
+    for seed in (1, 2):
+        s1 = trial(f"soft-s{seed}", seed, penalty_value=1.0)
+        s2 = trial(f"paper-s{seed}", seed, init_from=str(s1))
+        trial(f"more-s{seed}", seed, init_from=str(s2 / "checkpoints" / "final.pt"))
+    stages = {"MATD3 (penalty_value=1)": ["soft-s1", "soft-s2"],
+              "MATD3 (stage 2)": ["paper-s1", "paper-s2"], "MATD3 (stage 3)": ["more-s1", "more-s2"]}
+    assert {k: [p.name for p in v] for k, v in group_runs(sorted(trials.iterdir())).items()} == stages
+    moved = tmp_path / "docs" / "trials"
+    shutil.move(str(trials), str(moved))
+    assert {k: [p.name for p in v] for k, v in group_runs(sorted(moved.iterdir())).items()} == stages
+    # a source found neither where init_from says nor beside the run: not a stage
+    shutil.rmtree(moved / "soft-s1")
+    g = {k: [p.name for p in v] for k, v in group_runs(sorted(moved.iterdir())).items()}
+    assert sorted(n for names in g.values() for n in names) == sorted(p.name for p in moved.iterdir())
+    # seed 1's stage 3 is now the second stage of a first one that is not in the report, so it
+    # is labelled "stage 2" as seed 2's stage 2 is; the later of the two (groups keep the order
+    # of their first run) also names its folder
+    assert g["MATD3 (stage 2)"] == ["more-s1"] and g["MATD3 (stage 2) [paper-s2]"] == ["paper-s2"]
+    assert g["MATD3 (stage 3)"] == ["more-s2"]
+
+
 def test_env_headings_name_what_differs() -> None:
     """A report's evaluation sections are titled by N, M and any other env field in which
     its runs' env configs differ (a curriculum's stages differ only in their penalties)."""

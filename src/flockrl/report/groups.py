@@ -21,7 +21,14 @@ IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
                   ("train", "checkpoint_buffer"), ("train", "val_every"),
                   ("train", "val_episodes"), ("train", "val_seed"), ("train", "best_metric")}
 
+FOLDER_KEY = "_folder"
+"""The key under which :func:`_load_config` keeps the run folder it read (outside the ``train``
+and ``env`` sections, so no group key or label sees it)."""
+
+
 def _load_config(run: Path) -> dict[str, Any]:
+    """``run``'s config.yaml with the defaults filled in (:func:`_with_defaults`), and the
+    folder itself under :data:`FOLDER_KEY`."""
     path = Path(run) / "config.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"run folder {run} has no config.yaml (is it a flockrl run folder?)")
@@ -29,7 +36,7 @@ def _load_config(run: Path) -> dict[str, Any]:
     if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
         raise ValueError(f"{path}: expected a mapping with 'train' (and 'env')")
     data.setdefault("env", {})
-    return _with_defaults(data)
+    return {**_with_defaults(data), FOLDER_KEY: str(run)}
 
 
 def _with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -74,22 +81,33 @@ def _reference_value(values: list[str], default: str | None) -> str | None:
     return default if default in tied else None
 
 
-def _source_run(init_from: str) -> Path | None:
+def _source_run(init_from: str, folder: str | None = None) -> Path | None:
     """The run folder that a ``TrainConfig.init_from`` value names (a run folder or one of its
     checkpoints; relative paths as typed, i.e. from the working directory), if it has a
-    config.yaml."""
+    config.yaml.
+
+    Where that path is gone (a sweep's trials copied or moved elsewhere, e.g. into
+    ``docs/results/``), the folder of the same name beside ``folder``, the run that started
+    from it, is taken instead, if it has a config.yaml: sweeps keep a curriculum's trials side
+    by side."""
     path = Path(init_from)
     if path.suffix == ".pt" and path.parent.name == "checkpoints":
         path = path.parent.parent
-    return path if (path / "config.yaml").is_file() else None
+    if (path / "config.yaml").is_file():
+        return path
+    if folder is not None and path.name:
+        beside = Path(folder).parent / path.name
+        if beside.resolve() != Path(folder).resolve() and (beside / "config.yaml").is_file():
+            return beside
+    return None
 
 
 def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
     """The config of the run whose learner ``cfg``'s run started from (``train.init_from``),
-    or None when it has none, the source cannot be read, or ``depth`` links were followed
-    already (32: a guard against a cycle of links)."""
+    or None when it has none, the source cannot be read (:func:`_source_run`), or ``depth``
+    links were followed already (32: a guard against a cycle of links)."""
     source = str(cfg["train"].get("init_from") or "")
-    src = _source_run(source) if source and depth < 32 else None
+    src = _source_run(source, cfg.get(FOLDER_KEY)) if source and depth < 32 else None
     return None if src is None else _load_config(src)
 
 
@@ -174,7 +192,9 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     grid), the package default is the one left unnamed, and where no default is among them
     every group names the field. The stages of a curriculum (runs started with ``init_from``
     from another run's learner) group across seeds and are labelled "stage N". Groups keep the
-    order of their first run; runs inside a group are sorted by seed.
+    order of their first run; runs inside a group are sorted by seed. Where two groups would
+    get the same label (stages whose lineage cannot be followed to the same start), the later
+    one also names its first run's folder, "MATD3 (stage 2) [run-s1]".
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
@@ -223,6 +243,13 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         s = item[1]["train"].get("seed", 0)
         return (s if isinstance(s, (int, float)) else 0, str(item[0]))
 
-    return {labels[k]: [p for p, _ in sorted(m, key=seed_of)] for k, m in groups.items()}
+    out: dict[str, list[Path]] = {}
+    for k, m in groups.items():
+        runs = [p for p, _ in sorted(m, key=seed_of)]
+        label = labels[k]
+        if label in out:  # equal labels, other configs (a stage whose lineage broke): say which
+            label = f"{label} [{runs[0].name}]"
+        out[label] = runs
+    return out
 
 
