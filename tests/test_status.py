@@ -9,7 +9,7 @@ import torch
 import yaml
 
 from flockrl.cli import main
-from flockrl.status import find_runs, format_status, run_status
+from flockrl.status import find_runs, format_status, pending_trials, run_status
 from flockrl.train import METRIC_COLUMNS
 
 
@@ -88,3 +88,26 @@ def test_paths_and_the_cli(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert main(["status", str(tmp_path / "nothing")]) == 2
     assert "not a run folder" in capsys.readouterr().err
     assert format_status([]) .startswith("run")
+
+
+def test_a_sweeps_trials_not_started_yet_are_pending(tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "sweep.yaml").write_text(yaml.safe_dump({
+        "name": "s", "algos": ["matd3", "maddpg"], "seeds": [1, 2], "train": {"episodes": 50},
+        "stages": [{"name": "a"}, {"name": "b"}]}))
+    started = _run(sweep / "trials", "matd3-a-s1", 10, configured=50)
+    assert find_runs([sweep]) == [started]
+    pending = pending_trials([sweep, started])  # a run folder among the paths adds nothing
+    assert [Path(r["run"]).name for r in pending] == [
+        "matd3-b-s1", "matd3-a-s2", "matd3-b-s2", "maddpg-a-s1", "maddpg-b-s1", "maddpg-a-s2",
+        "maddpg-b-s2"]
+    assert all(r["state"] == "pending" and r["episodes"] == 0 and r["configured"] == 50
+               for r in pending)
+    assert (pending[0]["algo"], pending[0]["seed"]) == ("matd3", 1)
+    assert (pending[-1]["algo"], pending[-1]["seed"]) == ("maddpg", 2)
+    assert main(["status", str(sweep)]) == 0
+    table = capsys.readouterr().out.splitlines()
+    assert len(table) == 1 + 1 + 7 and "10/50" in table[1]
+    assert table[2].split()[1:5] == ["matd3", "1", "0/50", "pending"]

@@ -182,9 +182,9 @@ def _export(ns: argparse.Namespace) -> int:
 
 
 def _status(ns: argparse.Namespace) -> int:
-    from flockrl.status import find_runs, format_status, run_status
+    from flockrl.status import find_runs, format_status, pending_trials, run_status
 
-    rows = [run_status(r) for r in find_runs(ns.paths)]
+    rows = [run_status(r) for r in find_runs(ns.paths)] + pending_trials(ns.paths)
     print("\n".join(json.dumps(r) for r in rows) if ns.json else format_status(rows))
     return 0
 
@@ -337,7 +337,8 @@ def build_parser() -> argparse.ArgumentParser:
     x.set_defaults(func=_export)
 
     st = sub.add_parser("status", help="where runs stand: episodes, finished or not, speed, time left",
-                        description="Run folders, sweep folders (their trials) or folders of runs.")
+                        description="Run folders, sweep folders (their trials; those not started yet "
+                                    "are listed as pending) or folders of runs.")
     st.add_argument("paths", nargs="+")
     st.add_argument("--json", action="store_true", help="one JSON object per run instead of a table")
     st.set_defaults(func=_status)

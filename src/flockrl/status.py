@@ -1,7 +1,9 @@
 """Where runs stand: episodes logged of those configured, finished or not, speed and time left.
 
 ``flockrl status PATH ...`` takes run folders, sweep folders (their trials) and folders of run
-folders (``runs/``). For each run it reads only what is cheap to read while the run trains:
+folders (``runs/``). A sweep's trials that have not started yet (a later stage, a seed still
+queued) are listed as ``pending``. For each run it reads only what is cheap to read while the
+run trains:
 
 * the episodes logged, from the last line of ``metrics.csv`` (read from the end of the file);
 * the episodes configured, from ``config.yaml``;
@@ -27,7 +29,7 @@ from typing import Any
 import torch
 import yaml
 
-__all__ = ["best_cell", "find_runs", "format_status", "run_status"]
+__all__ = ["best_cell", "find_runs", "format_status", "pending_trials", "run_status"]
 
 ACTIVE_S = 120.0
 """A run whose metrics.csv changed within this many seconds counts as training."""
@@ -50,6 +52,27 @@ def find_runs(paths: Iterable[Path | str]) -> list[Path]:
                 raise FileNotFoundError(f"{p} is not a run folder, a sweep folder or a folder of runs")
             runs.extend(inside)
     return runs
+
+
+def pending_trials(paths: Iterable[Path | str]) -> list[dict[str, Any]]:
+    """Rows like :func:`run_status`'s, state ``pending``, for the trials of each sweep folder
+    among ``paths`` that have no run folder yet, in the sweep's order."""
+    from flockrl.run_config import TrainConfig
+    from flockrl.sweep import expand, load_spec
+
+    rows = []
+    for p in map(Path, paths):
+        if (p / "config.yaml").is_file() or not (p / "sweep.yaml").is_file():
+            continue
+        for trial in expand(load_spec(p / "sweep.yaml")):
+            if not (run := p / "trials" / trial.name).exists():
+                rows.append({"run": str(run), "algo": trial.train.get("algo"),
+                             "seed": trial.train.get("seed"), "episodes": 0,
+                             "configured": trial.train.get("episodes", TrainConfig().episodes),
+                             "state": "pending", "episodes_per_min": None, "minutes_left": None,
+                             "recent_return": None, "recent_episodes": 0, "best_metric": None,
+                             "best_value": None, "best_episode": None, "best_return": None})
+    return rows
 
 
 def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
