@@ -533,3 +533,42 @@ def test_curriculum_reports_plot_each_stages_evaluation(tmp_path: Path) -> None:
     plain = tmp_path / "plain"
     md = make_report([runs[0], runs[3]], plain, episodes=EVAL_EPISODES, gifs=False).read_text()
     assert not (plain / "stages.png").exists() and "stages.png" not in md  # two stage-1 runs
+
+
+def test_compare_reads_the_runs_evaluations(tmp_path: Path, capsys) -> None:
+    from flockrl.cli import main
+    from flockrl.report.compare import compare_runs
+
+    runs = [fake_run(tmp_path, a, s) for a in ("matd3", "maddpg") for s in (0, 1)]
+    # fake_run's eval.json: every metric 0.5 + seed; make MATD3's return beat MADDPG's
+    for r in runs[:2]:
+        res = json.loads((r / "eval.json").read_text())
+        res["return"]["mean"] += 10.0
+        (r / "eval.json").write_text(json.dumps(res))
+    text = compare_runs(runs, ["return", "collisions_per_1000"])
+    assert "| metric | MATD3 (2 seeds) | MADDPG (2 seeds) |" in text
+    assert "| return | 11 [" in text and "| collisions_per_1000 | 1 [0, 7.35] | 1 [0, 7.35] |" in text
+    assert "| return | 1.00 [1.00, 1.00], p = 0.33 |" in text  # every MATD3 seed ahead
+    assert "| collisions_per_1000 | 0.50 [" in text
+    assert "Not evaluated" not in text and "not comparable" not in text
+    # a run without eval.json, and one evaluated on other episodes, are named
+    fresh = fake_run(tmp_path, "matd3", 2)
+    (fresh / "eval.json").unlink()
+    res = json.loads((runs[3] / "eval.json").read_text())
+    (runs[3] / "eval.json").write_text(json.dumps({**res, "episodes": 50}))
+    text = compare_runs([*runs, fresh], ["return"])
+    assert f"Not evaluated (no eval.json): `{fresh}`" in text
+    assert f"so not comparable: `{runs[3]}` (50 from 10000)" in text
+    assert "No run has eval_best.json." in compare_runs(runs, best=True)
+    with pytest.raises(ValueError, match="unknown metric.*'retrun'"):
+        compare_runs(runs, ["retrun"])
+    (runs[0] / "eval.json").write_text("{}")
+    with pytest.raises(ValueError, match="is not a flockrl evaluation"):
+        compare_runs(runs, ["return"])
+    # the command: sweep folders, folders of runs and run folders, like flockrl status
+    (runs[0] / "eval.json").write_text(json.dumps(res))
+    assert main(["compare", str(tmp_path), "--metrics", "return,success_rate"]) == 0
+    out = capsys.readouterr().out
+    assert "| success_rate |" in out and "| collisions_per_1000 |" not in out
+    assert main(["compare", str(runs[1]), "--metrics", "nope"]) == 2
+    assert "unknown metric" in capsys.readouterr().err

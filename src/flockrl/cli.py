@@ -1,4 +1,5 @@
-"""The ``flockrl`` command: train, evaluate, report, render, demo, export, status, sweep, run."""
+"""The ``flockrl`` command: train, evaluate, report, compare, render, demo, export, status, sweep,
+run."""
 
 from __future__ import annotations
 
@@ -103,6 +104,15 @@ def _train(ns: argparse.Namespace) -> int:
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
     _print_best(out)
+    return 0
+
+
+def _compare(ns: argparse.Namespace) -> int:
+    from flockrl.report.compare import DEFAULT_KEYS, compare_runs
+    from flockrl.status import find_runs
+
+    keys = [k.strip() for k in ns.metrics.split(",") if k.strip()] if ns.metrics else DEFAULT_KEYS
+    print(compare_runs(find_runs(ns.paths), keys, best=ns.best), end="")
     return 0
 
 
@@ -295,6 +305,18 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per run")
     r.add_argument("--no-gif", action="store_true")
     r.set_defaults(func=_report)
+
+    c = sub.add_parser("compare", help="groups of runs side by side over seeds, from their eval.json",
+                       description="Run folders, sweep folders or folders of runs: the mean over "
+                       "seeds of each group with its t-interval and, for groups that differ only "
+                       "in the algorithm, seed against seed (probability of improvement and "
+                       "p-value). Reads the evaluations the runs have; evaluates nothing.")
+    c.add_argument("paths", nargs="+")
+    c.add_argument("--metrics", help="comma-separated metrics of eval.json (default: success_rate,"
+                   "in_formation_rate,collisions_per_1000,obstacle_hits_per_1000,return)")
+    c.add_argument("--best", action="store_true",
+                   help="the best validated policies (eval_best.json) instead of the final ones")
+    c.set_defaults(func=_compare)
 
     g = sub.add_parser("render", help="write a GIF of one evaluation episode")
     g.add_argument("run_dir", nargs="?")

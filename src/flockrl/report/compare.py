@@ -1,0 +1,91 @@
+"""``flockrl compare``: the groups of some run folders side by side over their seeds, read from
+the evaluations the runs already have (``eval.json``, or ``eval_best.json`` for the best
+validated policy). Nothing is evaluated or drawn, so it answers in a second where ``flockrl
+report`` takes minutes."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from flockrl.report.groups import algorithm_pairs, group_runs
+from flockrl.report.stats import improvement_table, seed_table
+
+DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
+                "obstacle_hits_per_1000", "return")
+"""The metrics compared unless others are named: the paper's and the success rate."""
+
+
+def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
+                 best: bool = False) -> str:
+    """Markdown: each group's evaluation means over its seeds with their 95% t-interval
+    (:func:`~flockrl.report.stats.seed_table`) and, for groups that differ only in the
+    algorithm and have two or more evaluated seeds each, the probability of improvement with
+    its interval and p-value (:func:`~flockrl.report.stats.improvement_table`). Runs without the
+    evaluation file are named at the end, and so are evaluations made on other episodes than
+    the first run's (another count or seed), which would not be comparable.
+
+    Args:
+        runs: run folders (:func:`flockrl.report.group_runs` groups them).
+        keys: metrics of ``flockrl.evaluate.EVAL_KEYS``.
+        best: compare the best validated policies (``eval_best.json``), not the final ones.
+
+    Raises:
+        ValueError: an unknown metric (naming the known ones), or an evaluation file that is
+            not a flockrl evaluation.
+        FileNotFoundError: a folder without config.yaml.
+    """
+    from flockrl.evaluate import EVAL_KEYS
+
+    unknown = [k for k in keys if k not in EVAL_KEYS]
+    if unknown or not keys:
+        raise ValueError(f"unknown metric(s) {unknown}; choose from {list(EVAL_KEYS)}")
+    name = "eval_best.json" if best else "eval.json"
+    groups = group_runs(runs)
+    evals: dict[str, list[dict[str, Any]]] = {}
+    missing: list[Path] = []
+    episodes: dict[Path, tuple[Any, Any]] = {}
+    for label, paths in groups.items():
+        for run in paths:
+            path = run / name
+            if not path.is_file():
+                missing.append(run)
+                continue
+            try:
+                res = json.loads(path.read_text())
+                for k in keys:
+                    float(res[k]["mean"])
+            except (ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"{path} is not a flockrl evaluation with {list(keys)} "
+                                 f"({type(exc).__name__}: {exc})") from None
+            evals.setdefault(label, []).append(res)
+            episodes[run] = (res.get("episodes"), res.get("seed"))
+
+    lines: list[str] = []
+    if evals:
+        lines += [(f"Held-out evaluation ({name}) of {sum(map(len, evals.values()))} runs in "
+                  f"{len(evals)} groups: the mean over each group's training seeds of the runs' "
+                  "means [95% Student-t interval over seeds, cut to the metric's range]."), "",
+                  seed_table(evals, keys), ""]
+        pairs = [(a, b) for a, b in algorithm_pairs(groups)
+                 if len(evals.get(a, ())) > 1 and len(evals.get(b, ())) > 1]
+        if pairs:
+            lines += [("Seed against seed, for groups that differ only in the algorithm: the "
+                      "probability that a run of the first does better than a run of the "
+                      "second [95% bootstrap interval], and the exact two-sided permutation "
+                      "p-value against a tie (0.5)."), "", improvement_table(pairs, evals, keys), ""]
+    else:
+        lines += [f"No run has {name}.", ""]
+    first = next(iter(episodes.values()), None)
+    other = [run for run, e in episodes.items() if e != first]
+    if other and first is not None:
+        lines.append(f"Evaluated on other episodes than the first run's ({first[0]} episodes "
+                     f"from seed {first[1]}), so not comparable: "
+                     + ", ".join(f"`{r}` ({episodes[r][0]} from {episodes[r][1]})" for r in other))
+    if missing:
+        again = " --checkpoint best" if best else ""
+        lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
+                     + f"; `flockrl evaluate RUN{again}` makes it.")
+    return "\n".join(lines).rstrip() + "\n"
