@@ -12,7 +12,8 @@ as the mean over seeds with a 95% Student-t interval of that mean (shaded).
 Modules: :mod:`.stats` (intervals over seeds, curve windows), :mod:`.groups` (which runs are one
 experiment, and their labels), :mod:`.runs` (a run folder's logs and evaluation),
 :mod:`.plotting` (figure plumbing), :mod:`.figures` (training, bias, loss and validation
-figures), :mod:`.stages` (a curriculum's stages) and :mod:`.build` (report.md).
+figures), :mod:`.stages` (a curriculum's stages), :mod:`.build` (report.md) and :mod:`.compare`
+(``flockrl compare``: the tables over seeds alone, from the runs' evaluations).
 """
 
 from flockrl.report.build import make_report
