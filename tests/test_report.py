@@ -218,6 +218,10 @@ def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path
         s2 = fake_run(tmp_path / "st2", algo, 1, logs=False, init_from=str(s1))
         s3 = fake_run(tmp_path / "st3", algo, 1, logs=False, init_from=str(s2))
         stages += [s1, s2, s3]
+    g = group_runs(stages[::-1])  # the last stages first: the pairs still come in stage order
+    assert algorithm_pairs(g) == [("MADDPG (penalty_value=1)", "MATD3 (penalty_value=1)"),
+                                  ("MADDPG (stage 2)", "MATD3 (stage 2)"),
+                                  ("MADDPG (stage 3)", "MATD3 (stage 3)")]
     g = group_runs(stages)
     assert algorithm_pairs(g) == [("MATD3 (penalty_value=1)", "MADDPG (penalty_value=1)"),
                                   ("MATD3 (stage 2)", "MADDPG (stage 2)"),

@@ -141,15 +141,25 @@ def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
     """The pairs of groups of :func:`group_runs` that are one experiment run with two
     algorithms: their configs agree in everything but ``train.algo``, which may differ at any
     curriculum stage behind them too (MATD3 and MADDPG at the same stage of the same curriculum,
-    say, or MADDPG and MATD3 both fine-tuning the same MATD3 stage). In the groups' order, each
-    pair once.
+    say, or MADDPG and MATD3 both fine-tuning the same MATD3 stage). Each pair once, ordered
+    by curriculum stage and then by the groups' order, the first of a pair being the group
+    that comes first.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
-    keys = {label: _key_without_algo(_load_config(paths[0])) for label, paths in groups.items()}
+    configs = {label: _load_config(paths[0]) for label, paths in groups.items()}
+    keys = {label: _key_without_algo(cfg) for label, cfg in configs.items()}
     labels = list(groups)
-    return [(a, b) for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
+    pairs = [(a, b) for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
+    return sorted(pairs, key=lambda pair: _stage_number(configs[pair[0]]))  # stable: stage order
+
+
+def _stage_number(cfg: dict[str, Any], depth: int = 0) -> int:
+    """1 for a run trained from scratch, k + 1 for one started from a stage-k run (as far as
+    the sources can be read)."""
+    source = _source_config(cfg, depth)
+    return 1 if source is None else 1 + _stage_number(source, depth + 1)
 
 
 def _group_key(cfg: dict[str, Any]) -> str:
