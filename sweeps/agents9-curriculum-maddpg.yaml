@@ -2,8 +2,8 @@
 # obstacles observed; 20,000 episodes with 3 obstacles at penalties of -1, then 20,000 with 3 at
 # the paper's -10, then three times 20,000 with the paper's 10 at -10), at the paper's hyper-parameters
 # (preset paper-maddpg's algorithm), seeds 1-3, to set beside that sweep's MATD3 trials: the
-# paper's comparison with nine agents. About 80 minutes on the Zen 4 EPYC, two trials at a
-# time.
+# paper's comparison with nine agents. About 80 minutes per two seeds on the Zen 4 EPYC, two
+# trials at a time.
 #   flockrl sweep sweeps/agents9-curriculum-maddpg.yaml --out sweeps/agents9-curriculum-maddpg --max-concurrent 2
 name: agents9-curriculum-maddpg
 algos: [maddpg]

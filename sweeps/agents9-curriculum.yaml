@@ -5,7 +5,7 @@
 # at -10, and twice 20,000 more with 10, each stage from the previous stage's learner. MATD3 at the
 # paper's hyper-parameters, own networks, seeds 1-3 (docs/results.md, "Nine agents through
 # the obstacle curriculum"). In one stage, nine agents with ten obstacles stop about a kilometre short
-# (sweeps/agents9-obstacles.yaml). About 95 minutes on the Zen 4 EPYC, two trials at a time.
+# (sweeps/agents9-obstacles.yaml). About 95 minutes per two seeds on the Zen 4 EPYC, two trials at a time.
 #   flockrl sweep sweeps/agents9-curriculum.yaml --out sweeps/agents9-curriculum --max-concurrent 2
 name: agents9-curriculum
 algos: [matd3]
