@@ -550,10 +550,12 @@ def test_compare_reads_the_runs_evaluations(tmp_path: Path, capsys) -> None:
         res["return"]["mean"] += 10.0
         (r / "eval.json").write_text(json.dumps(res))
     text = compare_runs(runs, ["return", "collisions_per_1000"])
-    assert "| metric | MATD3 (2 seeds) | MADDPG (2 seeds) |" in text
-    assert "| return | 11 [" in text and "| collisions_per_1000 | 1 [0, 7.35] | 1 [0, 7.35] |" in text
-    assert "| return | 1.00 [1.00, 1.00], p = 0.33 |" in text  # every MATD3 seed ahead
-    assert "| collisions_per_1000 | 0.50 [" in text
+    # a row per group and a column per metric
+    assert "| group | return | collisions_per_1000 |" in text
+    assert "| MATD3 (2 seeds) | 11 [4.65, 17.4] | 1 [0, 7.35] |" in text
+    assert "| MADDPG (2 seeds) | 1 [-5.35, 7.35] | 1 [0, 7.35] |" in text
+    # every MATD3 seed ahead on the return; alike on collisions
+    assert "| P(MATD3 better than MADDPG) | 1.00 [1.00, 1.00], p = 0.33 | 0.50 [" in text
     assert "Not evaluated" not in text and "not comparable" not in text
     # a run without eval.json, and one evaluated on other episodes, are named
     fresh = fake_run(tmp_path, "matd3", 2)

@@ -20,10 +20,11 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
 
 def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                  best: bool = False) -> str:
-    """Markdown: each group's evaluation means over its seeds with their 95% t-interval
-    (:func:`~flockrl.report.stats.seed_table`) and, for groups that differ only in the
-    algorithm and have two or more evaluated seeds each, the probability of improvement with
-    its interval and p-value (:func:`~flockrl.report.stats.improvement_table`). Runs without the
+    """Markdown, a row per group and a column per metric: each group's evaluation means over
+    its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, a row
+    per pair of groups that differ only in the algorithm and have two or more evaluated seeds
+    each, the probability of improvement with its interval and p-value
+    (:func:`~flockrl.report.stats.improvement_table`). Runs without the
     evaluation file are named at the end, and so are evaluations made on other episodes than
     the first run's (another count or seed), which would not be comparable.
 
@@ -68,14 +69,15 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         lines += [(f"Held-out evaluation ({name}) of {sum(map(len, evals.values()))} runs in "
                   f"{len(evals)} groups: the mean over each group's training seeds of the runs' "
                   "means [95% Student-t interval over seeds, cut to the metric's range]."), "",
-                  seed_table(evals, keys), ""]
+                  seed_table(evals, keys, transpose=True), ""]
         pairs = [(a, b) for a, b in algorithm_pairs(groups)
                  if len(evals.get(a, ())) > 1 and len(evals.get(b, ())) > 1]
         if pairs:
             lines += [("Seed against seed, for groups that differ only in the algorithm: the "
                       "probability that a run of the first does better than a run of the "
                       "second [95% bootstrap interval], and the exact two-sided permutation "
-                      "p-value against a tie (0.5)."), "", improvement_table(pairs, evals, keys), ""]
+                      "p-value against a tie (0.5)."), "",
+                      improvement_table(pairs, evals, keys, transpose=True), ""]
     else:
         lines += [f"No run has {name}.", ""]
     first = next(iter(episodes.values()), None)

@@ -43,8 +43,21 @@ def metric_range(key: str) -> tuple[float, float]:
     return -math.inf, math.inf
 
 
-def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> str:
-    """A Markdown table over seeds: one column per group, one row per metric of ``keys``.
+def _markdown(corner: str, rows: Sequence[str], cols: Sequence[str], cells: list[list[str]],
+              transpose: bool = False) -> str:
+    """A Markdown table of ``cells[i][j]`` (row ``rows[i]``, column ``cols[j]``), or of its
+    transpose (``corner`` names the first column either way)."""
+    if transpose:
+        rows, cols, cells = cols, rows, [list(c) for c in zip(*cells, strict=True)]
+    lines = [f"| {corner} | " + " | ".join(cols) + " |", "|---|" + "---|" * len(cols)]
+    lines += [f"| {r} | " + " | ".join(c) + " |" for r, c in zip(rows, cells, strict=True)]
+    return "\n".join(lines)
+
+
+def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
+               transpose: bool = False) -> str:
+    """A Markdown table over seeds: one column per group, one row per metric of ``keys`` (with
+    ``transpose``, one row per group and one column per metric).
 
     Args:
         groups: label -> the eval.json results of the group's runs (one per training seed).
@@ -59,17 +72,17 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str]) -> 
         k = len(groups[n])
         return f"{n} ({k} seed{'s' if k != 1 else ''})"
 
-    lines = ["| metric | " + " | ".join(head(n) for n in names) + " |",
-             "|---|" + "---|" * len(names)]
+    cells = []
     for k in keys:
-        cells = []
+        row = []
         for n in names:
             mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
             low, high = metric_range(k)
-            cells.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
-                         f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
-        lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+            row.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
+                       f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
+        cells.append(row)
+    return _markdown("group" if transpose else "metric", list(keys), [head(n) for n in names],
+                     cells, transpose)
 
 
 def higher_is_better(key: str) -> bool:
@@ -80,9 +93,10 @@ def higher_is_better(key: str) -> bool:
 
 
 def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[dict[str, Any]]],
-                      keys: Sequence[str], n_boot: int = 2000, seed: int = 0) -> str:
+                      keys: Sequence[str], n_boot: int = 2000, seed: int = 0,
+                      transpose: bool = False) -> str:
     """A Markdown table of the probability of improvement over seeds: one column per pair
-    ``(A, B)``, one row per metric of ``keys``.
+    ``(A, B)``, one row per metric of ``keys`` (with ``transpose``, one row per pair).
 
     Args:
         pairs: the groups to compare, ``A`` against ``B`` (e.g. :func:`~flockrl.report.groups.
@@ -96,18 +110,18 @@ def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[d
     seeds resampled separately], and the two-sided permutation p-value of that probability
     against 1/2 (:func:`flockrl.stats.improvement_p_value`).
     """
-    lines = ["| metric | " + " | ".join(f"P({a} better than {b})" for a, b in pairs) + " |",
-             "|---|" + "---|" * len(pairs)]
+    cells = []
     for k in keys:
         sign = 1.0 if higher_is_better(k) else -1.0
-        cells = []
+        row = []
         for a, b in pairs:
             x, y = ([sign * e[k]["mean"] for e in groups[g]] for g in (a, b))
             lo, hi = probability_of_improvement_ci(x, y, n_boot=n_boot, seed=seed)
-            cells.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}], "
-                         f"p = {improvement_p_value(x, y):.2g}")
-        lines.append(f"| {k} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+            row.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}], "
+                       f"p = {improvement_p_value(x, y):.2g}")
+        cells.append(row)
+    return _markdown("pair" if transpose else "metric", list(keys),
+                     [f"P({a} better than {b})" for a, b in pairs], cells, transpose)
 
 
 def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
