@@ -24,7 +24,7 @@ from flockrl.report.groups import (
 from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
 from flockrl.report.stages import _stages_figure
-from flockrl.report.stats import improvement_table, seed_table
+from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -243,18 +243,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         compared = [(a, b) for a, b in pairs
                     if len(seeded.get(a, ())) > 1 and len(seeded.get(b, ())) > 1]
         if compared:
-            md += [("Algorithm against algorithm, over seeds: groups that differ only in the "
-                    "algorithm (at every curriculum stage behind them). Cells: the probability "
-                    "that a run of the first does better than a run of the second on the metric "
-                    "(higher rewards, return, success and in-formation rates; fewer events, a "
-                    "smaller distance), over every pair of their training seeds, ties counting "
-                    "one half (rliable's probability of improvement, Agarwal et al. 2021) [95% "
-                    "bootstrap interval, each side's seeds resampled separately], and p: how "
-                    "often a split of the pooled seeds into two such groups, all splits equally "
-                    "likely, lies at least as far from 0.5 (the exact two-sided Mann-Whitney "
-                    "test). 0.5 is a tie. The bootstrap interval collapses to 0 or 1 where every "
-                    "pair of seeds agrees; p says how often that happens by chance: 2 seeds a "
-                    "side never give p below 0.33, 3 a side 0.1, 4 a side 0.029."), "",
+            md += [IMPROVEMENT_EXPLAINED, "",
                    improvement_table(compared, seeded, EVAL_KEYS), ""]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]

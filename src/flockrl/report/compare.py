@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import algorithm_pairs, group_runs
-from flockrl.report.stats import improvement_table, seed_table
+from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
@@ -73,10 +73,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         pairs = [(a, b) for a, b in algorithm_pairs(groups)
                  if len(evals.get(a, ())) > 1 and len(evals.get(b, ())) > 1]
         if pairs:
-            lines += [("Seed against seed, for groups that differ only in the algorithm: the "
-                      "probability that a run of the first does better than a run of the "
-                      "second [95% bootstrap interval], and the exact two-sided permutation "
-                      "p-value against a tie (0.5)."), "",
+            lines += [IMPROVEMENT_EXPLAINED, "",
                       improvement_table(pairs, evals, keys, transpose=True), ""]
     else:
         lines += [f"No run has {name}.", ""]

@@ -111,30 +111,27 @@ def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
     return None if src is None else _load_config(src)
 
 
-def _with_lineage(cfg: dict[str, Any], depth: int = 0) -> dict[str, Any]:
+def _with_lineage(cfg: dict[str, Any], depth: int = 0, without_algo: bool = False) -> dict[str, Any]:
     """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
     key>}`` when the source run can be read: the stages of a curriculum then group across seeds
     (their init_from paths differ per seed) and apart from each other (their configs may be
-    equal). An unreadable source keeps the path."""
+    equal). An unreadable source keeps the path. With ``without_algo``, ``train.algo`` is left
+    out (None) at every stage, the run's own and its sources' (:func:`algorithm_pairs`)."""
+    if without_algo:
+        cfg = {**cfg, "train": {**cfg["train"], "algo": None}}
     source = _source_config(cfg, depth)
     if source is None:
         return cfg
-    parent = _with_lineage(source, depth + 1)
-    init = parent["train"].get("init_from")
-    stage = (init["stage"] if isinstance(init, dict) else 1) + 1
-    return {**cfg, "train": {**cfg["train"],
-                             "init_from": {"stage": stage, "from": _group_key(parent)}}}
+    parent = _with_lineage(source, depth + 1, without_algo)
+    return {**cfg, "train": {**cfg["train"], "init_from": {"stage": _stage_of(parent) + 1,
+                                                           "from": _group_key(parent)}}}
 
 
-def _key_without_algo(cfg: dict[str, Any], depth: int = 0) -> str:
-    """The group key of ``cfg`` with the algorithm left out, at every stage of its lineage: two
-    runs share it when they differ, through the whole curriculum they stand at the end of,
-    only in ``train.algo`` (and the bookkeeping fields)."""
-    source = _source_config(cfg, depth)
-    train = {**cfg["train"], "algo": None}
-    if source is not None:
-        train["init_from"] = {"from": _key_without_algo(source, depth + 1)}
-    return _group_key({**cfg, "train": train})
+def _stage_of(cfg: dict[str, Any]) -> int:
+    """The curriculum stage of a config returned by :func:`_with_lineage`: 1 for a run trained
+    from scratch (or from a source that cannot be read), n for one started from stage n - 1."""
+    init = cfg["train"].get("init_from")
+    return init["stage"] if isinstance(init, dict) else 1
 
 
 def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
@@ -148,18 +145,12 @@ def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
-    configs = {label: _load_config(paths[0]) for label, paths in groups.items()}
-    keys = {label: _key_without_algo(cfg) for label, cfg in configs.items()}
+    lineage = {label: _with_lineage(_load_config(paths[0]), without_algo=True)
+               for label, paths in groups.items()}
+    keys = {label: _group_key(cfg) for label, cfg in lineage.items()}
     labels = list(groups)
     pairs = [(a, b) for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
-    return sorted(pairs, key=lambda pair: _stage_number(configs[pair[0]]))  # stable: stage order
-
-
-def _stage_number(cfg: dict[str, Any], depth: int = 0) -> int:
-    """1 for a run trained from scratch, k + 1 for one started from a stage-k run (as far as
-    the sources can be read)."""
-    source = _source_config(cfg, depth)
-    return 1 if source is None else 1 + _stage_number(source, depth + 1)
+    return sorted(pairs, key=lambda pair: _stage_of(lineage[pair[0]]))  # stable: stage order
 
 
 def _group_key(cfg: dict[str, Any]) -> str:
