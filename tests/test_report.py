@@ -23,6 +23,7 @@ from flockrl.report import (
     make_report,
     seed_band,
     seed_table,
+    seeded_pairs,
     t975,
     windowed,
 )
@@ -200,6 +201,11 @@ def test_improvement_table_hand_computed() -> None:
     assert table[2].startswith("| return | 1.00 [1.00, 1.00], p = 0.33 | 0.50 [")
     assert table[3].startswith("| collisions_per_1000 | 0.00 [0.00, 0.00], p = 0.33 | 0.50 [")
     assert table[2].endswith("], p = 1 |")
+    # a pair is compared only where both sides have two seeds or more
+    groups["D"] = evals(7.0)
+    pairs = [("A", "B"), ("A", "D"), ("C", "E")]
+    assert seeded_pairs(pairs, groups) == [("A", "B")]
+    assert seeded_pairs(pairs, groups, min_seeds=1) == [("A", "B"), ("A", "D")]
     assert [k for k in EVAL_KEYS if higher_is_better(k)] == [
         "success_rate", "in_formation_rate", "return", "reward_goal", "reward_comm",
         "reward_obstacle", "reward_separation"]

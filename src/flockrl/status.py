@@ -66,13 +66,21 @@ def pending_trials(paths: Iterable[Path | str]) -> list[dict[str, Any]]:
             continue
         for trial in expand(load_spec(p / "sweep.yaml")):
             if not (run := p / "trials" / trial.name).exists():
-                rows.append({"run": str(run), "algo": trial.train.get("algo"),
-                             "seed": trial.train.get("seed"), "episodes": 0,
-                             "configured": trial.train.get("episodes", TrainConfig().episodes),
-                             "state": "pending", "episodes_per_min": None, "minutes_left": None,
-                             "recent_return": None, "recent_episodes": 0, "best_metric": None,
-                             "best_value": None, "best_episode": None, "best_return": None})
+                rows.append(_row(run, trial.train.get("algo"), trial.train.get("seed"),
+                                 trial.train.get("episodes", TrainConfig().episodes), "pending"))
     return rows
+
+
+def _row(run: Path, algo: Any, seed: Any, configured: Any, state: str, **known: Any) -> dict[str, Any]:
+    """A row of :func:`run_status`: the given values, and None (0 episodes) for the others."""
+    row = {"run": str(run), "algo": algo, "seed": seed, "episodes": 0, "configured": configured,
+           "state": state, "episodes_per_min": None, "minutes_left": None, "recent_return": None,
+           "recent_episodes": 0, "best_metric": None, "best_value": None, "best_episode": None,
+           "best_return": None}
+    unknown = set(known) - set(row)
+    if unknown:
+        raise TypeError(f"not a status field: {sorted(unknown)}")
+    return row | known
 
 
 def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
@@ -149,13 +157,12 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
         metric = "reward_total"
     returns = [float(r["reward_total"]) for r in tail if r.get("reward_total")]
     recent = float(sum(returns) / len(returns)) if returns else math.nan
-    return {"run": str(run), "algo": train.get("algo"), "seed": train.get("seed"),
-            "episodes": episodes, "configured": configured, "state": state,
-            "episodes_per_min": rate, "minutes_left": left,
-            "recent_return": None if math.isnan(recent) else recent, "recent_episodes": len(returns),
-            "best_metric": metric, "best_value": float(best[-1][metric]) if best else None,
-            "best_episode": int(float(best[-1]["episode"])) if best else None,
-            "best_return": float(best[-1]["reward_total"]) if best else None}
+    return _row(run, train.get("algo"), train.get("seed"), configured, state, episodes=episodes,
+                episodes_per_min=rate, minutes_left=left,
+                recent_return=None if math.isnan(recent) else recent, recent_episodes=len(returns),
+                best_metric=metric, best_value=float(best[-1][metric]) if best else None,
+                best_episode=int(float(best[-1]["episode"])) if best else None,
+                best_return=float(best[-1]["reward_total"]) if best else None)
 
 
 def best_cell(r: dict[str, Any]) -> str:

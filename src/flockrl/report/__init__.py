@@ -24,11 +24,12 @@ from flockrl.report.stats import (
            metric_range,
            seed_band,
            seed_table,
+           seeded_pairs,
            t975,
            training_window,
            windowed,
 )
 
 __all__ = ["IGNORED_FIELDS", "algorithm_pairs", "group_runs", "higher_is_better", "improvement_table",
-           "make_report", "metric_range", "seed_band", "seed_table", "t975", "training_window",
+           "make_report", "metric_range", "seed_band", "seed_table", "seeded_pairs", "t975", "training_window",
            "windowed"]

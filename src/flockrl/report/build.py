@@ -24,7 +24,7 @@ from flockrl.report.groups import (
 from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
 from flockrl.report.stages import _stages_figure
-from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table
+from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table, seeded_pairs
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -240,8 +240,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
                     "for 3)."), "",
                    seed_table(seeded, EVAL_KEYS), ""]
-        compared = [(a, b) for a, b in pairs
-                    if len(seeded.get(a, ())) > 1 and len(seeded.get(b, ())) > 1]
+        compared = seeded_pairs(pairs, seeded)
         if compared:
             md += [IMPROVEMENT_EXPLAINED, "",
                    improvement_table(compared, seeded, EVAL_KEYS), ""]

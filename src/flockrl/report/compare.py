@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import algorithm_pairs, group_runs
-from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table
+from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table, seeded_pairs
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
@@ -70,8 +70,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                   f"{len(evals)} groups: the mean over each group's training seeds of the runs' "
                   "means [95% Student-t interval over seeds, cut to the metric's range]."), "",
                   seed_table(evals, keys, transpose=True), ""]
-        pairs = [(a, b) for a, b in algorithm_pairs(groups)
-                 if len(evals.get(a, ())) > 1 and len(evals.get(b, ())) > 1]
+        pairs = seeded_pairs(algorithm_pairs(groups), evals)
         if pairs:
             lines += [IMPROVEMENT_EXPLAINED, "",
                       improvement_table(pairs, evals, keys, transpose=True), ""]

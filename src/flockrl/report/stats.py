@@ -106,6 +106,14 @@ IMPROVEMENT_EXPLAINED = (
 """How to read :func:`improvement_table` (the report and ``flockrl compare`` print it above)."""
 
 
+def seeded_pairs(pairs: Sequence[tuple[str, str]], groups: dict[str, Sequence[Any]],
+                 min_seeds: int = 2) -> list[tuple[str, str]]:
+    """The pairs of ``pairs`` whose two groups both have ``min_seeds`` or more evaluated runs
+    in ``groups`` (label -> results): with one seed a side, seed against seed says nothing."""
+    return [(a, b) for a, b in pairs
+            if len(groups.get(a, ())) >= min_seeds and len(groups.get(b, ())) >= min_seeds]
+
+
 def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[dict[str, Any]]],
                       keys: Sequence[str], n_boot: int = 2000, seed: int = 0,
                       transpose: bool = False) -> str:
