@@ -185,6 +185,9 @@ def test_seed_table_hand_computed() -> None:
     assert table[0] == "| metric | A (3 seeds) | B (1 seed) |"
     assert table[2] == "| return | 2.33 [-1.46, 6.13] | 1 |"
     assert table[3] == "| success_rate | 0.233 [0, 0.613] | 0.1 |"
+    big = [{"collisions_per_1000": {"mean": v}} for v in (5288.4, 2600.0)]
+    assert seed_table({"A": big}, ["collisions_per_1000"]).splitlines()[2] == \
+        "| collisions_per_1000 | 3944 [0, 21024] |"  # 3944.2 + 12.706 * 1900.8 / sqrt(2)
 
 
 def test_improvement_table_hand_computed() -> None:
@@ -224,20 +227,52 @@ def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path
         s2 = fake_run(tmp_path / "st2", algo, 1, logs=False, init_from=str(s1))
         s3 = fake_run(tmp_path / "st3", algo, 1, logs=False, init_from=str(s2))
         stages += [s1, s2, s3]
-    g = group_runs(stages[::-1])  # the last stages first: the pairs still come in stage order
-    assert algorithm_pairs(g) == [("MADDPG (penalty_value=1)", "MATD3 (penalty_value=1)"),
-                                  ("MADDPG (stage 2)", "MATD3 (stage 2)"),
-                                  ("MADDPG (stage 3)", "MATD3 (stage 3)")]
-    g = group_runs(stages)
-    assert algorithm_pairs(g) == [("MATD3 (penalty_value=1)", "MADDPG (penalty_value=1)"),
-                                  ("MATD3 (stage 2)", "MADDPG (stage 2)"),
-                                  ("MATD3 (stage 3)", "MADDPG (stage 3)")]
+    # in stage order, and the default algorithm (MATD3) first, whatever the order of the runs
+    for order in (stages[::-1], stages):
+        assert algorithm_pairs(group_runs(order)) == [
+            ("MATD3 (penalty_value=1)", "MADDPG (penalty_value=1)"),
+            ("MATD3 (stage 2)", "MADDPG (stage 2)"), ("MATD3 (stage 3)", "MADDPG (stage 3)")]
     # the algorithm may differ at any stage: MADDPG fine-tuning MATD3's first stage pairs with
     # MATD3's own second stage; a stage started from elsewhere pairs with nothing
     mixed = fake_run(tmp_path / "mixed", "maddpg", 1, logs=False, init_from=str(stages[0]))
     assert algorithm_pairs(group_runs([stages[1], mixed])) == [("MATD3", "MADDPG")]
     other = fake_run(tmp_path / "other", "maddpg", 1, logs=False, init_from=str(lr))
     assert algorithm_pairs(group_runs([stages[1], other])) == []
+
+
+def test_pairs_by_any_field(tmp_path: Path) -> None:
+    from flockrl.report.groups import config_field, pairs_by
+
+    # an ablation: each variant pairs with the full method, which comes first in the pair
+    # (it has the default), and not with another variant
+    runs = [fake_run(tmp_path, "matd3", s, logs=False, **over)
+            for over in ({"per": False}, {"policy_delay": 1}, {}) for s in (0, 1)]
+    g = group_runs(runs)
+    assert pairs_by(g, config_field("per")) == [("MATD3", "MATD3 (per=False)")]
+    assert pairs_by(g, config_field("train.policy_delay")) == [("MATD3", "MATD3 (policy_delay=1)")]
+    assert pairs_by(g, config_field("algo")) == pairs_by(g, config_field("lr_actor")) == []
+    # two curricula whose first stages differ in an env field pair stage by stage, although
+    # their later stages' own configs are equal; neither has the default (10) at every stage,
+    # so the order of the groups decides
+    chains = []
+    for value in (3.0, 1.0):
+        s1 = fake_run(tmp_path / f"c{value}", "matd3", 1, logs=False, env={"penalty_value": value})
+        s2 = fake_run(tmp_path / f"c{value}" / "2", "matd3", 1, logs=False, init_from=str(s1))
+        chains += [s1, s2]
+    g = group_runs(chains)
+    labels = list(g)
+    assert pairs_by(g, config_field("env.penalty_value")) == [(labels[0], labels[2]),
+                                                             (labels[1], labels[3])]
+    assert pairs_by(g, config_field("algo")) == []
+    # names that are not fields, or do not make experiments differ, are refused
+    with pytest.raises(ValueError, match="no config field 'pre'; the fields are .*per"):
+        config_field("pre")
+    with pytest.raises(ValueError, match="no config field 'env.per'"):
+        config_field("env.per")
+    with pytest.raises(ValueError, match="'seed' does not make two runs different"):
+        config_field("seed")
+    with pytest.raises(ValueError, match="'init_from' does not make"):
+        config_field("init_from")
 
 
 def test_missing_config_names_the_folder(tmp_path: Path) -> None:
@@ -248,6 +283,9 @@ def test_missing_config_names_the_folder(tmp_path: Path) -> None:
         group_runs([good, bad])
     with pytest.raises(FileNotFoundError, match="not-a-run"):
         make_report([good, bad], tmp_path / "rep", episodes=EVAL_EPISODES, gifs=False)
+    with pytest.raises(ValueError, match="no config field 'pr'"):  # before any evaluation
+        make_report([good], tmp_path / "rep2", episodes=EVAL_EPISODES, gifs=False, by=["pr"])
+    assert not (tmp_path / "rep2").exists()
 
 
 # ---------------------------------------------------------------------------------- make_report
@@ -584,3 +622,16 @@ def test_compare_reads_the_runs_evaluations(tmp_path: Path, capsys) -> None:
     assert "| success_rate |" in out and "| collisions_per_1000 |" not in out
     assert main(["compare", str(runs[1]), "--metrics", "nope"]) == 2
     assert "unknown metric" in capsys.readouterr().err
+    # --by: pairs for other fields, one table per field; the explanation once
+    for s in (0, 1):
+        fake_run(tmp_path / "abl", "matd3", s, per=False)
+    assert main(["compare", str(tmp_path), str(tmp_path / "abl"), "--metrics", "return",
+                 "--by", "algo,per"]) == 0
+    out = capsys.readouterr().out
+    assert out.count("Seed against seed") == 1 and "differ only in the field named above" in out
+    assert "Differing only in the algorithm:" in out and "Differing only in `per`:" in out
+    # MATD3's returns are 1.5 and 11.5 now (seed 0 got MADDPG seed 1's file above), without
+    # PER 0.5 and 1.5: three wins and a tie in four pairs
+    assert "| P(MATD3 (per=True) better than MATD3 (per=False)) | 0.88 [" in out
+    assert main(["compare", str(tmp_path), "--by", "sede"]) == 2
+    assert "no config field 'sede'" in capsys.readouterr().err

@@ -107,12 +107,18 @@ def _train(ns: argparse.Namespace) -> int:
     return 0
 
 
+BY_HELP = ("comma-separated config fields: groups that differ only in one of them are compared "
+           "seed against seed (default: algo; e.g. algo,per for an ablation, penalty_value, "
+           "env.n_agents)")
+
+
 def _compare(ns: argparse.Namespace) -> int:
     from flockrl.report.compare import DEFAULT_KEYS, compare_runs
     from flockrl.status import find_runs
 
     keys = [k.strip() for k in ns.metrics.split(",") if k.strip()] if ns.metrics else DEFAULT_KEYS
-    print(compare_runs(find_runs(ns.paths), keys, best=ns.best), end="")
+    by = [f.strip() for f in ns.by.split(",") if f.strip()]
+    print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=by), end="")
     return 0
 
 
@@ -149,7 +155,8 @@ def _report(ns: argparse.Namespace) -> int:
             sweeps.append(r)
         else:
             runs.append(r)
-    path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif)
+    by = [f.strip() for f in ns.by.split(",") if f.strip()]
+    path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif, by=by)
     if sweeps:
         from flockrl.runlog import atomic_write_bytes
         from flockrl.sweep import summary
@@ -304,18 +311,21 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="report")
     r.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per run")
     r.add_argument("--no-gif", action="store_true")
+    r.add_argument("--by", default="algo", help=BY_HELP)
     r.set_defaults(func=_report)
 
     c = sub.add_parser("compare", help="groups of runs side by side over seeds, from their eval.json",
                        description="Run folders, sweep folders or folders of runs: the mean over "
                        "seeds of each group with its t-interval and, for groups that differ only "
-                       "in the algorithm, seed against seed (probability of improvement and "
-                       "p-value). Reads the evaluations the runs have; evaluates nothing.")
+                       "in the algorithm (or the fields of --by), seed against seed (probability "
+                       "of improvement and p-value). Reads the evaluations the runs have; "
+                       "evaluates nothing.")
     c.add_argument("paths", nargs="+")
     c.add_argument("--metrics", help="comma-separated metrics of eval.json (default: success_rate,"
                    "in_formation_rate,collisions_per_1000,obstacle_hits_per_1000,return)")
     c.add_argument("--best", action="store_true",
                    help="the best validated policies (eval_best.json) instead of the final ones")
+    c.add_argument("--by", default="algo", help=BY_HELP)
     c.set_defaults(func=_compare)
 
     g = sub.add_parser("render", help="write a GIF of one evaluation episode")

@@ -13,18 +13,20 @@ from typing import Any
 import numpy as np
 import yaml
 
+from flockrl.report.compare import improvement_lines
 from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
 from flockrl.report.groups import (
     IGNORED_FIELDS,
     _env_heading,
     _load_config,
-    algorithm_pairs,
+    config_field,
     group_runs,
+    pairs_by,
 )
 from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
 from flockrl.report.stages import _stages_figure
-from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table, seeded_pairs
+from flockrl.report.stats import seed_table
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -107,7 +109,7 @@ def _episodes_trained(r: Run) -> str:
 
 
 def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 1000, gifs: bool = True,
-                eval_seed: int = 10_000) -> Path:
+                eval_seed: int = 10_000, by: Sequence[str] = ("algo",)) -> Path:
     """Figures, evaluation table and GIFs of ``runs`` in ``out``; returns ``out/report.md``.
 
     Args:
@@ -117,20 +119,25 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
             made with another number of episodes or seed, or before the run's last checkpoint.
         gifs: also write one GIF per run and one of the scripted baseline.
         eval_seed: first evaluation seed (training uses small seeds).
+        by: config fields to compare groups by, seed against seed, where two groups differ
+            only in one of them (:func:`~flockrl.report.groups.config_field`; the algorithm by
+            default).
 
     Raises:
-        FileNotFoundError naming the folder when a run has no config.yaml.
+        FileNotFoundError naming the folder when a run has no config.yaml; ValueError naming
+        an unknown field of ``by``.
     """
     from flockrl.evaluate import EVAL_KEYS, evaluate, format_table
     from flockrl.run_config import load_run_config
 
     if not runs:
         raise ValueError("make_report needs at least one run folder")
+    fields = [config_field(f) for f in by]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     labels = list(groups)
-    pairs = algorithm_pairs(groups)
+    field_pairs = [(f, pairs_by(groups, f)) for f in fields]
     loaded = _load_runs(groups)
     algos = {r.label: r.algo for r in loaded}
     colors = _colors(labels, algos)
@@ -240,10 +247,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
                     "for 3)."), "",
                    seed_table(seeded, EVAL_KEYS), ""]
-        compared = seeded_pairs(pairs, seeded)
-        if compared:
-            md += [IMPROVEMENT_EXPLAINED, "",
-                   improvement_table(compared, seeded, EVAL_KEYS), ""]
+        md += improvement_lines(field_pairs, seeded, EVAL_KEYS)
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 

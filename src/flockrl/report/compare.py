@@ -10,8 +10,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from flockrl.report.groups import algorithm_pairs, group_runs
-from flockrl.report.stats import IMPROVEMENT_EXPLAINED, improvement_table, seed_table, seeded_pairs
+from flockrl.report.groups import config_field, group_runs, pairs_by
+from flockrl.report.stats import improvement_explained, improvement_table, seed_table, seeded_pairs
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
@@ -19,11 +19,11 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
 
 
 def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
-                 best: bool = False) -> str:
+                 best: bool = False, by: Sequence[str] = ("algo",)) -> str:
     """Markdown, a row per group and a column per metric: each group's evaluation means over
-    its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, a row
-    per pair of groups that differ only in the algorithm and have two or more evaluated seeds
-    each, the probability of improvement with its interval and p-value
+    its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, for
+    each field of ``by``, a row per pair of groups that differ only in that field and have two
+    or more evaluated seeds each: the probability of improvement with its interval and p-value
     (:func:`~flockrl.report.stats.improvement_table`). Runs without the
     evaluation file are named at the end, and so are evaluations made on other episodes than
     the first run's (another count or seed), which would not be comparable.
@@ -32,10 +32,13 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
         keys: metrics of ``flockrl.evaluate.EVAL_KEYS``.
         best: compare the best validated policies (``eval_best.json``), not the final ones.
+        by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
+            ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
+            default, an ablated ingredient for an ablation.
 
     Raises:
-        ValueError: an unknown metric (naming the known ones), or an evaluation file that is
-            not a flockrl evaluation.
+        ValueError: an unknown metric (naming the known ones), an unknown or ignored field of
+            ``by``, or an evaluation file that is not a flockrl evaluation.
         FileNotFoundError: a folder without config.yaml.
     """
     from flockrl.evaluate import EVAL_KEYS
@@ -43,6 +46,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     unknown = [k for k in keys if k not in EVAL_KEYS]
     if unknown or not keys:
         raise ValueError(f"unknown metric(s) {unknown}; choose from {list(EVAL_KEYS)}")
+    fields = [config_field(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
     groups = group_runs(runs)
     evals: dict[str, list[dict[str, Any]]] = {}
@@ -70,10 +74,8 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                   f"{len(evals)} groups: the mean over each group's training seeds of the runs' "
                   "means [95% Student-t interval over seeds, cut to the metric's range]."), "",
                   seed_table(evals, keys, transpose=True), ""]
-        pairs = seeded_pairs(algorithm_pairs(groups), evals)
-        if pairs:
-            lines += [IMPROVEMENT_EXPLAINED, "",
-                      improvement_table(pairs, evals, keys, transpose=True), ""]
+        lines += improvement_lines([(f, pairs_by(groups, f)) for f in fields], evals, keys,
+                                   transpose=True)
     else:
         lines += [f"No run has {name}.", ""]
     first = next(iter(episodes.values()), None)
@@ -87,3 +89,24 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
                      + f"; `flockrl evaluate RUN{again}` makes it.")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def improvement_lines(field_pairs: Sequence[tuple[tuple[str, str], Sequence[tuple[str, str]]]],
+                      evals: dict[str, list[dict[str, Any]]], keys: Sequence[str],
+                      transpose: bool = False) -> list[str]:
+    """Markdown lines: for each ``(field, pairs)`` (pairs of groups that differ only in that
+    config field, :func:`~flockrl.report.groups.pairs_by`), the seed-against-seed table of the
+    pairs whose groups both have two or more evaluated seeds in ``evals``, the explanation once
+    above them, and a line naming the field above each table where there are several; no
+    lines where no pair has the seeds."""
+    tables = []
+    for field, pairs in field_pairs:
+        if compared := seeded_pairs(pairs, evals):
+            what = "the algorithm" if field == ("train", "algo") else f"`{field[1]}`"
+            tables.append((what, improvement_table(compared, evals, keys, transpose=transpose)))
+    if len(tables) == 1:
+        return [improvement_explained(tables[0][0]), "", tables[0][1], ""]
+    lines = [improvement_explained("the field named above each table"), ""] if tables else []
+    for what, table in tables:
+        lines += [f"Differing only in {what}:", "", table, ""]
+    return lines

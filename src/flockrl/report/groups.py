@@ -111,18 +111,20 @@ def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
     return None if src is None else _load_config(src)
 
 
-def _with_lineage(cfg: dict[str, Any], depth: int = 0, without_algo: bool = False) -> dict[str, Any]:
+def _with_lineage(cfg: dict[str, Any], depth: int = 0,
+                  without: tuple[str, str] | None = None) -> dict[str, Any]:
     """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
     key>}`` when the source run can be read: the stages of a curriculum then group across seeds
     (their init_from paths differ per seed) and apart from each other (their configs may be
-    equal). An unreadable source keeps the path. With ``without_algo``, ``train.algo`` is left
-    out (None) at every stage, the run's own and its sources' (:func:`algorithm_pairs`)."""
-    if without_algo:
-        cfg = {**cfg, "train": {**cfg["train"], "algo": None}}
+    equal). An unreadable source keeps the path. With ``without`` (a ``(section, field)``), that
+    field is left out (None) at every stage, the run's own and its sources' (:func:`pairs_by`)."""
+    if without is not None:
+        section, name = without
+        cfg = {**cfg, section: {**cfg[section], name: None}}
     source = _source_config(cfg, depth)
     if source is None:
         return cfg
-    parent = _with_lineage(source, depth + 1, without_algo)
+    parent = _with_lineage(source, depth + 1, without)
     return {**cfg, "train": {**cfg["train"], "init_from": {"stage": _stage_of(parent) + 1,
                                                            "from": _group_key(parent)}}}
 
@@ -134,23 +136,66 @@ def _stage_of(cfg: dict[str, Any]) -> int:
     return init["stage"] if isinstance(init, dict) else 1
 
 
-def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
-    """The pairs of groups of :func:`group_runs` that are one experiment run with two
-    algorithms: their configs agree in everything but ``train.algo``, which may differ at any
+def config_field(name: str) -> tuple[str, str]:
+    """``(section, field)`` of a config.yaml field named ``name``: ``"algo"``, ``"per"``,
+    ``"penalty_value"``, or with its section, ``"train.per"``, ``"env.n_agents"``. Fields that do
+    not make two runs different experiments (:data:`IGNORED_FIELDS`: the seed, logging...) and
+    ``init_from`` (the stages themselves) are refused.
+
+    Raises:
+        ValueError naming the problem and the fields there are.
+    """
+    fields = set(_defaults())
+    section, _, field = name.rpartition(".")
+    found = [(s, f) for s, f in sorted(fields) if f == field and section in ("", s)]
+    if not found:
+        known = ", ".join(sorted({f for _, f in fields}))
+        raise ValueError(f"no config field {name!r}; the fields are {known}")
+    if len(found) > 1:
+        raise ValueError(f"{name!r} is in more than one section: name one of "
+                         + ", ".join(f"{s}.{f}" for s, f in found))
+    if found[0] in IGNORED_FIELDS or found[0] == ("train", "init_from"):
+        raise ValueError(f"{name!r} does not make two runs different experiments here "
+                         "(it is ignored when runs are grouped); compare by another field")
+    return found[0]
+
+
+def pairs_by(groups: dict[str, list[Path]], field: tuple[str, str] = ("train", "algo"),
+             ) -> list[tuple[str, str]]:
+    """The pairs of groups of :func:`group_runs` that are one experiment run with two values of
+    one config field: their configs agree in everything but ``field``, which may differ at any
     curriculum stage behind them too (MATD3 and MADDPG at the same stage of the same curriculum,
-    say, or MADDPG and MATD3 both fine-tuning the same MATD3 stage). Each pair once, ordered
-    by curriculum stage and then by the groups' order, the first of a pair being the group
-    that comes first.
+    say, or two curricula whose first stage's penalty differs, stage by stage). Each pair once,
+    ordered by curriculum stage and then by the groups' order. The first of a pair is the
+    group that has the package default of ``field`` at every stage (MATD3 against MADDPG, the
+    full MATD3 against one without PER) where only one of the two has it, else the group that
+    comes first.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
-    lineage = {label: _with_lineage(_load_config(paths[0]), without_algo=True)
-               for label, paths in groups.items()}
+    configs = {label: _load_config(paths[0]) for label, paths in groups.items()}
+    lineage = {label: _with_lineage(cfg, without=field) for label, cfg in configs.items()}
     keys = {label: _group_key(cfg) for label, cfg in lineage.items()}
+    default = _defaults()[field]
+    plain = {label: all(json.dumps(v, default=str) == default for v in _lineage_values(cfg, field))
+             for label, cfg in configs.items()}
     labels = list(groups)
-    pairs = [(a, b) for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
+    pairs = [(b, a) if plain[b] and not plain[a] else (a, b)
+             for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
     return sorted(pairs, key=lambda pair: _stage_of(lineage[pair[0]]))  # stable: stage order
+
+
+def _lineage_values(cfg: dict[str, Any], field: tuple[str, str], depth: int = 0) -> list[Any]:
+    """The values of ``field`` in ``cfg`` and in each stage behind it, this run's first."""
+    source = _source_config(cfg, depth)
+    rest = [] if source is None else _lineage_values(source, field, depth + 1)
+    return [cfg[field[0]].get(field[1]), *rest]
+
+
+def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:
+    """:func:`pairs_by` the algorithm (``train.algo``): the pairs the report compares."""
+    return pairs_by(groups, ("train", "algo"))
 
 
 def _group_key(cfg: dict[str, Any]) -> str:

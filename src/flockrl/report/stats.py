@@ -54,6 +54,12 @@ def _markdown(corner: str, rows: Sequence[str], cols: Sequence[str], cells: list
     return "\n".join(lines)
 
 
+def _num(v: float) -> str:
+    """Three significant digits, and whole numbers from 1000 on, never an exponent below
+    1e7: 0.0871, 11, 469, 5288, -1320."""
+    return f"{v:.0f}" if 1000 <= abs(v) < 1e7 else f"{v:.3g}"
+
+
 def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
                transpose: bool = False) -> str:
     """A Markdown table over seeds: one column per group, one row per metric of ``keys`` (with
@@ -78,8 +84,9 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
         for n in names:
             mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
             low, high = metric_range(k)
-            row.append(f"{mean[0]:.3g}" if len(groups[n]) < 2 else
-                       f"{mean[0]:.3g} [{np.clip(lo[0], low, high):.3g}, {np.clip(hi[0], low, high):.3g}]")
+            row.append(_num(mean[0]) if len(groups[n]) < 2 else
+                       f"{_num(mean[0])} [{_num(np.clip(lo[0], low, high))}, "
+                       f"{_num(np.clip(hi[0], low, high))}]")
         cells.append(row)
     return _markdown("group" if transpose else "metric", list(keys), [head(n) for n in names],
                      cells, transpose)
@@ -90,6 +97,12 @@ def higher_is_better(key: str) -> bool:
     and the success and in-formation rates; not counts, distances or episodes with an event."""
     return key == "return" or key.startswith("reward_") or key in ("success_rate",
                                                                     "in_formation_rate")
+
+
+def improvement_explained(what: str = "the algorithm") -> str:
+    """How to read :func:`improvement_table` for groups that differ only in ``what`` (the
+    report and ``flockrl compare`` print it above the table)."""
+    return IMPROVEMENT_EXPLAINED.replace("the algorithm (", f"{what} (", 1)
 
 
 IMPROVEMENT_EXPLAINED = (
