@@ -240,6 +240,37 @@ def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path
     assert algorithm_pairs(group_runs([stages[1], other])) == []
 
 
+def test_compare_critic_bias_from_bias_csv(tmp_path: Path) -> None:
+    from flockrl.report.compare import compare_runs
+    from flockrl.report.runs import critic_bias, tail_mean
+
+    runs = [fake_run(tmp_path, a, s) for a in ("matd3", "maddpg") for s in (0, 1)]
+    # fake_run's bias: (0.7 k) for MATD3 and (5.2 k) for MADDPG at measurements k = 1..10; the
+    # last quarter is k = 9, 10
+    assert critic_bias(runs[0]) == pytest.approx(0.7 * 9.5)
+    assert critic_bias(runs[2]) == pytest.approx(5.2 * 9.5)
+    assert tail_mean([1.0, 2.0, 3.0]) == 3.0 and tail_mean([np.nan, 1.0, 2.0, 3.0, 5.0]) == 5.0
+    assert math.isnan(tail_mean([]))
+    text = compare_runs(runs, ["critic_bias"])
+    assert "| MATD3 (2 seeds) | 6.65 [6.65, 6.65] |" in text
+    # nearer zero is better, whichever side of it: flip MATD3's sign and it still wins
+    for r in runs[:2]:
+        bias = (r / "bias.csv").read_text().splitlines()
+        head = bias[0].split(",")
+        rows = [[(f"{-float(v)}" if h.startswith("bias_") else v) for h, v in zip(head, row.split(","))]
+                for row in bias[1:]]
+        (r / "bias.csv").write_text("\n".join([bias[0], *map(",".join, rows)]) + "\n")
+    text = compare_runs(runs, ["critic_bias"])
+    assert "| MATD3 (2 seeds) | -6.65 [-6.65, -6.65] |" in text
+    assert "| P(MATD3 better than MADDPG) | 1.00 [1.00, 1.00], p = 0.33 |" in text
+    with pytest.raises(ValueError, match="not to best.pt"):
+        compare_runs(runs, ["critic_bias"], best=True)
+    (runs[3] / "bias.csv").unlink()
+    with pytest.raises(ValueError, match="bias.csv holds no bias measurement"):
+        compare_runs(runs, ["critic_bias"])
+    compare_runs(runs, ["return"])  # other metrics do not need it
+
+
 def test_pairs_by_any_field(tmp_path: Path) -> None:
     from flockrl.report.groups import config_field, pairs_by
 

@@ -321,8 +321,10 @@ def build_parser() -> argparse.ArgumentParser:
                        "of improvement and p-value). Reads the evaluations the runs have; "
                        "evaluates nothing.")
     c.add_argument("paths", nargs="+")
-    c.add_argument("--metrics", help="comma-separated metrics of eval.json (default: success_rate,"
-                   "in_formation_rate,collisions_per_1000,obstacle_hits_per_1000,return)")
+    c.add_argument("--metrics", help="comma-separated metrics of eval.json, or critic_bias (Q - "
+                   "Monte Carlo return from bias.csv, its last quarter; nearer zero is better) "
+                   "(default: success_rate,in_formation_rate,collisions_per_1000,"
+                   "obstacle_hits_per_1000,return)")
     c.add_argument("--best", action="store_true",
                    help="the best validated policies (eval_best.json) instead of the final ones")
     c.add_argument("--by", default="algo", help=BY_HELP)

@@ -6,12 +6,18 @@ report`` takes minutes."""
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import config_field, group_runs, pairs_by
+from flockrl.report.runs import critic_bias
 from flockrl.report.stats import improvement_explained, improvement_table, seed_table, seeded_pairs
+
+BIAS_KEY = "critic_bias"
+"""The one metric not read from the evaluation: the critics' bias, Q - Monte Carlo return, from
+``bias.csv`` (:func:`~flockrl.report.runs.critic_bias`); nearer zero is better."""
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
@@ -30,7 +36,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
 
     Args:
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
-        keys: metrics of ``flockrl.evaluate.EVAL_KEYS``.
+        keys: metrics of ``flockrl.evaluate.EVAL_KEYS``, or :data:`BIAS_KEY` (from bias.csv).
         best: compare the best validated policies (``eval_best.json``), not the final ones.
         by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
             ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
@@ -43,9 +49,13 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     """
     from flockrl.evaluate import EVAL_KEYS
 
-    unknown = [k for k in keys if k not in EVAL_KEYS]
+    known = [*EVAL_KEYS, BIAS_KEY]
+    unknown = [k for k in keys if k not in known]
     if unknown or not keys:
-        raise ValueError(f"unknown metric(s) {unknown}; choose from {list(EVAL_KEYS)}")
+        raise ValueError(f"unknown metric(s) {unknown}; choose from {known}")
+    if best and BIAS_KEY in keys:
+        raise ValueError(f"{BIAS_KEY} is measured on the critics during training, so it belongs "
+                         "to the final policy, not to best.pt: compare it without --best")
     fields = [config_field(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
     groups = group_runs(runs)
@@ -61,10 +71,17 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
             try:
                 res = json.loads(path.read_text())
                 for k in keys:
-                    float(res[k]["mean"])
+                    if k != BIAS_KEY:
+                        float(res[k]["mean"])
             except (ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"{path} is not a flockrl evaluation with {list(keys)} "
                                  f"({type(exc).__name__}: {exc})") from None
+            if BIAS_KEY in keys:
+                bias = critic_bias(run)
+                if bias is None or math.isnan(bias):
+                    raise ValueError(f"{run / 'bias.csv'} holds no bias measurement, which "
+                                     f"{BIAS_KEY} needs (they are made every --bias-every episodes)")
+                res = {**res, BIAS_KEY: {"mean": bias}}
             evals.setdefault(label, []).append(res)
             episodes[run] = (res.get("episodes"), res.get("seed"))
 

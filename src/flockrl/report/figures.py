@@ -22,7 +22,7 @@ from flockrl.report.plotting import (
     _save,
     _stack,
 )
-from flockrl.report.runs import Run
+from flockrl.report.runs import Run, tail_mean
 from flockrl.report.stats import seed_band, training_window, windowed
 
 
@@ -193,7 +193,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
         # headline: mean bias over the last quarter of the measurements
         per_seed = np.stack(bias)  # (seeds, measurements)
         n_tail = max(1, per_seed.shape[1] // 4)
-        tails = np.nanmean(per_seed[:, -n_tail:], axis=1)  # each seed's headline
+        tails = np.array([tail_mean(b) for b in per_seed])  # each seed's headline
         line = (f"{lab}: mean bias (Q - MC return) over the last {n_tail} of {per_seed.shape[1]} "
                 f"measurements = {np.nanmean(tails):+.3g}")
         if len(tails) > 1:

@@ -105,12 +105,23 @@ def improvement_explained(what: str = "the algorithm") -> str:
     return IMPROVEMENT_EXPLAINED.replace("the algorithm (", f"{what} (", 1)
 
 
+NEARER_ZERO = frozenset({"critic_bias"})
+"""Metrics whose better value is the one nearer zero: a critic's bias, either way."""
+
+
+def _oriented(key: str, values: Sequence[float]) -> list[float]:
+    """``values`` turned so that higher is better on ``key``."""
+    if key in NEARER_ZERO:
+        return [-abs(v) for v in values]
+    return [v if higher_is_better(key) else -v for v in values]
+
+
 IMPROVEMENT_EXPLAINED = (
     "Seed against seed, for groups that differ only in the algorithm (at any curriculum stage "
     "behind them too): the probability that a run of the first does better than a run of the "
     "second on the metric (higher rewards, return, success and in-formation rates; fewer "
-    "events, a smaller distance), over every pair of their training seeds, ties counting one "
-    "half (rliable's probability of improvement, Agarwal et al. 2021) [95% bootstrap interval, "
+    "events, a smaller distance, a critic bias nearer zero), over every pair of their training "
+    "seeds, ties counting one half (rliable's probability of improvement, Agarwal et al. 2021) [95% bootstrap interval, "
     "each side's seeds resampled separately], and p: how often a split of the pooled seeds into "
     "two such groups, all splits equally likely, lies at least as far from 0.5 (the exact "
     "two-sided Mann-Whitney test). 0.5 is a tie. The bootstrap interval collapses to 0 or 1 "
@@ -140,17 +151,17 @@ def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[d
         keys: the metrics (each result's ``[k]["mean"]`` is the run's evaluation mean).
 
     Cells: P(a run of A does better than a run of B) over all pairs of their seeds, ties
-    counting one half, "better" meaning higher or lower as :func:`higher_is_better` says
+    counting one half, "better" meaning higher or lower as :func:`higher_is_better` says,
+    or nearer zero for :data:`NEARER_ZERO` metrics (a critic's bias)
     (:func:`flockrl.stats.probability_of_improvement`) [95% bootstrap interval, each side's
     seeds resampled separately], and the two-sided permutation p-value of that probability
     against 1/2 (:func:`flockrl.stats.improvement_p_value`).
     """
     cells = []
     for k in keys:
-        sign = 1.0 if higher_is_better(k) else -1.0
         row = []
         for a, b in pairs:
-            x, y = ([sign * e[k]["mean"] for e in groups[g]] for g in (a, b))
+            x, y = (_oriented(k, [e[k]["mean"] for e in groups[g]]) for g in (a, b))
             lo, hi = probability_of_improvement_ci(x, y, n_boot=n_boot, seed=seed)
             row.append(f"{probability_of_improvement(x, y):.2f} [{lo:.2f}, {hi:.2f}], "
                        f"p = {improvement_p_value(x, y):.2g}")
