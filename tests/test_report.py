@@ -370,6 +370,10 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     # of (0 + 1/2 + 1 + 1/2) / 4 on every metric
     assert "| metric | P(MATD3 better than MADDPG) |" in md
     assert "| return | 0.50 [" in md and "| collisions_per_1000 | 0.50 [" in md
+    # the critics' bias from bias.csv too (fake_run: 6.65 for MATD3, 49.4 for MADDPG), every
+    # MATD3 seed nearer zero
+    assert "| critic_bias | 6.65 [6.65, 6.65] | 49.4 [49.4, 49.4] |" in md
+    assert "| critic_bias | 1.00 [1.00, 1.00], p = 0.33 |" in md
 
 
 def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:

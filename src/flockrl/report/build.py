@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
 from collections.abc import Sequence
 from pathlib import Path
@@ -13,7 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flockrl.report.compare import improvement_lines
+from flockrl.report.compare import BIAS_KEY, improvement_lines
 from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
 from flockrl.report.groups import (
     IGNORED_FIELDS,
@@ -24,7 +25,7 @@ from flockrl.report.groups import (
     pairs_by,
 )
 from flockrl.report.plotting import BAND_EXPLAINED
-from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval
+from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval, critic_bias
 from flockrl.report.stages import _stages_figure
 from flockrl.report.stats import seed_table
 from flockrl.runlog import atomic_write_bytes
@@ -238,16 +239,25 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                    + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
         seeded: dict[str, list[dict[str, Any]]] = {}
+        biases = []
         for i, e in run_env.items():
             if e == k and loaded[i].eval is not None:
-                seeded.setdefault(loaded[i].label, []).append(loaded[i].eval)  # type: ignore[arg-type]
+                bias = critic_bias(loaded[i].path)
+                biases.append(bias)
+                seeded.setdefault(loaded[i].label, []).append(
+                    {**loaded[i].eval, BIAS_KEY: {"mean": bias}})  # type: ignore[dict-item]
+        # the critics' bias beside the evaluation where every run measured it
+        keys = [*EVAL_KEYS, BIAS_KEY] if all(b is not None and not math.isnan(b) for b in biases) \
+            else list(EVAL_KEYS)
         if any(len(v) > 1 for v in seeded.values()):
             md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
                     "Student-t interval of that mean over seeds, cut to the metric's range]. With "
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
-                    "for 3)."), "",
-                   seed_table(seeded, EVAL_KEYS), ""]
-        md += improvement_lines(field_pairs, seeded, EVAL_KEYS)
+                    "for 3)." + (f" `{BIAS_KEY}`: the critics' Q - Monte Carlo return over the last "
+                                 "quarter of the run's measurements (bias.csv)." if BIAS_KEY in keys
+                                 else "")), "",
+                   seed_table(seeded, keys), ""]
+        md += improvement_lines(field_pairs, seeded, keys)
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 
