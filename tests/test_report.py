@@ -292,6 +292,10 @@ def test_pairs_by_any_field(tmp_path: Path) -> None:
         chains += [s1, s2]
     g = group_runs(chains)
     labels = list(g)
+    # the two second stages' own configs are equal: their labels name the stage behind them
+    # where they differ, not a folder
+    assert labels == ["MATD3 (penalty_value=3)", "MATD3 (stage 2) [stage 1: penalty_value=3]",
+                      "MATD3 (penalty_value=1)", "MATD3 (stage 2) [stage 1: penalty_value=1]"]
     assert pairs_by(g, config_field("env.penalty_value")) == [(labels[0], labels[2]),
                                                              (labels[1], labels[3])]
     assert pairs_by(g, config_field("algo")) == []
@@ -527,10 +531,11 @@ def test_curriculum_stages_group_after_the_sweep_folder_moved(tmp_path: Path) ->
     shutil.rmtree(moved / "soft-s1")
     g = {k: [p.name for p in v] for k, v in group_runs(sorted(moved.iterdir())).items()}
     assert sorted(n for names in g.values() for n in names) == sorted(p.name for p in moved.iterdir())
-    # seed 1's stage 3 is now the second stage of a first one that is not in the report, so it
-    # is labelled "stage 2" as seed 2's stage 2 is; the later of the two (groups keep the order
-    # of their first run) also names its folder
-    assert g["MATD3 (stage 2)"] == ["more-s1"] and g["MATD3 (stage 2) [paper-s2]"] == ["paper-s2"]
+    # seed 1's stage 3 is now the second stage of a first one (its stage 2, whose source is
+    # gone), so it is "stage 2" as seed 2's stage 2 is; both labels name the stage behind them
+    # where they differ
+    assert g["MATD3 (stage 2) [stage 1: penalty_value=10]"] == ["more-s1"]
+    assert g["MATD3 (stage 2) [stage 1: penalty_value=1]"] == ["paper-s2"]
     assert g["MATD3 (stage 3)"] == ["more-s2"]
 
 

@@ -239,8 +239,9 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
     every group names the field. The stages of a curriculum (runs started with ``init_from``
     from another run's learner) group across seeds and are labelled "stage N". Groups keep the
     order of their first run; runs inside a group are sorted by seed. Where two groups would
-    get the same label (stages whose lineage cannot be followed to the same start), the later
-    one also names its first run's folder, "MATD3 (stage 2) [run-s1]".
+    get the same label because they differ only at a stage behind them, each names that stage's
+    fields, "MATD3 (stage 2) [stage 1: penalty_value=3]"; where even that does not tell them
+    apart, the later one names its first run's folder, "MATD3 (stage 2) [run-s1]".
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
@@ -289,6 +290,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         s = item[1]["train"].get("seed", 0)
         return (s if isinstance(s, (int, float)) else 0, str(item[0]))
 
+    labels.update(_lineage_labels(groups, labels))
     out: dict[str, list[Path]] = {}
     for k, m in groups.items():
         runs = [p for p, _ in sorted(m, key=seed_of)]
@@ -297,5 +299,41 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
             label = f"{label} [{runs[0].name}]"
         out[label] = runs
     return out
+
+
+def _lineage_labels(groups: dict[str, list[tuple[Path, dict[str, Any]]]],
+                    labels: dict[str, str]) -> dict[str, str]:
+    """New labels for groups whose labels are equal because they differ only behind them, at an
+    earlier curriculum stage (two curricula whose first stages differ in the penalty, say):
+    each gets the fields of the nearest earlier stage at which they differ, "MATD3 (stage 2)
+    [stage 1: penalty_value=3]". Groups whose stages do not differ that way keep their label."""
+    same: dict[str, list[str]] = {}
+    for k, label in labels.items():
+        same.setdefault(label, []).append(k)
+    new: dict[str, str] = {}
+    for label, keys in same.items():
+        if len(keys) < 2:
+            continue
+        chains = {k: _lineage_flats(_load_config(groups[k][0][0])) for k in keys}
+        stage = _stage_of(groups[keys[0]][0][1])
+        for depth in range(1, min(len(c) for c in chains.values())):
+            at = {k: chains[k][depth] for k in keys}
+            differing = sorted(f for f in set().union(*at.values())
+                               if len({json.dumps(a.get(f), default=str) for a in at.values()}) > 1)
+            if differing:
+                for k in keys:
+                    desc = ", ".join(f"{f[1]}={_short(at[k].get(f))}" for f in differing)
+                    new[k] = f"{label} [stage {stage - depth}: {desc}]"
+                break
+    return new if len(set(new.values())) == len(new) else {}
+
+
+def _lineage_flats(cfg: dict[str, Any], depth: int = 0) -> list[dict[tuple[str, str], Any]]:
+    """The flattened configs of a run and of each stage behind it, this run's first, without
+    the :data:`IGNORED_FIELDS` and ``init_from``."""
+    flat = {f: v for f, v in _flatten(cfg).items()
+            if f not in IGNORED_FIELDS and f != ("train", "init_from")}
+    source = _source_config(cfg, depth)
+    return [flat, *([] if source is None else _lineage_flats(source, depth + 1))]
 
 
