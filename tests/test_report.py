@@ -539,6 +539,17 @@ def test_curriculum_stages_group_after_the_sweep_folder_moved(tmp_path: Path) ->
     assert g["MATD3 (stage 3)"] == ["more-s2"]
 
 
+def test_equal_labels_fall_back_to_the_folder(tmp_path: Path) -> None:
+    """Two second stages whose first stages differ only where no label can say (one of them
+    started from a run that is gone): the later names its folder."""
+    s1 = fake_run(tmp_path / "a", "matd3", 1, logs=False)
+    a2 = fake_run(tmp_path / "a2", "matd3", 1, logs=False, init_from=str(s1))
+    orphan = fake_run(tmp_path / "b", "matd3", 1, logs=False, init_from=str(tmp_path / "gone"))
+    b2 = fake_run(tmp_path / "b2", "matd3", 1, logs=False, init_from=str(orphan))
+    g = group_runs([a2, b2])
+    assert list(g) == ["MATD3 (stage 2)", f"MATD3 (stage 2) [{b2.name}]"]
+
+
 def test_env_headings_name_what_differs() -> None:
     """A report's evaluation sections are titled by N, M and any other env field in which
     its runs' env configs differ (a curriculum's stages differ only in their penalties)."""

@@ -117,3 +117,11 @@ def test_p_value_matches_scipy_and_its_monte_carlo_estimate() -> None:
     assert estimate == pytest.approx(exact, abs=0.01)
     assert improvement_p_value(x, y, max_exact=100, seed=5) == improvement_p_value(
         x, y, max_exact=100, seed=5)
+
+
+def test_format_number_has_no_exponent_in_a_table_range() -> None:
+    from flockrl.stats import format_number
+
+    assert [format_number(v) for v in (0.0871, 11.0, 469.2, -999.4, 5288.4, -1320.0, 0.0)] == [
+        "0.0871", "11", "469", "-999", "5288", "-1320", "0"]
+    assert format_number(1.5e8) == "1.5e+08" and format_number(2.5e-5) == "2.5e-05"

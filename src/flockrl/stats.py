@@ -11,6 +11,12 @@ from collections.abc import Callable, Mapping, Sequence
 import numpy as np
 
 
+def format_number(v: float) -> str:
+    """Three significant digits, and whole numbers from 1000 on, never an exponent below 1e7:
+    0.0871, 11, 469, 5288, -1320. The tables of evaluations, sweeps and reports use it."""
+    return f"{v:.0f}" if 1000 <= abs(v) < 1e7 else f"{v:.3g}"
+
+
 def iqm(x: Sequence[float] | np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50% of the values (25% trimmed each side).
 

@@ -47,6 +47,7 @@ import yaml
 
 from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
+from flockrl.stats import format_number
 
 SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "stages", "train", "env",
              "evaluate"}
@@ -384,8 +385,9 @@ def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[s
     lines = ["| rank | config | seeds | " + " | ".join(SUMMARY_SHOWN) + " |",
              "|---|---|---|" + "---|" * len(SUMMARY_SHOWN)]
     for i, c in enumerate(ranked, 1):
-        cells = [f"{rows[c][k]['mean']:.3g} [{rows[c][k]['ci95'][0]:.3g}, {rows[c][k]['ci95'][1]:.3g}] "
-                 f"({rows[c][k]['iqm']:.3g})" for k in SUMMARY_SHOWN]
+        cells = [f"{format_number(rows[c][k]['mean'])} [{format_number(rows[c][k]['ci95'][0])}, "
+                 f"{format_number(rows[c][k]['ci95'][1])}] ({format_number(rows[c][k]['iqm'])})"
+                 for k in SUMMARY_SHOWN]
         lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
     return lines
 

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from flockrl.stats import (
+    format_number,
     improvement_p_value,
     probability_of_improvement,
     probability_of_improvement_ci,
@@ -54,12 +55,6 @@ def _markdown(corner: str, rows: Sequence[str], cols: Sequence[str], cells: list
     return "\n".join(lines)
 
 
-def _num(v: float) -> str:
-    """Three significant digits, and whole numbers from 1000 on, never an exponent below
-    1e7: 0.0871, 11, 469, 5288, -1320."""
-    return f"{v:.0f}" if 1000 <= abs(v) < 1e7 else f"{v:.3g}"
-
-
 def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
                transpose: bool = False) -> str:
     """A Markdown table over seeds: one column per group, one row per metric of ``keys`` (with
@@ -84,9 +79,9 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
         for n in names:
             mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
             low, high = metric_range(k)
-            row.append(_num(mean[0]) if len(groups[n]) < 2 else
-                       f"{_num(mean[0])} [{_num(np.clip(lo[0], low, high))}, "
-                       f"{_num(np.clip(hi[0], low, high))}]")
+            row.append(format_number(mean[0]) if len(groups[n]) < 2 else
+                       f"{format_number(mean[0])} [{format_number(np.clip(lo[0], low, high))}, "
+                       f"{format_number(np.clip(hi[0], low, high))}]")
         cells.append(row)
     return _markdown("group" if transpose else "metric", list(keys), [head(n) for n in names],
                      cells, transpose)
