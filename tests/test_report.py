@@ -242,13 +242,13 @@ def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path
 
 def test_compare_critic_bias_from_bias_csv(tmp_path: Path) -> None:
     from flockrl.report.compare import compare_runs
-    from flockrl.report.runs import critic_bias, tail_mean
+    from flockrl.report.runs import run_critic_bias, tail_mean
 
     runs = [fake_run(tmp_path, a, s) for a in ("matd3", "maddpg") for s in (0, 1)]
     # fake_run's bias: (0.7 k) for MATD3 and (5.2 k) for MADDPG at measurements k = 1..10; the
     # last quarter is k = 9, 10
-    assert critic_bias(runs[0]) == pytest.approx(0.7 * 9.5)
-    assert critic_bias(runs[2]) == pytest.approx(5.2 * 9.5)
+    assert run_critic_bias(runs[0]) == pytest.approx(0.7 * 9.5)
+    assert run_critic_bias(runs[2]) == pytest.approx(5.2 * 9.5)
     assert tail_mean([1.0, 2.0, 3.0]) == 3.0 and tail_mean([np.nan, 1.0, 2.0, 3.0, 5.0]) == 5.0
     assert math.isnan(tail_mean([]))
     text = compare_runs(runs, ["critic_bias"])

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flockrl.report.compare import BIAS_KEY, improvement_lines
+from flockrl.report.compare import improvement_lines
 from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
 from flockrl.report.groups import (
     IGNORED_FIELDS,
@@ -27,7 +27,7 @@ from flockrl.report.groups import (
 from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval, critic_bias
 from flockrl.report.stages import _stages_figure
-from flockrl.report.stats import seed_table
+from flockrl.report.stats import BIAS_KEY, seed_table
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -242,7 +242,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         biases = []
         for i, e in run_env.items():
             if e == k and loaded[i].eval is not None:
-                bias = critic_bias(loaded[i].path)
+                bias = critic_bias(loaded[i].bias)  # bias.csv, read once by _load_runs
                 biases.append(bias)
                 seeded.setdefault(loaded[i].label, []).append(
                     {**loaded[i].eval, BIAS_KEY: {"mean": bias}})  # type: ignore[dict-item]

@@ -12,12 +12,14 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import config_field, group_runs, pairs_by
-from flockrl.report.runs import critic_bias
-from flockrl.report.stats import improvement_explained, improvement_table, seed_table, seeded_pairs
-
-BIAS_KEY = "critic_bias"
-"""The one metric not read from the evaluation: the critics' bias, Q - Monte Carlo return, from
-``bias.csv`` (:func:`~flockrl.report.runs.critic_bias`); nearer zero is better."""
+from flockrl.report.runs import run_critic_bias
+from flockrl.report.stats import (
+    BIAS_KEY,
+    improvement_explained,
+    improvement_table,
+    seed_table,
+    seeded_pairs,
+)
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
@@ -77,7 +79,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                 raise ValueError(f"{path} is not a flockrl evaluation with {list(keys)} "
                                  f"({type(exc).__name__}: {exc})") from None
             if BIAS_KEY in keys:
-                bias = critic_bias(run)
+                bias = run_critic_bias(run)
                 if bias is None or math.isnan(bias):
                     raise ValueError(f"{run / 'bias.csv'} holds no bias measurement, which "
                                      f"{BIAS_KEY} needs (they are made every --bias-every episodes)")

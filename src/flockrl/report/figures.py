@@ -22,7 +22,7 @@ from flockrl.report.plotting import (
     _save,
     _stack,
 )
-from flockrl.report.runs import Run, tail_mean
+from flockrl.report.runs import Run, tail_length, tail_mean
 from flockrl.report.stats import seed_band, training_window, windowed
 
 
@@ -192,7 +192,7 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
                        linestyle="--")
         # headline: mean bias over the last quarter of the measurements
         per_seed = np.stack(bias)  # (seeds, measurements)
-        n_tail = max(1, per_seed.shape[1] // 4)
+        n_tail = tail_length(per_seed.shape[1])
         tails = np.array([tail_mean(b) for b in per_seed])  # each seed's headline
         line = (f"{lab}: mean bias (Q - MC return) over the last {n_tail} of {per_seed.shape[1]} "
                 f"measurements = {np.nanmean(tails):+.3g}")

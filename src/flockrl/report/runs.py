@@ -75,26 +75,36 @@ def _read_table(path: Path) -> dict[str, np.ndarray] | None:
     return {k: np.asarray(v, dtype=float) for k, v in cols.items()}
 
 
+def tail_length(n: int) -> int:
+    """How many of ``n`` measurements make a run's headline: the last quarter, at least one."""
+    return max(1, n // 4)
+
+
 def tail_mean(x: Sequence[float] | np.ndarray) -> float:
-    """The mean of the last quarter (at least the last one) of ``x``, NaNs ignored: a run's
-    headline critic bias from its measurements in training order."""
+    """The mean of the last :func:`tail_length` values of ``x``, NaNs ignored: a run's headline
+    critic bias from its measurements in training order."""
     a = np.asarray(x, dtype=float).ravel()
     if a.size == 0:
         return math.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # all NaN
-        return float(np.nanmean(a[-max(1, a.size // 4):]))
+        return float(np.nanmean(a[-tail_length(a.size):]))
 
 
-def critic_bias(run: Path) -> float | None:
-    """The run's critic bias, Q - Monte Carlo return (``bias.csv``'s ``bias_i`` columns averaged
-    over the agents), averaged over the last quarter of its measurements (:func:`tail_mean`, as
-    the report's overestimation summary does); None without a bias.csv with rows."""
-    table = _read_table(Path(run) / "bias.csv")
-    cols = sorted((k for k in table or () if k.startswith("bias_")), key=lambda k: int(k[5:]))
+def critic_bias(bias: dict[str, np.ndarray] | None) -> float | None:
+    """A run's critic bias, Q - Monte Carlo return (``bias.csv``'s ``bias_i`` columns, as
+    :func:`_read_table` reads them, averaged over the agents), averaged over the last quarter
+    of its measurements (:func:`tail_mean`, as the report's overestimation summary does); None
+    without a bias.csv with rows."""
+    cols = sorted((k for k in bias or () if k.startswith("bias_")), key=lambda k: int(k[5:]))
     if not cols:
         return None
-    return tail_mean(np.mean(np.stack([table[k] for k in cols]), axis=0))  # type: ignore[index]
+    return tail_mean(np.mean(np.stack([bias[k] for k in cols]), axis=0))  # type: ignore[index]
+
+
+def run_critic_bias(run: Path) -> float | None:
+    """:func:`critic_bias` of the run folder's ``bias.csv``."""
+    return critic_bias(_read_table(Path(run) / "bias.csv"))
 
 
 def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:

@@ -100,7 +100,11 @@ def improvement_explained(what: str = "the algorithm") -> str:
     return IMPROVEMENT_EXPLAINED.replace("the algorithm (", f"{what} (", 1)
 
 
-NEARER_ZERO = frozenset({"critic_bias"})
+BIAS_KEY = "critic_bias"
+"""The one metric not read from an evaluation: the critics' bias, Q - Monte Carlo return, from
+``bias.csv`` (:func:`~flockrl.report.runs.critic_bias`)."""
+
+NEARER_ZERO = frozenset({BIAS_KEY})
 """Metrics whose better value is the one nearer zero: a critic's bias, either way."""
 
 
