@@ -178,19 +178,12 @@ def pairs_by(groups: dict[str, list[Path]], field: tuple[str, str] = ("train", "
     lineage = {label: _with_lineage(cfg, without=field) for label, cfg in configs.items()}
     keys = {label: _group_key(cfg) for label, cfg in lineage.items()}
     default = _defaults()[field]
-    plain = {label: all(json.dumps(v, default=str) == default for v in _lineage_values(cfg, field))
-             for label, cfg in configs.items()}
+    plain = {label: all(json.dumps(flat.get(field), default=str) == default
+                        for flat in _lineage_flats(cfg)) for label, cfg in configs.items()}
     labels = list(groups)
     pairs = [(b, a) if plain[b] and not plain[a] else (a, b)
              for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
     return sorted(pairs, key=lambda pair: _stage_of(lineage[pair[0]]))  # stable: stage order
-
-
-def _lineage_values(cfg: dict[str, Any], field: tuple[str, str], depth: int = 0) -> list[Any]:
-    """The values of ``field`` in ``cfg`` and in each stage behind it, this run's first."""
-    source = _source_config(cfg, depth)
-    rest = [] if source is None else _lineage_values(source, field, depth + 1)
-    return [cfg[field[0]].get(field[1]), *rest]
 
 
 def algorithm_pairs(groups: dict[str, list[Path]]) -> list[tuple[str, str]]:

@@ -94,12 +94,6 @@ def higher_is_better(key: str) -> bool:
                                                                     "in_formation_rate")
 
 
-def improvement_explained(what: str = "the algorithm") -> str:
-    """How to read :func:`improvement_table` for groups that differ only in ``what`` (the
-    report and ``flockrl compare`` print it above the table)."""
-    return IMPROVEMENT_EXPLAINED.replace("the algorithm (", f"{what} (", 1)
-
-
 BIAS_KEY = "critic_bias"
 """The one metric not read from an evaluation: the critics' bias, Q - Monte Carlo return, from
 ``bias.csv`` (:func:`~flockrl.report.runs.critic_bias`)."""
@@ -115,18 +109,21 @@ def _oriented(key: str, values: Sequence[float]) -> list[float]:
     return [v if higher_is_better(key) else -v for v in values]
 
 
-IMPROVEMENT_EXPLAINED = (
-    "Seed against seed, for groups that differ only in the algorithm (at any curriculum stage "
-    "behind them too): the probability that a run of the first does better than a run of the "
-    "second on the metric (higher rewards, return, success and in-formation rates; fewer "
-    "events, a smaller distance, a critic bias nearer zero), over every pair of their training "
-    "seeds, ties counting one half (rliable's probability of improvement, Agarwal et al. 2021) [95% bootstrap interval, "
-    "each side's seeds resampled separately], and p: how often a split of the pooled seeds into "
-    "two such groups, all splits equally likely, lies at least as far from 0.5 (the exact "
-    "two-sided Mann-Whitney test). 0.5 is a tie. The bootstrap interval collapses to 0 or 1 "
-    "where every pair of seeds agrees; p says how often that happens by chance: 2 seeds a side "
-    "never give p below 0.33, 3 a side 0.1, 4 a side 0.029.")
-"""How to read :func:`improvement_table` (the report and ``flockrl compare`` print it above)."""
+def improvement_explained(what: str = "the algorithm") -> str:
+    """How to read :func:`improvement_table` for groups that differ only in ``what`` (the
+    report and ``flockrl compare`` print it above the table)."""
+    return (
+        f"Seed against seed, for groups that differ only in {what} (at any curriculum stage "
+        "behind them too): the probability that a run of the first does better than a run of "
+        "the second on the metric (higher rewards, return, success and in-formation rates; fewer "
+        "events, a smaller distance, a critic bias nearer zero), over every pair of their "
+        "training seeds, ties counting one half (rliable's probability of improvement, Agarwal "
+        "et al. 2021) [95% bootstrap interval, each side's seeds resampled separately], and p: "
+        "how often a split of the pooled seeds into two such groups, all splits equally likely, "
+        "lies at least as far from 0.5 (the exact two-sided Mann-Whitney test). 0.5 is a tie. "
+        "The bootstrap interval collapses to 0 or 1 where every pair of seeds agrees; p says how "
+        "often that happens by chance: 2 seeds a side never give p below 0.33, 3 a side 0.1, "
+        "4 a side 0.029.")
 
 
 def seeded_pairs(pairs: Sequence[tuple[str, str]], groups: dict[str, Sequence[Any]],
