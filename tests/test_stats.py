@@ -125,3 +125,6 @@ def test_format_number_has_no_exponent_in_a_table_range() -> None:
     assert [format_number(v) for v in (0.0871, 11.0, 469.2, -999.4, 5288.4, -1320.0, 0.0)] == [
         "0.0871", "11", "469", "-999", "5288", "-1320", "0"]
     assert format_number(1.5e8) == "1.5e+08" and format_number(2.5e-5) == "2.5e-05"
+    from flockrl.stats import format_interval
+
+    assert format_interval(5288.4, 0.0871, -1320.0) == "5288 [0.0871, -1320]"

@@ -22,7 +22,7 @@ from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
 from flockrl.run_config import TrainConfig, learner_overrides, load_run_config
 from flockrl.runlog import atomic_write_bytes, load_checkpoint, named_checkpoint, run_checkpoint
-from flockrl.stats import format_number
+from flockrl.stats import format_interval
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
              "obstacle_hits_per_1000", "lost_links_per_1000", "episodes_with_collision",
@@ -233,7 +233,6 @@ def format_table(results: dict[str, dict[str, Any]]) -> str:
         cells = []
         for n in names:
             v = results[n][k]
-            cells.append(f"{format_number(v['mean'])} [{format_number(v['ci95'][0])}, "
-                         f"{format_number(v['ci95'][1])}]")
+            cells.append(format_interval(v["mean"], *v["ci95"]))
         lines.append(f"| {k} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -17,6 +17,11 @@ def format_number(v: float) -> str:
     return f"{v:.0f}" if 1000 <= abs(v) < 1e7 else f"{v:.3g}"
 
 
+def format_interval(mean: float, lo: float, hi: float) -> str:
+    """"mean [lo, hi]" with :func:`format_number`: the cells of every table of estimates."""
+    return f"{format_number(mean)} [{format_number(lo)}, {format_number(hi)}]"
+
+
 def iqm(x: Sequence[float] | np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50% of the values (25% trimmed each side).
 

@@ -47,7 +47,7 @@ import yaml
 
 from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
-from flockrl.stats import format_number
+from flockrl.stats import format_interval, format_number
 
 SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "stages", "train", "env",
              "evaluate"}
@@ -385,9 +385,8 @@ def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[s
     lines = ["| rank | config | seeds | " + " | ".join(SUMMARY_SHOWN) + " |",
              "|---|---|---|" + "---|" * len(SUMMARY_SHOWN)]
     for i, c in enumerate(ranked, 1):
-        cells = [f"{format_number(rows[c][k]['mean'])} [{format_number(rows[c][k]['ci95'][0])}, "
-                 f"{format_number(rows[c][k]['ci95'][1])}] ({format_number(rows[c][k]['iqm'])})"
-                 for k in SUMMARY_SHOWN]
+        cells = [f"{format_interval(rows[c][k]['mean'], *rows[c][k]['ci95'])} "
+                 f"({format_number(rows[c][k]['iqm'])})" for k in SUMMARY_SHOWN]
         lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
     return lines
 

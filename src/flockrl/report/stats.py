@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from flockrl.stats import (
+    format_interval,
     format_number,
     improvement_p_value,
     probability_of_improvement,
@@ -80,8 +81,7 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
             mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
             low, high = metric_range(k)
             row.append(format_number(mean[0]) if len(groups[n]) < 2 else
-                       f"{format_number(mean[0])} [{format_number(np.clip(lo[0], low, high))}, "
-                       f"{format_number(np.clip(hi[0], low, high))}]")
+                       format_interval(mean[0], np.clip(lo[0], low, high), np.clip(hi[0], low, high)))
         cells.append(row)
     return _markdown("group" if transpose else "metric", list(keys), [head(n) for n in names],
                      cells, transpose)
