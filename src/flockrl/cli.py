@@ -112,13 +112,17 @@ BY_HELP = ("comma-separated config fields: groups that differ only in one of the
            "env.n_agents)")
 
 
+def _names(text: str) -> list[str]:
+    """The names of a comma-separated option value, blanks dropped: "a, b," -> ["a", "b"]."""
+    return [n.strip() for n in text.split(",") if n.strip()]
+
+
 def _compare(ns: argparse.Namespace) -> int:
     from flockrl.report.compare import DEFAULT_KEYS, compare_runs
     from flockrl.status import find_runs
 
-    keys = [k.strip() for k in ns.metrics.split(",") if k.strip()] if ns.metrics else DEFAULT_KEYS
-    by = [f.strip() for f in ns.by.split(",") if f.strip()]
-    print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=by), end="")
+    keys = _names(ns.metrics) if ns.metrics else DEFAULT_KEYS
+    print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=_names(ns.by)), end="")
     return 0
 
 
@@ -155,8 +159,8 @@ def _report(ns: argparse.Namespace) -> int:
             sweeps.append(r)
         else:
             runs.append(r)
-    by = [f.strip() for f in ns.by.split(",") if f.strip()]
-    path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif, by=by)
+    path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif,
+                       by=_names(ns.by))
     if sweeps:
         from flockrl.runlog import atomic_write_bytes
         from flockrl.sweep import summary
