@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 import warnings
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -126,7 +126,7 @@ def improvement_explained(what: str = "the algorithm") -> str:
         "4 a side 0.029.")
 
 
-def seeded_pairs(pairs: Sequence[tuple[str, str]], groups: dict[str, Sequence[Any]],
+def seeded_pairs(pairs: Sequence[tuple[str, str]], groups: Mapping[str, Sequence[Any]],
                  min_seeds: int = 2) -> list[tuple[str, str]]:
     """The pairs of ``pairs`` whose two groups both have ``min_seeds`` or more evaluated runs
     in ``groups`` (label -> results): with one seed a side, seed against seed says nothing."""
