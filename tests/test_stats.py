@@ -125,6 +125,8 @@ def test_format_number_has_no_exponent_in_a_table_range() -> None:
     assert [format_number(v) for v in (0.0871, 11.0, 469.2, -999.4, 5288.4, -1320.0, 0.0)] == [
         "0.0871", "11", "469", "-999", "5288", "-1320", "0"]
     assert format_number(1.5e8) == "1.5e+08" and format_number(2.5e-5) == "2.5e-05"
+    # just under 1000 rounds up to a whole 1000, never to 1e+03
+    assert [format_number(v) for v in (999.4, 999.5, 999.96, -999.7)] == ["999", "1000", "1000", "-1000"]
     from flockrl.stats import format_interval
 
     assert format_interval(5288.4, 0.0871, -1320.0) == "5288 [0.0871, -1320]"

@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from flockrl.stats import iqm, stratified_bootstrap_ci
-from flockrl.sweep import expand, load_spec, summary
+from flockrl.sweep import expand, load_spec, summary, summary_markdown
 
 
 def test_grid_expansion_routes_fields_and_names_trials() -> None:
@@ -120,6 +120,10 @@ def test_summary_aggregates_seeds(tmp_path: Path) -> None:
     final_table, best_table = text.split("best.pt")
     assert "| 1 | matd3-lr_actor=0.01 | 3 |" in final_table
     assert best_table.index("| 1 | matd3-lr_actor=0.01 | 3 | 1 [") < best_table.index("| 2 | matd3-lr_actor=0.001 | 3 | 6 [")
+    # summary.md renders again from summary.json alone (how committed summaries are redone)
+    assert summary_markdown(agg) == text == (tmp_path / "summary.md").read_text()
+    del agg["best"]
+    assert "best.pt" not in summary_markdown(agg)
 
 
 TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,

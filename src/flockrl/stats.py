@@ -13,8 +13,9 @@ import numpy as np
 
 def format_number(v: float) -> str:
     """Three significant digits, and whole numbers from 1000 on, never an exponent below 1e7:
-    0.0871, 11, 469, 5288, -1320. The tables of evaluations, sweeps and reports use it."""
-    return f"{v:.0f}" if 1000 <= abs(v) < 1e7 else f"{v:.3g}"
+    0.0871, 11, 469, 5288, -1320. The tables of evaluations, sweeps and reports use it. (From
+    999.5 on, which three significant digits would round to ``1e+03``.)"""
+    return f"{v:.0f}" if 999.5 <= abs(v) < 1e7 else f"{v:.3g}"
 
 
 def format_interval(mean: float, lo: float, hi: float) -> str:

@@ -391,6 +391,23 @@ def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[s
     return lines
 
 
+def summary_markdown(data: dict[str, Any]) -> str:
+    """summary.md from what :func:`summary` computes (the ``summary.json`` dict: ``ranked``,
+    ``configs`` and, where the trials validated, ``best``), so a committed summary.json can be
+    rendered again without its trials."""
+    rows, ranked = data["configs"], data["ranked"]
+    lines = ["## Sweep summary", "",
+             ("Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
+              "configs ranked by mean return. All metrics are in `summary.json`."), "",
+             *_summary_table(rows, ranked)]
+    if best_rows := data.get("best"):
+        order = [c for c in ranked if c in best_rows] + sorted(set(best_rows) - set(ranked))
+        lines += ["", ("The same for each trial's `best.pt`, the policy it kept on its validation "
+                       "episodes (`eval_best.json`, the same test episodes as above), in the order "
+                       "above:"), "", *_summary_table(best_rows, order)]
+    return "\n".join(lines) + "\n"
+
+
 def summary(out: Path | str, n_boot: int = 2000) -> str:
     """Per config: mean, 95% stratified-bootstrap CI and IQM over seeds of every evaluation
     metric of the trials' final policies (eval.json), configs ranked by mean return; and the
@@ -406,20 +423,11 @@ def summary(out: Path | str, n_boot: int = 2000) -> str:
             if ev.exists():
                 into.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
     rows = _over_seeds(final, n_boot)
-    ranked = sorted(rows, key=lambda c: -rows[c]["return"]["mean"])
-    lines = ["## Sweep summary", "",
-             ("Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
-              "configs ranked by mean return. All metrics are in `summary.json`."), "",
-             *_summary_table(rows, ranked)]
-    data: dict[str, Any] = {"ranked": ranked, "configs": rows}
+    data: dict[str, Any] = {"ranked": sorted(rows, key=lambda c: -rows[c]["return"]["mean"]),
+                            "configs": rows}
     if best:
-        best_rows = _over_seeds(best, n_boot)
-        order = [c for c in ranked if c in best_rows] + sorted(set(best_rows) - set(ranked))
-        lines += ["", ("The same for each trial's `best.pt`, the policy it kept on its validation "
-                       "episodes (`eval_best.json`, the same test episodes as above), in the order "
-                       "above:"), "", *_summary_table(best_rows, order)]
-        data["best"] = best_rows
-    text = "\n".join(lines) + "\n"
+        data["best"] = _over_seeds(best, n_boot)
+    text = summary_markdown(data)
     atomic_write_bytes(out / "summary.md", text.encode())
     atomic_write_bytes(out / "summary.json", json.dumps(data, indent=2).encode())
     return text
