@@ -122,3 +122,27 @@ def test_train_evaluate_and_report_use_the_runs_class(module: str, tmp_path: Pat
     report = make_report([run], tmp_path / "rep", episodes=4, gifs=False)
     text = report.read_text()
     assert "| return | 10 [10, 10] | 10 [10, 10] | 10 [10, 10] |" in text  # run, baseline, random
+
+
+def test_the_shipped_reward_example_costs_speed_and_nothing_else(monkeypatch: pytest.MonkeyPatch,
+                                                                 ) -> None:
+    """examples/smooth_flock.py, the class docs/environment.md shows: the paper's reward minus
+    0.1 |v|^2 per agent and step, in the separation term, with the world's dynamics."""
+    monkeypatch.syspath_prepend(str(Path(__file__).resolve().parents[1] / "examples"))
+    cls = flocking_class("smooth_flock:SmoothFlock")
+    assert cls is not None and cls.speed_cost == 0.1
+    cfg = FlockingConfig(n_agents=4, n_obstacles=3, max_steps=50)
+    mine, paper = cls(cfg, num_envs=5), FlockingEnv(cfg, num_envs=5)
+    mine.reset(seed=1), paper.reset(seed=1)
+    g = torch.Generator().manual_seed(2)
+    for _ in range(10):  # within one episode: state.velocities are the step's own
+        a = torch.rand(5, 4, 2, generator=g) * 2 - 1
+        o1, r1, *_, i1 = mine.step(a)
+        o2, r2, *_, i2 = paper.step(a)
+        assert torch.equal(o1, o2)
+        speed2 = (mine.state.velocities ** 2).sum(-1)  # (E, N)
+        assert speed2.min() > 0  # the cost is really exercised
+        assert torch.allclose(r1, r2 - 0.1 * speed2, atol=1e-5)
+        assert torch.equal(i1["reward_parts"][..., :3], i2["reward_parts"][..., :3])
+        assert torch.allclose(i1["reward_parts"][..., 3], i2["reward_parts"][..., 3] - 0.1 * speed2,
+                              atol=1e-5)
