@@ -146,3 +146,24 @@ def test_the_shipped_reward_example_costs_speed_and_nothing_else(monkeypatch: py
         assert torch.equal(i1["reward_parts"][..., :3], i2["reward_parts"][..., :3])
         assert torch.allclose(i1["reward_parts"][..., 3], i2["reward_parts"][..., 3] - 0.1 * speed2,
                               atol=1e-5)
+
+
+def test_the_docs_show_the_shipped_reward_example() -> None:
+    """docs/environment.md's SmoothFlock block is examples/smooth_flock.py's code (docstrings,
+    comments and layout aside), so the copy a reader takes is the one the test above checks."""
+    import ast
+
+    def code(source: str) -> list[str]:
+        tree = ast.parse(source)
+        for node in ast.walk(tree):  # drop docstrings
+            body = getattr(node, "body", None)
+            if (isinstance(body, list) and body and isinstance(body[0], ast.Expr)
+                    and isinstance(body[0].value, ast.Constant) and isinstance(body[0].value.value, str)):
+                node.body = body[1:]  # type: ignore[attr-defined]
+        return [ast.dump(n) for n in tree.body if not isinstance(n, ast.ImportFrom) or n.module != "__future__"]
+
+    root = Path(__file__).resolve().parents[1]
+    doc = (root / "docs" / "environment.md").read_text()
+    block = doc.split("```python\n# examples/smooth_flock.py", 1)[1].split("```", 1)[0]
+    block = block.split("\n", 1)[1]  # past the rest of the file-name line
+    assert code(block) == code((root / "examples" / "smooth_flock.py").read_text())
