@@ -380,6 +380,25 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     assert "| critic_bias | 1.00 [1.00, 1.00], p = 0.33 |" in md
 
 
+def test_report_command_reads_a_folder_of_runs(tmp_path: Path, capsys) -> None:
+    """`flockrl report DIR` with DIR holding run folders (as docs/results/*/runs do) reports
+    every run in it, as `flockrl compare` reads them; a folder without runs is named."""
+    from flockrl.cli import main
+
+    for a, s in (("matd3", 0), ("maddpg", 1)):
+        fake_run(tmp_path / "runs", a, s)
+    out = tmp_path / "rep"
+    assert main(["report", str(tmp_path / "runs"), "--out", str(out),
+                 "--episodes", str(EVAL_EPISODES), "--no-gif"]) == 0
+    header = next(line for line in (out / "report.md").read_text().splitlines()
+                  if line.startswith("| metric |"))
+    assert header == "| metric | MADDPG s1 | MATD3 s0 | baseline | random |"
+    (tmp_path / "empty").mkdir()
+    capsys.readouterr()
+    assert main(["report", str(tmp_path / "empty"), "--out", str(tmp_path / "rep2")]) != 0
+    assert "empty is not a run folder, a sweep folder or a folder of runs" in capsys.readouterr().err
+
+
 def test_report_names_the_machines_of_each_run(tmp_path: Path) -> None:
     """The Runs table says, from system.json, where each run was computed, a resume on another
     machine too, and the report warns when the runs' machines or kernels differ."""

@@ -148,6 +148,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
 
 def _report(ns: argparse.Namespace) -> int:
     from flockrl.report import make_report
+    from flockrl.status import find_runs
 
     runs: list[Path] = []
     sweeps = []
@@ -157,8 +158,10 @@ def _report(ns: argparse.Namespace) -> int:
 
             runs.extend(trial_dirs(r))
             sweeps.append(r)
+        elif (r / "config.yaml").is_file() or not r.is_dir():
+            runs.append(r)  # a run folder (make_report names a path that is none)
         else:
-            runs.append(r)
+            runs.extend(find_runs([r]))  # a folder of run folders, e.g. docs/results/*/runs
     path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif,
                        by=_names(ns.by))
     if sweeps:
@@ -311,7 +314,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("report", help="figures and report.md from run folders")
-    r.add_argument("runs", nargs="+")
+    r.add_argument("runs", nargs="+", help="run folders, sweep folders or folders of runs")
     r.add_argument("--out", default="report")
     r.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per run")
     r.add_argument("--no-gif", action="store_true")
