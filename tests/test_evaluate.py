@@ -63,7 +63,14 @@ def test_bootstrap_interval_covers_the_mean() -> None:
     x = torch.randn(400, generator=g) + 3.0
     lo, hi = bootstrap_ci(x)
     assert lo < x.mean().item() < hi
-    assert 0.1 < hi - lo < 0.4  # about 2 * 1.96 / sqrt(400)
+    # for a mean of 400 normal draws the percentile interval is the normal one,
+    # mean +- z * s / sqrt(n), to within the resampling noise of 2000 resamples (measured: 0.2%
+    # at both levels; a 99% interval, or resamples of n / 2, would be 30-40% wider)
+    s, m = x.double().std().item(), x.mean().item()
+    for level, z in ((0.95, 1.959964), (0.5, 0.674490)):
+        lo, hi = bootstrap_ci(x, level=level)
+        assert hi - lo == pytest.approx(2 * z * s / 400 ** 0.5, rel=0.05), level
+        assert (lo + hi) / 2 == pytest.approx(m, abs=0.1 * (hi - lo))
     # over many samples of the true distribution, the interval covers 3.0 about 95% of the time
     cover = 0
     for s in range(60):

@@ -469,11 +469,7 @@ def test_make_report_real_runs(tmp_path: Path) -> None:
             "algo": algo, "episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
             "learning_starts": 20, "train_every": 4, "progress": False, "tensorboard": False,
             "bias_every": 4, "bias_worlds": 2, "num_units": 16, "log_updates_every": 1}, TINY_ENV)
-        try:
-            train(cfg, env, tmp_path / algo)
-        except Exception as exc:  # noqa: BLE001 - flockrl.train is outside this module
-            pytest.skip(f"flockrl.train.train() fails on a tiny run ({type(exc).__name__}: {exc}); "
-                        "report end-to-end not testable until it works")
+        train(cfg, env, tmp_path / algo)
         runs.append(tmp_path / algo)
     out = tmp_path / "report"
     md = make_report(runs, out, episodes=8, gifs=True).read_text()

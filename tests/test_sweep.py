@@ -83,7 +83,17 @@ def test_iqm_and_stratified_bootstrap_against_hand_values() -> None:
     rng = np.random.default_rng(0)
     x = rng.normal(5.0, 1.0, 200)
     lo, hi = stratified_bootstrap_ci({"t": x}, np.mean)
-    assert lo < x.mean() < hi and hi - lo < 0.5
+    assert lo < x.mean() < hi
+    # the normal interval of a mean, +- 1.96 s / sqrt(n), to within the resampling noise
+    # (measured 0.5%)
+    assert hi - lo == pytest.approx(2 * 1.959964 * x.std(ddof=1) / 200 ** 0.5, rel=0.05)
+    # two strata of 100: resampled within each, the pooled mean varies by
+    # sqrt(100 var_a + 100 var_b) / 200 only (measured 1.7% off); resampling the pooled 200
+    # would add the spread between the strata (means 0 and 10) and double the width
+    a, b = rng.normal(0.0, 1.0, 100), rng.normal(10.0, 3.0, 100)
+    lo, hi = stratified_bootstrap_ci({"a": a, "b": b}, np.mean)
+    sd = np.sqrt(100 * a.var(ddof=1) + 100 * b.var(ddof=1)) / 200
+    assert hi - lo == pytest.approx(2 * 1.959964 * sd, rel=0.06)
 
 
 def test_summary_aggregates_seeds(tmp_path: Path) -> None:

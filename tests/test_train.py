@@ -125,6 +125,115 @@ def test_a_bad_kernel_variable_fails_before_the_run_folder_exists(tmp_path: Path
     assert not (tmp_path / "run").exists()
 
 
+def test_the_buffer_stores_each_step_as_the_env_returned_it(tmp_path: Path) -> None:
+    """Oracle: the env's own step results. Each step adds (obs before the step, the actions,
+    the rewards, the observation *before* any reset, terminated per agent) in world order; a
+    time limit is stored as not terminal (bootstrapped through), and the trainer moves on to
+    the post-reset observation."""
+    cfg, env = resolve_config(None, {**TINY, "learning_starts": 10**6},
+                              {**TINY_ENV, "max_steps": 5, "terminate_on_success": False})
+    t = Trainer(cfg, env, tmp_path)
+    seen = []
+    real = t.env.step
+
+    def spy(actions: torch.Tensor):
+        out = real(actions)
+        seen.append((t.obs.clone(), actions.clone(), *(x.clone() for x in out[:4]),
+                     out[4]["final_obs"].clone()))
+        return out
+
+    t.env.step = spy
+    for _ in range(7):
+        t.step()
+        assert torch.equal(t.obs, seen[-1][2])  # the next step starts from what the env returned
+    w, n = cfg.num_envs, env.n_agents
+    truncations = 0
+    for k, (obs, act, nxt, rew, term, trunc, final) in enumerate(seen):
+        rows = slice(k * w, (k + 1) * w)
+        assert torch.equal(t.buffer.obs[rows], obs)
+        assert torch.equal(t.buffer.actions[rows], act)
+        assert torch.equal(t.buffer.rewards[rows], rew)
+        assert torch.equal(t.buffer.next_obs[rows], final)
+        assert torch.equal(t.buffer.terminated[rows], term[:, None].float().expand(w, n))
+        if trunc.any():
+            truncations += 1
+            assert not t.buffer.terminated[rows][trunc].any(), "a time limit is not terminal"
+            assert not torch.equal(final[trunc], nxt[trunc]), "the pre-reset obs, not the new one"
+        else:
+            assert torch.equal(final, nxt)
+    assert truncations == 1 and t.buffer.size == 7 * w  # step 5 ends every episode
+
+
+def test_updates_follow_the_schedule_and_write_their_priorities_back(tmp_path: Path) -> None:
+    """One update per ``train_every`` transitions once the buffer holds ``learning_starts``
+    (the remainder carried over), each agent's sampled leaves set to (|TD| + eps)^alpha from
+    that update's TD errors, and beta annealed linearly from beta0 to 1 over the episodes."""
+    cfg, env = _cfg(episodes=40, learning_starts=30, train_every=6, batch_size=16)
+    t = Trainer(cfg, env, tmp_path)
+    calls = []
+    real = t.buffer.update_priorities
+
+    def spy(indices: torch.Tensor, td_abs: torch.Tensor) -> None:
+        calls.append((indices.clone(), td_abs.clone()))
+        real(indices, td_abs)
+
+    t.buffer.update_priorities = spy
+    paid = 0
+    for _ in range(20):
+        t.step()
+        paid += t.buffer.size >= 30  # 4 worlds: from the 8th step on
+        assert t.updates == len(calls) == (cfg.num_envs * paid) // 6
+    assert t.updates == 8  # 13 paid steps of 4 worlds: 52 // 6
+    for indices, td in calls[-1:]:
+        for i in range(env.n_agents):
+            last = dict(zip(indices[i].tolist(), td[i].double().tolist(), strict=True))  # last write wins
+            for j, v in last.items():
+                assert t.buffer.tree.leaves()[i, j].item() == pytest.approx(
+                    (abs(v) + cfg.per_eps) ** cfg.per_alpha, rel=1e-9)
+    beta0 = cfg.per_beta0
+    for episodes, beta in ((0, beta0), (20, (1 + beta0) / 2), (40, 1.0), (50, 1.0)):
+        t.episodes = episodes
+        assert t._beta() == pytest.approx(beta)
+
+
+def test_a_run_killed_between_checkpoints_logs_what_an_uninterrupted_one_does(tmp_path: Path) -> None:
+    """Oracle: the same run never interrupted. Killed four episodes past its last checkpoint
+    (those rows already on disk), then resumed, it writes byte-identical metrics.csv,
+    updates.csv and bias.csv: every logged value, not just the episode numbers. Half the
+    worlds start 4 steps into their episode, so each checkpoint holds episodes in progress
+    (their running sums and zone flags must survive the restart)."""
+    cfg, env = _cfg(checkpoint_buffer=True)
+
+    def trainer(name: str) -> Trainer:
+        t = Trainer(cfg, env, tmp_path / name)
+        t.env.state.step[::2] = 4
+        return t
+
+    trainer("a").run()
+
+    class Killed(Exception):
+        pass
+
+    b = trainer("b")
+    real = b.step
+
+    def step() -> None:
+        real()
+        if b.episodes >= 20:  # checkpoints at 8 and 16
+            for log in (b.metrics, b.update_log):
+                log.flush()
+            raise Killed
+
+    b.step = step
+    with pytest.raises(Killed):
+        b.run()
+    assert len(_rows(tmp_path / "b" / "metrics.csv")) >= 20
+    del b
+    train(cfg, env, tmp_path / "b", resume=True)
+    for name in ("metrics.csv", "updates.csv", "bias.csv"):
+        assert (tmp_path / "b" / name).read_bytes() == (tmp_path / "a" / name).read_bytes(), name
+
+
 def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:
     cfg, env = _cfg()
     t = Trainer(cfg, env, tmp_path)

@@ -168,6 +168,16 @@ def test_never_samples_unfilled_slots_and_is_reproducible():
     assert int(a.indices.max()) < 7 and int(a.indices.min()) >= 0
     for x, y in zip(a, b):
         assert torch.equal(x, y)
+    # sample() clamps a mass that rounds past the last filled leaf, so the bound above would
+    # hold even if unfilled slots carried mass; equal priorities on the 7 filled slots must
+    # give each a seventh of the draws, none piled onto the last one
+    fresh = ReplayBuffer(1000, N, OBS, ACT, alpha=1.0)
+    fresh.add(**make_batch(0, 7))
+    idx = fresh.sample(7000, 0.4, generator=torch.Generator().manual_seed(6)).indices
+    counts = torch.stack([torch.bincount(row, minlength=7) for row in idx]).numpy()
+    assert counts.shape == (N, 7)
+    for row in counts:
+        assert chisquare(row).pvalue > 1e-3, row
 
 
 @pytest.mark.parametrize("prioritized", [True, False])
