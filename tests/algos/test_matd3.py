@@ -253,6 +253,32 @@ def test_critic_grads_come_from_the_critic_loss_alone():
         torch.testing.assert_close(mine.grad, ref.grad)
 
 
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+def test_actor_grads_are_clipped_per_agent(algo):
+    """With a clip small enough to bind, each agent's actor gradient is its own loss's
+    gradient (pre-update actor, post-step critic) scaled to norm ``grad_clip``: clipped per
+    agent, as separate networks would be, computed here slice by slice."""
+    clip = 1e-3
+    torch.manual_seed(5)
+    learner = make_learner(algo, N, O, A, policy_delay=1, grad_clip=clip)
+    batch = make_batch(seed=5)
+    actor = copy.deepcopy(learner.actor)
+    assert learner.update(batch)["actor_updated"] is True
+    critic = copy.deepcopy(learner.critic)
+    for i in range(N):
+        hand_actor_loss(learner, actor, critic, batch, i).backward()
+    params = list(actor.parameters())
+    for i in range(N):
+        raw = [p.grad[i] for p in params]
+        norm = torch.sqrt(sum(g.pow(2).sum() for g in raw))
+        assert norm > 10 * clip  # the clip binds for every agent
+        scale = clip / (norm + 1e-6)
+        for mine, g in zip(learner.actor.parameters(), raw, strict=True):
+            torch.testing.assert_close(mine.grad[i], g * scale)
+        assert torch.sqrt(sum(p.grad[i].pow(2).sum() for p in learner.actor.parameters())) == \
+            pytest.approx(clip, rel=1e-3)
+
+
 @pytest.mark.parametrize("algo,delay", [("matd3", 2), ("maddpg", 1)])
 def test_policy_delay_schedule(algo, delay):
     torch.manual_seed(4)
