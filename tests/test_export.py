@@ -151,6 +151,9 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path
     meta = {p.key: p.value for p in onnx.load(run / "policy.onnx").metadata_props}
     assert json.loads(meta["flockrl.env_kwargs"])["n_agents"] == 2
     assert np.array(json.loads(meta["flockrl.action_low"])).shape == (2, 2)
+    # the values, not only the shape: each agent's Box in flockrl.envs:parallel_env is [-1, 1]^2
+    assert json.loads(meta["flockrl.action_low"]) == [[-1.0, -1.0], [-1.0, -1.0]]
+    assert json.loads(meta["flockrl.action_high"]) == [[1.0, 1.0], [1.0, 1.0]]
     assert "flockrl.env_config" not in meta
     from flockrl.algos import make_learner as make
     from flockrl.evaluate import restore_learner

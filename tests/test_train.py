@@ -202,7 +202,10 @@ def test_a_run_killed_between_checkpoints_logs_what_an_uninterrupted_one_does(tm
     updates.csv and bias.csv: every logged value, not just the episode numbers. Half the
     worlds start 4 steps into their episode, so each checkpoint holds episodes in progress
     (their running sums and zone flags must survive the restart)."""
-    cfg, env = _cfg(checkpoint_buffer=True)
+    # an update every step, each logged: the updates after a checkpoint and before the next
+    # episode ends carry the checkpoint's episode number
+    cfg, env = _cfg(checkpoint_buffer=True, tensorboard=True, learning_starts=40, train_every=4,
+                    log_updates_every=1)
 
     def trainer(name: str) -> Trainer:
         t = Trainer(cfg, env, tmp_path / name)
@@ -222,16 +225,35 @@ def test_a_run_killed_between_checkpoints_logs_what_an_uninterrupted_one_does(tm
         if b.episodes >= 20:  # checkpoints at 8 and 16
             for log in (b.metrics, b.update_log):
                 log.flush()
+            b.tb.flush()
             raise Killed
 
     b.step = step
     with pytest.raises(Killed):
         b.run()
     assert len(_rows(tmp_path / "b" / "metrics.csv")) >= 20
+    # the killed process logged updates after the checkpoint at its episode number
+    ck = load_checkpoint(tmp_path / "b" / "checkpoints" / "latest.pt")["counters"]
+    after = [r for r in _rows(tmp_path / "b" / "updates.csv") if int(r["update"]) > ck["updates"]]
+    assert any(int(r["episode"]) == ck["episodes"] for r in after)
     del b
     train(cfg, env, tmp_path / "b", resume=True)
     for name in ("metrics.csv", "updates.csv", "bias.csv"):
         assert (tmp_path / "b" / name).read_bytes() == (tmp_path / "a" / name).read_bytes(), name
+    # TensorBoard: the resume purges what the killed process logged after the checkpoint, so
+    # every tag reads back as the uninterrupted run's series, no step twice
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def scalars(run: str) -> dict[str, list[tuple[int, float]]]:
+        acc = EventAccumulator(str(tmp_path / run / "tb"), size_guidance={"scalars": 0})
+        acc.Reload()
+        return {tag: [(e.step, "nan" if math.isnan(e.value) else e.value) for e in acc.Scalars(tag)]
+                for tag in acc.Tags()["scalars"]}
+
+    a, b = scalars("a"), scalars("b")
+    assert sorted(a) == sorted(b) and any(t.startswith("train/") for t in a)
+    for tag in a:
+        assert b[tag] == a[tag], tag
 
 
 def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:

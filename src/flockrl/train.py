@@ -168,7 +168,10 @@ class Trainer:
         n = self.n_agents
         ucols = ["update", "env_steps", "episode"] + [
             f"{k}_{i}" for k in UPDATE_STATS for i in range(n)]
-        self.update_log = CsvLog(self.out / "updates.csv", ucols, "episode" if resume else None, lim)
+        # keyed by update: the updates after a checkpoint and before the next episode ends carry
+        # the checkpoint's episode number too, and would be logged twice by keying on it
+        self.update_log = CsvLog(self.out / "updates.csv", ucols, "update" if resume else None,
+                                 self.updates if resume else None)
         bcols = ["episode", "env_steps"] + [f"{k}_{i}" for k in ("q", "q_min", "mc_return", "bias")
                                             for i in range(n)]
         self.bias_log = CsvLog(self.out / "bias.csv", bcols, key, lim)
@@ -180,7 +183,10 @@ class Trainer:
         if self.cfg.tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.tb = SummaryWriter(str(self.out / "tb"), purge_step=self.episodes if resume else None)
+            # every tag steps on env steps (as CleanRL logs): on a resume, what a killed process
+            # logged after the checkpoint is purged whatever the tag
+            self.tb = SummaryWriter(str(self.out / "tb"),
+                                    purge_step=self.env_steps + 1 if resume else None)
 
     def _payload(self, with_buffer: bool = True) -> dict[str, Any]:
         payload: dict[str, Any] = {
@@ -289,7 +295,7 @@ class Trainer:
                                      *itertools.chain.from_iterable(row)]])
             if self.tb is not None:
                 for k, v in zip(UPDATE_STATS, row, strict=True):
-                    self.tb.add_scalar(f"train/{k}", sum(v) / len(v), self.updates)
+                    self.tb.add_scalar(f"train/{k}", sum(v) / len(v), self.env_steps)
 
     def _log_episodes(self, info: dict[str, Any], done: torch.Tensor) -> None:
         if self.is_flocking:
@@ -313,7 +319,7 @@ class Trainer:
             means = table[: len(out)].mean(0).cpu().tolist()
             for c, v in zip(cols, means, strict=True):
                 if not math.isnan(v):
-                    self.tb.add_scalar(f"charts/{c}", v, self.episodes)
+                    self.tb.add_scalar(f"charts/{c}", v, self.env_steps)
         self.last_reward = float(table[: len(out), 0].mean()) if out else math.nan
 
     def step(self) -> None:
@@ -406,7 +412,7 @@ class Trainer:
         self.val_log.write([[self.episodes, self.env_steps, *means.values(), int(improved)]])
         if self.tb is not None:
             for k, v in means.items():
-                self.tb.add_scalar(f"val/{k}", v, self.episodes)
+                self.tb.add_scalar(f"val/{k}", v, self.env_steps)
         if improved:
             self.best = {"episode": self.episodes, "score": score}  # best.pt records itself
             self.save("best")
@@ -457,7 +463,7 @@ class Trainer:
         self.bias_log.write([[self.episodes, self.env_steps, *itertools.chain.from_iterable(vals)]])
         if self.tb is not None:
             for k in ("q", "mc_return", "bias"):
-                self.tb.add_scalar(f"bias/{k}", sum(row[k]) / len(row[k]), self.episodes)
+                self.tb.add_scalar(f"bias/{k}", sum(row[k]) / len(row[k]), self.env_steps)
         return row
 
 

@@ -163,6 +163,77 @@ def test_episode_totals_match_step_sums() -> None:
     assert torch.equal(info["episode"]["lost_links"], ev[:, 2])
 
 
+EPISODE_EVENTS = ("collisions", "obstacle_hits", "lost_links")
+
+
+def test_partial_resets_keep_each_worlds_totals() -> None:
+    """Worlds that end at different steps (step counters staggered, so only some worlds reset
+    in a step): at every world that ends, ``info["episode"]`` equals an oracle kept outside the
+    env, per world and zeroed only where that world ended: the sums of ``info["reward_parts"]``
+    and of the per-step event counts, the step counter (from the world's counter at the start),
+    and, from the final observation's positions p_i and the goal before the step,
+    final_slot_distance = mean_i |goal + offset_i - p_i| and agents_in_slot = #{i: that
+    distance <= goal_radius}. Worlds that ended start afresh: step 0, at rest in the start
+    formation. Agents 0 and 1 fly at their nearest obstacle and worlds 0 and 3 start with the
+    goal at (or 0.12 from) the start formation, so hits and agents in slot occur (and agents
+    between goal_radius and twice it), not only zeros."""
+    cfg = FlockingConfig(max_steps=7)
+    e, n = 6, cfg.n_agents
+    env = FlockingEnv(cfg, num_envs=e)
+    env.reset(seed=1)
+    st = env.state.clone()
+    st.step[::3] = 4  # worlds 0 and 3 end 3 steps before the others, every episode
+    st.goal[0] = 0.0  # world 0 ends with agents in their slots,
+    st.goal[3] = torch.tensor([0.12, 0.0])  # world 3 with agents just outside goal_radius
+    obs = env.set_state(st)
+    parts = torch.zeros(e, n, 4)
+    events = torch.zeros(e, 3, dtype=torch.long)
+    length = st.step.clone()
+    g = torch.Generator().manual_seed(0)
+    seen = {"partial": 0, "ends": 0, **{k: 0 for k in (*EPISODE_EVENTS, "agents_in_slot")}}
+    k_obs = 6 + 2 * (n - 1)  # the nearest obstacle's vector in the observation
+    for t in range(30):
+        a = torch.rand(e, n, 2, generator=g) * 2 - 1
+        to = obs[:, :2, k_obs:k_obs + 2]
+        a[:, :2] = to / to.norm(dim=-1, keepdim=True)
+        goal, steps_before = env.state.goal.clone(), env.state.step.clone()
+        obs, _, term, trunc, info = env.step(a)
+        parts += info["reward_parts"]
+        events += torch.stack([info["events"][k] for k in EPISODE_EVENTS], 1)
+        length += 1
+        done = term | trunc
+        assert torch.equal(done, steps_before + 1 == cfg.max_steps) and not term.any()
+        if not done.any():
+            assert "episode" not in info
+            continue
+        seen["partial"] += int(done.sum()) < e
+        ep = info["episode"]
+        final = info["final_obs"]
+        for w in done.nonzero().flatten().tolist():
+            msg = f"step {t} world {w}"
+            torch.testing.assert_close(ep["reward_parts"][w], parts[w], rtol=0, atol=1e-4, msg=msg)
+            for i, k in enumerate(EPISODE_EVENTS):
+                assert int(ep[k][w]) == int(events[w, i]), (msg, k)
+                seen[k] += int(events[w, i])
+            assert int(ep["length"][w]) == int(length[w]), msg
+            dist = (goal[w] + env.offsets - final[w, :, 2:4]).norm(dim=-1)  # (N,)
+            got = float(ep["final_slot_distance"][w])
+            assert got == pytest.approx(float(dist.mean()), abs=1e-5), msg
+            assert int(ep["agents_in_slot"][w]) == int((dist <= cfg.goal_radius).sum()), msg
+            seen["agents_in_slot"] += int(ep["agents_in_slot"][w])
+            seen["ends"] += 1
+        parts[done], events[done], length[done] = 0, 0, 0
+        # the worlds that ended restart; the others go on where they were
+        assert torch.equal(env.state.step, torch.where(done, 0, steps_before + 1))
+        assert torch.equal(env.state.positions[done], env.offsets.expand(int(done.sum()), -1, -1))
+        assert (env.state.velocities[done] == 0).all()
+        assert torch.equal(obs[done][..., 2:4], env.state.positions[done])  # their first obs
+        assert (obs[done][..., 0:2] == 0).all()
+        assert torch.equal(obs[~done], final[~done])
+    assert seen["ends"] == 24 and seen["partial"] == 8
+    assert min(seen[k] for k in (*EPISODE_EVENTS, "agents_in_slot")) > 0, seen
+
+
 def test_seeding_is_deterministic() -> None:
     def run(seed: int) -> torch.Tensor:
         env = FlockingEnv(num_envs=8)
@@ -217,10 +288,28 @@ def test_obstacle_band_constraints(min_sep: float) -> None:
 
 
 def test_uniform_layout_spreads_obstacles() -> None:
-    env = FlockingEnv(FlockingConfig(obstacle_layout="uniform"), num_envs=256)
-    env.reset(seed=0)
-    o = env.state.obstacles
-    assert o[..., 0].min() < -2.0 and o[..., 0].max() > 2.0
+    """Over 512 worlds (seed 0), statistics that tell the layouts apart, measured against the
+    band geometry of the config: the fraction of obstacles inside the band (uniform ~0.16 =
+    roughly the band's share of the arena, band ~0.37) and the fraction of worlds whose first
+    obstacle lies farther than ``obstacle_near_segment`` from the start->goal segment (uniform
+    ~0.86, band 0: its first obstacle is on the flock's path). The band layout is measured
+    alongside, so the thresholds are shown to separate the two."""
+    stats = {}
+    for layout in ("uniform", "band"):
+        cfg = FlockingConfig(obstacle_layout=layout)
+        env = FlockingEnv(cfg, num_envs=512)
+        env.reset(seed=0)
+        t, lat = _band_coords(env)  # (E, M)
+        in_band = ((t >= cfg.obstacle_band_start) & (t <= cfg.obstacle_band_end)
+                   & (lat <= cfg.obstacle_band))
+        off_path = lat[:, 0] > cfg.obstacle_near_segment + 1e-4
+        stats[layout] = (in_band.float().mean().item(), off_path.float().mean().item())
+        if layout == "uniform":  # spread over the whole arena width
+            o = env.state.obstacles
+            assert o[..., 0].min() < -2.0 and o[..., 0].max() > 2.0
+    (u_band, u_off), (b_band, b_off) = stats["uniform"], stats["band"]
+    assert u_band < 0.25 and u_off > 0.5, stats
+    assert b_band > 0.25 and b_off < 0.5, stats
 
 
 @pytest.mark.parametrize("field,value", [

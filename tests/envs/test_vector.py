@@ -1,0 +1,186 @@
+"""PettingZooVecEnv against a recording fake ParallelEnv: the action map onto each agent's Box,
+termination against truncation, the pre-reset observation, and the episode totals of worlds
+that end at different steps. Every expectation is read from what the fake env itself received
+and returned (its log), not from the wrapper."""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from flockrl.envs.vector import PettingZooVecEnv
+
+AGENTS = ["a0", "a1"]
+LOW = {"a0": [0.0, -2.0], "a1": [-3.0, 10.0]}  # not [-1, 1], and different per agent
+HIGH = {"a0": [1.0, 4.0], "a1": [-1.0, 20.0]}
+
+
+class Recorder(ParallelEnv):
+    """Two agents, Box observations (3,) and Box actions ``LOW``..``HIGH``; logs every call.
+
+    The observation of agent i at step t of the episode reset with seed s is ``[s, t, i]``
+    (s = -1 without a seed); rewards are normal draws from ``default_rng(s)``. Agent ``a1``
+    terminates at step ``term_at`` (None: never), every agent is truncated at step
+    ``max_cycles`` (the time limit). ``log`` holds dicts: ``{"kind": "reset", "obs"}`` and
+    ``{"kind": "step", "t", "actions", "obs", "rewards", "term", "trunc"}``, copies of what
+    was received and returned.
+    """
+
+    def __init__(self, max_cycles: int = 100, term_at: int | None = None) -> None:
+        self.metadata = {"name": "recorder_v0"}
+        self.possible_agents = list(AGENTS)
+        self.agents: list[str] = []
+        self.max_cycles, self.term_at = max_cycles, term_at
+        self._obs_sp = {a: spaces.Box(-np.inf, np.inf, (3,), np.float32) for a in AGENTS}
+        self._act_sp = {a: spaces.Box(np.array(LOW[a], np.float32), np.array(HIGH[a], np.float32))
+                        for a in AGENTS}
+        self.log: list[dict[str, Any]] = []
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return self._obs_sp[agent]
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return self._act_sp[agent]
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        return {a: np.array([self.seed, self.t, i], np.float32)
+                for i, a in enumerate(self.possible_agents) if a in self.agents}
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        self.seed = -1 if seed is None else seed
+        self.rng = np.random.default_rng(seed)
+        self.t, self.agents = 0, list(self.possible_agents)
+        obs = self._observe()
+        self.log.append({"kind": "reset", "obs": {a: o.copy() for a, o in obs.items()}})
+        return obs, {a: {} for a in self.agents}
+
+    def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
+        self.t += 1
+        obs = self._observe()
+        rew = {a: float(self.rng.normal()) for a in self.agents}
+        term = {a: a == "a1" and self.t == self.term_at for a in self.agents}
+        trunc = {a: self.t >= self.max_cycles for a in self.agents}
+        self.log.append({"kind": "step", "t": self.t,
+                         "actions": {a: np.array(v, copy=True) for a, v in actions.items()},
+                         "obs": {a: o.copy() for a, o in obs.items()}, "rewards": dict(rew),
+                         "term": dict(term), "trunc": dict(trunc)})
+        infos = {a: {} for a in self.agents}
+        self.agents = [a for a in self.agents if not (term[a] or trunc[a])]
+        return obs, rew, term, trunc, infos
+
+
+def _stack(obs: dict[str, np.ndarray]) -> np.ndarray:
+    return np.stack([obs[a] for a in AGENTS])
+
+
+def test_the_fake_is_a_conforming_parallel_env() -> None:
+    """The fake passes PettingZoo's own API test, so what the wrapper meets is a real env's
+    behaviour (agents removed once done, obs in the spaces)."""
+    from pettingzoo.test import parallel_api_test
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the API test reports its findings as warnings
+        parallel_api_test(Recorder(max_cycles=6, term_at=4), num_cycles=20)
+        parallel_api_test(Recorder(max_cycles=5), num_cycles=20)
+
+
+def test_actions_arrive_scaled_affinely_onto_each_agents_box() -> None:
+    """Learner actions a in [-1, 1] reach the env as low + (a + 1) / 2 (high - low), per agent
+    and per dimension: -1 -> low, 0 -> the middle, 1 -> high (values exact in float32)."""
+    env = Recorder()
+    vec = PettingZooVecEnv(lambda: env, num_envs=1)
+    assert vec.n_agents == 2 and vec.obs_dim == 3 and vec.act_dim == 2
+    vec.reset(seed=0)
+    cases = [  # (a0's action, a1's action) -> what each agent receives
+        (([-1, -1], [-1, -1]), ([0.0, -2.0], [-3.0, 10.0])),  # low
+        (([0, 0], [0, 0]), ([0.5, 1.0], [-2.0, 15.0])),  # middle
+        (([1, 1], [1, 1]), ([1.0, 4.0], [-1.0, 20.0])),  # high
+        (([-1, 1], [0.5, -0.5]), ([0.0, 4.0], [-1.5, 12.5])),  # dimensions and agents apart
+    ]
+    for sent, want in cases:
+        vec.step(torch.tensor([sent], dtype=torch.float32))  # (1, 2, 2)
+        got = env.log[-1]["actions"]
+        assert set(got) == set(AGENTS)
+        for a, w in zip(AGENTS, want, strict=True):
+            assert got[a].shape == (2,) and got[a].dtype == np.float32
+            np.testing.assert_array_equal(got[a], np.array(w, np.float32), err_msg=f"{sent} {a}")
+    with pytest.raises(ValueError, match="shape"):
+        vec.step(torch.zeros(1, 2, 3))
+
+
+# world k: (max_cycles, term_at). World 0 hits its time limit at step 4; world 1's agent a1
+# terminates at step 3 (before its limit of 6); world 2 terminates at step 5, the step of its
+# own time limit (a termination, not a truncation). The worlds end at different steps.
+WORLDS = [(4, None), (6, 3), (5, 5)]
+
+
+def test_flags_final_obs_and_episode_totals_of_worlds_ending_apart() -> None:
+    """Per world, from the fake's log: ``terminated`` exactly at the step where one agent
+    terminates, ``truncated`` (and not terminated) exactly at a time-limit step without a
+    termination; ``info["final_obs"]`` is the observation the env returned from that step,
+    the returned obs the one its reset returned (only in worlds that ended); rewards are the
+    env's; ``info["episode"]`` reward / length, where a world ended, are its rewards summed
+    since its own last reset and its step count, so a world's totals survive the ends of the
+    others'."""
+    envs = [Recorder(m, t) for m, t in WORLDS]
+    vec = PettingZooVecEnv(iter(envs).__next__, num_envs=3)
+    assert all(a is b for a, b in zip(vec.envs, envs, strict=True))
+    first = vec.reset(seed=10)
+    assert first.shape == (3, 2, 3)
+    for k, env in enumerate(envs):
+        assert [e["kind"] for e in env.log] == ["reset"]
+        np.testing.assert_array_equal(first[k].numpy(), _stack(env.log[0]["obs"]))
+    ret = np.zeros((3, 2))  # the oracle's per-world sums since the world's last reset
+    length = np.zeros(3, dtype=int)
+    g = torch.Generator().manual_seed(0)
+    ends = {k: [] for k in range(3)}  # (global step, kind) of each world's episode ends
+    partial = 0
+    for step in range(1, 26):
+        seen = [len(env.log) for env in envs]
+        obs, rew, term, trunc, info = vec.step(torch.rand(3, 2, 2, generator=g) * 2 - 1)
+        assert obs.shape == info["final_obs"].shape == (3, 2, 3) and rew.shape == (3, 2)
+        assert term.shape == trunc.shape == (3,) and term.dtype == trunc.dtype == torch.bool
+        done = []
+        for k, env in enumerate(envs):
+            new = env.log[seen[k]:]
+            st = new[0]
+            assert st["kind"] == "step"
+            max_cycles, term_at = WORLDS[k]
+            want_term = st["t"] == term_at
+            want_trunc = st["t"] == max_cycles and not want_term
+            assert bool(term[k]) is want_term and bool(trunc[k]) is want_trunc, (step, k)
+            ended = want_term or want_trunc
+            done.append(ended)
+            # reset once, right after the ending step, and only then
+            assert [e["kind"] for e in new] == (["step", "reset"] if ended else ["step"]), (step, k)
+            np.testing.assert_array_equal(info["final_obs"][k].numpy(), _stack(st["obs"]))
+            np.testing.assert_array_equal(obs[k].numpy(), _stack(new[-1]["obs"]))
+            if ended:  # the new episode's first observation, t = 0
+                assert (obs[k, :, 1] == 0).all() and (info["final_obs"][k, :, 1] == st["t"]).all()
+                ends[k].append((step, "term" if want_term else "trunc"))
+            r = np.array([st["rewards"][a] for a in AGENTS])
+            np.testing.assert_allclose(rew[k].numpy(), r, rtol=1e-6)
+            ret[k] += r
+            length[k] += 1
+        if any(done):
+            partial += not all(done)
+            ep = info["episode"]
+            assert ep["reward"].shape == (3, 2) and ep["length"].shape == (3,)
+            for k in np.flatnonzero(done):
+                np.testing.assert_allclose(ep["reward"][k].numpy(), ret[k], rtol=1e-5, atol=1e-5,
+                                           err_msg=f"step {step} world {k}")
+                assert int(ep["length"][k]) == length[k], (step, k)
+                ret[k], length[k] = 0.0, 0
+        else:
+            assert "episode" not in info
+    # the schedule the assertions above ran through: several ends per world, mostly apart
+    assert ends[0] == [(s, "trunc") for s in range(4, 26, 4)]
+    assert ends[1] == [(s, "term") for s in range(3, 26, 3)]
+    assert ends[2] == [(s, "term") for s in range(5, 26, 5)]
+    assert partial == 15  # no step ends all three
