@@ -94,7 +94,7 @@ class PotentialFieldController:
 
         if m:
             ob = obs[..., 6 + 2 * (n - 1):].unflatten(-1, (m, 2))  # (.., N, M, 2) to the obstacles
-            heading = shared  # one heading for all, so every agent slides the same way round
+            heading = shared  # one heading for all: each agent slides forward, on its own side
             own = self._repulsion(ob, heading)  # (.., N, 2)
             # every other agent's obstacle vectors follow from the own ones and its relative
             # position, so each agent can steer the whole diamond around what the flock faces
