@@ -9,7 +9,7 @@
 #   flockrl sweep sweeps/agents9-curriculum-start2.yaml --out sweeps/agents9-curriculum-start2 --max-concurrent 2
 name: agents9-curriculum-start2
 algos: [matd3]
-seeds: [1, 2]
+seeds: [1, 2, 3, 4]
 stages:
   - {name: mid2, n_obstacles: 3, penalty_value: 2.0}
   - {name: paper3, n_obstacles: 3}
