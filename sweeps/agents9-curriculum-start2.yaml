@@ -3,8 +3,9 @@
 # and the -3 start of sweeps/agents9-curriculum-start3.yaml (half the hits, and no flock at the
 # goal): 20,000 episodes with 3 obstacles at -2, then 20,000 with 3 at the paper's -10, then
 # three times 20,000 with the paper's 10 at -10 (3 nearest obstacles observed; 100,000 in all,
-# the five stages of the -1 curriculum). MATD3 at the paper's hyper-parameters, seeds 1-2
-# (docs/results.md, "A first stage at -2"). 21-28 minutes per trial, two at a time, on the
+# the five stages of the -1 curriculum). MATD3 at the paper's hyper-parameters, seeds 1-4
+# (3-4 added a session later: rerun into the same --out, only the new trials run; see
+# docs/results.md, "A first stage at -2"). 21-28 minutes per trial, two at a time, on the
 # 2-core Zen 2 EPYC.
 #   flockrl sweep sweeps/agents9-curriculum-start2.yaml --out sweeps/agents9-curriculum-start2 --max-concurrent 2
 name: agents9-curriculum-start2
