@@ -196,3 +196,59 @@ def test_a_policy_observing_k_obstacles_runs_with_any_m_at_least_k(tmp_path: Pat
     with pytest.raises(ValueError, match="observed_obstacles=K runs with any M"):
         with_counts(FlockingConfig(n_obstacles=4), None, 2, learned=True)
     assert with_counts(FlockingConfig(n_obstacles=4), None, 2, learned=False).obs_dim == 6 + 8 + 4
+
+
+# four hand-made episodes: per-episode counts, some above one (two collisions in an episode
+# count twice per 1000 episodes, and once among the episodes with a collision)
+HAND_EPISODES = {
+    "success": [1.0, 0.0, 0.0, 0.0], "in_formation": [1.0, 1.0, 0.0, 1.0],
+    "final_slot_distance": [0.1, 0.3, 2.0, 0.4], "collisions": [0.0, 2.0, 1.0, 0.0],
+    "obstacle_hits": [3.0, 0.0, 0.0, 0.0], "lost_links": [0.0, 0.0, 4.0, 1.0],
+    "agents_in_slot": [3.0, 3.0, 1.0, 3.0], "reward_goal": [-1.0, -2.0, -3.0, -4.0],
+    "reward_comm": [-0.5, 0.0, 0.0, -0.5], "reward_obstacle": [0.0, 0.0, -10.0, -30.0],
+    "reward_separation": [0.0, -20.0, -10.0, 0.0], "return": [-1.5, -22.0, -23.0, -34.5]}
+HAND_MEANS = {"success_rate": 0.25, "in_formation_rate": 0.75, "final_slot_distance": 0.7,
+              "collisions_per_1000": 750.0, "obstacle_hits_per_1000": 750.0,
+              "lost_links_per_1000": 1250.0, "episodes_with_collision": 0.5,
+              "episodes_with_obstacle_hit": 0.25, "return": -20.25, "reward_goal": -2.5,
+              "reward_comm": -0.25, "reward_obstacle": -10.0, "reward_separation": -7.5}
+# the per-episode series each interval is taken over
+HAND_SERIES = {"success_rate": [1, 0, 0, 0], "in_formation_rate": [1, 1, 0, 1],
+               "final_slot_distance": [0.1, 0.3, 2.0, 0.4], "collisions_per_1000": [0, 2000, 1000, 0],
+               "obstacle_hits_per_1000": [3000, 0, 0, 0], "lost_links_per_1000": [0, 0, 4000, 1000],
+               "episodes_with_collision": [0, 1, 1, 0], "episodes_with_obstacle_hit": [1, 0, 0, 0],
+               "return": [-1.5, -22.0, -23.0, -34.5], "reward_goal": [-1, -2, -3, -4],
+               "reward_comm": [-0.5, 0, 0, -0.5], "reward_obstacle": [0, 0, -10, -30],
+               "reward_separation": [0, -20, -10, 0]}
+
+
+def test_every_eval_metric_from_hand_made_episodes(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each eval.json metric is the mean of its own per-episode series (rates, counts per 1000
+    episodes, the share of episodes with an event, the rewards), with its bootstrap interval
+    over that series, through ``evaluate`` as through ``summarize``: the episodes' metrics
+    are stubbed with hand-made ones, so the means are known exactly."""
+    import json
+
+    import flockrl.evaluate as ev
+
+    assert set(HAND_MEANS) == set(EVAL_KEYS)
+    ep = {k: torch.tensor(v, dtype=torch.float32) for k, v in HAND_EPISODES.items()}
+    seen: dict = {}
+
+    def fake_run_episodes(env, policy, n_episodes, seed=None):  # type: ignore[no-untyped-def]
+        seen.update(num_envs=env.num_envs, n_episodes=n_episodes, seed=seed)
+        return {k: v.clone() for k, v in ep.items()}
+
+    monkeypatch.setattr(ev, "run_episodes", fake_run_episodes)
+    res = evaluate(None, policy="random", episodes=4, seed=77, out=tmp_path / "e.json",
+                   env_cfg=FlockingConfig(n_agents=3, n_obstacles=1, max_steps=5))
+    assert seen == {"num_envs": 4, "n_episodes": 4, "seed": 77}
+    assert (res["episodes"], res["seed"], res["policy"]) == (4, 77, "random")
+    assert json.loads((tmp_path / "e.json").read_text()) == res
+    for k, want in HAND_MEANS.items():
+        assert res[k]["mean"] == pytest.approx(want, rel=1e-6), k
+        series = torch.tensor(HAND_SERIES[k], dtype=torch.float64)
+        assert res[k]["ci95"] == pytest.approx(list(bootstrap_ci(series, seed=77)), rel=1e-6), k
+        lo, hi = res[k]["ci95"]
+        assert min(HAND_SERIES[k]) <= lo <= want <= hi <= max(HAND_SERIES[k]), k
+    assert summarize(ep, seed=77) == {k: res[k] for k in EVAL_KEYS}

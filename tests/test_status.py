@@ -111,3 +111,72 @@ def test_a_sweeps_trials_not_started_yet_are_pending(tmp_path: Path,
     table = capsys.readouterr().out.splitlines()
     assert len(table) == 1 + 1 + 7 and "10/50" in table[1]
     assert table[2].split()[1:5] == ["matd3", "1", "0/50", "pending"]
+
+
+def test_speed_base_time_left_and_state_boundaries_by_hand(tmp_path: Path) -> None:
+    """The arithmetic of the speed and time left against hand computations, where the
+    checkpoint to measure from is not the obvious one."""
+    run = _run(tmp_path, "e", logged=3000, configured=9000)
+    t = (run / "metrics.csv").stat().st_mtime
+    # no checkpoint a minute older than the last row: the oldest one is the base, 600 episodes
+    # in 50 s = 720 a minute (the newest would give 300 in 20 s = 900), 6000 left: 8.33 min
+    _checkpoint(run, "ep0002400.pt", 2400, t - 50)
+    _checkpoint(run, "latest.pt", 2700, t - 20)
+    s = run_status(run, now=t + 1)
+    assert s["episodes_per_min"] == pytest.approx(720.0)
+    assert s["minutes_left"] == pytest.approx(6000 / 720)
+    # several a minute older: the newest of them (2000 at t - 100: 1000 in 100 s = 600 a minute)
+    _checkpoint(run, "ep0001000.pt", 1000, t - 400)
+    _checkpoint(run, "ep0002000.pt", 2000, t - 100)
+    assert run_status(run, now=t + 1)["episodes_per_min"] == pytest.approx(600.0)
+    # the state: training up to ACTIVE_S (120 s) after the last write, stopped after, with no
+    # speed and no time left
+    assert run_status(run, now=t + 120.0)["state"] == "training"
+    late = run_status(run, now=t + 120.5)
+    assert late["state"] == "stopped" and late["episodes_per_min"] is None
+    assert late["minutes_left"] is None and late["episodes"] == 3000
+    # a run past its configured episodes (config edited, say): no time left, not a negative one
+    over = _run(tmp_path, "f", logged=3000, configured=2500)
+    t = (over / "metrics.csv").stat().st_mtime
+    _checkpoint(over, "latest.pt", 2000, t - 100)
+    s = run_status(over, now=t)
+    assert s["episodes_per_min"] == pytest.approx(600.0) and s["minutes_left"] == 0.0
+    # no speed from a base under a second before the last row, or one with no fewer episodes
+    for name, (episodes, age) in {"g": (2900, 0.5), "h": (3000, 100.0)}.items():
+        r = _run(tmp_path, name, logged=3000)
+        t = (r / "metrics.csv").stat().st_mtime
+        _checkpoint(r, "latest.pt", episodes, t - age)
+        s = run_status(r, now=t)
+        assert s["state"] == "training" and s["episodes_per_min"] is None, name
+        assert s["minutes_left"] is None, name
+
+
+def test_recent_return_and_the_validation_kept_as_best_by_hand(tmp_path: Path) -> None:
+    from flockrl.train import VAL_COLUMNS
+
+    # a metrics.csv under 16 kB is read whole: returns -1 ... -50, mean -25.5, header left out
+    run = _run(tmp_path, "v", logged=50)
+    assert (run / "metrics.csv").stat().st_size < 16384
+    s = run_status(run)
+    assert s["recent_episodes"] == 50 and s["recent_return"] == pytest.approx(-25.5)
+    assert s["best_value"] is None and s["best_episode"] is None
+
+    # best.pt is the last validation marked best, on the run's best_metric
+    def val(rows: list[dict[str, float]]) -> None:
+        lines = [",".join(VAL_COLUMNS)]
+        for r in rows:
+            cells = {c: "0" for c in VAL_COLUMNS} | {c: str(v) for c, v in r.items()}
+            lines.append(",".join(cells[c] for c in VAL_COLUMNS))
+        (run / "val.csv").write_text("\n".join(lines) + "\n")
+
+    val([{"episode": 10, "success": 0.5, "in_formation": 0.9, "reward_total": -300, "best": 1},
+         {"episode": 20, "success": 0.8, "in_formation": 0.7, "reward_total": -200, "best": 1},
+         {"episode": 30, "success": 0.6, "in_formation": 0.95, "reward_total": -150, "best": 0}])
+    s = run_status(run)
+    assert (s["best_metric"], s["best_value"], s["best_episode"], s["best_return"]) == (
+        "success", 0.8, 20, -200.0)
+    cfg = yaml.safe_load((run / "config.yaml").read_text())
+    cfg["train"]["best_metric"] = "in_formation"
+    (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    s = run_status(run)
+    assert (s["best_metric"], s["best_value"], s["best_episode"]) == ("in_formation", 0.7, 20)

@@ -2,12 +2,13 @@
 
 import json
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import yaml
 
-from flockrl.stats import iqm, stratified_bootstrap_ci
+from flockrl.stats import format_number, iqm, stratified_bootstrap_ci
 from flockrl.sweep import expand, load_spec, summary, summary_markdown
 
 
@@ -350,3 +351,208 @@ def test_staged_sweep_starts_each_stage_from_the_previous_one(tmp_path: Path, ra
     assert "matd3-soft" in text and "matd3-paper" in text
     assert list(group_runs(dirs)) == ["MATD3 (penalty_value=1, stage 1)",
                                       "MATD3 (penalty_value=10, stage 2)"]
+
+
+def test_expansion_order_names_precedence_and_chaining_against_nested_loops() -> None:
+    """Oracle: the documented expansion written out as plain nested loops, algorithms ×
+    variants × grid points × seeds × stages, each layer's settings over the one before
+    (preset < train < algorithm < variant < grid point < stage < the trial's seed)."""
+    spec = {"preset": "quick", "algos": ["matd3", "maddpg"], "seeds": [3, 1],
+            "variants": [{}, {"per": False, "obstacles": 4}],
+            "grid": {"lr_actor": [0.01, 0.001], "agents": [5, 7]},
+            "train": {"episodes": 200, "seed": 99, "batch_size": 64},
+            "env": {"obstacles": 2, "max_steps": 50},
+            "stages": [{"name": "soft", "penalty_value": 1.0, "episodes": 100, "obstacles": 0},
+                       {"name": "paper", "batch_size": 32, "lr_actor": 0.5}]}
+    preset = {"episodes": 5000, "checkpoint_every": 1000, "bias_worlds": 16}  # PRESETS["quick"]
+    variants = [("", {}, {}), ("-per=False-n_obstacles=4", {"per": False}, {"n_obstacles": 4})]
+    stages = [("soft", {"episodes": 100}, {"penalty_value": 1.0, "n_obstacles": 0}),
+              ("paper", {"batch_size": 32, "lr_actor": 0.5}, {})]
+    want = []
+    for algo in ("matd3", "maddpg"):
+        for v_name, v_train, v_env in variants:
+            for lr in (0.01, 0.001):
+                for agents in (5, 7):
+                    config = f"{algo}{v_name}-lr_actor={lr}-n_agents={agents}"
+                    for seed in (3, 1):
+                        for k, (stage, s_train, s_env) in enumerate(stages):
+                            train = {**preset, **spec["train"], "algo": algo, **v_train,
+                                     "lr_actor": lr, **s_train, "seed": seed}  # not 99
+                            env = {"n_obstacles": 2, "max_steps": 50, **v_env, "n_agents": agents,
+                                   **s_env}
+                            after = None if k == 0 else f"{config}-soft-s{seed}"
+                            want.append((f"{config}-{stage}-s{seed}", f"{config}-{stage}", k,
+                                         after, train, env))
+    got = [(t.name, t.config_name, t.stage, t.after, t.train, t.env) for t in expand(spec)]
+    assert len(got) == 2 * 2 * 4 * 2 * 2
+    assert [g[0] for g in got] == [w[0] for w in want]  # the order first, for a readable diff
+    assert got == want
+
+
+class _FakeTune:
+    """Just enough of ``ray.tune`` for :func:`run_sweep`: ``Tuner.fit`` runs the trainable on
+    each grid value in turn, in-process, and records what each Tune experiment was given."""
+
+    def __init__(self) -> None:
+        self.experiments: list[dict] = []
+        tune = self
+
+        class Tuner:
+            def __init__(self, trainable, param_space, tune_config, run_config) -> None:
+                self.trainable, self.space, self.run_config = trainable, param_space, run_config
+
+            def fit(self) -> list:
+                trials = self.space["trial"]["grid_search"]
+                tune.experiments.append({"name": self.run_config.name,
+                                         "storage": self.run_config.storage_path,
+                                         "trials": [t["name"] for t in trials]})
+                for t in trials:
+                    self.trainable({"trial": t, "evaluate": self.space["evaluate"]})
+                return [SimpleNamespace(error=None) for _ in trials]
+
+        self.Tuner = Tuner
+        self.with_resources = lambda fn, resources: fn
+        self.grid_search = lambda values: {"grid_search": list(values)}
+        self.TuneConfig = lambda **kw: SimpleNamespace(**kw)
+        self.RunConfig = lambda **kw: SimpleNamespace(**kw)
+
+
+def _fake_eval(d: Path, value: float) -> None:
+    from flockrl.evaluate import EVAL_KEYS
+
+    (d / "checkpoints").mkdir(parents=True, exist_ok=True)
+    (d / "checkpoints" / "final.pt").write_bytes(b"")
+    (d / "eval.json").write_text(json.dumps({k: {"mean": value, "ci95": [value, value]}
+                                             for k in EVAL_KEYS}))
+
+
+def test_run_sweep_runs_stage_after_stage_and_skips_what_is_done(tmp_path: Path, monkeypatch) -> None:
+    """The schedule of a resumed, then extended, two-stage sweep against a hand-made one:
+    which trials each Tune experiment gets (done ones never), in which stage, and where each
+    stage-2 trial starts from (its own seed's stage-1 trial, finished by then). Ray is replaced
+    by an in-process stand-in and run_trial by one that records its calls and marks the trial
+    done, so nothing trains."""
+    import sys
+
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import run_sweep
+
+    tune = _FakeTune()
+    ray = SimpleNamespace(tune=tune, is_initialized=lambda: True, init=lambda **kw: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    out = (tmp_path / "sw").resolve()
+    calls: list[dict] = []
+
+    def fake_trial(config: dict) -> dict:
+        t = config["trial"]
+        src = t["train"].get("init_from")
+        calls.append({"name": t["name"], "dir": t["dir"], "init_from": src,
+                      "source_done": src is not None and (Path(src) / "eval.json").is_file()
+                      and (Path(src) / "checkpoints" / "final.pt").is_file(),
+                      "evaluate": config["evaluate"], "seed": t["train"]["seed"]})
+        stage_value = {"a": 10.0, "b": 20.0}[t["name"].split("-")[1]]
+        _fake_eval(Path(t["dir"]), stage_value + t["train"]["seed"])
+        return {}
+
+    monkeypatch.setattr(sweep_mod, "run_trial", fake_trial)
+    real_summary = sweep_mod.summary  # fewer resamples: its numbers are tested on their own
+    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=50))
+    spec = {"algos": ["matd3"], "seeds": [1, 2], "stages": [{"name": "a"}, {"name": "b"}],
+            "evaluate": {"episodes": 7, "seed": 5}}
+    (out / "trials").mkdir(parents=True)
+    (out / "sweep.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
+    _fake_eval(out / "trials" / "matd3-a-s1", 11.0)  # done
+    (out / "trials" / "matd3-b-s1" / "checkpoints").mkdir(parents=True)  # interrupted: resume
+    (out / "trials" / "matd3-b-s1" / "checkpoints" / "latest.pt").write_bytes(b"")
+    (out / "trials" / "matd3-a-s2" / "checkpoints").mkdir(parents=True)  # trained, not evaluated
+    (out / "trials" / "matd3-a-s2" / "checkpoints" / "final.pt").write_bytes(b"")
+
+    dirs = run_sweep(None, out, resume=True)
+    trials = out / "trials"
+    assert dirs == [trials / n for n in ("matd3-a-s1", "matd3-b-s1", "matd3-a-s2", "matd3-b-s2")]
+    assert [(e["name"].rsplit("-", 1)[1], e["trials"]) for e in tune.experiments] == [
+        ("stage1", ["matd3-a-s2"]), ("stage2", ["matd3-b-s1", "matd3-b-s2"])]
+    assert all(e["storage"] == str(out / "ray") for e in tune.experiments)
+    assert [(c["name"], c["init_from"], c["seed"]) for c in calls] == [
+        ("matd3-a-s2", None, 2),
+        ("matd3-b-s1", str(trials / "matd3-a-s1"), 1),
+        ("matd3-b-s2", str(trials / "matd3-a-s2"), 2)]
+    assert [c["source_done"] for c in calls[1:]] == [True, True]
+    assert all(c["evaluate"] == {"episodes": 7, "seed": 5} and c["dir"] == str(trials / c["name"])
+               for c in calls)
+    agg = json.loads((out / "summary.json").read_text())
+    assert agg["ranked"] == ["matd3-b", "matd3-a"]  # stage b's returns 21, 22; a's 11, 12
+    assert agg["configs"]["matd3-a"]["return"]["mean"] == pytest.approx(11.5)
+    assert agg["configs"]["matd3-b"]["return"]["mean"] == pytest.approx(21.5)
+
+    # resuming a finished sweep starts no Tune experiment at all
+    tune.experiments.clear()
+    calls.clear()
+    run_sweep(None, out, resume=True)
+    assert tune.experiments == [] and calls == []
+
+    # extended by a seed: only its two trials run, stage by stage
+    bigger = tmp_path / "bigger.yaml"
+    bigger.write_text(yaml.safe_dump({**spec, "seeds": [1, 2, 3]}))
+    dirs = run_sweep(bigger, out)
+    assert len(dirs) == 6
+    assert [e["trials"] for e in tune.experiments] == [["matd3-a-s3"], ["matd3-b-s3"]]
+    assert [(c["name"], c["init_from"]) for c in calls] == [
+        ("matd3-a-s3", None), ("matd3-b-s3", str(trials / "matd3-a-s3"))]
+    assert yaml.safe_load((out / "sweep.yaml").read_text())["seeds"] == [1, 2, 3]
+
+
+def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> None:
+    """summary.json's numbers for a two-stage sweep with a trial not evaluated yet: the seed
+    count, the mean (by hand), the IQM (scipy's trim_mean(x, 0.25), rliable's), the 95%
+    bootstrap interval (the resampling written as a loop) of every metric, each from its own
+    column, and the ranking by mean return (not by IQM, not by another metric)."""
+    stats = pytest.importorskip("scipy.stats")
+    from flockrl.evaluate import EVAL_KEYS
+
+    spec = {"algos": ["matd3"], "seeds": [0, 1, 2, 3, 4], "stages": [{"name": "a"}, {"name": "b"}]}
+    (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    # the return: a's mean 22 beats b's 21, but b's IQM 22 beats a's 3
+    returns = {"a": [1.0, 2.0, 3.0, 4.0, 100.0], "b": [10.0, 30.0, 24.0, 20.0]}
+    # every other metric: its own values (any: the summary does not mind a metric's range),
+    # and b ahead of a on each
+    def value(key: str, stage: str, seed: int) -> float:
+        if key == "return":
+            return returns[stage][seed]
+        return EVAL_KEYS.index(key) + (5.0 if stage == "b" else 0.0) + 0.1 * seed ** 2
+
+    for t in expand(spec):
+        stage, seed = t.config_name.split("-")[1], t.train["seed"]
+        if (stage, seed) == ("b", 4):
+            continue  # not evaluated yet: b has 4 seeds
+        d = tmp_path / "trials" / t.name
+        d.mkdir(parents=True)
+        (d / "eval.json").write_text(json.dumps(
+            {k: {"mean": value(k, stage, seed), "ci95": [0, 0]} for k in EVAL_KEYS}))
+
+    n_boot = 300
+    text = summary(tmp_path, n_boot=n_boot)
+    agg = json.loads((tmp_path / "summary.json").read_text())
+    assert agg["ranked"] == ["matd3-a", "matd3-b"]
+    assert {c: r["seeds"] for c, r in agg["configs"].items()} == {"matd3-a": 5, "matd3-b": 4}
+    assert agg["configs"]["matd3-a"]["return"]["mean"] == pytest.approx(22.0)
+    assert agg["configs"]["matd3-a"]["return"]["iqm"] == pytest.approx(3.0)  # (2 + 3 + 4) / 3
+    assert agg["configs"]["matd3-b"]["return"]["mean"] == pytest.approx(21.0)
+    assert agg["configs"]["matd3-b"]["return"]["iqm"] == pytest.approx(22.0)  # (20 + 24) / 2
+    for stage, n in (("a", 5), ("b", 4)):
+        for k in EVAL_KEYS:
+            x = np.array([value(k, stage, s) for s in range(n)])
+            rng = np.random.default_rng(0)
+            means = [x[rng.integers(0, n, n)].mean() for _ in range(n_boot)]
+            row = agg["configs"][f"matd3-{stage}"][k]
+            assert row["mean"] == pytest.approx(float(np.mean(x))), (stage, k)
+            assert row["iqm"] == pytest.approx(stats.trim_mean(x, 0.25)), (stage, k)
+            assert row["ci95"] == pytest.approx(list(np.quantile(means, [0.025, 0.975]))), (stage, k)
+    # summary.md: the return cell of each row, "mean [lo, hi] (IQM)"
+    lines = text.splitlines()
+    for line, rank, stage, n, iqm_text in ((lines[-2], 1, "a", 5, "3"), (lines[-1], 2, "b", 4, "22")):
+        lo, hi = agg["configs"][f"matd3-{stage}"]["return"]["ci95"]
+        mean = {"a": "22", "b": "21"}[stage]
+        assert line.startswith(f"| {rank} | matd3-{stage} | {n} | {mean} "
+                               f"[{format_number(lo)}, {format_number(hi)}] ({iqm_text}) | "), line

@@ -38,7 +38,8 @@ def episode_metrics(episode: dict[str, torch.Tensor], n_agents: int) -> dict[str
 @torch.no_grad()
 def run_episodes(env: FlockingEnv, policy: Policy, n_episodes: int, seed: int | None = None
                  ) -> dict[str, torch.Tensor]:
-    """Run ``n_episodes`` whole episodes (rounded up to a multiple of ``env.num_envs``).
+    """Run ``n_episodes`` whole episodes: rounds of ``env.num_envs`` worlds, as many as cover
+    them, keeping the first ``n_episodes`` (the last round's extra worlds are dropped).
 
     Returns a dict of (n_episodes,) tensors, keys ``EPISODE_KEYS``. Needs fixed-length
     episodes (``terminate_on_success=False``) so that every world finishes together.

@@ -1,0 +1,135 @@
+"""flockrl compare's tables against scipy: the Student-t intervals over seeds (cut to each
+metric's range), and the probability of improvement and its Mann-Whitney p-value with ties,
+the metric oriented as the metric says (higher, lower, nearer zero is better)."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from flockrl.report.compare import compare_runs
+from flockrl.report.stats import seed_band
+
+stats = pytest.importorskip("scipy.stats")
+
+
+def _t_interval(values: np.ndarray) -> tuple[float, float, float]:
+    """scipy's 95% Student-t interval of the mean of ``values``: (mean, lo, hi)."""
+    m = float(np.mean(values))
+    lo, hi = stats.t.interval(0.95, values.size - 1, loc=m, scale=stats.sem(values))
+    return m, float(lo), float(hi)
+
+
+def test_seed_band_matches_scipy_with_a_seed_count_per_point() -> None:
+    """Each point's interval over the seeds that have a value there (NaN: missing), with
+    t_{0.975, n - 1} for its own n: 2, 3, 7, 30 and 31 seeds (either side of the tabulated
+    quantiles), and 40."""
+    rng = np.random.default_rng(3)
+    counts = [2, 3, 7, 30, 31, 40]
+    curves = rng.normal(5.0, 2.0, (40, len(counts)))
+    for j, n in enumerate(counts):
+        curves[rng.permutation(40)[: 40 - n], j] = np.nan  # missing seeds, not the last ones
+    mean, lo, hi = seed_band(curves)
+    for j, n in enumerate(counts):
+        col = curves[:, j][~np.isnan(curves[:, j])]
+        assert col.size == n
+        m, want_lo, want_hi = _t_interval(col)
+        # the tabulated quantiles have 3 decimals: 2.5e-4 of the half-width at most; one
+        # degree of freedom more or less moves it 8e-4 (39 vs 38) to 35% (2 vs 3)
+        assert mean[j] == pytest.approx(m, rel=1e-12), n
+        assert hi[j] - mean[j] == pytest.approx(want_hi - m, rel=5e-4), n
+        assert mean[j] - lo[j] == pytest.approx(m - want_lo, rel=5e-4), n
+
+
+# seeds' evaluation means: MATD3 3 seeds, MADDPG 4, with ties across the groups
+VALUES = {
+    "success_rate": {"matd3": [0.9, 0.99, 1.0], "maddpg": [0.0, 0.02, 0.1, 0.9]},
+    "collisions_per_1000": {"matd3": [0.0, 0.0, 50.0], "maddpg": [10.0, 50.0, 50.0, 20.0]},
+    "final_slot_distance": {"matd3": [0.1, 0.2, 0.9], "maddpg": [0.3, 0.05, 0.6, 0.2]},
+    "return": {"matd3": [-100.0, -200.0, -150.0], "maddpg": [-300.0, -120.0, -200.0, -400.0]},
+    "critic_bias": {"matd3": [-1.0, 2.0, 0.5], "maddpg": [1.0, -3.0, -0.5, 4.0]},
+}
+KEYS = list(VALUES)
+RANGE = {"success_rate": (0.0, 1.0), "collisions_per_1000": (0.0, math.inf),
+         "final_slot_distance": (0.0, math.inf), "return": (-math.inf, math.inf),
+         "critic_bias": (-math.inf, math.inf)}
+
+
+def _runs(root: Path) -> list[Path]:
+    """Run folders with config.yaml, eval.json and bias.csv (one measurement: the run's bias)."""
+    from flockrl.evaluate import EVAL_KEYS
+
+    runs = []
+    for algo in ("matd3", "maddpg"):
+        for seed in range(len(VALUES["return"][algo])):
+            run = root / f"{algo}-s{seed}"
+            run.mkdir(parents=True)
+            (run / "config.yaml").write_text(yaml.safe_dump({"train": {"algo": algo, "seed": seed},
+                                                             "env": {}}))
+            ev = {k: {"mean": VALUES[k][algo][seed] if k in VALUES else 0.0, "ci95": [0, 0]}
+                  for k in EVAL_KEYS}
+            (run / "eval.json").write_text(json.dumps({**ev, "episodes": 100, "seed": 10_000}))
+            (run / "bias.csv").write_text(f"episode,bias_0\n8,{VALUES['critic_bias'][algo][seed]}\n")
+            runs.append(run)
+    return runs
+
+
+def _cells(text: str, first: str) -> list[str]:
+    """The cells after the first of the table row that starts with ``| first |``."""
+    rows = [line for line in text.splitlines() if line.startswith(f"| {first} |")]
+    assert len(rows) == 1, (first, text)
+    return [c.strip() for c in rows[0].strip("|").split("|")[1:]]
+
+
+def _numbers(cell: str) -> list[float]:
+    return [float(v) for v in re.findall(r"-?\d+(?:\.\d+)?(?:e[-+]\d+)?", cell)]
+
+
+def test_compare_seed_table_is_scipys_t_interval_cut_to_the_metric_range(tmp_path: Path) -> None:
+    text = compare_runs(_runs(tmp_path), KEYS)
+    assert "| group | " + " | ".join(KEYS) + " |" in text
+    for algo, label in (("matd3", "MATD3 (3 seeds)"), ("maddpg", "MADDPG (4 seeds)")):
+        for k, cell in zip(KEYS, _cells(text, label), strict=True):
+            m, lo, hi = _t_interval(np.array(VALUES[k][algo]))
+            low, high = RANGE[k]
+            want = [m, min(max(lo, low), high), min(max(hi, low), high)]
+            # the cells have 3 significant digits
+            assert _numbers(cell) == pytest.approx(want, rel=6e-3, abs=1e-12), (label, k, cell, want)
+    # the cuts this data makes: MATD3's success rate above 1, collisions below 0
+    assert _cells(text, "MATD3 (3 seeds)")[0].endswith(", 1]")
+    assert _cells(text, "MATD3 (3 seeds)")[1].startswith("16.7 [0, ")
+
+
+def test_compare_probability_of_improvement_and_p_value_match_scipy(tmp_path: Path) -> None:
+    """P(a MATD3 seed does better than a MADDPG seed), ties one half, is scipy's Mann-Whitney
+    U over m n with each metric turned so that higher is better: the success rate and the
+    return as they are, collisions and the distance negated, the critic bias as -|bias|; the
+    p-value is scipy's exact permutation test of |P - 1/2| over every split of the 7 seeds."""
+    text = compare_runs(_runs(tmp_path), KEYS)
+    turn = {"success_rate": lambda v: v, "return": lambda v: v,
+            "collisions_per_1000": lambda v: -v, "final_slot_distance": lambda v: -v,
+            "critic_bias": lambda v: -np.abs(v)}
+    cells = _cells(text, "P(MATD3 better than MADDPG)")
+    for k, cell in zip(KEYS, cells, strict=True):
+        a, b = (turn[k](np.array(VALUES[k][algo])) for algo in ("matd3", "maddpg"))
+        poi = stats.mannwhitneyu(a, b).statistic / (a.size * b.size)
+        p = stats.permutation_test(
+            (a, b), lambda x, y: abs(stats.mannwhitneyu(x, y).statistic / (x.size * y.size) - 0.5),
+            permutation_type="independent", n_resamples=np.inf, alternative="greater",
+            vectorized=False).pvalue
+        head, tail = cell.split(", p = ")
+        assert head.startswith(f"{poi:.2f} ["), (k, cell, poi)
+        assert tail == f"{p:.2g}", (k, cell, p)
+        lo, hi = _numbers(head)[1:]
+        assert 0.0 <= lo <= round(poi, 2) <= hi <= 1.0, (k, cell)
+    # by hand, the critic bias: MATD3's |bias| 1, 2, 0.5 against 1, 3, 0.5, 4 wins
+    # 2.5 + 2 + 3.5 of the 12 pairs (two ties); nearer zero is not lower, nor higher (6 of 12)
+    assert cells[KEYS.index("critic_bias")].startswith("0.67 [")
+    # and the return: -100 beats all four, -150 three, -200 two and ties one: 9.5 of 12
+    assert cells[KEYS.index("return")].startswith("0.79 [")
