@@ -1,5 +1,7 @@
 # Two set-up commands: `make run` and `make test`. Both build .venv from scratch when it is missing.
 PY ?= python3
+# e.g. TORCH_INDEX=https://download.pytorch.org/whl/cpu where the default torch wheel is a CUDA build
+TORCH_INDEX ?=
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -10,7 +12,7 @@ $(BIN)/python:
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install --upgrade pip
 	# torch first, pinned, so the package's torch>=2.3 range pulls nothing newer (no multi-GB CUDA build)
-	$(BIN)/pip install torch==2.13.0
+	$(BIN)/pip install torch==2.13.0 $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 
 $(STAMP): $(BIN)/python pyproject.toml
 	$(BIN)/pip install -e '.[test]'
