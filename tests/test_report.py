@@ -701,3 +701,22 @@ def test_compare_reads_the_runs_evaluations(tmp_path: Path, capsys) -> None:
     assert "| P(MATD3 (per=True) better than MATD3 (per=False)) | 0.88 [" in out
     assert main(["compare", str(tmp_path), "--by", "sede"]) == 2
     assert "no config field 'sede'" in capsys.readouterr().err
+
+
+def test_each_curriculum_chain_names_its_own_seed_count() -> None:
+    """The stages figure's legend gives each chain the seeds of its own stages: a chain of 3
+    seeds beside one of 4 reads 3, not the report's largest count."""
+    from flockrl.report.stages import chain_seed_counts, seeds_note
+
+    parent = {"a2": "a1", "a3": "a2", "b2": "b1"}
+
+    def root(lab: str) -> str:
+        while lab in parent:
+            lab = parent[lab]
+        return lab
+
+    counts = chain_seed_counts({"a1": 3, "a2": 3, "a3": 3, "b1": 4, "b2": 4}, root)
+    assert counts == {"a1": {3}, "b1": {4}}
+    assert seeds_note(counts["a1"]) == " (mean of 3 seeds)"
+    assert seeds_note({2, 4}) == " (mean of 2–4 seeds)"  # a chain whose later stages have more
+    assert seeds_note({1}) == "" and seeds_note(set()) == ""

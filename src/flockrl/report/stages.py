@@ -69,6 +69,24 @@ def _stage_points(runs: list[Run], labels: list[str]
     return out
 
 
+def chain_seed_counts(seeds: dict[str, int], root: Any) -> dict[str, set[int]]:
+    """{chain root label: the seed counts of its stages}, from {group label: its seeds} and
+    ``root(label)``, the first stage of a group's chain."""
+    out: dict[str, set[int]] = {}
+    for lab, n in seeds.items():
+        out.setdefault(root(lab), set()).add(n)
+    return out
+
+
+def seeds_note(counts: set[int]) -> str:
+    """A chain's legend suffix: " (mean of 3 seeds)", " (mean of 2–4 seeds)" where its stages
+    differ, nothing for single runs."""
+    if not counts or max(counts) <= 1:
+        return ""
+    lo, hi = min(counts), max(counts)
+    return f" (mean of {lo} seeds)" if lo == hi else f" (mean of {lo}–{hi} seeds)"
+
+
 def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path,
                    baseline_of: dict[str, dict[str, Any]]) -> FigureEntry | None:
     """Held-out evaluation after each stage of a curriculum against the episodes trained in
@@ -94,6 +112,7 @@ def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], o
     x_of = {lab: x * (1.0 + 0.012 * (roots.index(root(lab)) - (len(roots) - 1) / 2))
             for lab, x in x0_of.items()}
     nseeds = max(n for _, _, n in stage_points.values())
+    seeds_of = chain_seed_counts({lab: n for lab, (_, _, n) in stage_points.items()}, root)
 
     # one colour and one legend entry per chain: the algorithm's where it has one chain
     algo_of = {r.label: r.algo for r in runs}
@@ -102,7 +121,7 @@ def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], o
     chain_color = {t: ALGO_COLORS.get(algo_of[t], colors[t]) if unique[t] else colors[t]
                    for t in roots}
     chain_name = {t: (algo_label(algo_of[t]) if unique[t] else t)
-                  + (f" (mean of {nseeds} seeds)" if nseeds > 1 else "") for t in roots}
+                  + seeds_note(seeds_of.get(t, set())) for t in roots}
     scale = 1000.0 if max(x0_of.values()) >= 5000 else 1.0
 
     file = "stages.png"
