@@ -158,10 +158,8 @@ def _report(ns: argparse.Namespace) -> int:
 
             runs.extend(trial_dirs(r))
             sweeps.append(r)
-        elif (r / "config.yaml").is_file() or not r.is_dir():
-            runs.append(r)  # a run folder (make_report names a path that is none)
-        else:
-            runs.extend(find_runs([r]))  # a folder of run folders, e.g. docs/results/*/runs
+        else:  # a run folder, or a folder of them (docs/results/*/runs), as compare reads them
+            runs.extend(find_runs([r]))
     path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif,
                        by=_names(ns.by))
     if sweeps:

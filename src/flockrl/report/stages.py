@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -69,7 +70,7 @@ def _stage_points(runs: list[Run], labels: list[str]
     return out
 
 
-def chain_seed_counts(seeds: dict[str, int], root: Any) -> dict[str, set[int]]:
+def chain_seed_counts(seeds: dict[str, int], root: Callable[[str], str]) -> dict[str, set[int]]:
     """{chain root label: the seed counts of its stages}, from {group label: its seeds} and
     ``root(label)``, the first stage of a group's chain."""
     out: dict[str, set[int]] = {}
