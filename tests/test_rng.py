@@ -4,7 +4,7 @@ on another (a CUDA generator's state is 16 bytes, a CPU one's 5056)."""
 import pytest
 import torch
 
-from flockrl.rng import restore_generator, seed_from_state
+from flockrl.rng import restore_generator, seed_from_state, stream_seed
 
 FOREIGN = torch.arange(16, dtype=torch.uint8)  # the size of a CUDA (Philox) generator's state
 
@@ -36,3 +36,16 @@ def test_what_is_not_a_generator_state_is_refused_by_name() -> None:
         restore_generator(g, torch.zeros(5056), "rng.explore")
     with pytest.raises(ValueError, match="rng.sample: expected a generator state"):
         restore_generator(g, [1, 2, 3], "rng.sample")  # type: ignore[arg-type]
+
+
+def test_stream_seeds_are_fixed_63_bit_and_apart_across_names_and_seeds() -> None:
+    """Pinned values (a changed hash would silently change every run's draws), 63 bits (torch
+    and numpy take them), and no collision among neighbouring seeds and the trainer's names."""
+    assert stream_seed(0, "torch") == 2550484503318854910
+    assert stream_seed(1, "env") == 785161267021851944
+    names = ("torch", "env", "explore", "sample")
+    seeds = {stream_seed(s, n) for s in range(100) for n in names}
+    assert len(seeds) == 400 and all(0 <= v < 2**63 for v in seeds)
+    assert stream_seed(0, "explore") != stream_seed(1, "torch")
+    with pytest.raises(TypeError, match="seed must be an int"):
+        stream_seed(1.5, "torch")  # type: ignore[arg-type]

@@ -130,7 +130,7 @@ def test_the_buffer_stores_each_step_as_the_env_returned_it(tmp_path: Path) -> N
     the rewards, the observation *before* any reset, terminated per agent) in world order; a
     time limit is stored as not terminal (bootstrapped through), and the trainer moves on to
     the post-reset observation."""
-    cfg, env = resolve_config(None, {**TINY, "learning_starts": 10**6},
+    cfg, env = resolve_config(None, {**TINY, "learning_starts": TINY["buffer_size"]},
                               {**TINY_ENV, "max_steps": 5, "terminate_on_success": False})
     t = Trainer(cfg, env, tmp_path)
     seen = []
@@ -295,6 +295,63 @@ def test_bad_options_name_the_field() -> None:
         resolve_config(None, {"bogus": 1})
     with pytest.raises(ValueError, match="preset"):
         resolve_config("nope")
+
+
+def test_a_run_that_could_never_learn_is_refused_before_its_folder_exists(tmp_path: Path) -> None:
+    """buffer.size stops at buffer_size, so learning_starts above it would act at random for
+    the whole run: refused, naming the field, whether set or the default (batch x episode)."""
+    cfg, env = _cfg(learning_starts=2001)
+    with pytest.raises(ValueError, match=r"learning_starts: .* 2001 transitions, more than "
+                                         r"buffer_size 2000"):
+        Trainer(cfg, env, tmp_path / "a")
+    cfg, env = _cfg(learning_starts=0, batch_size=256, buffer_size=2000)  # default 256 x 10
+    with pytest.raises(ValueError, match=r"2560 transitions \(batch_size 256 x episode length 10"):
+        Trainer(cfg, env, tmp_path / "b")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+    Trainer(_cfg(learning_starts=2000)[0], env, tmp_path / "c")  # at the capacity: fine
+
+
+def test_a_runs_random_streams_share_no_numbers_with_each_other_or_a_neighbour_seed(
+        tmp_path: Path) -> None:
+    """Network init, the env's worlds, exploration and replay sampling each draw from a seed of
+    their own (flockrl.rng.stream_seed): no two of one run, nor of seeds 0 and 1, start alike
+    (with seed, seed + 1, ... run 0's exploration stream was run 1's init and env stream)."""
+    from flockrl.algos import make_learner
+    from flockrl.envs import FlockingEnv
+    from flockrl.rng import stream_seed
+    from flockrl.train import learner_overrides
+
+    starts = {}
+    for seed in (0, 1):
+        cfg, env = _cfg(seed=seed)
+        t = Trainer(cfg, env, tmp_path / str(seed))
+        # the oracles: each stream built from its own seed, apart from the trainer
+        assert torch.equal(t.obs, FlockingEnv(env, cfg.num_envs).reset(seed=stream_seed(seed, "env")))
+        torch.manual_seed(stream_seed(seed, "torch"))
+        fresh = make_learner(cfg.algo, t.n_agents, t.obs_dim, t.act_dim, "cpu", **learner_overrides(cfg))
+        assert all(torch.equal(p, q) for p, q in zip(fresh.actor.parameters(),
+                                                    t.learner.actor.parameters(), strict=True))
+        for name, gen in (("explore", t.explore_gen), ("sample", t.sample_gen)):
+            g = torch.Generator().manual_seed(stream_seed(seed, name))
+            assert torch.equal(torch.rand(8, generator=gen), torch.rand(8, generator=g)), name
+        for name in ("torch", "env", "explore", "sample"):
+            g = torch.Generator().manual_seed(stream_seed(seed, name))
+            starts[seed, name] = tuple(torch.rand(8, generator=g).tolist())
+    assert len(set(starts.values())) == len(starts) == 8
+
+
+def test_init_from_draws_this_runs_own_smoothing_noise(tmp_path: Path) -> None:
+    """A warm start takes the source's networks but not its target-smoothing stream: two
+    stages started from one source with different seeds draw different noise."""
+    cfg, env = _cfg()
+    train(cfg, env, tmp_path / "src")
+    saved = load_checkpoint(tmp_path / "src" / "checkpoints" / "final.pt")["learner"]["noise_rng"]
+    states = []
+    for seed in (5, 6):
+        t = Trainer(_cfg(init_from=str(tmp_path / "src"), seed=seed)[0], env, tmp_path / f"s{seed}")
+        states.append(t.learner.noise_generator.get_state())
+    assert not torch.equal(states[0], saved) and not torch.equal(states[1], saved)
+    assert not torch.equal(states[0], states[1])
 
 
 def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:

@@ -94,7 +94,10 @@ class FlockingConfig:
     """Minimum start->destination distance (the paper: 'a distance sufficient for training');
     lowered automatically to what the inset arena allows when larger than that."""
     terminate_on_success: bool = False
-    """End the episode (terminated=True) once every agent is in its slot. The paper runs fixed 50-step episodes."""
+    """End the episode (terminated=True) once every agent is in its slot. The paper runs fixed
+    50-step episodes. With the paper's goal reward (+4 x 1.5 per step in the slot) such a
+    terminal forgoes about 120 of discounted return per agent, so a critic learns that finishing
+    is worse than hovering beside the slot: use it with a reward that pays for finishing."""
     observed_obstacles: int = -1
     """How many obstacles an agent observes, nearest first: -1 (the paper) all M; K in [0, M]
     the K nearest, so that the observation size, 6 + 2 (N - 1) + 2 K, does not depend on M and

@@ -6,6 +6,11 @@ byte tensors to the GPU, where ``set_state`` refuses them. And the states of dif
 generator do not fit each other: a CPU generator's state is 5056 bytes (Mersenne Twister), a
 CUDA one's 16 (Philox seed and offset), so a run trained on a GPU and evaluated or resumed on a
 CPU cannot continue its streams exactly. :func:`restore_generator` handles both.
+
+A run draws from several streams (network initialisation, the env's worlds, exploration, replay
+sampling, target smoothing). :func:`stream_seed` gives each its own seed from the run's seed and
+the stream's name, so no two streams of one run, nor of runs with neighbouring seeds, share
+numbers (as ``seed``, ``seed + 1``, ... would: run 0's ``seed + 1`` stream is run 1's ``seed``).
 """
 
 from __future__ import annotations
@@ -14,13 +19,25 @@ import hashlib
 
 import torch
 
-__all__ = ["restore_generator", "seed_from_state"]
+__all__ = ["restore_generator", "seed_from_state", "stream_seed"]
 
 
 def seed_from_state(state: torch.Tensor) -> int:
     """A 63-bit seed that depends on every byte of a generator state (BLAKE2b of its bytes)."""
     data = state.detach().to("cpu", torch.uint8).contiguous().numpy().tobytes()
     return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 1
+
+
+def stream_seed(seed: int, stream: str) -> int:
+    """A 63-bit seed for the stream named ``stream`` of a run seeded ``seed`` (BLAKE2b).
+
+    Different names, or different seeds, give unrelated seeds: ``stream_seed(0, 'explore')`` and
+    ``stream_seed(1, 'torch')`` share nothing, whereas ``0 + 1`` and ``1`` would be one stream.
+    """
+    if isinstance(seed, bool) or not isinstance(seed, int):
+        raise TypeError(f"seed must be an int, got {type(seed).__name__}")
+    digest = hashlib.blake2b(f"{seed}/{stream}".encode(), digest_size=8).digest()
+    return int.from_bytes(digest, "little") >> 1
 
 
 def restore_generator(gen: torch.Generator, state: torch.Tensor, name: str = "generator") -> bool:

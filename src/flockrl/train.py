@@ -25,7 +25,7 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.machine import machine_info, record_start
-from flockrl.rng import restore_generator
+from flockrl.rng import restore_generator, stream_seed
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
     BEST_METRICS,
@@ -120,7 +120,8 @@ class Trainer:
         self.device = torch.device(cfg.device)
         if self.device.type == "cuda" and not torch.cuda.is_available():
             raise ValueError(f"TrainConfig.device: {cfg.device!r} requested but CUDA is not available")
-        torch.manual_seed(cfg.seed)
+        # every stream its own seed (flockrl.rng.stream_seed): the global RNG draws the networks
+        torch.manual_seed(stream_seed(cfg.seed, "torch"))
         self.env = make_env(cfg, env_cfg)
         self.is_flocking = isinstance(self.env, FlockingEnv)
         self.n_agents, self.obs_dim, self.act_dim = self.env.n_agents, self.env.obs_dim, self.env.act_dim
@@ -131,6 +132,16 @@ class Trainer:
         self.warm_start = bool(cfg.init_from)  # the learner acts from the first step
         if self.warm_start and not resume:  # a resume restores its own, warm-started, learner
             self._init_from(cfg.init_from)
+        steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
+        self.learning_starts = cfg.learning_starts or cfg.batch_size * steps
+        if self.learning_starts > cfg.buffer_size:  # buffer.size stops at buffer_size
+            why = ("" if cfg.learning_starts else
+                   f" (batch_size {cfg.batch_size} x episode length {steps}, the default)")
+            raise ValueError(
+                f"TrainConfig.learning_starts: learning starts once the buffer holds "
+                f"{self.learning_starts} transitions{why}, more than buffer_size "
+                f"{cfg.buffer_size} can hold, so the run would never learn: raise buffer_size "
+                "or set learning_starts to at most buffer_size")
         # The run folder is made only once the env and learner exist (and init_from is loaded),
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
         # that does not fit) leaves no empty run behind.
@@ -140,10 +151,8 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out / "config.yaml",
                            yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
-        self.explore_gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
-        self.sample_gen = torch.Generator(self.device).manual_seed(cfg.seed + 2)
-        steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
-        self.learning_starts = cfg.learning_starts or cfg.batch_size * steps
+        self.explore_gen = torch.Generator(self.device).manual_seed(stream_seed(cfg.seed, "explore"))
+        self.sample_gen = torch.Generator(self.device).manual_seed(stream_seed(cfg.seed, "sample"))
         self.bias_every = cfg.bias_every or max(1, cfg.episodes // 20)
         self.episodes = self.env_steps = self.updates = self.pending = 0
         self.next_bias = self.bias_every
@@ -154,7 +163,7 @@ class Trainer:
         self.best_metric = cfg.best_metric if self.is_flocking else "reward_total"
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
         self._val_env: Any = None  # built at the first validation
-        self.obs = self.env.reset(seed=cfg.seed)
+        self.obs = self.env.reset(seed=stream_seed(cfg.seed, "env"))
         if resume:
             self._restore()
         self._open_logs(resume)
@@ -243,6 +252,10 @@ class Trainer:
         if self.is_flocking and "env" in ck:
             exact.append(self.env.load_state_dict(ck["env"]))
             self.obs = ck["obs"].to(self.device)
+        elif not self.is_flocking:
+            # a PettingZoo env's state cannot be saved: its episodes in progress are dropped, and
+            # new worlds are drawn from a stream of their own, not the first episodes' again
+            self.obs = self.env.reset(seed=stream_seed(self.cfg.seed, f"env@{self.env_steps}"))
         if not all(exact):
             warnings.warn(
                 f"{self.out}: the checkpoint's random streams were saved on another kind of device "
@@ -251,8 +264,8 @@ class Trainer:
                 "first device would have made", RuntimeWarning, stacklevel=2)
         if "buffer" in ck:
             self.buffer.load_state_dict(ck["buffer"])
-        else:  # refill before learning again
-            self.learning_starts = self.buffer.size + self.learning_starts
+        # else the buffer starts empty and refills to learning_starts before the next update
+        # (the learner acts meanwhile: self.updates > 0)
 
     def _init_from(self, source: str) -> None:
         """Load the learner of another run (:attr:`TrainConfig.init_from`)."""
@@ -261,11 +274,15 @@ class Trainer:
         if ck.get("algo") != self.cfg.algo:
             raise ValueError(f"TrainConfig.init_from: {path} holds a {ck.get('algo')!r} learner, "
                              f"this run trains {self.cfg.algo!r}")
+        own_noise = self.learner.noise_generator.get_state()
         try:
             self.learner.load_state_dict(ck["learner"])
         except (KeyError, RuntimeError, ValueError) as exc:
             raise ValueError(f"TrainConfig.init_from: {path} does not fit this run's learner "
                              f"(agents, obstacles and network options must match): {exc}") from None
+        # the source's weights and optimiser moments, but this run's own smoothing noise (the
+        # loaded state carries the source run's stream: two stages from one source would share it)
+        self.learner.noise_generator.set_state(own_noise)
         # the optimiser states carry the old run's learning rates: this run's apply
         for optim, lr in ((self.learner.actor_optim, self.learner.config.lr_actor),
                           (self.learner.critic_optim, self.learner.config.lr_critic)):
@@ -326,7 +343,8 @@ class Trainer:
         """Collect one step of every world, store it, and run the updates it pays for."""
         actions = self._actions()
         obs, rewards, terminated, truncated, info = self.env.step(actions)
-        term = terminated[:, None].expand(-1, self.n_agents).float()
+        # per agent where the env says (a PettingZoo world ends at its first agent's termination)
+        term = info.get("agent_terminated", terminated[:, None].expand(-1, self.n_agents)).float()
         self.buffer.add(self.obs, actions, rewards, info["final_obs"], term)
         self.obs = obs
         self.env_steps += self.env.num_envs

@@ -129,13 +129,20 @@ def view_of(learner, nets):
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("reg", [0.0, 0.5])  # 0.5: the action regulariser is not negligible
-def test_update_matches_hand_computation(algo, share, reg):
+# (3, 5, 4, 3): agents, batch, obs and action sizes all apart (at N = A = 2 a mix-up of the
+# agent and action axes, or of obs and agents, can go unseen)
+@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 3)], ids=["n2", "n3a3"])
+def test_update_matches_hand_computation(algo, share, reg, shape):
     torch.manual_seed(0)
+    n, b, o, a = shape
     overrides = {"share_params": share, "policy_delay": 1, "action_reg": reg}
     if algo == "matd3":
         overrides["target_noise"] = 0.0  # noise-free exact check; noise checked below
-    learner = make_learner(algo, N, O, A, **overrides)
-    batch = make_batch()
+    learner = make_learner(algo, n, o, a, **overrides)
+    # the targets start as copies of the online networks (a re-initialised target is a
+    # different network, which the hand computation below would not notice)
+    assert same(learner.actor, learner.actor_target) and same(learner.critic, learner.critic_target)
+    batch = make_batch(n, b, o, a)
     before = view_of(learner, snapshot(learner))
     expected = hand_update(before, batch)
     out = learner.update(batch)
@@ -144,7 +151,7 @@ def test_update_matches_hand_computation(algo, share, reg):
     assert out["actor_updated"] is True
     # Actor loss: pre-update actor, post-critic-step critic (openai/maddpg order).
     exp_actor = torch.stack(
-        [hand_actor_loss(learner, before.actor, learner.critic, batch, i) for i in range(N)]
+        [hand_actor_loss(learner, before.actor, learner.critic, batch, i) for i in range(n)]
     )
     torch.testing.assert_close(out["actor_loss"], exp_actor)
 
@@ -181,13 +188,15 @@ def test_a_subclass_target_value_changes_the_td_target_and_nothing_else(cls, com
         torch.testing.assert_close(out[key], value, msg=key)
 
 
-def test_update_with_target_smoothing_matches_hand_computation():
+@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 3)], ids=["n2", "n3a3"])
+def test_update_with_target_smoothing_matches_hand_computation(shape):
     torch.manual_seed(1)
-    learner = MATD3(N, O, A, MATD3Config(target_noise=0.7, target_noise_clip=0.3))
-    batch = make_batch(seed=1)
+    n, b, o, a = shape
+    learner = MATD3(n, o, a, MATD3Config(target_noise=0.7, target_noise_clip=0.3))
+    batch = make_batch(n, b, o, a, seed=1)
     gen = torch.Generator().manual_seed(0)
     gen.set_state(learner.noise_generator.get_state())
-    noise = torch.randn((N, N * B, A), generator=gen) * 0.7
+    noise = torch.randn((n, n * b, a), generator=gen) * 0.7
     assert noise.abs().max() > 0.3  # the clip matters
     expected = hand_update(view_of(learner, snapshot(learner)), batch, noise)
     out = learner.update(batch)

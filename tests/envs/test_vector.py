@@ -27,7 +27,7 @@ class Recorder(ParallelEnv):
     The observation of agent i at step t of the episode reset with seed s is ``[s, t, i]``
     (s = -1 without a seed); rewards are normal draws from ``default_rng(s)``. Agent ``a1``
     terminates at step ``term_at`` (None: never), every agent is truncated at step
-    ``max_cycles`` (the time limit). ``log`` holds dicts: ``{"kind": "reset", "obs"}`` and
+    ``max_cycles`` (the time limit). ``log`` holds dicts: ``{"kind": "reset", "seed", "obs"}`` and
     ``{"kind": "step", "t", "actions", "obs", "rewards", "term", "trunc"}``, copies of what
     was received and returned.
     """
@@ -57,7 +57,8 @@ class Recorder(ParallelEnv):
         self.rng = np.random.default_rng(seed)
         self.t, self.agents = 0, list(self.possible_agents)
         obs = self._observe()
-        self.log.append({"kind": "reset", "obs": {a: o.copy() for a, o in obs.items()}})
+        self.log.append({"kind": "reset", "seed": self.seed,
+                         "obs": {a: o.copy() for a, o in obs.items()}})
         return obs, {a: {} for a in self.agents}
 
     def step(self, actions: dict) -> tuple[dict, dict, dict, dict, dict]:
@@ -164,6 +165,11 @@ def test_flags_final_obs_and_episode_totals_of_worlds_ending_apart() -> None:
             if ended:  # the new episode's first observation, t = 0
                 assert (obs[k, :, 1] == 0).all() and (info["final_obs"][k, :, 1] == st["t"]).all()
                 ends[k].append((step, "term" if want_term else "trunc"))
+            # only the agent that terminated is terminal; a0's episode was cut off with it
+            agent_term = info["agent_terminated"][k]
+            assert agent_term.dtype == torch.bool
+            assert agent_term.tolist() == [bool(st["term"][a]) for a in AGENTS], (step, k)
+            assert agent_term.tolist() == [False, want_term], (step, k)
             r = np.array([st["rewards"][a] for a in AGENTS])
             np.testing.assert_allclose(rew[k].numpy(), r, rtol=1e-6)
             ret[k] += r
@@ -184,3 +190,43 @@ def test_flags_final_obs_and_episode_totals_of_worlds_ending_apart() -> None:
     assert ends[1] == [(s, "term") for s in range(3, 26, 3)]
     assert ends[2] == [(s, "term") for s in range(5, 26, 5)]
     assert partial == 15  # no step ends all three
+
+
+def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monkeypatch) -> None:
+    """Through the trainer, from the fake's log: the buffer's terminal flag of a step is 1 for
+    the agent that terminated (a1) and 0 for the one whose episode merely ended with it (a0),
+    whose target must bootstrap; at a time limit both are 0. A resume starts new worlds."""
+    import sys
+    import types
+
+    from flockrl.train import Trainer, resolve_config
+
+    made: list[Recorder] = []
+
+    def factory(**kw: Any) -> Recorder:
+        made.append(Recorder(**kw))
+        return made[-1]
+
+    monkeypatch.setitem(sys.modules, "recorder_env", types.SimpleNamespace(parallel_env=factory))
+    cfg, env_cfg = resolve_config(None, {
+        "env": "recorder_env:parallel_env", "env_kwargs": {"max_cycles": 5, "term_at": 3},
+        "episodes": 10, "num_envs": 1, "batch_size": 8, "buffer_size": 100,
+        "learning_starts": 100, "progress": False, "tensorboard": False, "num_units": 8,
+        "val_episodes": 0})
+    t = Trainer(cfg, env_cfg, tmp_path / "run")
+    for _ in range(8):  # steps 1-3 (a1 terminates at 3), then 1-3 again, then 1-2
+        t.step()
+    steps = [e for e in made[0].log if e["kind"] == "step"]
+    want = [[float(e["term"][a]) for a in AGENTS] for e in steps]
+    assert want == [[0, 0], [0, 0], [0, 1]] * 2 + [[0, 0], [0, 0]]
+    assert t.buffer.terminated[:8].tolist() == want
+
+    # a resume cannot restore the env's episode in progress; it must not replay the run's first
+    # worlds either
+    t.save("latest")
+    first = [e["seed"] for e in made[0].log if e["kind"] == "reset"]
+    resumed = Trainer(cfg, env_cfg, tmp_path / "run", resume=True)
+    assert made[-1] is not made[0]
+    seeds = [e["seed"] for e in made[-1].log if e["kind"] == "reset"]
+    assert seeds[0] == first[0] and seeds[-1] not in first  # constructed, then reset anew
+    assert torch.equal(resumed.obs[0, :, 1], torch.zeros(2))  # at the start of an episode

@@ -363,7 +363,8 @@ class MATD3:
 
         Returns:
             ``critic_loss (N,)``: ``sum_k mean_b w (Q_i^k - y_i)^2`` before the step;
-            ``actor_loss (N,)``: ``-mean_b Q_i^1(x, .., mu_i(o_i), ..)`` of the last actor
+            ``actor_loss (N,)``: ``-mean_b Q_i^1(x, .., mu_i(o_i), ..) + action_reg *
+            mean(pre_i^2)`` (``pre_i`` the actor's output before its tanh) of the last actor
             update (NaN before the first one); ``q_mean (N,)``: mean ``Q_i^1``;
             ``target_mean (N,)``: mean ``y_i``; ``target_spread (N,)``: mean over the batch of
             ``max_k Q'_i^k - min_k Q'_i^k`` at the TD targets' ``(x', a')``, how far the target

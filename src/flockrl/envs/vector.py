@@ -37,6 +37,11 @@ class PettingZooVecEnv:
 
     Actions are taken in [-1, 1] (the learners' tanh range) and scaled to each agent's Box:
     ``action_low + (a + 1) / 2 * (action_high - action_low)``, both ``(N, act_dim)``.
+
+    A world ends (and is reset) at its first step where any agent terminates or truncates.
+    ``terminated`` (num_envs,) says some agent terminated; ``info["agent_terminated"]``
+    (num_envs, N) says which, so an agent whose episode was only cut off by another's
+    termination is stored as not terminal.
     """
 
     def __init__(self, make: Callable[[], Any], num_envs: int = 1, device: str | torch.device = "cpu") -> None:
@@ -65,6 +70,10 @@ class PettingZooVecEnv:
         self._seed = 0
 
     def _obs(self, obs: dict[str, Any]) -> torch.Tensor:
+        missing = [a for a in self.agents if a not in obs]
+        if missing:  # a world ends at its first termination, so every agent is still there
+            raise ValueError(f"the env returned no observation for agent(s) {missing}: the trainer "
+                             "needs every one of possible_agents in every step until the episode ends")
         return torch.as_tensor(np.stack([np.asarray(obs[a], dtype=np.float32).ravel() for a in self.agents]))
 
     def reset(self, seed: int | None = None) -> torch.Tensor:
@@ -85,13 +94,14 @@ class PettingZooVecEnv:
             raise ValueError(f"actions must have shape {(self.num_envs, self.n_agents, self.act_dim)}, "
                              f"got {tuple(a.shape)}")
         a = self.action_low + (a.clamp(-1, 1) + 1) * 0.5 * (self.action_high - self.action_low)
-        obs_l, final_l, rew_l, term_l, trunc_l = [], [], [], [], []
+        obs_l, final_l, rew_l, term_l, trunc_l, agent_term_l = [], [], [], [], [], []
         for k, env in enumerate(self.envs):
             act = {ag: a[k, i].numpy() for i, ag in enumerate(self.agents)}
             obs, rew, term, trunc, _ = env.step(act)
             o = self._obs(obs)
-            t = any(bool(term[ag]) for ag in self.agents)
-            tr = (not t) and (any(bool(trunc[ag]) for ag in self.agents) or not env.agents)
+            agent_term = [bool(term.get(ag, False)) for ag in self.agents]
+            t = any(agent_term)
+            tr = (not t) and (any(bool(trunc.get(ag, False)) for ag in self.agents) or not env.agents)
             final_l.append(o)
             if t or tr:
                 o = self._obs(env.reset(seed=self._seed)[0])
@@ -100,11 +110,15 @@ class PettingZooVecEnv:
             rew_l.append(torch.tensor([float(rew[ag]) for ag in self.agents]))
             term_l.append(t)
             trunc_l.append(tr)
+            agent_term_l.append(agent_term)
         rewards = torch.stack(rew_l)
         terminated, truncated = torch.tensor(term_l), torch.tensor(trunc_l)
         self._ret += rewards
         self._len += 1
-        info: dict[str, Any] = {"final_obs": torch.stack(final_l).to(self.device)}
+        # the world ends at its first termination; only the agents that terminated are terminal,
+        # the others' episodes are cut off there (their targets bootstrap)
+        info: dict[str, Any] = {"final_obs": torch.stack(final_l).to(self.device),
+                                "agent_terminated": torch.tensor(agent_term_l).to(self.device)}
         done = terminated | truncated
         if done.any():
             info["episode"] = {"reward": self._ret.clone().to(self.device), "length": self._len.clone()}
