@@ -17,6 +17,7 @@ stages:
   - {name: paper10}
   - {name: paper10-more}  # 20,000 more with 10 obstacles, as in sweeps/agents9-curriculum.yaml
   - {name: paper10-more2}  # and 20,000 more (100,000 in all)
+  - {name: paper10-more3}  # a sixth stage, added later: do the two seeds at 47-48% in formation after stage 5 catch up?
 env: {n_agents: 9, observed_obstacles: 3}
 train: {episodes: 20000, num_envs: 100, tensorboard: false}
 evaluate: {episodes: 1000}

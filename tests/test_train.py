@@ -93,6 +93,36 @@ def test_system_json_survives_an_unreadable_file(tmp_path: Path) -> None:
     assert [s["episode"] for s in record_start(path, 9, machine_info("cpu", "fp32"))] == [5, 9]
 
 
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_system_json_names_the_source_commit_and_whether_it_was_edited(tmp_path: Path) -> None:
+    """Oracle: a git repository made here. Tracked and clean: its HEAD, not dirty; an edited
+    tracked file: dirty; a package git does not track (a wheel, even inside a checkout): None."""
+    import subprocess
+
+    from flockrl.machine import source_revision
+
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True,
+                              text=True).stdout.strip()
+
+    pkg = tmp_path / "src" / "pkg"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "one")
+    assert source_revision(pkg) == {"commit": git("rev-parse", "HEAD"), "dirty": False}
+    (tmp_path / "notes.txt").write_text("untracked, outside the package\n")
+    assert source_revision(pkg)["dirty"] is False
+    (pkg / "__init__.py").write_text("x = 2\n")
+    assert source_revision(pkg)["dirty"] is True
+    other = tmp_path / "venv" / "site-packages" / "pkg"
+    other.mkdir(parents=True)
+    (other / "__init__.py").write_text("x = 1\n")
+    assert source_revision(other) is None
+    assert source_revision(tmp_path.parent / "nowhere-at-all") is None
+
+
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
 def test_the_learner_and_system_json_follow_one_kernel_rule(precision: str, monkeypatch) -> None:
     from flockrl.algos import make_learner

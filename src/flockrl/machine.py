@@ -13,6 +13,7 @@ import datetime as dt
 import json
 import os
 import platform
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,7 +24,7 @@ import flockrl
 from flockrl.nets import cpuinfo_field, update_kernels
 from flockrl.runlog import atomic_write_bytes
 
-__all__ = ["cpu_model", "machine_info", "record_start"]
+__all__ = ["cpu_model", "machine_info", "record_start", "source_revision"]
 
 
 def cpu_model() -> str:
@@ -31,8 +32,35 @@ def cpu_model() -> str:
     return cpuinfo_field("model name") or platform.processor() or "unknown CPU"
 
 
+def source_revision(package_dir: Path | None = None) -> dict[str, Any] | None:
+    """The git commit of the source a run imports flockrl from, where it is a git checkout.
+
+    Returns ``{"commit": sha, "dirty": bool}`` (``dirty``: the package's tracked files differ
+    from that commit), or None where ``package_dir`` (default: flockrl's own) is not tracked by
+    git (a wheel in site-packages, even one inside a checkout) or git is not installed.
+    """
+    pkg = Path(package_dir) if package_dir is not None else Path(flockrl.__file__).parent
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", "-C", str(pkg), *args], capture_output=True, text=True,
+                                 timeout=10, check=False)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    if git("ls-files", "--error-unmatch", "__init__.py") is None:
+        return None
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no", "--", ".")
+    if commit is None or status is None:
+        return None
+    return {"commit": commit, "dirty": bool(status)}
+
+
 def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") -> dict[str, Any]:
-    """The software versions, the machine and the update's kernels for ``device``.
+    """The software versions (and ``source``, :func:`source_revision`), the machine and the
+    update's kernels for ``device``.
 
     ``kernels`` holds what a learner of this ``precision`` uses there: the narrow layers'
     kernel and the float32 matmul route on the CPU, and how bf16 products are made
@@ -41,6 +69,7 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     device = torch.device(device)
     info: dict[str, Any] = {
         "flockrl": flockrl.__version__,
+        "source": source_revision(),
         "torch": torch.__version__,
         "python": platform.python_version(),
         "platform": platform.platform(),
