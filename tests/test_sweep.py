@@ -1,6 +1,7 @@
 """Sweeps: grid expansion, the seed statistics, a local Ray Tune sweep end to end, resume."""
 
 import json
+import re
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -195,6 +196,7 @@ def test_fresh_sweep_refuses_a_different_sweep_folder(tmp_path: Path) -> None:
     out = tmp_path / "sw"
     out.mkdir()
     (out / "sweep.yaml").write_text(yaml.safe_dump({"seeds": [0]}))
+    _fake_eval(out / "trials" / "matd3-s0", 1.0)  # its trial ran: it may not be dropped
     p = tmp_path / "other.yaml"
     p.write_text(yaml.safe_dump({"seeds": [1]}))
     with pytest.raises(ValueError, match="different sweep"):
@@ -208,6 +210,9 @@ def test_a_sweep_folder_can_be_extended_but_not_changed(tmp_path: Path) -> None:
             "stages": [{"name": "soft", "penalty_value": 1.0}, {"name": "paper"}]}
     more = {**base, "algos": ["matd3", "maddpg"], "seeds": [1, 2, 3],
             "stages": [*base["stages"], {"name": "longer", "episodes": 200}]}
+    for t in expand(base):  # every trial has started (a trial still new may change)
+        (tmp_path / "trials" / t.name / "checkpoints").mkdir(parents=True)
+        (tmp_path / "trials" / t.name / "checkpoints" / "latest.pt").write_bytes(b"")
     _check_extends(base, more, tmp_path)  # only adds trials: accepted
     with pytest.raises(ValueError, match="trial 'matd3-soft-s2' is not in the new spec"):
         _check_extends(base, {**base, "seeds": [1]}, tmp_path)
@@ -391,10 +396,15 @@ def test_expansion_order_names_precedence_and_chaining_against_nested_loops() ->
 
 class _FakeTune:
     """Just enough of ``ray.tune`` for :func:`run_sweep`: ``Tuner.fit`` runs the trainable on
-    each grid value in turn, in-process, and records what each Tune experiment was given."""
+    each grid value in turn, in-process, and records what each Tune experiment was given.
 
-    def __init__(self) -> None:
+    The trials named in ``fail`` do not run: their results carry the exception given, as Ray's
+    Result of a trial that raised before it reported anything (no metrics, so no config; the
+    trial's Ray folder with its params.json and error.txt)."""
+
+    def __init__(self, fail: dict[str, Exception] | None = None) -> None:
         self.experiments: list[dict] = []
+        self.fail = fail or {}
         tune = self
 
         class Tuner:
@@ -406,9 +416,19 @@ class _FakeTune:
                 tune.experiments.append({"name": self.run_config.name,
                                          "storage": self.run_config.storage_path,
                                          "trials": [t["name"] for t in trials]})
-                for t in trials:
-                    self.trainable({"trial": t, "evaluate": self.space["evaluate"]})
-                return [SimpleNamespace(error=None) for _ in trials]
+                results = []
+                for i, t in enumerate(trials):
+                    config = {"trial": t, "evaluate": self.space["evaluate"]}
+                    if t["name"] not in tune.fail:
+                        self.trainable(config)
+                        results.append(SimpleNamespace(error=None, config=config))
+                        continue
+                    d = Path(self.run_config.storage_path) / self.run_config.name / f"run_trial_{i:05d}"
+                    d.mkdir(parents=True)
+                    (d / "params.json").write_text(json.dumps(config))
+                    (d / "error.txt").write_text(str(tune.fail[t["name"]]))
+                    results.append(SimpleNamespace(error=tune.fail[t["name"]], config=None, path=str(d)))
+                return results
 
         self.Tuner = Tuner
         self.with_resources = lambda fn, resources: fn
@@ -556,3 +576,234 @@ def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> 
         mean = {"a": "22", "b": "21"}[stage]
         assert line.startswith(f"| {rank} | matd3-{stage} | {n} | {mean} "
                                f"[{format_number(lo)}, {format_number(hi)}] ({iqm_text}) | "), line
+
+
+def _install_fake_ray(monkeypatch, tune) -> None:
+    """``ray`` and ``ray.tune`` replaced for :func:`run_sweep`; ``tune=None``: a ``ray`` whose
+    every use fails the test (a sweep that must be refused before Ray starts)."""
+    import sys
+
+    if tune is None:
+        def refuse(*args, **kwargs):
+            raise AssertionError("the sweep started Ray; it should have been refused before")
+
+        tune = SimpleNamespace(Tuner=refuse, with_resources=refuse, grid_search=refuse,
+                               TuneConfig=refuse, RunConfig=refuse)
+        ray = SimpleNamespace(tune=tune, is_initialized=lambda: False, init=refuse)
+    else:
+        ray = SimpleNamespace(tune=tune, is_initialized=lambda: True, init=lambda **kw: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+
+
+@pytest.mark.parametrize(("text", "trial", "match"), [
+    # (the message after the trial's name is resolve_config's: only its field is checked here)
+    ("train: {lr_actr: 0.1}", "matd3-s0", "'lr_actr'"),
+    ("env: {n_agnts: 3}", "matd3-s0", "n_agnts"),
+    ("train: {episodes: abc}", "matd3-s0", "episodes"),
+    ("env: {n_agents: 1}", "matd3-s0", "n_agents"),
+    ("algos: [ppo]", "ppo-s0", "algo.*'ppo'"),
+    # every trial is checked, not only the first: here a later stage's value
+    ("seeds: [0, 1]\nstages: [{name: a}, {name: b, n_agents: 1}]", "matd3-b-s0", "n_agents"),
+])
+def test_bad_trial_settings_are_refused_before_anything_is_written(
+        tmp_path: Path, monkeypatch, capsys, text: str, trial: str, match: str) -> None:
+    """Each trial's settings go through the training's own resolve_config up front: the
+    dry run, and the run before it saves sweep.yaml or starts Ray, name the file, the trial and
+    the field, and the command line prints that as one line."""
+    from flockrl.cli import main
+    from flockrl.sweep import plan, run_sweep
+
+    path = tmp_path / "s.yaml"
+    path.write_text(f"name: x\n{text}\n")
+    out = tmp_path / "sw"
+    want = rf"{re.escape(str(path))}: trial '{trial}': .*{match}"
+    with pytest.raises(ValueError, match=want):
+        plan(path, out)
+    _install_fake_ray(monkeypatch, None)
+    with pytest.raises(ValueError, match=want):
+        run_sweep(path, out)
+    assert not (out / "sweep.yaml").exists()
+    assert main(["sweep", str(path), "--out", str(out), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert re.search(want, err) and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("evaluate: {episodes: abc}", r"evaluate\.episodes must be an int >= 1, got 'abc'"),
+    ("evaluate: {episodes: 0}", r"evaluate\.episodes must be an int >= 1, got 0"),
+    ("evaluate: {seed: 1.5}", r"evaluate\.seed must be an int >= 0, got 1\.5"),
+    ("evaluate: {episods: 10}", r"unknown evaluate option\(s\) \['episods'\]"),
+])
+def test_a_bad_evaluate_block_is_refused_up_front(tmp_path: Path, monkeypatch, text: str,
+                                                  match: str) -> None:
+    from flockrl.sweep import plan, run_sweep
+
+    path = tmp_path / "s.yaml"
+    path.write_text(f"{text}\n")
+    want = rf"{re.escape(str(path))}: {match}"
+    with pytest.raises(ValueError, match=want):
+        plan(path, tmp_path / "sw")
+    _install_fake_ray(monkeypatch, None)
+    with pytest.raises(ValueError, match=want):
+        run_sweep(path, tmp_path / "sw")
+    assert not (tmp_path / "sw").exists()
+
+
+@pytest.mark.parametrize(("text", "match"), [
+    ("algos: matd3", r"'algos' must be a non-empty list of algorithm names.*got 'matd3'"),
+    ("algos: [matd3, 3]", r"'algos' must be a non-empty list of algorithm names"),
+    ("algos: []", r"'algos' must be a non-empty list of algorithm names"),
+    ("seeds: 3", r"'seeds' must be a non-empty list of ints.*got 3"),
+    ("seeds: [a]", r"'seeds' must be a non-empty list of ints.*got \['a'\]"),
+    ("seeds: [true]", r"'seeds' must be a non-empty list of ints"),
+    ("grid: [lr_actor, 0.1]", r"'grid' must be a mapping of field names to lists of values"),
+    ("train: [1]", r"'train' must be a mapping of TrainConfig fields to values.*got \[1\]"),
+    ("env: 3", r"'env' must be a mapping of FlockingConfig fields to values"),
+    ("evaluate: [1]", r"'evaluate' must be a mapping"),
+    ("variants: {per: false}", r"'variants' needs a list of mappings"),
+    ("variants: [[per]]", r"'variants' needs a list of mappings"),
+    ("stages: {a: 1}", r"'stages' needs a non-empty list of mappings"),
+    ("preset: [quick]", r"'preset' must be a preset name"),
+    ("name: [x]", r"'name' must be a string"),
+])
+def test_spec_shapes_name_the_file_and_the_key(tmp_path: Path, text: str, match: str) -> None:
+    """A key of the wrong shape is a ValueError naming the file, the key and what it must be,
+    not a TypeError, AttributeError or (for ``algos: matd3``) five one-letter trials."""
+    path = tmp_path / "s.yaml"
+    path.write_text(f"{text}\n")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(path))}: .*{match}"):
+        load_spec(path)
+    with pytest.raises(ValueError, match=match):  # a spec given as a dict: the same check
+        expand(yaml.safe_load(text))
+    # null is the key left out
+    assert [t.name for t in expand({"seeds": None, "train": None, "env": None, "grid": None})] == ["matd3-s0"]
+
+
+def test_unreadable_sweep_files_name_the_file_and_line(tmp_path: Path) -> None:
+    from flockrl.sweep import plan
+
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nalgos: [matd3\n")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(bad))}: invalid YAML \(line \d+, column \d+\)"):
+        plan(bad, tmp_path / "sw")
+    with pytest.raises(ValueError, match="is a directory"):
+        load_spec(tmp_path)
+    with pytest.raises(FileNotFoundError, match="missing.yaml"):
+        load_spec(tmp_path / "missing.yaml")
+    # the saved spec of a sweep folder, damaged by hand: named when extending or resuming
+    good = tmp_path / "good.yaml"
+    good.write_text("seeds: [0]\n")
+    out = (tmp_path / "sw").resolve()
+    out.mkdir()
+    saved = out / "sweep.yaml"
+    saved.write_text("seeds: [0\n")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(saved))}: invalid YAML \(line"):
+        plan(good, out)
+    with pytest.raises(ValueError, match=rf"{re.escape(str(saved))}: invalid YAML \(line"):
+        plan(None, out, resume=True)
+    saved.write_text("- 1\n")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(saved))}: expected a mapping"):
+        plan(good, out)
+    with pytest.raises(ValueError, match=rf"{re.escape(str(saved))}: expected a mapping"):
+        plan(None, out, resume=True)
+    saved.unlink()
+    with pytest.raises(FileNotFoundError, match=re.escape(str(saved))):
+        plan(None, out, resume=True)
+
+
+def test_a_failed_start_does_not_block_the_corrected_file(tmp_path: Path, monkeypatch) -> None:
+    """Trials that never started may change or go when a spec is run into a folder again;
+    those that started may not."""
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import _check_extends, plan, run_sweep
+
+    # as an earlier version left a start that failed inside Ray: the bad spec saved, Ray's
+    # folder, no trial trained
+    out = (tmp_path / "sw").resolve()
+    (out / "ray").mkdir(parents=True)
+    (out / "sweep.yaml").write_text(yaml.safe_dump({"seeds": [0, 1], "train": {"lr_actr": 0.1}}))
+    fixed = tmp_path / "fixed.yaml"
+    fixed_spec = {"seeds": [0], "train": {"lr_actor": 0.1}}
+    fixed.write_text(yaml.safe_dump(fixed_spec))
+    assert [(t.name, state) for t, state in plan(fixed, out)] == [("matd3-s0", "new")]
+    tune = _FakeTune()
+    _install_fake_ray(monkeypatch, tune)
+    monkeypatch.setattr(sweep_mod, "run_trial",
+                        lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
+    real_summary = sweep_mod.summary
+    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=20))
+    assert run_sweep(fixed, out) == [out / "trials" / "matd3-s0"]
+    assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]
+    assert yaml.safe_load((out / "sweep.yaml").read_text()) == fixed_spec
+    # now it has run, its settings are kept
+    changed = tmp_path / "changed.yaml"
+    changed.write_text(yaml.safe_dump({**fixed_spec, "train": {"lr_actor": 0.2}}))
+    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-s0'"):
+        plan(changed, out)
+
+    # one trial interrupted (a latest.pt), the other never started
+    base = {"seeds": [1, 2], "train": {"episodes": 100}}
+    folder = tmp_path / "two"
+    (folder / "trials" / "matd3-s1" / "checkpoints").mkdir(parents=True)
+    (folder / "trials" / "matd3-s1" / "checkpoints" / "latest.pt").write_bytes(b"")
+    (folder / "trials" / "matd3-s2").mkdir()  # a folder, nothing trained: still new
+    _check_extends(base, {**base, "seeds": [1]}, folder)  # matd3-s2 may go
+    _check_extends(base, {**base, "seeds": [1, 2, 3]}, folder)
+    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-s1'"):
+        _check_extends(base, {**base, "train": {"episodes": 200}}, folder)
+    with pytest.raises(ValueError, match="trial 'matd3-s1' is not in the new spec"):
+        _check_extends(base, {**base, "seeds": [2]}, folder)
+
+    # a saved spec that no longer expands (saved by a version that checked less): replaced
+    # while none of the folder's trials has started, else named
+    other = (tmp_path / "old").resolve()
+    other.mkdir()
+    (other / "sweep.yaml").write_text("seeds: 3\n")
+    assert [t.name for t, _ in plan(fixed, other)] == ["matd3-s0"]
+    (other / "trials" / "x-s3" / "checkpoints").mkdir(parents=True)
+    (other / "trials" / "x-s3" / "checkpoints" / "final.pt").write_bytes(b"")
+    with pytest.raises(ValueError, match=rf"{re.escape(str(other / 'sweep.yaml'))}: .*'seeds'"):
+        plan(fixed, other)
+
+
+class _RemoteError(Exception):
+    """Shaped like Ray's RayTaskError: its text is the worker's whole traceback."""
+
+
+_REMOTE_TRACEBACK = (
+    "\x1b[36mray::ImplicitFunc.train()\x1b[39m (pid=24986, ip=192.0.2.2, repr=run_trial)\n"
+    '  File "/x/ray/tune/trainable/function_trainable.py", line 249, in _trainable_func\n'
+    "    output = fn()\n"
+    "             ^^^^\n"
+    '  File "/x/flockrl/train.py", line 400, in train\n'
+    "    raise FloatingPointError(msg)\n"
+    "FloatingPointError: critic loss is nan at episode 3\n")
+
+
+def test_failed_trials_are_reported_in_one_short_line(tmp_path: Path, monkeypatch) -> None:
+    """The failed trials' count and names, the first one's error (its last line) and where its
+    whole log is; the trials that did not fail finish, and a resume runs the failed ones."""
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import run_sweep
+
+    tune = _FakeTune(fail={"matd3-s1": _RemoteError(_REMOTE_TRACEBACK),
+                           "matd3-s2": _RemoteError("ray::ImplicitFunc.train()\nMemoryError")})
+    _install_fake_ray(monkeypatch, tune)
+    monkeypatch.setattr(sweep_mod, "run_trial",
+                        lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
+    real_summary = sweep_mod.summary
+    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=20))
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump({"seeds": [0, 1, 2]}))
+    out = (tmp_path / "sw").resolve()
+    with pytest.raises(RuntimeError) as info:
+        run_sweep(path, out)
+    msg = str(info.value)
+    error_file = next((out / "ray").glob("*/run_trial_00001/error.txt"))
+    assert msg == ("2 sweep trial(s) failed: matd3-s1, matd3-s2; matd3-s1: FloatingPointError: "
+                   f"critic loss is nan at episode 3 (full error in {error_file})")
+    assert (out / "trials" / "matd3-s0" / "eval.json").is_file()
+    tune.fail.clear()
+    run_sweep(None, out, resume=True)
+    assert tune.experiments[-1]["trials"] == ["matd3-s1", "matd3-s2"]

@@ -93,14 +93,13 @@ def _train(ns: argparse.Namespace) -> int:
     base_train: dict[str, Any] = {}
     base_env: dict[str, Any] = {}
     if ns.config is not None:
-        import yaml
+        from flockrl.run_config import config_sections
+        from flockrl.runlog import read_yaml
 
-        data = yaml.safe_load(Path(ns.config).read_text())
-        base_train, base_env = dict(data.get("train", {})), dict(data.get("env", {}))
+        base_train, base_env = config_sections(read_yaml(ns.config, "--config"), ns.config)
     cfg, env_cfg = resolve_config(ns.preset, {**base_train, **train_over}, {**base_env, **env_over})
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
-    if (out / "checkpoints" / "latest.pt").exists():
-        raise ValueError(f"{out} already holds a run: resume it with --resume {out}, or pick another --out")
+    # the trainer refuses a folder that holds a run (flockrl.train.Trainer)
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
     _print_best(out)
@@ -408,6 +407,16 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError, MemoryError) as exc:
         print(f"flockrl {ns.command}: error: {exc}", file=sys.stderr)
         return 2
+    except FloatingPointError as exc:  # a diverged loss: the trainer's message says what is kept
+        print(f"flockrl {ns.command}: stopped: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        from flockrl.sweep import TrialsFailed  # Ray's traceback is in each trial's error file
+
+        if not isinstance(exc, TrialsFailed):
+            raise
+        print(f"flockrl {ns.command}: {exc}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt as exc:
         print(f"flockrl {ns.command}: {exc}", file=sys.stderr)
         return 130

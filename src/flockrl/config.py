@@ -8,11 +8,42 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
+import typing
 from dataclasses import dataclass
 from typing import Any, Literal
 
 FIELD_ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
 """Short names of FlockingConfig fields accepted by the CLI and sweep files."""
+
+def check_field_types(obj: Any) -> None:
+    """Every field of the dataclass ``obj`` has its annotated type: a bool is True or False (a
+    YAML ``"false"`` is a string, and truthy), an int is no bool, a float any real number, a
+    ``Literal`` one of its values, a dict a mapping. Raises ValueError naming the field."""
+    hints = typing.get_type_hints(type(obj))
+    for f in dataclasses.fields(obj):
+        want, v = hints[f.name], getattr(obj, f.name)
+        origin, args = typing.get_origin(want), typing.get_args(want)
+        if want is bool:
+            ok, kind = isinstance(v, bool), "true or false"
+        elif want is int:
+            ok, kind = isinstance(v, int) and not isinstance(v, bool), "an integer"
+        elif want is float:
+            ok, kind = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
+        elif want is str:
+            ok, kind = isinstance(v, str), "a string"
+        elif origin is Literal:
+            ok, kind = v in args and type(v) is type(args[0]), f"one of {list(args)}"
+        elif origin is dict:
+            ok, kind = isinstance(v, dict), "a mapping"
+        else:
+            continue
+        if not ok:
+            hint = ""
+            if want is float and isinstance(v, str) and re.fullmatch(r"[-+]?\d+[eE][-+]?\d+", v):
+                hint = f" (YAML 1.1 reads {v} as a string: write it with a point, e.g. 1.0e-3)"
+            raise ValueError(f"{type(obj).__name__}.{f.name}: must be {kind}, got {v!r}{hint}")
+
 
 PenaltyMode = Literal["constant", "linear"]
 ObstacleLayout = Literal["band", "uniform"]
@@ -107,6 +138,8 @@ class FlockingConfig:
         def need(ok: bool, name: str, msg: str) -> None:
             if not ok:
                 raise ValueError(f"FlockingConfig.{name}: {msg} (got {getattr(self, name)!r})")
+
+        check_field_types(self)
 
         need(isinstance(self.n_agents, int) and self.n_agents >= 2, "n_agents", "must be an int >= 2")
         need(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0, "n_obstacles", "must be an int >= 0")

@@ -17,11 +17,18 @@ import torch
 from flockrl.algos import MATD3, make_learner
 from flockrl.baselines import PotentialFieldController, RandomController
 from flockrl.config import FlockingConfig
+from flockrl.devices import check_device
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rollout import Policy, run_episodes
 from flockrl.run_config import TrainConfig, learner_overrides, load_run_config
-from flockrl.runlog import atomic_write_bytes, load_checkpoint, named_checkpoint, run_checkpoint
+from flockrl.runlog import (
+    CHECKPOINT_KEYS,
+    atomic_write_bytes,
+    load_checkpoint,
+    named_checkpoint,
+    run_checkpoint,
+)
 from flockrl.stats import format_interval
 
 EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collisions_per_1000",
@@ -114,7 +121,7 @@ def restore_learner(learner: MATD3, run_dir: Path | str, checkpoint: Path | str 
     returns its path and training counters (episodes, env_steps, updates). ValueError naming
     the file when it does not fit the learner."""
     path = run_checkpoint(run_dir) if checkpoint is None else named_checkpoint(run_dir, checkpoint)
-    ck = load_checkpoint(path, map_location=learner.device)
+    ck = load_checkpoint(path, map_location=learner.device, require=CHECKPOINT_KEYS)
     try:
         learner.load_state_dict(ck["learner"])
     except (KeyError, RuntimeError, ValueError) as exc:
@@ -179,6 +186,12 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     onnxruntime, in the env class and config its metadata names (``env_cfg``, ``n_agents`` and
     ``n_obstacles`` as for a learned policy); the result is written only where ``out`` says.
     """
+    check_device(device, "--device")
+    for name, value, low in (("--episodes", episodes, 1), ("--seed", seed, 0)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            raise ValueError(f"{name}: must be an int >= {low}, got {value!r}")
+    if seed >= 2**63:
+        raise ValueError(f"--seed: must be below 2**63, got {seed}")
     learner = None
     pol: Policy | None = None
     trained: dict[str, Any] = {}

@@ -21,6 +21,7 @@ from typing import Any
 import torch
 
 import flockrl
+from flockrl.devices import check_device
 from flockrl.nets import cpuinfo_field, update_kernels
 from flockrl.runlog import atomic_write_bytes
 
@@ -66,7 +67,7 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     kernel and the float32 matmul route on the CPU, and how bf16 products are made
     ('onednn-switch', 'autocast', or 'autocast-emulated' where the CPU has no bf16).
     """
-    device = torch.device(device)
+    device = check_device(device, "device")
     info: dict[str, Any] = {
         "flockrl": flockrl.__version__,
         "source": source_revision(),

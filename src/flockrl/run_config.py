@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
 from flockrl.algos import learner_class, learner_config
 from flockrl.algos.matd3 import PRECISIONS
-from flockrl.config import FlockingConfig
+from flockrl.config import FIELD_ALIASES, FlockingConfig, check_field_types
+from flockrl.devices import check_device
 from flockrl.envs.spec import flocking_class
+from flockrl.runlog import read_yaml
 
 
 @dataclass(frozen=True)
@@ -176,8 +176,50 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
         raise ValueError(f"unknown training option(s): {sorted(unknown)}")
     cfg = TrainConfig(**values)
     validate_train_config(cfg)
-    env_cfg = FlockingConfig(**(env or {}))
+    env_values = dict(env or {})
+    for short, name in FIELD_ALIASES.items():  # agents -> n_agents, as the CLI and sweeps take
+        if short in env_values:
+            if name in env_values:
+                raise ValueError(f"env options {short!r} and {name!r} name one field: give one")
+            env_values[name] = env_values.pop(short)
+    unknown = set(env_values) - _field_names(FlockingConfig)
+    if unknown:
+        raise ValueError(f"unknown env option(s): {sorted(unknown)} (FlockingConfig's fields are "
+                         "listed in docs/environment.md)")
+    if cfg.env_kwargs and flocking_class_or_none(cfg.env):
+        raise ValueError("TrainConfig.env_kwargs: applies to PettingZoo envs only; the flocking "
+                         f"env takes env options (got {cfg.env_kwargs!r})")
+    env_cfg = FlockingConfig(**env_values)
     return cfg, env_cfg
+
+
+def config_sections(data: dict[str, Any], path: Path | str) -> tuple[dict[str, Any], dict[str, Any]]:
+    """The ``train`` and ``env`` mappings of a config file's contents (``--config``,
+    ``config.yaml``); ValueError naming ``path`` for any other top-level key or a section that
+    is not a mapping."""
+    unknown = set(data) - {"train", "env"}
+    if unknown:
+        raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}: a config file holds "
+                         "'train' and 'env'")
+    sections = []
+    for name in ("train", "env"):
+        part = data.get(name) or {}
+        if not isinstance(part, dict):
+            raise ValueError(f"{path}: '{name}' must be a mapping of option names to values, "
+                             f"got a {type(part).__name__}")
+        sections.append(dict(part))
+    return sections[0], sections[1]
+
+
+def flocking_class_or_none(spec: str) -> bool:
+    """Whether ``spec`` names the flocking env (or a subclass); False where it cannot be
+    imported here (make_env names that problem)."""
+    if spec == "flocking":
+        return True
+    try:
+        return flocking_class(spec) is not None
+    except ValueError:
+        return False
 
 
 def validate_train_config(c: TrainConfig) -> None:
@@ -185,10 +227,12 @@ def validate_train_config(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(f"TrainConfig.{name}: {rule} (got {getattr(c, name)!r})")
 
+    check_field_types(c)
     try:
         learner_class(c.algo)
     except ValueError as e:
         raise ValueError(f"TrainConfig.{e}") from None
+    check_device(c.device, "TrainConfig.device", here=False)  # the trainer checks it's here
     for name in ("episodes", "num_envs", "batch_size", "buffer_size", "train_every",
                  "checkpoint_every", "log_updates_every", "bias_worlds"):
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
@@ -196,17 +240,16 @@ def validate_train_config(c: TrainConfig) -> None:
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 0, name, "must be an int >= 0")
     need(c.best_metric in BEST_METRICS, "best_metric", f"must be one of {list(BEST_METRICS)}")
     need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
+    need(c.n_critics >= 0, "n_critics", "must be >= 0 (0: the algorithm's own)")
+    need(c.policy_delay >= 0, "policy_delay", "must be >= 0 (0: the algorithm's own)")
     need(c.noise_std >= 0, "noise_std", "must be >= 0")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
     need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
     need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
-    if c.compile_env and c.env != "flocking":
-        try:
-            flocking = flocking_class(c.env) is not None
-        except ValueError:  # not importable here: make_env names the problem
-            flocking = False
-        need(flocking, "compile_env", "applies to the flocking env (or a subclass of it) only")
+    if c.compile_env:
+        need(flocking_class_or_none(c.env), "compile_env",
+             "applies to the flocking env (or a subclass of it) only")
     try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
         learner_config(c.algo, **learner_overrides(c))
     except ValueError as e:
@@ -244,8 +287,11 @@ def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
     path = Path(run_dir) / "config.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"no config.yaml in run folder {run_dir}")
-    data = yaml.safe_load(path.read_text())
-    if not isinstance(data, dict) or "train" not in data:
+    data = read_yaml(path, "config")
+    if "train" not in data:
         raise ValueError(f"{path}: expected mappings 'train' and 'env'")
-    train_values = {**LEGACY_DEFAULTS, **data["train"]}
-    return resolve_config(None, train_values, data.get("env", {}))
+    train, env = config_sections(data, path)
+    try:
+        return resolve_config(None, {**LEGACY_DEFAULTS, **train}, env)
+    except ValueError as exc:
+        raise ValueError(f"{path}: {exc}") from None

@@ -25,7 +25,10 @@ import torch
 def atomic_open(path: Path) -> Iterator[BinaryIO]:
     """A binary file to write that appears at ``path`` only when the block ends without an
     error: a temporary file beside it, synced and renamed (never half a file at ``path``; on an
-    error, or a kill, the old file stays and the temporary one is removed or left hidden)."""
+    error, or a kill, the old file stays and the temporary one is removed or left hidden).
+    ValueError when ``path`` is a directory (an ``--out`` that names a folder)."""
+    if path.is_dir():
+        raise ValueError(f"{path} is a directory: give the name of the file to write")
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
@@ -40,6 +43,40 @@ def atomic_open(path: Path) -> Iterator[BinaryIO]:
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+def read_yaml(path: Path | str, what: str = "file") -> dict[str, Any]:
+    """A YAML file that must hold a mapping (an empty file is ``{}``).
+
+    Raises:
+        FileNotFoundError: naming ``what`` and the path, when it is missing.
+        ValueError: naming the path, for a directory, undecodable bytes, invalid YAML (with
+            the line and column) or a document that is not a mapping.
+    """
+    import yaml
+
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"{what} {path} is a directory, not a YAML file")
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{what} {path} does not exist") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not a text file ({exc.reason} at byte {exc.start})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise ValueError(f"{path}: invalid YAML{where}: {problem}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a mapping of names to values, got a "
+                         f"{type(data).__name__}")
+    return data
 
 
 def atomic_write_bytes(path: Path, data: bytes) -> None:
@@ -83,17 +120,20 @@ def named_checkpoint(run_dir: Path | str, checkpoint: Path | str) -> Path:
     return Path(run_dir) / "checkpoints" / f"{path.name}.pt"
 
 
-def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling).
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu",
+                    require: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Load a checkpoint safely (``weights_only=True``: no arbitrary unpickling); ``require``
+    names the keys it must hold (:data:`CHECKPOINT_KEYS` for a learner's checkpoint).
 
     Raises:
-        FileNotFoundError / ValueError naming the file when it is missing or unreadable.
+        FileNotFoundError / ValueError naming the file when it is missing or unreadable, or
+        when it is a torch file but not a flockrl checkpoint (:data:`CHECKPOINT_KEYS`).
     """
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        ck = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's own text suggests weights_only=False, which would run arbitrary code from
         # the file: say what happened instead, with the unpickler's own reason
@@ -104,6 +144,16 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     except Exception as exc:  # corrupt, truncated, or not a torch file
         raise ValueError(f"cannot read checkpoint {path} (truncated or corrupt?): "
                          f"{type(exc).__name__}: {_first_line(exc)}") from exc
+    missing = [k for k in require if not isinstance(ck, dict) or k not in ck]
+    if missing:
+        what = f"a {type(ck).__name__}" if not isinstance(ck, dict) else f"no {missing}"
+        raise ValueError(f"{path} is a torch file but not a flockrl checkpoint ({what}; a "
+                         f"checkpoint holds {list(require)})")
+    return ck
+
+
+CHECKPOINT_KEYS = ("format", "algo", "learner")
+"""What every flockrl checkpoint holds (``Trainer.save``), checked when one is loaded."""
 
 
 def _refusal(exc: BaseException) -> str:
@@ -124,6 +174,15 @@ def _first_line(exc: BaseException) -> str:
     return text.splitlines()[0].split(". ")[0] if text else type(exc).__name__
 
 
+def _number(cell: str) -> float:
+    """A key cell's value; inf for an empty or unreadable one (a row cut off by a kill, or
+    garbled: it is past any limit, so a resume drops it)."""
+    try:
+        return float(cell)
+    except ValueError:
+        return float("inf")
+
+
 class CsvLog:
     """Append-only CSV with a fixed header; ``flush()`` makes the rows durable.
 
@@ -142,17 +201,24 @@ class CsvLog:
         self.columns = columns
         kept: list[list[str]] = []
         if resume_key is not None and self.path.exists():
-            with self.path.open(newline="") as f:
+            # utf-8-sig: a spreadsheet that saved the log put a byte-order mark before its header
+            with self.path.open(newline="", encoding="utf-8-sig", errors="replace") as f:
                 reader = csv.reader(f)
                 header = next(reader, None)
-                if header is not None and resume_key in header:
+                if header is not None and resume_key not in header:
+                    # cutting back needs the key; rewriting the header alone would drop every row
+                    raise ValueError(
+                        f"{self.path}: its first line {header} has no {resume_key!r} column, so "
+                        "the rows a resume keeps cannot be told apart; restore the header (the "
+                        f"columns are {columns}) or move the file away to start the log anew")
+                if header is not None:
                     if header != columns and not set(header) <= set(columns):
                         raise ValueError(f"{self.path}: header {header} differs from {columns}")
                     k = header.index(resume_key)
                     # a log written before columns were added: its rows get them empty
                     at = [header.index(c) if c in header else None for c in columns]
                     for row in reader:
-                        if len(row) == len(header) and row[k] and float(row[k]) <= (resume_limit or 0):
+                        if len(row) == len(header) and _number(row[k]) <= (resume_limit or 0):
                             kept.append([row[j] if j is not None else "" for j in at])
         text = io.StringIO()
         w = csv.writer(text)

@@ -20,7 +20,11 @@ default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRES
 sweep skips finished trials and continues the others from their own checkpoints, so nothing
 already computed is repeated. A spec that only adds trials (more seeds, algorithms, grid
 values, variants or stages) may be run into an existing sweep folder: the new trials run, the
-finished ones are kept.
+finished ones are kept; trials that never started (no checkpoint yet) may also change or go.
+
+Before anything is written or Ray starts, the spec is checked whole: its keys' shapes, every
+trial's settings as training resolves them (``resolve_config``) and the ``evaluate`` block
+(``episodes``, ``seed``); an error names the file, the trial and the setting.
 
 With ``stages`` every configuration and seed becomes a chain of trials, one per stage: stage
 ``k + 1`` starts from the learner of stage ``k`` of the same configuration and seed
@@ -37,10 +41,10 @@ import json
 import os
 import re
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -49,8 +53,14 @@ from flockrl.config import FIELD_ALIASES, FlockingConfig
 from flockrl.runlog import atomic_write_bytes
 from flockrl.stats import format_interval, format_number
 
+if TYPE_CHECKING:
+    from flockrl.run_config import TrainConfig
+
 SPEC_KEYS = {"name", "preset", "algos", "seeds", "grid", "variants", "stages", "train", "env",
              "evaluate"}
+EVALUATE_KEYS = ("episodes", "seed")
+"""The keys of a sweep's ``evaluate`` block: the episodes and first seed of each trial's
+evaluation (1000 and 10000 by default)."""
 
 
 @dataclass(frozen=True)
@@ -66,6 +76,11 @@ class Trial:
     """Index of the trial's stage (0 without ``stages``)."""
     after: str | None = None
     """Name of the trial whose learner this one starts from (the previous stage), if any."""
+
+
+class TrialsFailed(RuntimeError):
+    """Some trials of a sweep failed or did not finish; the message names them and where
+    their errors are (the CLI prints it as one line)."""
 
 
 def _route(key: str) -> tuple[str, str]:
@@ -94,17 +109,48 @@ def _slug(v: Any) -> str:
     return re.sub(r"[^A-Za-z0-9.+-]", "_", str(v))
 
 
-def load_spec(path: Path | str) -> dict[str, Any]:
+def load_spec(path: Path | str, what: str = "sweep file") -> dict[str, Any]:
+    """The sweep spec in the YAML file ``path``, its keys and their shapes checked
+    (:func:`expand`): a ValueError names the file (and the line of invalid YAML), a
+    FileNotFoundError ``what`` and the path."""
+    from flockrl.runlog import read_yaml
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"sweep file not found: {path}")
-    spec = yaml.safe_load(path.read_text()) or {}
-    if not isinstance(spec, dict):
-        raise ValueError(f"{path}: a sweep file is a mapping")
+    spec = read_yaml(path, what)
     unknown = set(spec) - SPEC_KEYS
     if unknown:
         raise ValueError(f"{path}: unknown sweep key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+    try:
+        expand(spec)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
     return spec
+
+
+def _shown(value: Any) -> str:
+    """``repr(value)``, cut to a length an error message can hold."""
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _mapping(spec: dict[str, Any], key: str, what: str) -> dict[str, Any]:
+    """``spec[key]``, a mapping with string keys ({} when missing or null)."""
+    value = spec.get(key)
+    if value is None:
+        return {}
+    if not isinstance(value, dict) or not all(isinstance(k, str) for k in value):
+        raise ValueError(f"sweep key {key!r} must be a mapping of {what}; got {_shown(value)}")
+    return value
+
+
+def _listed(spec: dict[str, Any], key: str, ok: Callable[[Any], bool], what: str) -> list[Any] | None:
+    """``spec[key]``, a non-empty list of values that ``ok`` accepts (None when missing or null)."""
+    value = spec.get(key)
+    if value is None:
+        return None
+    if not isinstance(value, list) or not value or not all(ok(v) for v in value):
+        raise ValueError(f"sweep key {key!r} must be a non-empty list of {what}; got {_shown(value)}")
+    return value
 
 
 def _stages(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
@@ -114,7 +160,7 @@ def _stages(spec: dict[str, Any]) -> list[tuple[str, dict[str, Any]]]:
         return [("", {})]
     if not isinstance(stages, list) or not stages or not all(isinstance(x, dict) for x in stages):
         raise ValueError("sweep key 'stages' needs a non-empty list of mappings, "
-                         "e.g. [{name: soft, penalty_value: 1.0}, {name: paper}]")
+                         f"e.g. [{{name: soft, penalty_value: 1.0}}, {{name: paper}}]; got {_shown(stages)}")
     out = []
     for k, stage in enumerate(stages, 1):
         overrides = dict(stage)
@@ -146,17 +192,32 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     """
     from flockrl.run_config import preset_values
 
-    base_train = {**preset_values(spec.get("preset")), **spec.get("train", {})}
-    base_env = {FIELD_ALIASES.get(k, k): v for k, v in spec.get("env", {}).items()}
-    algos = spec.get("algos") or [base_train.get("algo", "matd3")]
-    seeds = spec.get("seeds") or [0]
-    grid = spec.get("grid") or {}
+    if not isinstance(spec, dict):
+        raise ValueError(f"a sweep spec is a mapping of sweep keys, got {_shown(spec)}")
+    if spec.get("name") is not None and not isinstance(spec["name"], str):
+        raise ValueError(f"sweep key 'name' must be a string, got {_shown(spec['name'])}")
+    preset = spec.get("preset")
+    if preset is not None and not isinstance(preset, str):
+        raise ValueError(f"sweep key 'preset' must be a preset name, e.g. quick; got {_shown(preset)}")
+    train = _mapping(spec, "train", "TrainConfig fields to values, e.g. {episodes: 2000}")
+    env = _mapping(spec, "env", "FlockingConfig fields to values, e.g. {n_obstacles: 10}")
+    _mapping(spec, "evaluate", "evaluation settings, e.g. {episodes: 1000, seed: 10000}")
+    grid = _mapping(spec, "grid", "field names to lists of values, e.g. {lr_actor: [0.01, 0.001]}")
+    base_train = {**preset_values(preset), **train}
+    base_env = {FIELD_ALIASES.get(k, k): v for k, v in env.items()}
+    algos = _listed(spec, "algos", lambda a: isinstance(a, str) and a != "",
+                    "algorithm names, e.g. [matd3, maddpg]") or [base_train.get("algo", "matd3")]
+    seeds = _listed(spec, "seeds", lambda s: isinstance(s, int) and not isinstance(s, bool),
+                    "ints, e.g. [0, 1, 2]") or [0]
     for k, v in grid.items():
         if not isinstance(v, list) or not v:
             raise ValueError(f"sweep grid key {k!r} needs a non-empty list of values")
-    variants = spec.get("variants") or [{}]
+    variants = spec.get("variants")
+    if variants is None or variants == []:
+        variants = [{}]
     if not isinstance(variants, list) or not all(isinstance(v, dict) for v in variants):
-        raise ValueError("sweep key 'variants' needs a list of mappings, e.g. [{}, {per: false}]")
+        raise ValueError("sweep key 'variants' needs a list of mappings, e.g. [{}, {per: false}]; "
+                         f"got {_shown(variants)}")
     keys = list(grid)
     stages = _stages(spec)
     trials = []
@@ -213,11 +274,27 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
     """Refuse a changed spec for the sweep folder ``out`` unless it only adds trials.
 
     A sweep may be extended in place (more seeds, algorithms, grid values, variants or
-    stages): every trial of the saved spec ``before`` must still be in ``spec``'s expansion
-    with the same settings, so the finished trials stay valid and only the new ones run.
+    stages): every trial of the saved spec ``before`` that has started (a checkpoint in its run
+    folder, :func:`_trial_state` not ``"new"``) must still be in ``spec``'s expansion with the
+    same settings, so the finished trials stay valid and only the new ones run. Trials that
+    never started may change or go (e.g. after a start that failed), and so may a saved spec
+    that no longer expands when none of the folder's trials has started.
     """
     new = {t.name: t for t in expand(spec)}
-    for t in expand(before):
+    try:
+        old = expand(before)
+    except ValueError as e:
+        runs = out / "trials"
+        started = sorted(d.name for d in runs.iterdir()
+                         if d.is_dir() and _trial_state(d) != "new") if runs.is_dir() else []
+        if started:
+            raise ValueError(f"{out / 'sweep.yaml'}: {e}; its trials {started[:3]} have started, so "
+                             "the sweep cannot be replaced: correct the saved spec, or pick "
+                             "another --out") from None
+        return  # nothing of it ever ran: the new spec replaces it
+    for t in old:
+        if _trial_state(out / "trials" / t.name) == "new":
+            continue  # never started: nothing of it to keep
         if t.name not in new:
             raise ValueError(f"{out} holds a different sweep: its trial {t.name!r} is not in the "
                              f"new spec (a sweep can be extended, not narrowed); resume it with "
@@ -247,7 +324,7 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
     import torch
 
     from flockrl.evaluate import evaluate
-    from flockrl.train import load_run_config, resolve_config, train
+    from flockrl.train import load_run_config, train
 
     torch.set_num_threads(config.get("threads", 1))
     t = config["trial"]
@@ -258,7 +335,7 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
             cfg, env_cfg = load_run_config(run_dir)
             train(cfg, env_cfg, run_dir, resume=True, callback=report)
         else:
-            cfg, env_cfg = resolve_config(None, {**t["train"], "progress": False}, t["env"])
+            cfg, env_cfg = _trial_run_config(t)
             train(cfg, env_cfg, run_dir, callback=report)
     ev = config.get("evaluate", {})
     episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 10_000))
@@ -284,14 +361,60 @@ def _tune_report() -> Any:
     return tune.report
 
 
+def _trial_config(t: Trial, out: Path) -> dict[str, Any]:
+    """What :func:`run_trial` gets of the trial ``t`` of the sweep folder ``out`` (as
+    ``config["trial"]``): its name, run folder and settings, a later stage's ``init_from``
+    naming the trial it starts from."""
+    return {"name": t.name, "dir": str(out / "trials" / t.name), "env": t.env,
+            "train": t.train if t.after is None
+            else {**t.train, "init_from": str(out / "trials" / t.after)}}
+
+
+def _trial_run_config(t: dict[str, Any]) -> tuple[TrainConfig, FlockingConfig]:
+    """The (TrainConfig, FlockingConfig) a new trial trains with (``t`` from
+    :func:`_trial_config`); its ValueError or TypeError names a bad setting."""
+    from flockrl.run_config import resolve_config
+
+    return resolve_config(None, {**t["train"], "progress": False}, t["env"])
+
+
+def _check_evaluate(evaluate: dict[str, Any], where: str) -> None:
+    unknown = set(evaluate) - set(EVALUATE_KEYS)
+    if unknown:
+        raise ValueError(f"{where}: unknown evaluate option(s) {sorted(unknown)}; allowed: "
+                         f"{list(EVALUATE_KEYS)}")
+    for key, least in (("episodes", 1), ("seed", 0)):
+        value = evaluate.get(key, least)
+        if isinstance(value, bool) or not isinstance(value, int) or value < least:
+            raise ValueError(f"{where}: evaluate.{key} must be an int >= {least}, got {_shown(value)}")
+
+
+def _check_trials(spec: dict[str, Any], where: str, out: Path) -> None:
+    """Every trial's settings as training resolves them (:func:`_trial_run_config`), and the
+    ``evaluate`` block, so a bad value is refused before anything is written or Ray starts;
+    a ValueError names ``where`` (the spec's file), the trial and the setting."""
+    _check_evaluate(_mapping(spec, "evaluate", "evaluation settings"), where)
+    for t in expand(spec):
+        try:
+            _trial_run_config(_trial_config(t, out))
+        except (ValueError, TypeError) as e:
+            raise ValueError(f"{where}: trial {t.name!r}: {e}") from None
+
+
 def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict[str, Any]:
     """The spec a run of the sweep folder ``out`` uses: the saved one to resume, else the file's,
-    checked against the saved one (it may only add trials, :func:`_check_extends`)."""
+    checked against the saved one (it may only add trials, :func:`_check_extends`). Either is
+    checked whole first (:func:`_check_trials`)."""
+    from flockrl.runlog import read_yaml
+
     saved = out / "sweep.yaml"
     if resume:
-        return load_spec(saved)
+        spec = load_spec(saved, "the sweep folder's spec")
+        _check_trials(spec, str(saved), out)
+        return spec
     spec = load_spec(spec_path) if spec_path is not None else {}
-    if saved.exists() and (before := yaml.safe_load(saved.read_text())) != spec:
+    _check_trials(spec, str(spec_path) if spec_path is not None else "the sweep spec", out)
+    if saved.exists() and (before := read_yaml(saved, "the sweep folder's spec")) != spec:
         _check_extends(before, spec, out)  # more seeds, configs or stages may be added
     return spec
 
@@ -320,17 +443,15 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     from ray import tune
 
     out = Path(out).resolve()
-    spec = _resolve_spec(spec_path, out, resume)
+    spec = _resolve_spec(spec_path, out, resume)  # checked whole: nothing is written before
+    trials = select(expand(spec), only)
     if not resume:
         out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
-    trials = select(expand(spec), only)
     dirs = [out / "trials" / t.name for t in trials]
     started = time.strftime("%Y%m%d-%H%M%S")
     for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
-        todo = [{"name": t.name, "dir": str(d), "env": t.env,
-                 "train": t.train if t.after is None
-                 else {**t.train, "init_from": str(out / "trials" / t.after)}}
+        todo = [_trial_config(t, out)
                 for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
         if not todo:
             continue
@@ -350,14 +471,61 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
         results = tuner.fit()
         # ResultGrid is a sequence by __len__/__getitem__ only (typed without __iter__)
         trial_results = [results[i] for i in range(len(results))]
-        errors = [r.error for r in trial_results if r.error is not None]
-        if errors:
-            raise RuntimeError(f"{len(errors)} sweep trial(s) failed; first: {errors[0]}")
+        failed = [r for r in trial_results if r.error is not None]
+        if failed:
+            raise TrialsFailed(_failure_message(failed, [t["name"] for t in todo], out))
     missing = [d for d in dirs if not _trial_done(d)]
     if missing:
-        raise RuntimeError(f"sweep trials not finished: {[d.name for d in missing]}")
+        raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
     summary(out)
     return dirs
+
+
+def _result_trial(result: Any) -> str | None:
+    """The name of the sweep trial of a Ray Tune result: from its config, or, for a trial that
+    failed before it reported anything (a result without metrics has no config), from the
+    params.json in its Ray folder."""
+    config = getattr(result, "config", None)
+    if not isinstance(config, dict) and getattr(result, "path", None):
+        try:
+            config = json.loads((Path(result.path) / "params.json").read_text())
+        except (OSError, ValueError):
+            config = None
+    trial = config.get("trial") if isinstance(config, dict) else None
+    name = trial.get("name") if isinstance(trial, dict) else None
+    return name if isinstance(name, str) else None
+
+
+def _error_line(error: BaseException) -> str:
+    """The line of a trial's error that says what went wrong: the last line of a remote
+    traceback (``ValueError: ...``), else the error's type and first line."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(error))
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if len(lines) > 1:
+        line = lines[-1]
+    else:
+        line = f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+    return line if len(line) <= 300 else line[:297] + "..."
+
+
+def _failure_message(failed: list[Any], order: list[str], out: Path) -> str:
+    """One line on the Ray Tune results ``failed`` (in the stage's trial ``order``): how many
+    failed, their names, the first one's error and where its whole error is."""
+    rank = {name: i for i, name in enumerate(order)}
+    named = sorted(((_result_trial(r), r) for r in failed),
+                   key=lambda nr: rank.get(nr[0] or "", len(order)))
+    names = [name or "?" for name, _ in named]
+    shown = ", ".join(names[:6]) + (f", ... ({len(names) - 6} more)" if len(names) > 6 else "")
+    name, first = named[0]
+    path = getattr(first, "path", None)
+    if path and (Path(path) / "error.txt").is_file():
+        where = f"full error in {Path(path) / 'error.txt'}"
+    elif path:
+        where = f"Ray's folder of the trial: {path}"
+    else:
+        where = f"Ray's logs in {out / 'ray'}"
+    return (f"{len(failed)} sweep trial(s) failed: {shown}; {name or 'the first'}: "
+            f"{_error_line(first.error)} ({where})")
 
 
 SUMMARY_SHOWN = ("return", "success_rate", "in_formation_rate", "collisions_per_1000",

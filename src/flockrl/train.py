@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import shutil
 import signal
 import time
 import warnings
@@ -22,6 +23,7 @@ from flockrl.algos import MATD3, make_learner
 from flockrl.bias import measure_bias
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
+from flockrl.devices import check_device
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.machine import machine_info, record_start
@@ -40,6 +42,7 @@ from flockrl.run_config import (  # the run's config API, re-exported: flockrl.t
     validate_train_config,
 )
 from flockrl.runlog import (
+    CHECKPOINT_KEYS,
     CsvLog,
     atomic_write_bytes,
     keep_copy,
@@ -117,9 +120,7 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path,
                  resume: bool = False) -> None:
         self.cfg, self.env_cfg, self.out = cfg, env_cfg, Path(out_dir)
-        self.device = torch.device(cfg.device)
-        if self.device.type == "cuda" and not torch.cuda.is_available():
-            raise ValueError(f"TrainConfig.device: {cfg.device!r} requested but CUDA is not available")
+        self.device = check_device(cfg.device, "TrainConfig.device")
         # every stream its own seed (flockrl.rng.stream_seed): the global RNG draws the networks
         torch.manual_seed(stream_seed(cfg.seed, "torch"))
         self.env = make_env(cfg, env_cfg)
@@ -148,6 +149,8 @@ class Trainer:
         # which machine and kernels compute this stretch of the run (flockrl.machine); read here,
         # so a bad FLOCKRL_*_MATMUL variable fails before the run folder is made
         machine = machine_info(self.device, cfg.precision)
+        if not resume:
+            self._clear_for_a_new_run()
         self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out / "config.yaml",
                            yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
@@ -164,10 +167,39 @@ class Trainer:
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
         self._val_env: Any = None  # built at the first validation
         self.obs = self.env.reset(seed=stream_seed(cfg.seed, "env"))
+        self.wall_before = 0.0  # seconds of training before this start (from the checkpoint)
         if resume:
             self._restore()
         self._open_logs(resume)
         record_start(self.out / "system.json", self.episodes, machine)
+        self.t_start = time.perf_counter()
+
+    # what a run killed before its first checkpoint leaves, and a new run in its folder replaces
+    _LEFTOVERS = ("checkpoints/best.pt", "tb", "system.json", "wall_time.txt")
+
+    def _clear_for_a_new_run(self) -> None:
+        """A new run may not start in a folder that holds a run (a checkpoint, an evaluation):
+        it would replace that run's logs and leave its ``best.pt`` and ``eval.json`` to be read
+        as this run's. What a flockrl run killed before its first checkpoint left there is
+        removed (its logs are rewritten anyway)."""
+        held = sorted({*(p.name for p in (self.out / "checkpoints").glob("*.pt") if p.name != "best.pt"),
+                       *(p.name for p in self.out.glob("eval*.json"))})
+        if held:
+            raise ValueError(f"{self.out} already holds a run ({', '.join(held)}): resume it with "
+                             f"--resume {self.out}, or pick another output folder")
+        if not (self.out / "config.yaml").is_file():
+            return  # not a run folder: nothing of ours to clear
+        for name in self._LEFTOVERS:
+            path = self.out / name
+            if path.is_dir():
+                shutil.rmtree(path)
+            else:
+                path.unlink(missing_ok=True)
+
+    def wall_seconds(self) -> float:
+        """Seconds of training of the run so far, summed over its starts (a stretch after the
+        last checkpoint that a kill cut off, and that the resume redid, is not counted)."""
+        return self.wall_before + time.perf_counter() - self.t_start
 
     # ------------------------------------------------------------------ logs and checkpoints
     def _open_logs(self, resume: bool) -> None:
@@ -204,7 +236,7 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
                          "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias,
-                         "last_val": self.last_val},
+                         "last_val": self.last_val, "wall_s": self.wall_seconds()},
             "rng": {"torch": torch.get_rng_state(), "explore": self.explore_gen.get_state(),
                     "sample": self.sample_gen.get_state()},
             "obs": self.obs,
@@ -230,7 +262,17 @@ class Trainer:
         return path
 
     def _restore(self) -> None:
-        ck = load_checkpoint(self.out / "checkpoints" / "latest.pt", map_location=self.device)
+        path = self.out / "checkpoints" / "latest.pt"
+        try:
+            self._restore_from(load_checkpoint(path, map_location=self.device, require=CHECKPOINT_KEYS))
+        except KeyError as exc:  # a checkpoint of another version, or edited
+            raise ValueError(f"cannot resume from {path}: it holds no {exc}") from None
+        except ValueError as exc:
+            if str(path) in str(exc):
+                raise
+            raise ValueError(f"cannot resume from {path}: {exc}") from None
+
+    def _restore_from(self, ck: dict[str, Any]) -> None:
         if ck.get("algo") != self.cfg.algo:
             raise ValueError(f"checkpoint is for algo {ck.get('algo')!r}, config says {self.cfg.algo!r}")
         exact = [self.learner.load_state_dict(ck["learner"])]
@@ -240,6 +282,7 @@ class Trainer:
         # validation is checked at every step, so the next one is always the next multiple
         self.next_val = (self.episodes // self.val_every + 1) * self.val_every
         self.last_val = c.get("last_val", -1)  # -1: a checkpoint from before validation
+        self.wall_before = float(c.get("wall_s", 0.0))  # 0: from before it was counted
         # best.pt is the best policy validated so far, in this timeline or in one cut off by a
         # kill after it was written (its own record says what it scored), so it is the bar.
         best_path = self.out / "checkpoints" / "best.pt"
@@ -270,7 +313,7 @@ class Trainer:
     def _init_from(self, source: str) -> None:
         """Load the learner of another run (:attr:`TrainConfig.init_from`)."""
         path = init_checkpoint_path(source)
-        ck = load_checkpoint(path, map_location=self.device)
+        ck = load_checkpoint(path, map_location=self.device, require=CHECKPOINT_KEYS)
         if ck.get("algo") != self.cfg.algo:
             raise ValueError(f"TrainConfig.init_from: {path} holds a {ck.get('algo')!r} learner, "
                              f"this run trains {self.cfg.algo!r}")
@@ -490,8 +533,8 @@ class Trainer:
 def train(cfg: TrainConfig, env_cfg: FlockingConfig, out_dir: Path | str, resume: bool = False,
           callback: Any = None) -> Path:
     """Run (or resume) one training run; returns the final checkpoint path."""
-    t0 = time.perf_counter()
     trainer = Trainer(cfg, env_cfg, Path(out_dir), resume=resume)
     path = trainer.run(callback)
-    (Path(out_dir) / "wall_time.txt").write_text(f"{time.perf_counter() - t0:.1f}\n")
+    # the seconds of training over every start of the run (as the final checkpoint counts them)
+    atomic_write_bytes(Path(out_dir) / "wall_time.txt", f"{trainer.wall_seconds():.1f}\n".encode())
     return path

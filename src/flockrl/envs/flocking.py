@@ -14,6 +14,7 @@ leaves open are in :class:`flockrl.config.FlockingConfig` and ``docs/environment
 from __future__ import annotations
 
 import math
+import numbers
 import types
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
@@ -23,6 +24,7 @@ import torch
 from gymnasium import spaces
 
 from flockrl.config import FlockingConfig
+from flockrl.devices import check_device
 from flockrl.envs.episodes import (
     draw_words,
     episode_bits,
@@ -181,7 +183,7 @@ class FlockingEnv:
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
         self.num_envs = num_envs
-        self.device = torch.device(device)
+        self.device = check_device(device, "FlockingEnv device")
         c = self.config
         n = c.n_agents
         self.n_agents, self.n_obstacles = n, c.n_obstacles
@@ -422,6 +424,8 @@ class FlockingEnv:
     def reset(self, seed: int | None = None) -> torch.Tensor:
         """Start a new episode in every world; returns obs (E, N, obs_dim)."""
         if seed is not None:
+            if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**64:
+                raise ValueError(f"seed must be an int in [0, 2**64), got {seed!r}")
             self.generator.manual_seed(int(seed))
         self.state = self._new_state(self.num_envs)
         return self._begin_episodes()
@@ -492,6 +496,8 @@ class FlockingEnv:
         if tuple(a.shape) != want:
             raise ValueError(f"actions must have shape (num_envs, n_agents, 2) = {want}, "
                              f"got {tuple(a.shape)}")
+        if a.dtype == torch.bool or a.is_complex():
+            raise ValueError(f"actions must be real numbers, got dtype {a.dtype}")
         return a.float()
 
     def _check_actions(self, actions: Any) -> torch.Tensor:

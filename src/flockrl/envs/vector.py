@@ -29,7 +29,18 @@ def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Calla
     if not callable(fn):
         raise ValueError(f"env {spec!r} is not a ParallelEnv factory")
     kw = dict(kwargs or {})
-    return lambda: fn(**kw)
+
+    def make() -> Any:
+        try:
+            env = fn(**kw)
+        except TypeError as exc:  # a keyword the factory does not take (a typo in env_kwargs)
+            raise ValueError(f"env {spec!r} refused env_kwargs {kw}: {exc}") from None
+        if not hasattr(env, "possible_agents") or not callable(getattr(env, "step", None)):
+            raise ValueError(f"env {spec!r} made a {type(env).__name__}, not a PettingZoo "
+                             "ParallelEnv (it needs possible_agents, reset and step)")
+        return env
+
+    return make
 
 
 class PettingZooVecEnv:

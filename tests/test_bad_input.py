@@ -1,0 +1,284 @@
+"""Bad input gets a message that names it, and never costs data: the cases of a read-only
+audit of the CLI and the API (files edited by hand or by a spreadsheet, YAML typos and
+types, devices, a torch file that is no checkpoint, a new run over an old one)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+import torch
+
+from flockrl.runlog import CsvLog, atomic_write_bytes, load_checkpoint, read_csv, read_yaml
+from flockrl.train import Trainer, resolve_config, train
+
+TINY = {"episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500, "learning_starts": 40,
+        "train_every": 10, "checkpoint_every": 4, "progress": False, "tensorboard": False,
+        "num_units": 8, "bias_every": 10**6, "val_episodes": 0}
+ENV = {"n_agents": 2, "n_obstacles": 1, "max_steps": 5}
+
+
+def _cfg(**over):
+    return resolve_config(None, {**TINY, **over}, ENV)
+
+
+# ------------------------------------------------------------------ logs and run folders
+def test_a_log_saved_with_a_byte_order_mark_keeps_its_rows_on_resume(tmp_path: Path) -> None:
+    """A spreadsheet's "CSV UTF-8" puts a BOM before the header; the resume used to find no
+    key column there and rewrite the file with its header alone."""
+    path = tmp_path / "metrics.csv"
+    path.write_bytes("\ufeffepisode,x\n1,0.5\n2,0.25\n3,0.125\n".encode())
+    log = CsvLog(path, ["episode", "x"], "episode", 2)
+    log.close()
+    assert path.read_text() == "episode,x\n1,0.5\n2,0.25\n"
+
+
+def test_a_log_whose_header_lost_its_key_is_refused_not_emptied(tmp_path: Path) -> None:
+    path = tmp_path / "metrics.csv"
+    text = "epsiode,x\n1,0.5\n2,0.25\n"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=r"metrics.csv: its first line .* has no 'episode' column"):
+        CsvLog(path, ["episode", "x"], "episode", 2)
+    assert path.read_text() == text  # untouched
+
+
+def test_a_garbled_key_cell_drops_that_row_only(tmp_path: Path) -> None:
+    path = tmp_path / "m.csv"
+    path.write_text("episode,x\n1,0.5\nabc,0.3\n2,0.25\n")
+    CsvLog(path, ["episode", "x"], "episode", 5).close()
+    assert read_csv(path)["episode"] == [1.0, 2.0]
+
+
+def test_a_new_run_is_refused_over_a_finished_one(tmp_path: Path) -> None:
+    """A finished run whose latest.pt was deleted (to save space) still holds final.pt and its
+    evaluation: a new run there would replace its logs and inherit its eval.json."""
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    train(cfg, env, run)
+    (run / "checkpoints" / "latest.pt").unlink()
+    before = (run / "metrics.csv").read_text()
+    with pytest.raises(ValueError, match=r"already holds a run \(final.pt\): resume it with --resume"):
+        Trainer(cfg, env, run)
+    (run / "checkpoints" / "final.pt").unlink()
+    (run / "eval.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"already holds a run \(eval.json\)"):
+        Trainer(cfg, env, run)
+    assert (run / "metrics.csv").read_text() == before
+
+
+def test_a_new_run_replaces_what_a_run_killed_before_its_first_checkpoint_left(tmp_path: Path) -> None:
+    """No checkpoint to resume from: the new run starts there, and what the old one left (a
+    best.pt of its own validation, tb/, system.json) does not pass as the new run's."""
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    train(cfg, env, run)
+    for name in ("latest.pt", "final.pt"):
+        (run / "checkpoints" / name).unlink()
+    (run / "checkpoints" / "best.pt").write_bytes(b"the old run's")
+    (run / "tb").mkdir()
+    (run / "tb" / "events").write_text("old")
+    t = Trainer(cfg, env, run)
+    assert not (run / "checkpoints" / "best.pt").exists() and not (run / "tb").exists()
+    assert len(json.loads((run / "system.json").read_text())) == 1  # this start's entry only
+    assert t.episodes == 0
+
+
+def test_a_folder_that_is_no_run_is_left_as_it_is(tmp_path: Path) -> None:
+    (tmp_path / "tb").mkdir()
+    (tmp_path / "system.json").write_text("mine")
+    Trainer(*_cfg(), tmp_path)
+    assert (tmp_path / "tb").is_dir()
+
+
+def test_wall_time_sums_the_starts_of_a_resumed_run(tmp_path: Path, monkeypatch) -> None:
+    """wall_time.txt held only the last process's seconds; a resumed run now counts every
+    start, as far as its checkpoints saw (a stretch a kill cut off is redone, counted once)."""
+    import flockrl.train as tr
+
+    clock = iter(range(0, 10**6, 10))  # every reading of the clock 10 s after the last
+    monkeypatch.setattr(tr.time, "perf_counter", lambda: float(next(clock)))
+    cfg, env = _cfg(episodes=8)
+    run = tmp_path / "run"
+    t = Trainer(cfg, env, run)
+    t.save("latest")  # as if killed right after this checkpoint
+    saved = load_checkpoint(run / "checkpoints" / "latest.pt")["counters"]["wall_s"]
+    assert saved > 0
+    resumed = Trainer(cfg, env, run, resume=True)
+    assert resumed.wall_before == saved
+    train(cfg, env, run, resume=True)
+    total = float((run / "wall_time.txt").read_text())
+    assert total > saved
+
+
+# ------------------------------------------------------------------ config files and values
+def test_yaml_files_are_read_with_their_problem_named(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("train: {episodes: [1,\n")
+    with pytest.raises(ValueError, match=r"bad.yaml: invalid YAML \(line \d+, column \d+\)"):
+        read_yaml(bad)
+    bad.write_text("- 1\n- 2\n")
+    with pytest.raises(ValueError, match="bad.yaml: expected a mapping of names to values, got a list"):
+        read_yaml(bad)
+    with pytest.raises(ValueError, match="is a directory"):
+        read_yaml(tmp_path)
+    with pytest.raises(FileNotFoundError, match="--config .*nope.yaml does not exist"):
+        read_yaml(tmp_path / "nope.yaml", "--config")
+    bad.write_bytes(b"\xff\xfe\x00garbage")
+    with pytest.raises(ValueError, match="not a text file"):
+        read_yaml(bad)
+    bad.write_text("")
+    assert read_yaml(bad) == {}
+
+
+def test_a_run_config_that_was_edited_badly_names_its_file(tmp_path: Path) -> None:
+    from flockrl.train import load_run_config
+
+    run = tmp_path / "run"
+    Trainer(*_cfg(), run)
+    good = (run / "config.yaml").read_text()
+    (run / "config.yaml").write_text(good.replace("env:\n", "env:\n  wind_speed: 0.3\n"))
+    with pytest.raises(ValueError, match=r"config.yaml: unknown env option\(s\): \['wind_speed'\]"):
+        load_run_config(run)
+    (run / "config.yaml").write_text(good + "trian: {}\n")
+    with pytest.raises(ValueError, match=r"config.yaml: unknown section\(s\) \['trian'\]"):
+        load_run_config(run)
+    (run / "config.yaml").write_text("train: [1, 2]\n")
+    with pytest.raises(ValueError, match="'train' must be a mapping"):
+        load_run_config(run)
+
+
+@pytest.mark.parametrize("train, env, message", [
+    ({"per": "false"}, {}, "TrainConfig.per: must be true or false, got 'false'"),
+    ({"tensorboard": 0}, {}, "TrainConfig.tensorboard: must be true or false"),
+    ({"lr_actor": "1e-3"}, {}, r"TrainConfig.lr_actor: must be a number, got '1e-3' \(YAML 1.1 reads"),
+    ({"noise_std": "abc"}, {}, "TrainConfig.noise_std: must be a number, got 'abc'$"),
+    ({"seed": 1.5}, {}, "TrainConfig.seed: must be an integer, got 1.5"),
+    ({"episodes": "abc"}, {}, "TrainConfig.episodes: must be an integer"),
+    ({"env_kwargs": [1]}, {}, "TrainConfig.env_kwargs: must be a mapping"),
+    ({"n_critics": -1}, {}, "TrainConfig.n_critics: must be >= 0"),
+    ({"policy_delay": -2}, {}, "TrainConfig.policy_delay: must be >= 0"),
+    ({"device": "gpu"}, {}, r"TrainConfig.device: 'gpu' is not a device name"),
+    ({"env_kwargs": {"n_agents": 9}}, {}, "TrainConfig.env_kwargs: applies to PettingZoo envs only"),
+    ({}, {"n_agnts": 3}, r"unknown env option\(s\): \['n_agnts'\]"),
+    ({}, {"agents": 3, "n_agents": 4}, "'agents' and 'n_agents' name one field"),
+    ({}, {"terminate_on_success": "no"}, "FlockingConfig.terminate_on_success: must be true or false"),
+    ({}, {"n_obstacles": True}, "FlockingConfig.n_obstacles: must be an integer, got True"),
+    ({}, {"damping": "0.1"}, "FlockingConfig.damping: must be a number, got '0.1'$"),
+])
+def test_a_value_of_the_wrong_type_is_refused_by_name(train: dict, env: dict, message: str) -> None:
+    """YAML hands over strings and bools as they are written: a "false" string is truthy,
+    and a sweep grid of ["false"] trained with PER while its trial was named per=false."""
+    with pytest.raises(ValueError, match=message):
+        resolve_config(None, train, env)
+
+
+def test_env_aliases_resolve_as_on_the_command_line() -> None:
+    _, env = resolve_config(None, {}, {"agents": 3, "obstacles": 2})
+    assert (env.n_agents, env.n_obstacles) == (3, 2)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message where CUDA is absent")
+def test_devices_that_are_not_here_are_named() -> None:
+    from flockrl.devices import check_device
+    from flockrl.envs import FlockingConfig, FlockingEnv
+    from flockrl.evaluate import evaluate
+    from flockrl.machine import machine_info
+
+    with pytest.raises(ValueError, match="--device: 'cuda' requested but CUDA is not available"):
+        evaluate(policy="baseline", episodes=2, device="cuda")
+    with pytest.raises(ValueError, match="FlockingEnv device: 'cuda:0' requested"):
+        FlockingEnv(FlockingConfig(), device="cuda:0")
+    with pytest.raises(ValueError, match="device: 'gpu' is not a device name"):
+        machine_info("gpu")
+    with pytest.raises(ValueError, match="flockrl runs on 'cpu' or 'cuda'"):
+        check_device("meta")
+    assert check_device("cpu") == torch.device("cpu")
+    # a config names a device for the machine that trains it: a sweep's CPU-only driver plans
+    # trials for GPU workers, so the config passes here and the trainer refuses it here
+    cfg, env = _cfg(device="cuda")
+    with pytest.raises(ValueError, match="TrainConfig.device: 'cuda' requested but CUDA"):
+        Trainer(cfg, env, Path("/nonexistent/never-made"))
+
+
+def test_evaluate_names_its_own_options() -> None:
+    from flockrl.evaluate import evaluate
+
+    with pytest.raises(ValueError, match="--episodes: must be an int >= 1, got 0"):
+        evaluate(policy="baseline", episodes=0)
+    with pytest.raises(ValueError, match="--seed: must be below 2\\*\\*63"):
+        evaluate(policy="baseline", episodes=2, seed=10**20)
+
+
+def test_the_env_refuses_actions_and_seeds_that_are_no_numbers() -> None:
+    from flockrl.envs import FlockingConfig, FlockingEnv
+
+    env = FlockingEnv(FlockingConfig(n_agents=2, n_obstacles=0), num_envs=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="actions must be real numbers, got dtype torch.bool"):
+        env.step(torch.ones(2, 2, 2, dtype=torch.bool))
+    with pytest.raises(ValueError, match="actions must be real numbers, got dtype torch.complex64"):
+        env.step(torch.ones(2, 2, 2, dtype=torch.complex64))
+    for seed in (1.5, "3", -1, True):
+        with pytest.raises(ValueError, match="seed must be an int"):
+            env.reset(seed=seed)
+    import numpy as np
+
+    env.reset(seed=np.int64(3))  # numpy's ints are ints
+
+
+# ------------------------------------------------------------------ files that are not ours
+def test_a_torch_file_that_is_no_checkpoint_is_named(tmp_path: Path) -> None:
+    from flockrl.evaluate import evaluate
+    from flockrl.runlog import CHECKPOINT_KEYS
+
+    path = tmp_path / "t.pt"
+    torch.save(torch.zeros(3), path)
+    with pytest.raises(ValueError, match=r"t.pt is a torch file but not a flockrl checkpoint \(a Tensor"):
+        load_checkpoint(path, require=CHECKPOINT_KEYS)
+    torch.save({"format": 1, "algo": "matd3"}, path)
+    with pytest.raises(ValueError, match=r"not a flockrl checkpoint \(no \['learner'\]"):
+        load_checkpoint(path, require=CHECKPOINT_KEYS)
+    assert load_checkpoint(path) == {"format": 1, "algo": "matd3"}  # any safe torch file
+    run = tmp_path / "run"
+    Trainer(*_cfg(), run)
+    with pytest.raises(ValueError, match="t.pt is a torch file but not a flockrl checkpoint"):
+        evaluate(run, episodes=2, checkpoint=path)
+
+
+def test_a_resume_from_a_checkpoint_without_a_part_names_the_file_and_the_part(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    t = Trainer(cfg, env, run)
+    t.save("latest")
+    ck = load_checkpoint(run / "checkpoints" / "latest.pt")
+    del ck["rng"]
+    torch.save(ck, run / "checkpoints" / "latest.pt")
+    with pytest.raises(ValueError, match=r"cannot resume from .*latest.pt: it holds no 'rng'"):
+        Trainer(cfg, env, run, resume=True)
+
+
+def test_an_output_path_that_is_a_folder_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="is a directory: give the name of the file to write"):
+        atomic_write_bytes(tmp_path, b"x")
+
+
+def test_a_pettingzoo_factory_that_refuses_its_kwargs_is_named() -> None:
+    from flockrl.envs.vector import pettingzoo_factory
+
+    with pytest.raises(ValueError, match=r"env 'flockrl.envs:parallel_env' refused env_kwargs \{'bogus': 1\}"):
+        pettingzoo_factory("flockrl.envs:parallel_env", {"bogus": 1})()
+    with pytest.raises(ValueError, match="made a str, not a PettingZoo ParallelEnv"):
+        pettingzoo_factory("json:dumps", {"obj": 1})()
+
+
+def test_the_cli_says_a_run_diverged_in_one_line(tmp_path: Path, capsys) -> None:
+    from flockrl.cli import main
+
+    rc = main(["train", "--preset", "quick", "--agents", "2", "--obstacles", "0", "--episodes", "200",
+               "--num-envs", "4", "--batch-size", "16", "--learning-starts", "40",
+               "--lr-critic", "1e30", "--lr-actor", "1e30", "--grad-clip", "1e30",
+               "--no-progress", "--no-tensorboard", "--val-episodes", "0", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc == 1 and "flockrl train: stopped:" in err and "last good checkpoint" in err
+    assert "Traceback" not in err
