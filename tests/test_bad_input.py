@@ -282,3 +282,50 @@ def test_the_cli_says_a_run_diverged_in_one_line(tmp_path: Path, capsys) -> None
     err = capsys.readouterr().err
     assert rc == 1 and "flockrl train: stopped:" in err and "last good checkpoint" in err
     assert "Traceback" not in err
+
+
+def test_status_lists_every_run_and_names_the_one_it_cannot_read(tmp_path: Path) -> None:
+    """A monitoring command: one run's broken config.yaml (or a sweep's broken sweep.yaml)
+    is a row with its reason, not the end of the listing."""
+    from flockrl.status import format_status, pending_trials, run_status
+
+    good, bad = tmp_path / "good", tmp_path / "bad"
+    Trainer(*_cfg(), good)
+    Trainer(*_cfg(), bad)
+    (bad / "config.yaml").write_text("train: {episodes: [1,\n")
+    rows = [run_status(good), run_status(bad)]
+    assert rows[0]["state"] == "training" and rows[0]["error"] is None  # logs written just now
+    assert rows[1]["state"] == "unreadable" and "invalid YAML (line" in rows[1]["error"]
+    text = format_status(rows)
+    assert text.splitlines()[-1].startswith(f"{bad}: {bad / 'config.yaml'}: invalid YAML")
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    (sweep / "sweep.yaml").write_text("seeds: 3\n")
+    (row,) = pending_trials([sweep])
+    assert row["state"] == "unreadable" and "'seeds' must be a non-empty list" in row["error"]
+
+
+def test_the_report_names_a_broken_config(tmp_path: Path) -> None:
+    from flockrl.report import make_report
+
+    run = tmp_path / "run"
+    Trainer(*_cfg(), run)
+    (run / "config.yaml").write_text("train: {episodes: [1,\n")
+    with pytest.raises(ValueError, match=r"config.yaml: invalid YAML \(line"):
+        make_report([run], tmp_path / "rep", episodes=2, gifs=False)
+
+
+def test_output_names_that_would_mislead_are_refused(tmp_path: Path) -> None:
+    """GIF bytes under a .png name, and a report over a file."""
+    from flockrl.baselines import PotentialFieldController
+    from flockrl.envs import FlockingConfig, FlockingEnv
+    from flockrl.render import record_episode
+    from flockrl.report import make_report
+
+    cfg = FlockingConfig(n_agents=2, n_obstacles=0)
+    with pytest.raises(ValueError, match="x.png: the episode is written as a GIF"):
+        record_episode(FlockingEnv(cfg), PotentialFieldController(cfg), tmp_path / "x.png", seed=0)
+    assert not (tmp_path / "x.png").exists()
+    (tmp_path / "rep").write_text("notes")
+    with pytest.raises(ValueError, match="rep is a file: the report is a folder"):
+        make_report([tmp_path], tmp_path / "rep", gifs=False)

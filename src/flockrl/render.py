@@ -279,6 +279,8 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         formation with no collision and no obstacle hit, as ``flockrl evaluate`` counts it),
         ``frames``, ``path``.
     """
+    if Path(path).suffix.lower() != ".gif":
+        raise ValueError(f"{path}: the episode is written as a GIF: give a name ending in .gif")
     renderer = Renderer(env.config, env.offsets, env.adjacency, size)
     trail: deque[np.ndarray] = deque(maxlen=max(trail_length, 1))
     try:

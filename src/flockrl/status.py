@@ -27,7 +27,6 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 __all__ = ["best_cell", "find_runs", "format_status", "pending_trials", "run_status"]
 
@@ -64,7 +63,12 @@ def pending_trials(paths: Iterable[Path | str]) -> list[dict[str, Any]]:
     for p in map(Path, paths):
         if (p / "config.yaml").is_file() or not (p / "sweep.yaml").is_file():
             continue
-        for trial in expand(load_spec(p / "sweep.yaml")):
+        try:
+            trials = expand(load_spec(p / "sweep.yaml"))
+        except (OSError, ValueError) as exc:
+            rows.append(_row(p, None, None, None, "unreadable", error=str(exc)))
+            continue
+        for trial in trials:
             if not (run := p / "trials" / trial.name).exists():
                 rows.append(_row(run, trial.train.get("algo"), trial.train.get("seed"),
                                  trial.train.get("episodes", TrainConfig().episodes), "pending"))
@@ -76,7 +80,7 @@ def _row(run: Path, algo: Any, seed: Any, configured: Any, state: str, **known: 
     row = {"run": str(run), "algo": algo, "seed": seed, "episodes": 0, "configured": configured,
            "state": state, "episodes_per_min": None, "minutes_left": None, "recent_return": None,
            "recent_episodes": 0, "best_metric": None, "best_value": None, "best_episode": None,
-           "best_return": None}
+           "best_return": None, "error": None}
     unknown = set(known) - set(row)
     if unknown:
         raise TypeError(f"not a status field: {sorted(unknown)}")
@@ -87,7 +91,7 @@ def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
     """The complete rows in the last ``block`` bytes of a CSV file, as {column: text}."""
     try:
         with path.open("rb") as f:
-            header = f.readline().decode().strip().split(",")
+            header = f.readline().decode("utf-8-sig", errors="replace").strip().split(",")
             size = f.seek(0, os.SEEK_END)
             f.seek(max(0, size - block))
             lines = f.read().decode(errors="replace").splitlines()
@@ -124,14 +128,20 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
 
     Returns ``{"run", "algo", "seed", "episodes", "configured", "state", "episodes_per_min",
     "minutes_left", "recent_return", "recent_episodes", "best_metric", "best_value",
-    "best_episode", "best_return"}``: ``recent_return`` is the mean return of the last ``recent_episodes``
+    "best_episode", "best_return", "error"}``: ``recent_return`` is the mean return of the last ``recent_episodes``
     logged episodes (those in the file's last 16 kB); ``best_*`` describe the validation kept as
-    best.pt; numbers are None where they cannot be known yet.
+    best.pt; numbers are None where they cannot be known yet. A run whose config.yaml cannot
+    be read is state ``unreadable``, with the reason in ``error`` (None otherwise).
     """
+    from flockrl.runlog import read_yaml
+
     run = Path(run)
     now = time.time() if now is None else now
-    cfg = yaml.safe_load((run / "config.yaml").read_text()) or {}
-    train = cfg.get("train", {}) if isinstance(cfg, dict) else {}
+    try:
+        cfg = read_yaml(run / "config.yaml", "config")
+    except (OSError, ValueError) as exc:  # one bad run does not hide the others
+        return _row(run, None, None, None, "unreadable", error=str(exc))
+    train = cfg.get("train") if isinstance(cfg.get("train"), dict) else {}
     metrics = run / "metrics.csv"
     logged_at = metrics.stat().st_mtime if metrics.is_file() else None
     tail = _tail_rows(metrics) if logged_at is not None else []
@@ -186,5 +196,6 @@ def format_status(rows: Sequence[dict[str, Any]]) -> str:
              cell(r["recent_return"], ".1f"),
              best_cell(r)] for r in rows]
     widths = [max(len(x) for x in col) for col in zip(head, *body, strict=True)]
-    return "\n".join("  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
-                     for line in [head, *body])
+    lines = ["  ".join(x.ljust(w) for x, w in zip(line, widths, strict=True)).rstrip()
+             for line in [head, *body]]
+    return "\n".join(lines + [f"{r['run']}: {r['error']}" for r in rows if r.get("error")])

@@ -135,6 +135,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         raise ValueError("make_report needs at least one run folder")
     fields = [config_field(f) for f in by]
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out} is a file: the report is a folder (report.md and its figures)")
     out.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     labels = list(groups)

@@ -9,9 +9,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from flockrl.algos import algo_label
+from flockrl.runlog import read_yaml
 
 # fields of config.yaml that do not make two runs different experiments: the seed, where the
 # run computed, and what it wrote besides its learning (progress, logs, checkpoints)
@@ -32,8 +31,8 @@ def _load_config(run: Path) -> dict[str, Any]:
     path = Path(run) / "config.yaml"
     if not path.is_file():
         raise FileNotFoundError(f"run folder {run} has no config.yaml (is it a flockrl run folder?)")
-    data = yaml.safe_load(path.read_text())
-    if not isinstance(data, dict) or not isinstance(data.get("train"), dict):
+    data = read_yaml(path, "config")
+    if not isinstance(data.get("train"), dict):
         raise ValueError(f"{path}: expected a mapping with 'train' (and 'env')")
     data.setdefault("env", {})
     return {**_with_defaults(data), FOLDER_KEY: str(run)}
