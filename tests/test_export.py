@@ -165,3 +165,35 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path
                                atol=1e-5)
     with pytest.raises(ValueError, match="exported from a run on 'flockrl.envs:parallel_env'"):
         evaluate(onnx=run / "policy.onnx", episodes=2)
+
+
+def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path: Path) -> None:
+    """An ONNX file is input like a checkpoint: the env module it names is imported only when
+    it is flockrl's own or the caller trusts it, and a broken env config or an observation size
+    that does not fit names the file."""
+    import onnx
+
+    from flockrl.export import OnnxPolicy
+
+    src = tmp_path / "policy.onnx"
+    export_run(tiny_run, src)
+
+    def edited(key: str, value: str) -> Path:
+        model = onnx.load(src)
+        for p in model.metadata_props:
+            if p.key == key:
+                p.value = value
+        path = tmp_path / f"{key}.onnx"
+        onnx.save(model, path)
+        return path
+
+    OnnxPolicy(src)  # flockrl's own env: imported without being told
+    foreign = edited("flockrl.env", "json:JSONDecoder")
+    with pytest.raises(ValueError, match="names the env 'json:JSONDecoder', not one of flockrl's"):
+        OnnxPolicy(foreign)
+    with pytest.raises(ValueError, match="exported from a run on 'json:JSONDecoder'"):
+        OnnxPolicy(foreign, trust_env=True)  # imported when trusted, then found no flocking env
+    with pytest.raises(ValueError, match="env_config metadata is unusable: expected a mapping"):
+        OnnxPolicy(edited("flockrl.env_config", "[1]"))
+    with pytest.raises(ValueError, match="takes observations of 99 values, its env config gives 14"):
+        OnnxPolicy(edited("flockrl.obs_dim", "99"))

@@ -140,7 +140,7 @@ def _evaluate(ns: argparse.Namespace) -> int:
 
     res = evaluate(ns.run_dir, policy=ns.policy, episodes=ns.episodes, seed=ns.seed,
                    n_agents=ns.agents, n_obstacles=ns.obstacles, device=ns.device,
-                   out=ns.out, checkpoint=ns.checkpoint, onnx=ns.onnx)
+                   out=ns.out, checkpoint=ns.checkpoint, onnx=ns.onnx, trust_env=ns.trust_env)
     print(format_table({"onnx" if ns.onnx else ns.policy: res}))
     return 0
 
@@ -305,6 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "a file, or a name in its checkpoints/ folder (best, latest, ep0050000)")
     e.add_argument("--onnx", help="evaluate a model written by flockrl export (alone, in the env "
                    "its metadata names; written only where --out says)")
+    e.add_argument("--trust-env", action="store_true",
+                   help="with --onnx: import the env class the file names even where it is not "
+                        "one of flockrl's (importing a module runs its code)")
     e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json, and "
                    "RUN_DIR/eval_best.json for --checkpoint best; with another --checkpoint, "
                    "written only where --out says)")

@@ -169,8 +169,8 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
              seed: int = 10_000, n_agents: int | None = None, n_obstacles: int | None = None,
              env_cfg: FlockingConfig | None = None, num_envs: int = 500, device: str = "cpu",
              out: Path | str | None = None, checkpoint: Path | str | None = None,
-             env_class: type[FlockingEnv] | None = None, onnx: Path | str | None = None
-             ) -> dict[str, Any]:
+             env_class: type[FlockingEnv] | None = None, onnx: Path | str | None = None,
+             trust_env: bool = False) -> dict[str, Any]:
     """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
@@ -185,6 +185,7 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     ``onnx`` evaluates a model written by ``flockrl export`` instead, alone (no run folder): in
     onnxruntime, in the env class and config its metadata names (``env_cfg``, ``n_agents`` and
     ``n_obstacles`` as for a learned policy); the result is written only where ``out`` says.
+    An env class outside flockrl is imported only with ``trust_env`` (:class:`OnnxPolicy`).
     """
     check_device(device, "--device")
     for name, value, low in (("--episodes", episodes, 1), ("--seed", seed, 0)):
@@ -203,7 +204,7 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
             raise ValueError("an ONNX model is evaluated alone: no run folder, policy or checkpoint")
         from flockrl.export import OnnxPolicy
 
-        pol = deployed = OnnxPolicy(onnx)
+        pol = deployed = OnnxPolicy(onnx, trust_env=trust_env)
         env_cfg, run_class, policy = env_cfg or deployed.env_config, deployed.env_class, "onnx"
         trained = {"onnx": str(onnx), "trained": json.loads(deployed.metadata.get("flockrl.trained", "{}"))}
     if run_dir is not None:

@@ -205,7 +205,11 @@ class OnnxPolicy:
         metadata: every ``metadata_props`` entry.
     """
 
-    def __init__(self, path: Path | str) -> None:
+    def __init__(self, path: Path | str, trust_env: bool = False) -> None:
+        """``trust_env``: import the env class the metadata names even where it is not one of
+        flockrl's own modules. A file names a module, and importing it runs that module's code;
+        as flockrl never unpickles a checkpoint's objects, it imports only its own modules on a
+        file's word unless told to."""
         onnx = _require("onnx")
         ort = _require("onnxruntime")
         from flockrl.envs.spec import flocking_class
@@ -224,11 +228,25 @@ class OnnxPolicy:
         if "flockrl.env" not in self.metadata:
             raise ValueError(f"{self.path} has no flockrl.env metadata: not written by flockrl export")
         spec = self.metadata["flockrl.env"]
+        if not trust_env and spec != "flocking" and not spec.startswith("flockrl."):
+            raise ValueError(f"{self.path} names the env {spec!r}, not one of flockrl's: importing "
+                             "it runs that module's code, so flockrl does so only when told to "
+                             "(flockrl evaluate --onnx FILE --trust-env)")
         cls = flocking_class(spec)
         if cls is None or "flockrl.env_config" not in self.metadata:
             raise ValueError(f"{self.path} was exported from a run on {spec!r}; flockrl evaluate "
                              "measures the flocking env (or a subclass of it)")
-        self.env_config = resolve_config(None, {}, json.loads(self.metadata["flockrl.env_config"]))[1]
+        try:
+            env_values = json.loads(self.metadata["flockrl.env_config"])
+            if not isinstance(env_values, dict):
+                raise ValueError(f"expected a mapping, got a {type(env_values).__name__}")
+            self.env_config = resolve_config(None, {}, env_values)[1]
+        except ValueError as exc:
+            raise ValueError(f"{self.path}: its flockrl.env_config metadata is unusable: {exc}") from None
+        obs_dim = self.metadata.get("flockrl.obs_dim")
+        if obs_dim is not None and obs_dim != str(self.env_config.obs_dim):
+            raise ValueError(f"{self.path}: the model takes observations of {obs_dim} values, its "
+                             f"env config gives {self.env_config.obs_dim}")
         self.env_class: type[FlockingEnv] = cls
         self._session = ort.InferenceSession(model.SerializeToString(),
                                              providers=["CPUExecutionProvider"])
