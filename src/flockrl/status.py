@@ -141,7 +141,8 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
         cfg = read_yaml(run / "config.yaml", "config")
     except (OSError, ValueError) as exc:  # one bad run does not hide the others
         return _row(run, None, None, None, "unreadable", error=str(exc))
-    train = cfg.get("train") if isinstance(cfg.get("train"), dict) else {}
+    section = cfg.get("train")
+    train: dict[str, Any] = section if isinstance(section, dict) else {}
     metrics = run / "metrics.csv"
     logged_at = metrics.stat().st_mtime if metrics.is_file() else None
     tail = _tail_rows(metrics) if logged_at is not None else []
