@@ -6,7 +6,8 @@
 # the five stages of the -1 curriculum). MATD3 at the paper's hyper-parameters, seeds 1-4
 # (3-4 added a session later: rerun into the same --out, only the new trials run; see
 # docs/results.md, "A first stage at -2"). 21-28 minutes per trial, two at a time, on the
-# 2-core Zen 2 EPYC.
+# 2-core Zen 2 EPYC. A sixth stage (paper10-more3, 120,000 episodes in all) was appended in a
+# later session: 28-31 minutes per trial.
 #   flockrl sweep sweeps/agents9-curriculum-start2.yaml --out sweeps/agents9-curriculum-start2 --max-concurrent 2
 name: agents9-curriculum-start2
 algos: [matd3]
