@@ -329,3 +329,17 @@ def test_output_names_that_would_mislead_are_refused(tmp_path: Path) -> None:
     (tmp_path / "rep").write_text("notes")
     with pytest.raises(ValueError, match="rep is a file: the report is a folder"):
         make_report([tmp_path], tmp_path / "rep", gifs=False)
+
+
+def test_a_resume_says_when_the_log_lost_episodes(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    t = Trainer(cfg, env, run)
+    while t.episodes < 4:
+        t.step()
+    t.save("latest")
+    t.metrics.close()
+    lines = (run / "metrics.csv").read_text().splitlines()
+    (run / "metrics.csv").write_text("\n".join(lines[:1] + lines[2:]) + "\n")  # episode 1 gone
+    with pytest.warns(RuntimeWarning, match=rf"holds {t.episodes - 1} of the {t.episodes} episodes"):
+        Trainer(cfg, env, run, resume=True)

@@ -240,6 +240,8 @@ class CsvLog:
         w = csv.writer(text)
         w.writerow(columns)
         w.writerows(kept)
+        self.kept_rows = len(kept)
+        """How many rows a resume kept (0 for a new log)."""
         atomic_write_bytes(self.path, text.getvalue().encode())
         self._file = self.path.open("a", newline="")
         self._writer = csv.writer(self._file)

@@ -206,6 +206,11 @@ class Trainer:
         lim = self.episodes if resume else None
         key = "episode" if resume else None
         self.metrics = CsvLog(self.out / "metrics.csv", METRIC_COLUMNS, key, lim)
+        if resume and self.metrics.kept_rows != self.episodes:  # rows lost to an edit or a disk
+            warnings.warn(
+                f"{self.out / 'metrics.csv'} holds {self.metrics.kept_rows} of the "
+                f"{self.episodes} episodes the checkpoint counts; the run goes on, and its log "
+                "lacks the others", RuntimeWarning, stacklevel=2)
         n = self.n_agents
         ucols = ["update", "env_steps", "episode"] + [
             f"{k}_{i}" for k in UPDATE_STATS for i in range(n)]
