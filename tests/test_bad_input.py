@@ -343,3 +343,14 @@ def test_a_resume_says_when_the_log_lost_episodes(tmp_path: Path) -> None:
     (run / "metrics.csv").write_text("\n".join(lines[:1] + lines[2:]) + "\n")  # episode 1 gone
     with pytest.warns(RuntimeWarning, match=rf"holds {t.episodes - 1} of the {t.episodes} episodes"):
         Trainer(cfg, env, run, resume=True)
+
+
+def test_more_worlds_than_memory_holds_is_a_memory_error_naming_num_envs() -> None:
+    from flockrl.envs import FlockingConfig, FlockingEnv
+
+    with pytest.raises(MemoryError, match="10000000000 worlds do not fit in memory on cpu"):
+        FlockingEnv(FlockingConfig(), num_envs=10**10)  # ~21 TB of random words for the worlds
+    env = FlockingEnv(FlockingConfig(), num_envs=2)
+    env.num_envs = 10**10  # as if the worlds had fitted once: the reset names it too
+    with pytest.raises(MemoryError, match="10000000000 worlds do not fit in memory on cpu"):
+        env.reset(seed=0)

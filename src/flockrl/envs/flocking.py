@@ -13,9 +13,11 @@ leaves open are in :class:`flockrl.config.FlockingConfig` and ``docs/environment
 
 from __future__ import annotations
 
+import contextlib
 import math
 import numbers
 import types
+from collections.abc import Iterator
 from dataclasses import dataclass, fields
 from typing import Any, NamedTuple
 
@@ -228,8 +230,9 @@ class FlockingEnv:
         self._fused_place: Any = None
         self._fused_place_fallback: Any = None
         self._fallback_chunk = min(FALLBACK_CHUNK, num_envs)
-        self.state = self._new_state(num_envs)
-        self._start_tracking()
+        with self._memory_named():
+            self.state = self._new_state(num_envs)
+            self._start_tracking()
         if compile:
             from flockrl.envs.fused import make_fused_goals, make_fused_placement, make_fused_step
 
@@ -427,8 +430,21 @@ class FlockingEnv:
             if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or not 0 <= seed < 2**64:
                 raise ValueError(f"seed must be an int in [0, 2**64), got {seed!r}")
             self.generator.manual_seed(int(seed))
-        self.state = self._new_state(self.num_envs)
-        return self._begin_episodes()
+        with self._memory_named():
+            self.state = self._new_state(self.num_envs)
+            return self._begin_episodes()
+
+    @contextlib.contextmanager
+    def _memory_named(self) -> Iterator[None]:
+        """torch's allocation failure (or CUDA's OutOfMemoryError) as a MemoryError naming
+        ``num_envs``, the number a user picked."""
+        try:
+            yield
+        except RuntimeError as exc:
+            if not isinstance(exc, torch.OutOfMemoryError) and "allocate" not in str(exc):
+                raise
+            raise MemoryError(f"FlockingEnv: {self.num_envs} worlds do not fit in memory on "
+                              f"{self.device}: use fewer num_envs") from None
 
     def set_state(self, state: WorldState) -> torch.Tensor:
         """Place every world exactly (for tests and users); returns the observation."""
