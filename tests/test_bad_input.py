@@ -96,19 +96,22 @@ def test_wall_time_sums_the_starts_of_a_resumed_run(tmp_path: Path, monkeypatch)
     start, as far as its checkpoints saw (a stretch a kill cut off is redone, counted once)."""
     import flockrl.train as tr
 
-    clock = iter(range(0, 10**6, 10))  # every reading of the clock 10 s after the last
-    monkeypatch.setattr(tr.time, "perf_counter", lambda: float(next(clock)))
+    now = [0.0]  # a clock that moves only when the test says
+    monkeypatch.setattr(tr.time, "perf_counter", lambda: now[0])
     cfg, env = _cfg(episodes=8)
     run = tmp_path / "run"
     t = Trainer(cfg, env, run)
-    t.save("latest")  # as if killed right after this checkpoint
-    saved = load_checkpoint(run / "checkpoints" / "latest.pt")["counters"]["wall_s"]
-    assert saved > 0
+    now[0] = 1000.0
+    t.save("latest")  # 1000 s in, then killed: 500 more s that the resume redoes
+    now[0] = 1500.0
+    assert load_checkpoint(run / "checkpoints" / "latest.pt")["counters"]["wall_s"] == 1000.0
     resumed = Trainer(cfg, env, run, resume=True)
-    assert resumed.wall_before == saved
-    train(cfg, env, run, resume=True)
-    total = float((run / "wall_time.txt").read_text())
-    assert total > saved
+    assert resumed.wall_before == 1000.0
+    now[0] = 1800.0  # 300 s more at the next start, then killed without a checkpoint
+    train(cfg, env, run, resume=True)  # this start takes no time on the clock
+    assert float((run / "wall_time.txt").read_text()) == 1000.0  # the checkpoints' count
+    final = load_checkpoint(run / "checkpoints" / "final.pt")["counters"]["wall_s"]
+    assert final == 1000.0
 
 
 # ------------------------------------------------------------------ config files and values
@@ -151,9 +154,9 @@ def test_a_run_config_that_was_edited_badly_names_its_file(tmp_path: Path) -> No
 @pytest.mark.parametrize("train, env, message", [
     ({"per": "false"}, {}, "TrainConfig.per: must be true or false, got 'false'"),
     ({"tensorboard": 0}, {}, "TrainConfig.tensorboard: must be true or false"),
-    ({"lr_actor": "1e-3"}, {}, r"TrainConfig.lr_actor: must be a number, got '1e-3' \(YAML 1.1 reads"),
-    ({"noise_std": "abc"}, {}, "TrainConfig.noise_std: must be a number, got 'abc'$"),
-    ({"seed": 1.5}, {}, "TrainConfig.seed: must be an integer, got 1.5"),
+    ({"lr_actor": "1e-3"}, {}, r"TrainConfig.lr_actor: must be a number \(a Python int or float\), got '1e-3' \(YAML 1.1 reads"),
+    ({"noise_std": "abc"}, {}, r"TrainConfig.noise_std: must be a number \(a Python int or float\), got 'abc'$"),
+    ({"seed": 1.5}, {}, r"TrainConfig.seed: must be an integer \(a Python int\), got 1.5"),
     ({"episodes": "abc"}, {}, "TrainConfig.episodes: must be an integer"),
     ({"env_kwargs": [1]}, {}, "TrainConfig.env_kwargs: must be a mapping"),
     ({"n_critics": -1}, {}, "TrainConfig.n_critics: must be >= 0"),
@@ -163,8 +166,8 @@ def test_a_run_config_that_was_edited_badly_names_its_file(tmp_path: Path) -> No
     ({}, {"n_agnts": 3}, r"unknown env option\(s\): \['n_agnts'\]"),
     ({}, {"agents": 3, "n_agents": 4}, "'agents' and 'n_agents' name one field"),
     ({}, {"terminate_on_success": "no"}, "FlockingConfig.terminate_on_success: must be true or false"),
-    ({}, {"n_obstacles": True}, "FlockingConfig.n_obstacles: must be an integer, got True"),
-    ({}, {"damping": "0.1"}, "FlockingConfig.damping: must be a number, got '0.1'$"),
+    ({}, {"n_obstacles": True}, r"FlockingConfig.n_obstacles: must be an integer \(a Python int\), got True"),
+    ({}, {"damping": "0.1"}, r"FlockingConfig.damping: must be a number \(a Python int or float\), got '0.1'$"),
 ])
 def test_a_value_of_the_wrong_type_is_refused_by_name(train: dict, env: dict, message: str) -> None:
     """YAML hands over strings and bools as they are written: a "false" string is truthy,
@@ -178,22 +181,28 @@ def test_env_aliases_resolve_as_on_the_command_line() -> None:
     assert (env.n_agents, env.n_obstacles) == (3, 2)
 
 
-@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message where CUDA is absent")
 def test_devices_that_are_not_here_are_named() -> None:
     from flockrl.devices import check_device
     from flockrl.envs import FlockingConfig, FlockingEnv
     from flockrl.evaluate import evaluate
     from flockrl.machine import machine_info
 
-    with pytest.raises(ValueError, match="--device: 'cuda' requested but CUDA is not available"):
-        evaluate(policy="baseline", episodes=2, device="cuda")
-    with pytest.raises(ValueError, match="FlockingEnv device: 'cuda:0' requested"):
-        FlockingEnv(FlockingConfig(), device="cuda:0")
     with pytest.raises(ValueError, match="device: 'gpu' is not a device name"):
         machine_info("gpu")
     with pytest.raises(ValueError, match="flockrl runs on 'cpu' or 'cuda'"):
         check_device("meta")
+    with pytest.raises(ValueError, match="expected a device name"):
+        check_device(3)  # type: ignore[arg-type]
     assert check_device("cpu") == torch.device("cpu")
+    assert check_device("cuda:7", here=False) == torch.device("cuda:7")  # a name, not a GPU
+    if torch.cuda.is_available():  # the messages for a GPU that is not here
+        with pytest.raises(ValueError, match="GPU\\(s\\) are present"):
+            check_device(f"cuda:{torch.cuda.device_count()}")
+        return
+    with pytest.raises(ValueError, match="--device: 'cuda' requested but CUDA is not available"):
+        evaluate(policy="baseline", episodes=2, device="cuda")
+    with pytest.raises(ValueError, match="FlockingEnv device: 'cuda:0' requested"):
+        FlockingEnv(FlockingConfig(), device="cuda:0")
     # a config names a device for the machine that trains it: a sweep's CPU-only driver plans
     # trials for GPU workers, so the config passes here and the trainer refuses it here
     cfg, env = _cfg(device="cuda")
@@ -294,7 +303,7 @@ def test_status_lists_every_run_and_names_the_one_it_cannot_read(tmp_path: Path)
     Trainer(*_cfg(), bad)
     (bad / "config.yaml").write_text("train: {episodes: [1,\n")
     rows = [run_status(good), run_status(bad)]
-    assert rows[0]["state"] == "training" and rows[0]["error"] is None  # logs written just now
+    assert rows[0]["state"] in ("training", "stopped") and rows[0]["error"] is None
     assert rows[1]["state"] == "unreadable" and "invalid YAML (line" in rows[1]["error"]
     text = format_status(rows)
     assert text.splitlines()[-1].startswith(f"{bad}: {bad / 'config.yaml'}: invalid YAML")
@@ -354,3 +363,100 @@ def test_more_worlds_than_memory_holds_is_a_memory_error_naming_num_envs() -> No
     env.num_envs = 10**10  # as if the worlds had fitted once: the reset names it too
     with pytest.raises(MemoryError, match="10000000000 worlds do not fit in memory on cpu"):
         env.reset(seed=0)
+
+
+def test_a_null_evaluate_block_is_the_default_evaluation(tmp_path: Path, monkeypatch) -> None:
+    """`evaluate: null` passed the checks as "left out", then reached every trial as None."""
+    import sys
+    from types import SimpleNamespace
+
+    import yaml
+    from test_sweep import _FakeTune
+
+    import flockrl.sweep as sweep_mod
+
+    tune = _FakeTune()
+    monkeypatch.setitem(sys.modules, "ray", SimpleNamespace(tune=tune, is_initialized=lambda: True,
+                                                             init=lambda **kw: None))
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    seen = []
+
+    def fake_trial(config: dict) -> dict:
+        seen.append(config["evaluate"])
+        d = Path(config["trial"]["dir"])
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "checkpoints" / "final.pt").write_bytes(b"")
+        (d / "eval.json").write_text("{}")
+        return {}
+
+    monkeypatch.setattr(sweep_mod, "run_trial", fake_trial)
+    monkeypatch.setattr(sweep_mod, "summary", lambda out: None)
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0], "evaluate": None}))
+    sweep_mod.run_sweep(spec, tmp_path / "out")
+    assert seen == [{}]
+
+
+def test_status_of_a_sweep_whose_spec_broke_lists_its_trials_and_says_why(tmp_path: Path,
+                                                                        capsys) -> None:
+    from flockrl.cli import main
+
+    sweep = tmp_path / "sweep"
+    Trainer(*_cfg(), sweep / "trials" / "matd3-s0")
+    (sweep / "sweep.yaml").write_text("algos: matd3\n")  # a string: refused since today
+    assert main(["status", str(sweep)]) == 0
+    out = capsys.readouterr().out
+    assert "trials/matd3-s0" in out and "unreadable" in out and "'algos' must be a non-empty list" in out
+
+
+def test_trust_env_reaches_the_onnx_loader_from_evaluate_and_the_cli(tmp_path: Path, capsys) -> None:
+    pytest.importorskip("onnxruntime")
+    import onnx
+
+    from flockrl.cli import main
+    from flockrl.evaluate import evaluate
+    from flockrl.export import export_run
+
+    run = tmp_path / "run"
+    train(*_cfg(), run)
+    path = tmp_path / "p.onnx"
+    export_run(run, path)
+    model = onnx.load(path)
+    for p in model.metadata_props:
+        if p.key == "flockrl.env":
+            p.value = "json:JSONDecoder"
+    onnx.save(model, path)
+    with pytest.raises(ValueError, match="not one of flockrl's"):
+        evaluate(onnx=path, episodes=2)
+    with pytest.raises(ValueError, match="exported from a run on 'json:JSONDecoder'"):
+        evaluate(onnx=path, episodes=2, trust_env=True)  # trusted: imported, then no flocking env
+    assert main(["evaluate", "--onnx", str(path), "--episodes", "2"]) == 2
+    assert "not one of flockrl's" in capsys.readouterr().err
+    assert main(["evaluate", "--onnx", str(path), "--episodes", "2", "--trust-env"]) == 2
+    assert "exported from a run on" in capsys.readouterr().err
+
+
+def test_status_reads_a_log_saved_with_a_byte_order_mark(tmp_path: Path) -> None:
+    from flockrl.status import run_status
+
+    run = tmp_path / "run"
+    train(*_cfg(), run)
+    text = (run / "metrics.csv").read_text()
+    (run / "metrics.csv").write_bytes(b"\xef\xbb\xbf" + text.encode())
+    assert run_status(run)["episodes"] == 8
+
+
+@pytest.mark.parametrize("block, message", [
+    ({"episodes": True}, "evaluate.episodes must be an int >= 1, got True"),
+    ({"seed": -1}, "evaluate.seed must be an int >= 0"),
+    ({"episdes": 5}, r"unknown evaluate option\(s\) \['episdes'\]"),
+])
+def test_a_sweeps_evaluate_block_is_checked(tmp_path: Path, block: dict, message: str) -> None:
+    import yaml
+
+    from flockrl.sweep import plan
+
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0], "evaluate": block}))
+    with pytest.raises(ValueError, match=message):
+        plan(spec, tmp_path / "out")

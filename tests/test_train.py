@@ -121,6 +121,9 @@ def test_system_json_names_the_source_commit_and_whether_it_was_edited(tmp_path:
     (other / "__init__.py").write_text("x = 1\n")
     assert source_revision(other) is None
     assert source_revision(tmp_path.parent / "nowhere-at-all") is None
+    from flockrl.machine import machine_info
+
+    assert machine_info("cpu")["source"] == source_revision()  # what system.json records
 
 
 @pytest.mark.parametrize("precision", ["fp32", "bf16"])
@@ -330,15 +333,15 @@ def test_bad_options_name_the_field() -> None:
 def test_a_run_that_could_never_learn_is_refused_before_its_folder_exists(tmp_path: Path) -> None:
     """buffer.size stops at buffer_size, so learning_starts above it would act at random for
     the whole run: refused, naming the field, whether set or the default (batch x episode)."""
-    cfg, env = _cfg(learning_starts=2001)
     with pytest.raises(ValueError, match=r"learning_starts: .* 2001 transitions, more than "
                                          r"buffer_size 2000"):
-        Trainer(cfg, env, tmp_path / "a")
-    cfg, env = _cfg(learning_starts=0, batch_size=256, buffer_size=2000)  # default 256 x 10
+        _cfg(learning_starts=2001)  # when the config is resolved (a sweep's --dry-run), and
+    cfg, env = _cfg(learning_starts=2000)
     with pytest.raises(ValueError, match=r"2560 transitions \(batch_size 256 x episode length 10"):
-        Trainer(cfg, env, tmp_path / "b")
-    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
-    Trainer(_cfg(learning_starts=2000)[0], env, tmp_path / "c")  # at the capacity: fine
+        # by the trainer, for a config that skipped resolve_config (PettingZoo envs: only there)
+        Trainer(dataclasses.replace(cfg, learning_starts=0, batch_size=256), env, tmp_path / "b")
+    assert not (tmp_path / "b").exists()
+    Trainer(cfg, env, tmp_path / "c")  # at the capacity: fine
 
 
 def test_a_runs_random_streams_share_no_numbers_with_each_other_or_a_neighbour_seed(

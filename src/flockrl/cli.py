@@ -205,7 +205,7 @@ def _export(ns: argparse.Namespace) -> int:
 def _status(ns: argparse.Namespace) -> int:
     from flockrl.status import find_runs, format_status, pending_trials, run_status
 
-    rows = [run_status(r) for r in find_runs(ns.paths)] + pending_trials(ns.paths)
+    rows = [run_status(r) for r in find_runs(ns.paths, strict=False)] + pending_trials(ns.paths)
     print("\n".join(json.dumps(r) for r in rows) if ns.json else format_status(rows))
     return 0
 

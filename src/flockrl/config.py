@@ -18,8 +18,10 @@ FIELD_ALIASES = {"agents": "n_agents", "obstacles": "n_obstacles"}
 
 def check_field_types(obj: Any) -> None:
     """Every field of the dataclass ``obj`` has its annotated type: a bool is True or False (a
-    YAML ``"false"`` is a string, and truthy), an int is no bool, a float any real number, a
-    ``Literal`` one of its values, a dict a mapping. Raises ValueError naming the field."""
+    YAML ``"false"`` is a string, and truthy), an int a Python int that is no bool, a float a
+    Python int or float, a ``Literal`` one of its values, a dict a ``dict``. numpy scalars are
+    refused (a config is saved as YAML, which cannot write them). Raises ValueError naming the
+    field."""
     hints = typing.get_type_hints(type(obj))
     for f in dataclasses.fields(obj):
         want, v = hints[f.name], getattr(obj, f.name)
@@ -27,9 +29,10 @@ def check_field_types(obj: Any) -> None:
         if want is bool:
             ok, kind = isinstance(v, bool), "true or false"
         elif want is int:
-            ok, kind = isinstance(v, int) and not isinstance(v, bool), "an integer"
+            ok, kind = isinstance(v, int) and not isinstance(v, bool), "an integer (a Python int)"
         elif want is float:
-            ok, kind = isinstance(v, (int, float)) and not isinstance(v, bool), "a number"
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            kind = "a number (a Python int or float)"
         elif want is str:
             ok, kind = isinstance(v, str), "a string"
         elif origin is Literal:

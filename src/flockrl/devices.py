@@ -20,8 +20,10 @@ def check_device(name: str | torch.device, what: str = "device", here: bool = Tr
             workers; the trainer checks the device where it runs.
 
     Raises:
-        ValueError: naming ``what``, for a string that is no device, a CUDA or MPS device this
-            torch or machine does not have, or a CUDA index beyond the GPUs present.
+        ValueError: naming ``what``, for a value that is neither a string nor a device, a
+            string that is no device, a device type other than cpu, cuda and mps, and (with
+            ``here``) a CUDA or MPS device this torch or machine does not have, or a CUDA index
+            beyond the GPUs present.
     """
     if isinstance(name, torch.device):
         dev = name
@@ -34,7 +36,7 @@ def check_device(name: str | torch.device, what: str = "device", here: bool = Tr
         except RuntimeError:
             raise ValueError(f"{what}: {name!r} is not a device name (cpu, cuda, cuda:1, ...)") from None
     if dev.type not in ("cpu", "cuda", "mps"):
-        raise ValueError(f"{what}: {str(dev)!r}: flockrl runs on 'cpu' or 'cuda'")
+        raise ValueError(f"{what}: {str(dev)!r}: flockrl runs on 'cpu' or 'cuda' (or 'mps')")
     if not here:
         return dev
     if dev.type == "cuda":

@@ -174,7 +174,9 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     """Evaluate a policy; writes ``eval.json`` (into ``out`` or the run folder) and returns it.
 
     ``policy='learned'`` needs ``run_dir``; 'baseline' and 'random' use ``env_cfg`` (or the
-    run's env config). Evaluation seeds start at ``seed`` (training uses small seeds).
+    run's env config). Evaluation seeds start at ``seed``, an int in [0, 2**63) (training's
+    worlds come from hashed seeds, :func:`flockrl.rng.stream_seed`, and validation's from
+    ``val_seed``). ValueError for a device that is not here, ``episodes`` < 1 or a bad seed.
     ``checkpoint`` picks another checkpoint of the run (a file, or a name in its checkpoints/
     folder such as ``best`` or ``ep0050000``); the result then records its path and training
     counters, and is not written into the run folder unless ``out`` says so, except that

@@ -265,7 +265,8 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
     Args:
         env: the batched env; it is reset with ``seed``.
         policy: obs (E, N, obs_dim) tensor -> actions (E, N, 2); called under ``no_grad``.
-        path: the GIF's path, written atomically (``flockrl.runlog.atomic_write_bytes``).
+        path: the GIF's path, written atomically (``flockrl.runlog.atomic_write_bytes``); a
+            name not ending in ``.gif`` is refused (ValueError) before the episode runs.
 
     The GIF has ``length + 1`` frames: the first observation's state, then the state after
     every step (the last one taken before the env's auto-reset), so ``max_steps + 1`` frames

@@ -8,8 +8,8 @@ CUDA one's 16 (Philox seed and offset), so a run trained on a GPU and evaluated 
 CPU cannot continue its streams exactly. :func:`restore_generator` handles both.
 
 A run draws from several streams (network initialisation, the env's worlds, exploration, replay
-sampling, target smoothing). :func:`stream_seed` gives each its own seed from the run's seed and
-the stream's name, so no two streams of one run, nor of runs with neighbouring seeds, share
+sampling; the target smoothing noise is seeded from the first). :func:`stream_seed` gives each
+its own seed from the run's seed and the stream's name, so no two streams of one run, nor of runs with neighbouring seeds, share
 numbers (as ``seed``, ``seed + 1``, ... would: run 0's ``seed + 1`` stream is run 1's ``seed``).
 """
 
@@ -33,6 +33,7 @@ def stream_seed(seed: int, stream: str) -> int:
 
     Different names, or different seeds, give unrelated seeds: ``stream_seed(0, 'explore')`` and
     ``stream_seed(1, 'torch')`` share nothing, whereas ``0 + 1`` and ``1`` would be one stream.
+    TypeError for a seed that is not an int (a bool included).
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")

@@ -190,7 +190,24 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
         raise ValueError("TrainConfig.env_kwargs: applies to PettingZoo envs only; the flocking "
                          f"env takes env options (got {cfg.env_kwargs!r})")
     env_cfg = FlockingConfig(**env_values)
+    if flocking_class_or_none(cfg.env):  # a PettingZoo env's episode length is known once built
+        learning_starts(cfg, env_cfg.max_steps)
     return cfg, env_cfg
+
+
+def learning_starts(cfg: TrainConfig, episode_steps: int) -> int:
+    """The transitions the buffer holds before the first update: ``cfg.learning_starts``, or
+    batch x episode length by default. ValueError when it exceeds ``buffer_size``: the buffer
+    never holds more than its capacity, so the run would act at random forever."""
+    starts = cfg.learning_starts or cfg.batch_size * episode_steps
+    if starts > cfg.buffer_size:
+        why = ("" if cfg.learning_starts else
+               f" (batch_size {cfg.batch_size} x episode length {episode_steps}, the default)")
+        raise ValueError(
+            f"TrainConfig.learning_starts: learning starts once the buffer holds {starts} "
+            f"transitions{why}, more than buffer_size {cfg.buffer_size} can hold, so the run "
+            "would never learn: raise buffer_size or set learning_starts to at most buffer_size")
+    return starts
 
 
 def config_sections(data: dict[str, Any], path: Path | str) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -169,7 +169,8 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu",
 
 
 CHECKPOINT_KEYS = ("format", "algo", "learner")
-"""What every flockrl checkpoint holds (``Trainer.save``), checked when one is loaded."""
+"""What every flockrl checkpoint holds (``Trainer.save``); :func:`load_checkpoint` checks it
+where it is passed as ``require`` (a resume, a warm start, an evaluation)."""
 
 
 def _refusal(exc: BaseException) -> str:
@@ -201,6 +202,10 @@ def _number(cell: str) -> float:
 
 class CsvLog:
     """Append-only CSV with a fixed header; ``flush()`` makes the rows durable.
+
+    On resume a byte-order mark before the header is read past (a spreadsheet's "CSV UTF-8"),
+    and a header without ``resume_key`` raises ValueError naming the file (the kept rows could
+    not be told apart). ``kept_rows`` is how many rows a resume kept.
 
     Args:
         path: the CSV file.

@@ -8,7 +8,8 @@ run trains:
 * the episodes logged, from the last line of ``metrics.csv`` (read from the end of the file);
 * the episodes configured, from ``config.yaml``;
 * the state: ``done`` (``checkpoints/final.pt``), ``training`` (``metrics.csv`` written in the
-  last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it);
+  last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it), or
+  ``unreadable`` (a ``config.yaml`` or ``sweep.yaml`` that cannot be read, with the reason);
 * the validation that made ``checkpoints/best.pt``, from ``val.csv`` (its episode and the value
   of the run's ``best_metric``);
 * the speed, in episodes per minute between the newest checkpoint at least a minute older than
@@ -34,9 +35,13 @@ ACTIVE_S = 120.0
 """A run whose metrics.csv changed within this many seconds counts as training."""
 
 
-def find_runs(paths: Iterable[Path | str]) -> list[Path]:
+def find_runs(paths: Iterable[Path | str], strict: bool = True) -> list[Path]:
     """Run folders under ``paths``: a run folder itself, a sweep folder's trials, or the run
-    folders one level inside a folder. FileNotFoundError naming a path that holds none."""
+    folders one level inside a folder. FileNotFoundError naming a path that holds none.
+
+    A sweep folder whose ``sweep.yaml`` cannot be read raises its ValueError, unless
+    ``strict`` is False (``flockrl status``): its trial folders on disk are then listed, in
+    name order, and :func:`pending_trials` reports the sweep as ``unreadable``."""
     runs: list[Path] = []
     for p in map(Path, paths):
         if (p / "config.yaml").is_file():
@@ -44,7 +49,14 @@ def find_runs(paths: Iterable[Path | str]) -> list[Path]:
         elif (p / "sweep.yaml").is_file():
             from flockrl.sweep import trial_dirs
 
-            runs.extend(trial_dirs(p))
+            try:
+                runs.extend(trial_dirs(p))
+            except ValueError:
+                if strict:
+                    raise
+                trials = p / "trials"
+                runs.extend(sorted(d for d in trials.iterdir() if (d / "config.yaml").is_file())
+                            if trials.is_dir() else [])
         else:
             inside = sorted(d for d in p.iterdir() if (d / "config.yaml").is_file()) if p.is_dir() else []
             if not inside:
@@ -55,7 +67,9 @@ def find_runs(paths: Iterable[Path | str]) -> list[Path]:
 
 def pending_trials(paths: Iterable[Path | str]) -> list[dict[str, Any]]:
     """Rows like :func:`run_status`'s, state ``pending``, for the trials of each sweep folder
-    among ``paths`` that have no run folder yet, in the sweep's order."""
+    among ``paths`` that have no run folder yet, in the sweep's order; a sweep folder whose
+    ``sweep.yaml`` cannot be read is one row, state ``unreadable``, with the reason in
+    ``error``."""
     from flockrl.run_config import TrainConfig
     from flockrl.sweep import expand, load_spec
 
@@ -94,7 +108,9 @@ def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
             header = f.readline().decode("utf-8-sig", errors="replace").strip().split(",")
             size = f.seek(0, os.SEEK_END)
             f.seek(max(0, size - block))
-            lines = f.read().decode(errors="replace").splitlines()
+            # from the start, the header comes again, after any byte-order mark
+            lines = f.read().decode("utf-8-sig" if size <= block else "utf-8",
+                                    errors="replace").splitlines()
     except OSError:
         return []
     rows = []

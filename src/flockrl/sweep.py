@@ -189,6 +189,10 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     ``stages`` (optional) is a list of override mappings with an optional ``name``: each trial
     becomes one per stage, named ``<config>-<stage>-s<seed>``, stage ``k + 1`` starting from the
     learner of stage ``k`` (see :attr:`Trial.after`).
+
+    ValueError naming the key for a spec of the wrong shape: ``algos`` not a non-empty list of
+    names, ``seeds`` not a non-empty list of ints, ``train``/``env``/``grid``/``evaluate`` not
+    mappings, bad ``variants`` or ``stages``; a key set to null counts as left out.
     """
     from flockrl.run_config import preset_values
 
@@ -337,7 +341,7 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
         else:
             cfg, env_cfg = _trial_run_config(t)
             train(cfg, env_cfg, run_dir, callback=report)
-    ev = config.get("evaluate", {})
+    ev = config.get("evaluate") or {}  # null in a sweep file: the defaults
     episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 10_000))
     if (run_dir / "checkpoints" / "best.pt").is_file():  # eval_best.json, before eval.json marks done
         evaluate(run_dir, episodes=episodes, seed=seed, checkpoint="best")
@@ -438,7 +442,10 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
 
     ``only``: shell patterns of trial names (:func:`select`); then only those trials and the
     earlier stages they start from run, and ``out/sweep.yaml`` still records the whole spec,
-    so a later call runs the rest into the same folder."""
+    so a later call runs the rest into the same folder.
+
+    Raises ValueError for a bad spec, before anything is written (:func:`_resolve_spec`), and
+    :class:`TrialsFailed` when trials failed or did not finish (one line naming them)."""
     import ray
     from ray import tune
 
@@ -461,7 +468,7 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
                      log_to_driver=False, configure_logging=False)
         tuner = tune.Tuner(
             tune.with_resources(run_trial, {"cpu": 1}),
-            param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate", {})},
+            param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate") or {}},
             tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or os.cpu_count() or 1),
             # a fresh Tune experiment per call and stage: an extended or partial (--only) sweep
             # runs into a folder that already holds earlier calls' experiments

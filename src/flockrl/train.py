@@ -36,6 +36,7 @@ from flockrl.run_config import (  # the run's config API, re-exported: flockrl.t
     TrainConfig,
     config_to_dict,
     learner_overrides,
+    learning_starts,
     load_run_config,
     preset_values,
     resolve_config,
@@ -134,15 +135,7 @@ class Trainer:
         if self.warm_start and not resume:  # a resume restores its own, warm-started, learner
             self._init_from(cfg.init_from)
         steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
-        self.learning_starts = cfg.learning_starts or cfg.batch_size * steps
-        if self.learning_starts > cfg.buffer_size:  # buffer.size stops at buffer_size
-            why = ("" if cfg.learning_starts else
-                   f" (batch_size {cfg.batch_size} x episode length {steps}, the default)")
-            raise ValueError(
-                f"TrainConfig.learning_starts: learning starts once the buffer holds "
-                f"{self.learning_starts} transitions{why}, more than buffer_size "
-                f"{cfg.buffer_size} can hold, so the run would never learn: raise buffer_size "
-                "or set learning_starts to at most buffer_size")
+        self.learning_starts = learning_starts(cfg, steps)  # buffer.size stops at buffer_size
         # The run folder is made only once the env and learner exist (and init_from is loaded),
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
         # that does not fit) leaves no empty run behind.

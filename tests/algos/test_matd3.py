@@ -129,9 +129,9 @@ def view_of(learner, nets):
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("reg", [0.0, 0.5])  # 0.5: the action regulariser is not negligible
-# (3, 5, 4, 3): agents, batch, obs and action sizes all apart (at N = A = 2 a mix-up of the
+# (3, 5, 4, 2): agents, batch, obs and action sizes all apart (at N = A = 2 a mix-up of the
 # agent and action axes, or of obs and agents, can go unseen)
-@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 3)], ids=["n2", "n3a3"])
+@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 2)], ids=["n2", "n3o4"])
 def test_update_matches_hand_computation(algo, share, reg, shape):
     torch.manual_seed(0)
     n, b, o, a = shape
@@ -188,7 +188,7 @@ def test_a_subclass_target_value_changes_the_td_target_and_nothing_else(cls, com
         torch.testing.assert_close(out[key], value, msg=key)
 
 
-@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 3)], ids=["n2", "n3a3"])
+@pytest.mark.parametrize("shape", [(N, B, O, A), (3, 5, 4, 2)], ids=["n2", "n3o4"])
 def test_update_with_target_smoothing_matches_hand_computation(shape):
     torch.manual_seed(1)
     n, b, o, a = shape

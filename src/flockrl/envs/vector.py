@@ -19,7 +19,9 @@ from flockrl.envs.spec import import_attr
 
 
 def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Callable[[], Any]:
-    """'module:attr' -> a zero-argument constructor of the ParallelEnv.
+    """'module:attr' -> a zero-argument constructor of the ParallelEnv. The constructor raises
+    ValueError naming ``spec`` when the factory refuses ``kwargs`` (a TypeError) or makes
+    something that is not a ParallelEnv.
 
     ``attr`` may be a module with a ``parallel_env`` function (``mpe2:simple_spread_v4``) or
     the function itself (``flockrl.envs:parallel_env``).

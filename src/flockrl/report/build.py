@@ -119,14 +119,15 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         episodes: evaluation episodes per policy; a run's eval.json is recomputed when it was
             made with another number of episodes or seed, or before the run's last checkpoint.
         gifs: also write one GIF per run and one of the scripted baseline.
-        eval_seed: first evaluation seed (training uses small seeds).
+        eval_seed: first evaluation seed (apart from training's hashed seeds and validation's
+            ``val_seed``).
         by: config fields to compare groups by, seed against seed, where two groups differ
             only in one of them (:func:`~flockrl.report.groups.config_field`; the algorithm by
             default).
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml; ValueError naming
-        an unknown field of ``by``.
+        an unknown field of ``by``, an unreadable config.yaml, or an ``out`` that is a file.
     """
     from flockrl.evaluate import EVAL_KEYS, evaluate, format_table
     from flockrl.run_config import load_run_config
