@@ -120,6 +120,9 @@ def test_yaml_files_are_read_with_their_problem_named(tmp_path: Path) -> None:
     bad.write_text("train: {episodes: [1,\n")
     with pytest.raises(ValueError, match=r"bad.yaml: invalid YAML \(line \d+, column \d+\)"):
         read_yaml(bad)
+    bad.write_text("a: 1\nb: x: y\n")  # the problem is on the second line, in column 5
+    with pytest.raises(ValueError, match=r"bad.yaml: invalid YAML \(line 2, column 5\)"):
+        read_yaml(bad)
     bad.write_text("- 1\n- 2\n")
     with pytest.raises(ValueError, match="bad.yaml: expected a mapping of names to values, got a list"):
         read_yaml(bad)

@@ -183,7 +183,7 @@ def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path
         for p in model.metadata_props:
             if p.key == key:
                 p.value = value
-        path = tmp_path / f"{key}.onnx"
+        path = tmp_path / f"{key}-{len(list(tmp_path.iterdir()))}.onnx"  # one file per edit
         onnx.save(model, path)
         return path
 
@@ -191,6 +191,8 @@ def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path
     foreign = edited("flockrl.env", "json:JSONDecoder")
     with pytest.raises(ValueError, match="names the env 'json:JSONDecoder', not one of flockrl's"):
         OnnxPolicy(foreign)
+    with pytest.raises(ValueError, match="not one of flockrl's"):  # a name that only starts alike
+        OnnxPolicy(edited("flockrl.env", "flockrl_extras:Flock"))
     with pytest.raises(ValueError, match="exported from a run on 'json:JSONDecoder'"):
         OnnxPolicy(foreign, trust_env=True)  # imported when trusted, then found no flocking env
     with pytest.raises(ValueError, match="env_config metadata is unusable: expected a mapping"):

@@ -114,6 +114,10 @@ def test_system_json_names_the_source_commit_and_whether_it_was_edited(tmp_path:
     assert source_revision(pkg) == {"commit": git("rev-parse", "HEAD"), "dirty": False}
     (tmp_path / "notes.txt").write_text("untracked, outside the package\n")
     assert source_revision(pkg)["dirty"] is False
+    git("add", "notes.txt")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "two")
+    (tmp_path / "notes.txt").write_text("tracked and edited, outside the package\n")
+    assert source_revision(pkg) == {"commit": git("rev-parse", "HEAD"), "dirty": False}
     (pkg / "__init__.py").write_text("x = 2\n")
     assert source_revision(pkg)["dirty"] is True
     other = tmp_path / "venv" / "site-packages" / "pkg"
