@@ -463,3 +463,17 @@ def test_a_sweeps_evaluate_block_is_checked(tmp_path: Path, block: dict, message
     spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0], "evaluate": block}))
     with pytest.raises(ValueError, match=message):
         plan(spec, tmp_path / "out")
+
+
+def test_a_plain_pickle_is_refused_in_words_and_without_torchs_advice(tmp_path: Path) -> None:
+    import os
+    import pickle
+    import warnings
+
+    path = tmp_path / "plain.pt"
+    path.write_bytes(pickle.dumps({"run": os.system}, protocol=4))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "please file an issue" warning is not shown
+        with pytest.raises(ValueError, match=r"plain.pt: .*refuses to unpickle \(a plain pickle, "
+                                             r"not written by torch.save"):
+            load_checkpoint(path)

@@ -13,6 +13,7 @@ import io
 import os
 import pickle
 import tempfile
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -149,7 +150,9 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu",
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint not found: {path}")
     try:
-        ck = torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch's advice on a plain pickle ("file an issue")
+            warnings.filterwarnings("ignore", message="Detected pickle protocol", category=UserWarning)
+            ck = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as exc:
         # torch's own text suggests weights_only=False, which would run arbitrary code from
         # the file: say what happened instead, with the unpickler's own reason
@@ -180,6 +183,8 @@ def _refusal(exc: BaseException) -> str:
     for para in str(exc).split("\n\n"):
         line = para.strip().splitlines()[0].strip() if para.strip() else ""
         line = line.removeprefix("WeightsUnpickler error:").strip()
+        if line.startswith("Unsupported operand"):  # a pickle opcode torch.save never writes
+            return f" (a plain pickle, not written by torch.save: {line})"
         if line and not line.startswith(boilerplate):
             return f" ({line})"
     return ""
