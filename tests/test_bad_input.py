@@ -477,3 +477,22 @@ def test_a_plain_pickle_is_refused_in_words_and_without_torchs_advice(tmp_path: 
         with pytest.raises(ValueError, match=r"plain.pt: .*refuses to unpickle \(a plain pickle, "
                                              r"not written by torch.save"):
             load_checkpoint(path)
+
+
+def test_evaluate_says_when_it_replaces_a_larger_evaluation(tmp_path: Path) -> None:
+    """A quick 2-episode check written over the run's own eval.json changes what the sweep
+    summary, compare and reports read: it is said."""
+    import warnings
+
+    from flockrl.evaluate import evaluate
+
+    run = tmp_path / "run"
+    train(*_cfg(), run)
+    evaluate(run, episodes=4)
+    with pytest.warns(UserWarning, match=r"eval.json: replacing an evaluation of 4 episodes from "
+                                          r"seed 10000 with one of 2 from seed 10000"):
+        evaluate(run, episodes=2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        evaluate(run, episodes=2)  # the same again: nothing to say
+        evaluate(run, episodes=3)  # more episodes: nothing lost

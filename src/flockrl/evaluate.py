@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -237,8 +238,26 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
             == (Path(run_dir) / "checkpoints" / "best.pt").resolve()):
         out = Path(run_dir) / "eval_best.json"  # as a sweep writes it
     if out is not None:
+        _say_what_is_replaced(Path(out), result)
         atomic_write_bytes(Path(out), json.dumps(result, indent=2).encode())
     return result
+
+
+def _say_what_is_replaced(path: Path, new: dict[str, Any]) -> None:
+    """Warn when ``path`` holds an evaluation on more episodes, or other seeds, than ``new``:
+    a sweep's summary, ``compare`` and reports read the file, so a quick check written over a
+    1000-episode evaluation changes what they say."""
+    try:
+        old = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return
+    if not isinstance(old, dict):
+        return
+    before, seed = old.get("episodes"), old.get("seed")
+    if isinstance(before, int) and (before > new["episodes"] or seed != new["seed"]):
+        warnings.warn(f"{path}: replacing an evaluation of {before} episodes from seed {seed} "
+                      f"with one of {new['episodes']} from seed {new['seed']} (--out writes "
+                      "elsewhere)", UserWarning, stacklevel=3)
 
 
 def format_table(results: dict[str, dict[str, Any]]) -> str:
