@@ -334,6 +334,23 @@ def test_bad_options_name_the_field() -> None:
         resolve_config("nope")
 
 
+def test_the_literal_fields_list_what_the_code_takes() -> None:
+    """TrainConfig's Literal annotations are what the field type check refuses by: they must
+    name every precision the learner has and every metric best.pt can be chosen by."""
+    import typing
+
+    from flockrl.algos.matd3 import PRECISIONS
+    from flockrl.train import BEST_METRICS
+
+    hints = typing.get_type_hints(TrainConfig)
+    assert typing.get_args(hints["precision"]) == tuple(PRECISIONS)
+    assert typing.get_args(hints["best_metric"]) == BEST_METRICS
+    with pytest.raises(ValueError, match=r"TrainConfig.precision: must be one of \['fp32', 'bf16'\]"):
+        _cfg(precision="fp16")
+    with pytest.raises(ValueError, match="TrainConfig.best_metric: must be one of"):
+        _cfg(best_metric="return")
+
+
 def test_a_run_that_could_never_learn_is_refused_before_its_folder_exists(tmp_path: Path) -> None:
     """buffer.size stops at buffer_size, so learning_starts above it would act at random for
     the whole run: refused, naming the field, whether set or the default (batch x episode)."""

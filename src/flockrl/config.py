@@ -142,16 +142,14 @@ class FlockingConfig:
             if not ok:
                 raise ValueError(f"FlockingConfig.{name}: {msg} (got {getattr(self, name)!r})")
 
-        check_field_types(self)
+        check_field_types(self)  # the types, and penalty's and obstacle_layout's values
 
         need(isinstance(self.n_agents, int) and self.n_agents >= 2, "n_agents", "must be an int >= 2")
         need(isinstance(self.n_obstacles, int) and self.n_obstacles >= 0, "n_obstacles", "must be an int >= 0")
         need(isinstance(self.max_steps, int) and self.max_steps >= 1, "max_steps", "must be an int >= 1")
-        need(self.penalty in ("constant", "linear"), "penalty", "must be 'constant' or 'linear'")
         need(isinstance(self.observed_obstacles, int) and not isinstance(self.observed_obstacles, bool)
              and -1 <= self.observed_obstacles <= self.n_obstacles, "observed_obstacles",
              f"must be -1 (all) or an int in [0, n_obstacles={self.n_obstacles}]")
-        need(self.obstacle_layout in ("band", "uniform"), "obstacle_layout", "must be 'band' or 'uniform'")
         for name in ("arena_width", "arena_height", "agent_radius", "formation_spacing", "dt",
                      "force_scale", "max_speed", "goal_radius", "comm_range", "obstacle_zone",
                      "separation_zone"):

@@ -22,10 +22,14 @@ import torch
 __all__ = ["restore_generator", "seed_from_state", "stream_seed"]
 
 
+def _seed_of(data: bytes) -> int:
+    """A 63-bit seed from BLAKE2b of ``data`` (torch and numpy take it)."""
+    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 1
+
+
 def seed_from_state(state: torch.Tensor) -> int:
     """A 63-bit seed that depends on every byte of a generator state (BLAKE2b of its bytes)."""
-    data = state.detach().to("cpu", torch.uint8).contiguous().numpy().tobytes()
-    return int.from_bytes(hashlib.blake2b(data, digest_size=8).digest(), "little") >> 1
+    return _seed_of(state.detach().to("cpu", torch.uint8).contiguous().numpy().tobytes())
 
 
 def stream_seed(seed: int, stream: str) -> int:
@@ -37,8 +41,7 @@ def stream_seed(seed: int, stream: str) -> int:
     """
     if isinstance(seed, bool) or not isinstance(seed, int):
         raise TypeError(f"seed must be an int, got {type(seed).__name__}")
-    digest = hashlib.blake2b(f"{seed}/{stream}".encode(), digest_size=8).digest()
-    return int.from_bytes(digest, "little") >> 1
+    return _seed_of(f"{seed}/{stream}".encode())
 
 
 def restore_generator(gen: torch.Generator, state: torch.Tensor, name: str = "generator") -> bool:

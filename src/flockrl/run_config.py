@@ -10,7 +10,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 from flockrl.algos import learner_class, learner_config
-from flockrl.algos.matd3 import PRECISIONS
 from flockrl.config import FIELD_ALIASES, FlockingConfig, check_field_types
 from flockrl.devices import check_device
 from flockrl.envs.spec import flocking_class
@@ -186,11 +185,12 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
     if unknown:
         raise ValueError(f"unknown env option(s): {sorted(unknown)} (FlockingConfig's fields are "
                          "listed in docs/environment.md)")
-    if cfg.env_kwargs and flocking_class_or_none(cfg.env):
+    flocking = names_flocking_env(cfg.env)
+    if cfg.env_kwargs and flocking:
         raise ValueError("TrainConfig.env_kwargs: applies to PettingZoo envs only; the flocking "
                          f"env takes env options (got {cfg.env_kwargs!r})")
     env_cfg = FlockingConfig(**env_values)
-    if flocking_class_or_none(cfg.env):  # a PettingZoo env's episode length is known once built
+    if flocking:  # a PettingZoo env's episode length is known once it is built
         learning_starts(cfg, env_cfg.max_steps)
     return cfg, env_cfg
 
@@ -228,7 +228,7 @@ def config_sections(data: dict[str, Any], path: Path | str) -> tuple[dict[str, A
     return sections[0], sections[1]
 
 
-def flocking_class_or_none(spec: str) -> bool:
+def names_flocking_env(spec: str) -> bool:
     """Whether ``spec`` names the flocking env (or a subclass); False where it cannot be
     imported here (make_env names that problem)."""
     if spec == "flocking":
@@ -244,7 +244,7 @@ def validate_train_config(c: TrainConfig) -> None:
         if not ok:
             raise ValueError(f"TrainConfig.{name}: {rule} (got {getattr(c, name)!r})")
 
-    check_field_types(c)
+    check_field_types(c)  # bools, numbers, strings, and the Literal fields' values
     try:
         learner_class(c.algo)
     except ValueError as e:
@@ -255,17 +255,14 @@ def validate_train_config(c: TrainConfig) -> None:
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 1, name, "must be an int >= 1")
     for name in ("val_every", "val_episodes", "bias_every"):
         need(isinstance(getattr(c, name), int) and getattr(c, name) >= 0, name, "must be an int >= 0")
-    need(c.best_metric in BEST_METRICS, "best_metric", f"must be one of {list(BEST_METRICS)}")
     need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
     need(c.n_critics >= 0, "n_critics", "must be >= 0 (0: the algorithm's own)")
     need(c.policy_delay >= 0, "policy_delay", "must be >= 0 (0: the algorithm's own)")
     need(c.noise_std >= 0, "noise_std", "must be >= 0")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
-    need(c.precision in PRECISIONS, "precision", f"must be one of {sorted(PRECISIONS)}")
-    need(isinstance(c.compile_env, bool), "compile_env", "must be a bool")
     if c.compile_env:
-        need(flocking_class_or_none(c.env), "compile_env",
+        need(names_flocking_env(c.env), "compile_env",
              "applies to the flocking env (or a subclass of it) only")
     try:  # the learner's own rules (lr_actor > 0, ...), checked before any run folder exists
         learner_config(c.algo, **learner_overrides(c))

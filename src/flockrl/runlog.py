@@ -144,7 +144,7 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu",
 
     Raises:
         FileNotFoundError / ValueError naming the file when it is missing or unreadable, or
-        when it is a torch file but not a flockrl checkpoint (:data:`CHECKPOINT_KEYS`).
+        when it lacks a key of ``require`` (a torch file, but not a flockrl checkpoint).
     """
     path = Path(path)
     if not path.is_file():
@@ -251,7 +251,6 @@ class CsvLog:
         w.writerow(columns)
         w.writerows(kept)
         self.kept_rows = len(kept)
-        """How many rows a resume kept (0 for a new log)."""
         atomic_write_bytes(self.path, text.getvalue().encode())
         self._file = self.path.open("a", newline="")
         self._writer = csv.writer(self._file)

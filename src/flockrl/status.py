@@ -54,15 +54,18 @@ def find_runs(paths: Iterable[Path | str], strict: bool = True) -> list[Path]:
             except ValueError:
                 if strict:
                     raise
-                trials = p / "trials"
-                runs.extend(sorted(d for d in trials.iterdir() if (d / "config.yaml").is_file())
-                            if trials.is_dir() else [])
+                runs.extend(_run_folders_in(p / "trials"))
         else:
-            inside = sorted(d for d in p.iterdir() if (d / "config.yaml").is_file()) if p.is_dir() else []
+            inside = _run_folders_in(p)
             if not inside:
                 raise FileNotFoundError(f"{p} is not a run folder, a sweep folder or a folder of runs")
             runs.extend(inside)
     return runs
+
+
+def _run_folders_in(folder: Path) -> list[Path]:
+    """The run folders (holding a config.yaml) directly inside ``folder``, by name."""
+    return sorted(d for d in folder.iterdir() if (d / "config.yaml").is_file()) if folder.is_dir() else []
 
 
 def pending_trials(paths: Iterable[Path | str]) -> list[dict[str, Any]]:
