@@ -10,6 +10,7 @@ resume, so a reader can tell which machines (and kernels) produced a run.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import json
 import os
 import platform
@@ -39,8 +40,13 @@ def source_revision(package_dir: Path | None = None) -> dict[str, Any] | None:
     Returns ``{"commit": sha, "dirty": bool}`` (``dirty``: the package's tracked files differ
     from that commit), or None where ``package_dir`` (default: flockrl's own) is not tracked by
     git (a wheel in site-packages, even one inside a checkout) or git is not installed.
+    flockrl's own is asked once per process, at the first call: a process runs the code it
+    imported, whatever the checkout holds later.
     """
-    pkg = Path(package_dir) if package_dir is not None else Path(flockrl.__file__).parent
+    if package_dir is None:  # flockrl's own: asked once per process (three git calls)
+        own = _own_source()
+        return dict(own) if own is not None else None
+    pkg = Path(package_dir)
 
     def git(*args: str) -> str | None:
         try:
@@ -57,6 +63,13 @@ def source_revision(package_dir: Path | None = None) -> dict[str, Any] | None:
     if commit is None or status is None:
         return None
     return {"commit": commit, "dirty": bool(status)}
+
+
+@functools.cache
+def _own_source() -> dict[str, Any] | None:
+    """:func:`source_revision` of the package this process imported, at its first asking (the
+    code a process runs is what it imported, whatever the checkout holds later)."""
+    return source_revision(Path(flockrl.__file__).parent)
 
 
 def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") -> dict[str, Any]:
