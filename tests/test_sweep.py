@@ -400,11 +400,13 @@ class _FakeTune:
 
     The trials named in ``fail`` do not run: their results carry the exception given, as Ray's
     Result of a trial that raised before it reported anything (no metrics, so no config; the
-    trial's Ray folder with its params.json and error.txt)."""
+    trial's Ray folder with its params.json and error.txt). With ``reverse`` the results come
+    back last trial first: Ray's result grid promises no order."""
 
-    def __init__(self, fail: dict[str, Exception] | None = None) -> None:
+    def __init__(self, fail: dict[str, Exception] | None = None, reverse: bool = False) -> None:
         self.experiments: list[dict] = []
         self.fail = fail or {}
+        self.reverse = reverse
         tune = self
 
         class Tuner:
@@ -428,7 +430,7 @@ class _FakeTune:
                     (d / "params.json").write_text(json.dumps(config))
                     (d / "error.txt").write_text(str(tune.fail[t["name"]]))
                     results.append(SimpleNamespace(error=tune.fail[t["name"]], config=None, path=str(d)))
-                return results
+                return results[::-1] if tune.reverse else results
 
         self.Tuner = Tuner
         self.with_resources = lambda fn, resources: fn
@@ -783,12 +785,14 @@ _REMOTE_TRACEBACK = (
 
 def test_failed_trials_are_reported_in_one_short_line(tmp_path: Path, monkeypatch) -> None:
     """The failed trials' count and names, the first one's error (its last line) and where its
-    whole log is; the trials that did not fail finish, and a resume runs the failed ones."""
+    whole log is, in the stage's trial order whatever order Ray returns them in; the trials
+    that did not fail finish, and a resume runs the failed ones."""
     import flockrl.sweep as sweep_mod
     from flockrl.sweep import run_sweep
 
     tune = _FakeTune(fail={"matd3-s1": _RemoteError(_REMOTE_TRACEBACK),
-                           "matd3-s2": _RemoteError("ray::ImplicitFunc.train()\nMemoryError")})
+                           "matd3-s2": _RemoteError("ray::ImplicitFunc.train()\nMemoryError")},
+                     reverse=True)
     _install_fake_ray(monkeypatch, tune)
     monkeypatch.setattr(sweep_mod, "run_trial",
                         lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
