@@ -1,5 +1,7 @@
 """Evaluation metrics against hand-built episodes, bootstrap intervals, determinism, errors."""
 
+import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -188,8 +190,31 @@ def test_a_policy_observing_k_obstacles_runs_with_any_m_at_least_k(tmp_path: Pat
                                      "tensorboard": False, "bias_every": 0, "num_units": 16},
                               {"n_agents": 3, "n_obstacles": 2, "observed_obstacles": 2, "max_steps": 10})
     train(cfg, env, tmp_path / "k2")
+    own = evaluate(tmp_path / "k2", episodes=4)
+    assert own["file"] == str(tmp_path / "k2" / "eval.json")
     res = evaluate(tmp_path / "k2", episodes=4, n_obstacles=6)
     assert res["env"]["n_obstacles"] == 6 and res["env"]["observed_obstacles"] == 2
+    # in another world the default file says so: eval.json stays the run's own result
+    assert res["file"] == str(tmp_path / "k2" / "eval_obstacles6.json")
+    assert json.loads((tmp_path / "k2" / "eval.json").read_text())["env"]["n_obstacles"] == 2
+    assert json.loads((tmp_path / "k2" / "eval_obstacles6.json").read_text())["return"] == res["return"]
+    base = evaluate(tmp_path / "k2", policy="baseline", episodes=4, n_agents=3, n_obstacles=6)
+    assert base["file"] == str(tmp_path / "k2" / "eval_baseline_obstacles6.json")
+    assert evaluate(tmp_path / "k2", policy="baseline", episodes=4, n_agents=4,
+                    n_obstacles=6)["file"].endswith("eval_baseline_agents4_obstacles6.json")
+    # an env differing otherwise (the Python API) is written only where out says
+    assert "file" not in evaluate(tmp_path / "k2", policy="baseline", episodes=4,
+                                  env_cfg=FlockingConfig(n_agents=3, n_obstacles=2, max_steps=12))
+    # such a file under the run's own name (as earlier versions wrote it) is not its result
+    from flockrl.report.compare import compare_runs
+    from flockrl.report.runs import _eval_ok
+
+    shutil.copy(tmp_path / "k2" / "eval_obstacles6.json", tmp_path / "k2" / "eval.json")
+    moved = json.loads((tmp_path / "k2" / "eval.json").read_text())
+    assert not _eval_ok(moved, 4, moved["seed"], {"n_agents": 3, "n_obstacles": 2})
+    assert _eval_ok(moved, 4, moved["seed"], {"n_agents": 3, "n_obstacles": 6})
+    with pytest.raises(ValueError, match="n_obstacles 6, not 2 .* not the run's own evaluation"):
+        compare_runs([tmp_path / "k2"])
     with pytest.raises(ValueError, match="observes the 2 nearest obstacles"):
         evaluate(tmp_path / "k2", episodes=4, n_obstacles=1)
     # the default policy observes all M: fewer obstacles change its observation size
@@ -244,6 +269,7 @@ def test_every_eval_metric_from_hand_made_episodes(tmp_path: Path, monkeypatch: 
                    env_cfg=FlockingConfig(n_agents=3, n_obstacles=1, max_steps=5))
     assert seen == {"num_envs": 4, "n_episodes": 4, "seed": 77}
     assert (res["episodes"], res["seed"], res["policy"]) == (4, 77, "random")
+    assert res.pop("file") == str(tmp_path / "e.json")  # where it went, not in the file
     assert json.loads((tmp_path / "e.json").read_text()) == res
     for k, want in HAND_MEANS.items():
         assert res[k]["mean"] == pytest.approx(want, rel=1e-6), k
@@ -252,3 +278,11 @@ def test_every_eval_metric_from_hand_made_episodes(tmp_path: Path, monkeypatch: 
         lo, hi = res[k]["ci95"]
         assert min(HAND_SERIES[k]) <= lo <= want <= hi <= max(HAND_SERIES[k]), k
     assert summarize(ep, seed=77) == {k: res[k] for k in EVAL_KEYS}
+
+
+def test_episodes_of_a_run_that_ends_on_success_are_evaluated_whole(tmp_path: Path) -> None:
+    """terminate_on_success ends training episodes early; evaluation (as validation) runs every
+    episode its max_steps and records that it did, instead of refusing."""
+    cfg = FlockingConfig(n_agents=3, n_obstacles=1, max_steps=6, terminate_on_success=True)
+    res = evaluate(None, policy="baseline", env_cfg=cfg, episodes=3, out=tmp_path / "e.json")
+    assert res["env"]["terminate_on_success"] is False and res["episodes"] == 3

@@ -142,6 +142,8 @@ def _evaluate(ns: argparse.Namespace) -> int:
                    n_agents=ns.agents, n_obstacles=ns.obstacles, device=ns.device,
                    out=ns.out, checkpoint=ns.checkpoint, onnx=ns.onnx, trust_env=ns.trust_env)
     print(format_table({"onnx" if ns.onnx else ns.policy: res}))
+    if "file" in res:
+        print(f"wrote {res['file']}")
     return 0
 
 
@@ -310,7 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "one of flockrl's (importing a module runs its code)")
     e.add_argument("--out", help="where to write the JSON (default RUN_DIR/eval*.json, and "
                    "RUN_DIR/eval_best.json for --checkpoint best; with another --checkpoint, "
-                   "written only where --out says)")
+                   "written only where --out says; with --agents / --obstacles other than the "
+                   "run's, the default name says so: eval_obstacles20.json)")
     e.set_defaults(func=_evaluate)
 
     r = sub.add_parser("report", help="figures and report.md from run folders")

@@ -181,9 +181,16 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     ``checkpoint`` picks another checkpoint of the run (a file, or a name in its checkpoints/
     folder such as ``best`` or ``ep0050000``); the result then records its path and training
     counters, and is not written into the run folder unless ``out`` says so, except that
-    ``best.pt``'s goes to ``eval_best.json`` there, as a sweep writes it. The episodes run in ``env_class``,
+    ``best.pt``'s goes to ``eval_best.json`` there, as a sweep writes it. With other
+    ``n_agents`` / ``n_obstacles`` than the run's, the default file names them
+    (``eval_obstacles20.json``): ``eval.json`` stays the run's own result, which reports,
+    ``compare`` and sweeps read. The returned dict's ``file`` says where it was written. The episodes run in ``env_class``,
     by default the run's (FlockingEnv or the subclass its config names; FlockingEnv without
     a run).
+
+    Every episode runs its ``max_steps``, as validation runs them: ``terminate_on_success``
+    is turned off (and recorded so in the result's ``env``), and success is judged at the last
+    step.
 
     ``onnx`` evaluates a model written by ``flockrl export`` instead, alone (no run folder): in
     onnxruntime, in the env class and config its metadata names (``env_cfg``, ``n_agents`` and
@@ -224,23 +231,43 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         raise ValueError("policy 'learned' needs a run folder")
     if pol is None:
         pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
-    env = (env_class or run_class)(env_cfg, num_envs=min(num_envs, episodes), device=device)
+    # whole episodes of max_steps, as validation runs them: success is judged at the last step
+    ran = env_cfg.replace(terminate_on_success=False)
+    env = (env_class or run_class)(ran, num_envs=min(num_envs, episodes), device=device)
     ep = run_episodes(env, pol, episodes, seed=seed)
     result: dict[str, Any] = summarize(ep, seed=seed)
     result.update(episodes=episodes, seed=seed, policy=policy,
-                  run=str(run_dir) if run_dir is not None else None, env=dataclasses.asdict(env_cfg),
+                  run=str(run_dir) if run_dir is not None else None, env=dataclasses.asdict(ran),
                   **trained)
-    if out is None and run_dir is not None and checkpoint is None:
-        name = "eval.json" if policy == "learned" else f"eval_{policy}.json"
-        out = Path(run_dir) / name
-    elif out is None and run_dir is not None and checkpoint is not None and (
-            named_checkpoint(run_dir, checkpoint).resolve()
-            == (Path(run_dir) / "checkpoints" / "best.pt").resolve()):
-        out = Path(run_dir) / "eval_best.json"  # as a sweep writes it
+    if out is None and run_dir is not None:
+        counts = _counts_suffix(env_cfg, run_env) if env_class in (None, run_class) else None
+        if counts is not None and checkpoint is None:
+            out = Path(run_dir) / (("eval" if policy == "learned" else f"eval_{policy}") + counts + ".json")
+        elif counts is not None and checkpoint is not None and (
+                named_checkpoint(run_dir, checkpoint).resolve()
+                == (Path(run_dir) / "checkpoints" / "best.pt").resolve()):
+            out = Path(run_dir) / f"eval_best{counts}.json"  # as a sweep writes it
     if out is not None:
         _say_what_is_replaced(Path(out), result)
         atomic_write_bytes(Path(out), json.dumps(result, indent=2).encode())
+        result["file"] = str(out)  # where it went (not in the file itself)
     return result
+
+
+def _counts_suffix(env_cfg: FlockingConfig, run_env: FlockingConfig) -> str | None:
+    """The part of a default evaluation file's name that says the episodes ran with other
+    agent or obstacle counts than the run trained with (``""`` for its own env,
+    ``"_obstacles20"``, ``"_agents9_obstacles3"``), or None for an env that differs otherwise
+    (given through the Python API), whose evaluation goes only where ``out`` says.
+
+    ``eval.json`` is what reports, ``compare`` and a sweep's summary read as the run's result,
+    so an evaluation in another world never takes its name."""
+    own = run_env.replace(n_agents=env_cfg.n_agents, n_obstacles=env_cfg.n_obstacles)
+    if own != env_cfg:
+        return None
+    return "".join(f"_{name}{new}" for name, new, old in (
+        ("agents", env_cfg.n_agents, run_env.n_agents),
+        ("obstacles", env_cfg.n_obstacles, run_env.n_obstacles)) if new != old)
 
 
 def _say_what_is_replaced(path: Path, new: dict[str, Any]) -> None:

@@ -19,9 +19,9 @@ from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures
 from flockrl.report.groups import (
     IGNORED_FIELDS,
     _env_heading,
-    _load_config,
     config_field,
     group_runs,
+    load_config,
     pairs_by,
 )
 from flockrl.report.plotting import BAND_EXPLAINED
@@ -278,10 +278,10 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         md += [f"{title} (also of the baseline and random evaluations):", "", "```yaml",
                yaml.safe_dump(dataclasses.asdict(cfg), sort_keys=False).rstrip(), "```", ""]
     for lab, paths in groups.items():
-        train_cfg = {k: v for k, v in _load_config(paths[0])["train"].items()
+        train_cfg = {k: v for k, v in load_config(paths[0])["train"].items()
                      if ("train", k) not in IGNORED_FIELDS}
         md += [(f"Training config of {lab} (seeds: "
-                f"{', '.join(str(_load_config(p)['train'].get('seed')) for p in paths)}):"), "",
+                f"{', '.join(str(load_config(p)['train'].get('seed')) for p in paths)}):"), "",
                "```yaml", yaml.safe_dump(train_cfg, sort_keys=False).rstrip(), "```", ""]
 
     path = out / "report.md"

@@ -11,8 +11,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from flockrl.report.groups import config_field, group_runs, pairs_by
-from flockrl.report.runs import run_critic_bias
+from flockrl.report.groups import config_field, group_runs, load_config, pairs_by
+from flockrl.report.runs import counts_differ, run_critic_bias
 from flockrl.report.stats import (
     BIAS_KEY,
     improvement_explained,
@@ -78,6 +78,11 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
             except (ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"{path} is not a flockrl evaluation with {list(keys)} "
                                  f"({type(exc).__name__}: {exc})") from None
+            counts = counts_differ(res, load_config(run).get("env"))
+            if counts:
+                raise ValueError(f"{path} ran with {', '.join(counts)} (the run's config.yaml), so "
+                                 f"it is not the run's own evaluation; `flockrl evaluate {run}` "
+                                 "makes that one")
             if BIAS_KEY in keys:
                 bias = run_critic_bias(run)
                 if bias is None or math.isnan(bias):

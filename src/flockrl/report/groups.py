@@ -21,11 +21,11 @@ IGNORED_FIELDS = {("train", "seed"), ("train", "device"), ("train", "progress"),
                   ("train", "val_episodes"), ("train", "val_seed"), ("train", "best_metric")}
 
 FOLDER_KEY = "_folder"
-"""The key under which :func:`_load_config` keeps the run folder it read (outside the ``train``
+"""The key under which :func:`load_config` keeps the run folder it read (outside the ``train``
 and ``env`` sections, so no group key or label sees it)."""
 
 
-def _load_config(run: Path) -> dict[str, Any]:
+def load_config(run: Path) -> dict[str, Any]:
     """``run``'s config.yaml with the defaults filled in (:func:`_with_defaults`), and the
     folder itself under :data:`FOLDER_KEY`."""
     path = Path(run) / "config.yaml"
@@ -107,7 +107,7 @@ def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
     links were followed already (32: a guard against a cycle of links)."""
     source = str(cfg["train"].get("init_from") or "")
     src = _source_run(source, cfg.get(FOLDER_KEY)) if source and depth < 32 else None
-    return None if src is None else _load_config(src)
+    return None if src is None else load_config(src)
 
 
 def _with_lineage(cfg: dict[str, Any], depth: int = 0,
@@ -173,7 +173,7 @@ def pairs_by(groups: dict[str, list[Path]], field: tuple[str, str] = ("train", "
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
-    configs = {label: _load_config(paths[0]) for label, paths in groups.items()}
+    configs = {label: load_config(paths[0]) for label, paths in groups.items()}
     lineage = {label: _with_lineage(cfg, without=field) for label, cfg in configs.items()}
     keys = {label: _group_key(cfg) for label, cfg in lineage.items()}
     default = _defaults()[field]
@@ -245,7 +245,7 @@ def group_runs(run_dirs: Sequence[Path | str]) -> dict[str, list[Path]]:
         if run.resolve() in seen:
             continue
         seen.add(run.resolve())
-        cfg = _with_lineage(_load_config(run))
+        cfg = _with_lineage(load_config(run))
         groups.setdefault(_group_key(cfg), []).append((run, cfg))
 
     by_algo: dict[str, list[str]] = {}
@@ -306,7 +306,7 @@ def _lineage_labels(groups: dict[str, list[tuple[Path, dict[str, Any]]]],
     for label, keys in same.items():
         if len(keys) < 2:
             continue
-        chains = {k: _lineage_flats(_load_config(groups[k][0][0])) for k in keys}
+        chains = {k: _lineage_flats(load_config(groups[k][0][0])) for k in keys}
         stage = _stage_of(groups[keys[0]][0][1])
         for depth in range(1, min(len(c) for c in chains.values())):
             at = {k: chains[k][depth] for k in keys}

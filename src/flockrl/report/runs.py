@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from flockrl.report.groups import _load_config
+from flockrl.report.groups import load_config
 from flockrl.runlog import read_csv
 
 ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
@@ -111,7 +111,7 @@ def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
     runs = []
     for label, paths in groups.items():
         for p in paths:
-            runs.append(Run(p, _load_config(p), label, _read_table(p / "metrics.csv"),
+            runs.append(Run(p, load_config(p), label, _read_table(p / "metrics.csv"),
                             _read_table(p / "updates.csv"), _read_table(p / "bias.csv"),
                             _read_table(p / "val.csv")))
     return runs
@@ -132,13 +132,29 @@ def _colors(labels: Sequence[str], algos: dict[str, str]) -> dict[str, str]:
 
 
 # ---------------------------------------------------------------------------------- evaluation
-def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int) -> bool:
+def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int,
+             env: dict[str, Any] | None = None) -> bool:
+    """Whether ``res`` (an eval.json) is the run's evaluation on ``episodes`` from ``seed``, in
+    the run's own world: the agent and obstacle counts of ``env`` (the run's config's env
+    section), which an evaluation with ``--agents`` / ``--obstacles`` written by an earlier
+    version under the same name would not have."""
     from flockrl.evaluate import EVAL_KEYS
 
     if not isinstance(res, dict):
         return False
     return (res.get("episodes") == episodes and res.get("seed", seed) == seed
-            and all(k in res for k in EVAL_KEYS))
+            and all(k in res for k in EVAL_KEYS) and not counts_differ(res, env))
+
+
+def counts_differ(res: dict[str, Any], env: dict[str, Any] | None) -> list[str]:
+    """The agent / obstacle counts (``"n_obstacles 20, not 10"``) in which the evaluation
+    ``res`` ran otherwise than the run's env section ``env`` says; empty when they agree or
+    either side does not say."""
+    ran = res.get("env")
+    if not isinstance(ran, dict) or not isinstance(env, dict):
+        return []
+    return [f"{k} {ran[k]}, not {env[k]}" for k in ("n_agents", "n_obstacles")
+            if k in ran and k in env and ran[k] != env[k]]
 
 
 def _read_json(path: Path) -> dict[str, Any] | None:
@@ -164,7 +180,7 @@ def _run_eval(run: Run, episodes: int, seed: int) -> None:
 
     path = run.path / "eval.json"
     res = _read_json(path) if path.is_file() else None
-    if _eval_ok(res, episodes, seed):
+    if _eval_ok(res, episodes, seed, run.config.get("env")):
         ck = [run.path / "checkpoints" / n for n in ("final.pt", "latest.pt")]
         newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
         if newest <= path.stat().st_mtime:  # not trained further since
