@@ -3,6 +3,8 @@ visits, against the discounted return it then obtains from them."""
 
 from __future__ import annotations
 
+import math
+
 import torch
 
 from flockrl.algos import MATD3
@@ -10,40 +12,64 @@ from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 
 
+def bias_tail(gamma: float) -> int:
+    """Steps to run beyond the evaluated ones so that every visited state's discounted return is
+    complete to within gamma**tail <= 1% of its remainder: 100 at the paper's gamma = 0.95
+    (0.6%), 459 at 0.99, at most 10,000 (gamma >= 0.99954, gamma = 1 included, stays short)."""
+    if gamma <= 0.0:
+        return 100
+    if gamma >= 1.0:
+        return 10_000
+    return min(10_000, max(100, math.ceil(math.log(0.01) / math.log(gamma))))
+
+
 @torch.no_grad()
 def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int,
-                 device: str | torch.device = "cpu", tail: int = 100,
+                 device: str | torch.device = "cpu", tail: int | None = None,
                  env_class: type[FlockingEnv] = FlockingEnv) -> dict[str, list[float]]:
     """Per agent: mean critic estimate Q_i^1(x, mu(x)) (and, as 'q_min', the value the TD target
     bootstraps from: the min over critics, ``learner.target_value``) at the
     states the deterministic policy visits in an episode, against the discounted return
-    actually obtained from those states. The episode is run ``tail`` steps longer so the
-    Monte Carlo return of every visited state is complete up to gamma**tail.
+    actually obtained from those states. The episode is run ``tail`` steps longer
+    (:func:`bias_tail` of the learner's gamma by default) so the Monte Carlo return of every
+    visited state is complete up to gamma**tail, as the TD target bootstraps through the time
+    limit.
+
+    A world that terminates (``terminate_on_success``) ends its return there, as the TD target
+    does (1 - done), and the states after it (the next episode, after the reset) are left out
+    of both means.
 
     ``env_class``: the run's flocking env (a subclass has its own reward).
     Returns lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
     """
     gamma = learner.config.gamma
+    tail = bias_tail(gamma) if tail is None else tail
     env = env_class(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
     obs = env.reset(seed=seed)
     t_eval = env_cfg.max_steps
-    qs, qmins, rewards = [], [], []
+    qs, qmins, rewards, ends = [], [], [], []
     for t in range(t_eval + tail):
         act = learner.act(obs)
         if t < t_eval:
             q = learner.q_values(obs, act)  # (K, N, E)
             qs.append(q[0])
             qmins.append(learner.target_value(q))  # what the TD target bootstraps from
-        obs, r, _, _, _ = env.step(act)
+        obs, r, terminated, _, _ = env.step(act)
         rewards.append(r)
+        ends.append(terminated)
     r = torch.stack(rewards)  # (T, E, N)
+    done = torch.stack(ends).to(r.dtype)  # (T, E): the world's episode ended at this step
+    # the states of each world's first episode: no termination at an earlier step
+    first = torch.cumsum(done, 0) - done == 0  # (T, E)
     ret = torch.zeros_like(r[0])
     returns = []
     for t in range(r.shape[0] - 1, -1, -1):
-        ret = r[t] + gamma * ret
+        ret = r[t] + gamma * (1.0 - done[t, :, None]) * ret
         if t < t_eval:
             returns.append(ret)
-    mc = torch.stack(returns[::-1]).mean((0, 1))  # (N,)
-    q = torch.stack(qs).mean((0, 2))
-    qmin = torch.stack(qmins).mean((0, 2))
+    w = first[:t_eval].to(r.dtype)  # (T_eval, E)
+    count = w.sum()
+    mc = (torch.stack(returns[::-1]) * w[:, :, None]).sum((0, 1)) / count  # (N,)
+    q = (torch.stack(qs) * w[:, None, :]).sum((0, 2)) / count
+    qmin = (torch.stack(qmins) * w[:, None, :]).sum((0, 2)) / count
     return {"q": q.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (q - mc).tolist()}
