@@ -121,7 +121,7 @@ def test_windowed_hand_computed() -> None:
 def test_seed_band_hand_computed() -> None:
     mean, lo, hi = seed_band([[1.0, 2.0], [3.0, 2.0], [5.0, 2.0]])
     # column 0: mean 3, sd 2, n 3 -> half width t_{.975,2} * 2 / sqrt(3)
-    half = 4.303 * 2.0 / math.sqrt(3)
+    half = 4.302653 * 2.0 / math.sqrt(3)
     np.testing.assert_allclose(mean, [3.0, 2.0])
     np.testing.assert_allclose(lo, [3.0 - half, 2.0])
     np.testing.assert_allclose(hi, [3.0 + half, 2.0])
@@ -136,7 +136,7 @@ def test_seed_band_hand_computed() -> None:
 def test_t_quantiles_match_scipy() -> None:
     stats = pytest.importorskip("scipy.stats")
     for df in (1, 2, 3, 4, 9, 30, 31, 45, 100, 500):
-        assert t975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=1e-3)
+        assert t975(df) == pytest.approx(stats.t.ppf(0.975, df), abs=1e-4)
 
 
 def test_group_runs_groups_seeds_and_separates_algos(tmp_path: Path) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import yaml
 
+from flockrl.report.stats import metric_range
 from flockrl.stats import format_number, iqm, stratified_bootstrap_ci
 from flockrl.sweep import expand, load_spec, summary, summary_markdown
 
@@ -111,12 +112,13 @@ def test_summary_aggregates_seeds(tmp_path: Path) -> None:
         base = 1.0 if t.train["lr_actor"] == 0.01 else -1.0
         ev = {k: {"mean": base + t.train["seed"], "ci95": [0, 0]} for k in EVAL_KEYS}
         (d / "eval.json").write_text(json.dumps(ev))
-    text = summary(tmp_path, n_boot=200)
+    text = summary(tmp_path)
     agg = json.loads((tmp_path / "summary.json").read_text())
     assert agg["ranked"] == ["matd3-lr_actor=0.01", "matd3-lr_actor=0.001"]
     r = agg["configs"]["matd3-lr_actor=0.01"]["return"]
     assert r["mean"] == pytest.approx(2.0) and r["iqm"] == pytest.approx(2.0)
-    assert 1.0 <= r["ci95"][0] <= 2.0 <= r["ci95"][1] <= 3.0
+    half = 4.302653 / np.sqrt(3)  # t_{0.975, 2} * sd(1, 2, 3) / sqrt(3): wider than the seeds
+    assert r["ci95"] == pytest.approx([2.0 - half, 2.0 + half], rel=1e-4)
     assert "| 1 | matd3-lr_actor=0.01 | 3 |" in text
     assert "best" not in agg and "best.pt" not in text  # no trial validated
 
@@ -125,7 +127,7 @@ def test_summary_aggregates_seeds(tmp_path: Path) -> None:
         base = 5.0 if t.train["lr_actor"] == 0.001 else 0.0
         ev = {k: {"mean": base + t.train["seed"], "ci95": [0, 0]} for k in EVAL_KEYS}
         (tmp_path / "trials" / t.name / "eval_best.json").write_text(json.dumps(ev))
-    text = summary(tmp_path, n_boot=200)
+    text = summary(tmp_path)
     agg = json.loads((tmp_path / "summary.json").read_text())
     assert agg["best"]["matd3-lr_actor=0.001"]["return"]["mean"] == pytest.approx(6.0)
     assert agg["configs"]["matd3-lr_actor=0.001"]["return"]["mean"] == pytest.approx(0.0)
@@ -478,8 +480,6 @@ def test_run_sweep_runs_stage_after_stage_and_skips_what_is_done(tmp_path: Path,
         return {}
 
     monkeypatch.setattr(sweep_mod, "run_trial", fake_trial)
-    real_summary = sweep_mod.summary  # fewer resamples: its numbers are tested on their own
-    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=50))
     spec = {"algos": ["matd3"], "seeds": [1, 2], "stages": [{"name": "a"}, {"name": "b"}],
             "evaluate": {"episodes": 7, "seed": 5}}
     (out / "trials").mkdir(parents=True)
@@ -528,8 +528,9 @@ def test_run_sweep_runs_stage_after_stage_and_skips_what_is_done(tmp_path: Path,
 def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> None:
     """summary.json's numbers for a two-stage sweep with a trial not evaluated yet: the seed
     count, the mean (by hand), the IQM (scipy's trim_mean(x, 0.25), rliable's), the 95%
-    bootstrap interval (the resampling written as a loop) of every metric, each from its own
-    column, and the ranking by mean return (not by IQM, not by another metric)."""
+    Student-t interval over seeds (scipy's t quantile), cut to the metric's range, of every
+    metric, each from its own column, and the ranking by mean return (not by IQM, not by
+    another metric)."""
     stats = pytest.importorskip("scipy.stats")
     from flockrl.evaluate import EVAL_KEYS
 
@@ -537,8 +538,8 @@ def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> 
     (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(spec))
     # the return: a's mean 22 beats b's 21, but b's IQM 22 beats a's 3
     returns = {"a": [1.0, 2.0, 3.0, 4.0, 100.0], "b": [10.0, 30.0, 24.0, 20.0]}
-    # every other metric: its own values (any: the summary does not mind a metric's range),
-    # and b ahead of a on each
+    # every other metric: its own values (some above a rate's 1, which the interval is cut
+    # to), and b ahead of a on each
     def value(key: str, stage: str, seed: int) -> float:
         if key == "return":
             return returns[stage][seed]
@@ -553,8 +554,7 @@ def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> 
         (d / "eval.json").write_text(json.dumps(
             {k: {"mean": value(k, stage, seed), "ci95": [0, 0]} for k in EVAL_KEYS}))
 
-    n_boot = 300
-    text = summary(tmp_path, n_boot=n_boot)
+    text = summary(tmp_path)
     agg = json.loads((tmp_path / "summary.json").read_text())
     assert agg["ranked"] == ["matd3-a", "matd3-b"]
     assert {c: r["seeds"] for c, r in agg["configs"].items()} == {"matd3-a": 5, "matd3-b": 4}
@@ -565,12 +565,13 @@ def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> 
     for stage, n in (("a", 5), ("b", 4)):
         for k in EVAL_KEYS:
             x = np.array([value(k, stage, s) for s in range(n)])
-            rng = np.random.default_rng(0)
-            means = [x[rng.integers(0, n, n)].mean() for _ in range(n_boot)]
+            half = stats.t.ppf(0.975, n - 1) * x.std(ddof=1) / np.sqrt(n)
+            low, high = metric_range(k)
             row = agg["configs"][f"matd3-{stage}"][k]
             assert row["mean"] == pytest.approx(float(np.mean(x))), (stage, k)
             assert row["iqm"] == pytest.approx(stats.trim_mean(x, 0.25)), (stage, k)
-            assert row["ci95"] == pytest.approx(list(np.quantile(means, [0.025, 0.975]))), (stage, k)
+            want = np.clip([x.mean() - half, x.mean() + half], low, high)
+            assert row["ci95"] == pytest.approx(list(want), rel=1e-4), (stage, k)
     # summary.md: the return cell of each row, "mean [lo, hi] (IQM)"
     lines = text.splitlines()
     for line, rank, stage, n, iqm_text in ((lines[-2], 1, "a", 5, "3"), (lines[-1], 2, "b", 4, "22")):
@@ -733,8 +734,6 @@ def test_a_failed_start_does_not_block_the_corrected_file(tmp_path: Path, monkey
     _install_fake_ray(monkeypatch, tune)
     monkeypatch.setattr(sweep_mod, "run_trial",
                         lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
-    real_summary = sweep_mod.summary
-    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=20))
     assert run_sweep(fixed, out) == [out / "trials" / "matd3-s0"]
     assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]
     assert yaml.safe_load((out / "sweep.yaml").read_text()) == fixed_spec
@@ -796,8 +795,6 @@ def test_failed_trials_are_reported_in_one_short_line(tmp_path: Path, monkeypatc
     _install_fake_ray(monkeypatch, tune)
     monkeypatch.setattr(sweep_mod, "run_trial",
                         lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
-    real_summary = sweep_mod.summary
-    monkeypatch.setattr(sweep_mod, "summary", lambda out: real_summary(out, n_boot=20))
     path = tmp_path / "s.yaml"
     path.write_text(yaml.safe_dump({"seeds": [0, 1, 2]}))
     out = (tmp_path / "sw").resolve()

@@ -540,19 +540,21 @@ SUMMARY_SHOWN = ("return", "success_rate", "in_formation_rate", "collisions_per_
 """The metrics of summary.md's tables (summary.json has every evaluation metric)."""
 
 
-def _over_seeds(by_cfg: dict[str, list[dict[str, Any]]], n_boot: int) -> dict[str, dict[str, Any]]:
-    """Per config, each evaluation metric's mean, 95% stratified-bootstrap CI and IQM over the
-    config's seeds (one eval.json-like dict per seed)."""
+def _over_seeds(by_cfg: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """Per config, each evaluation metric's mean, 95% Student-t interval over seeds (cut to the
+    metric's range, as ``flockrl compare`` and reports give it: :func:`seed_interval`) and IQM
+    over the config's seeds (one eval.json-like dict per seed)."""
     from flockrl.evaluate import EVAL_KEYS
-    from flockrl.stats import iqm, stratified_bootstrap_ci
+    from flockrl.report.stats import seed_interval
+    from flockrl.stats import iqm
 
     rows: dict[str, dict[str, Any]] = {}
     for cfg, evals in by_cfg.items():
         rows[cfg] = {"seeds": len(evals)}
         for k in EVAL_KEYS:
             v = np.array([e[k]["mean"] for e in evals])
-            lo, hi = stratified_bootstrap_ci({"flocking": v}, np.mean, n_boot=n_boot)
-            rows[cfg][k] = {"mean": float(v.mean()), "ci95": [lo, hi], "iqm": iqm(v)}
+            mean, lo, hi = seed_interval(v, k)
+            rows[cfg][k] = {"mean": mean, "ci95": [lo, hi], "iqm": iqm(v)}
     return rows
 
 
@@ -572,8 +574,9 @@ def summary_markdown(data: dict[str, Any]) -> str:
     rendered again without its trials."""
     rows, ranked = data["configs"], data["ranked"]
     lines = ["## Sweep summary", "",
-             ("Per config, over its seeds: mean [95% stratified-bootstrap CI over seeds] (IQM), "
-              "configs ranked by mean return. All metrics are in `summary.json`."), "",
+             ("Per config, over its seeds: mean [95% Student-t interval over seeds, cut to the "
+              "metric's range] (IQM), configs ranked by mean return. All metrics are in "
+              "`summary.json`."), "",
              *_summary_table(rows, ranked)]
     if best_rows := data.get("best"):
         order = [c for c in ranked if c in best_rows] + sorted(set(best_rows) - set(ranked))
@@ -583,8 +586,8 @@ def summary_markdown(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def summary(out: Path | str, n_boot: int = 2000) -> str:
-    """Per config: mean, 95% stratified-bootstrap CI and IQM over seeds of every evaluation
+def summary(out: Path | str) -> str:
+    """Per config: mean, 95% Student-t interval and IQM over seeds of every evaluation
     metric of the trials' final policies (eval.json), configs ranked by mean return; and the
     same for their best.pt (eval_best.json) where the trials validated. Writes ``summary.md``
     and ``summary.json`` (``configs``, and ``best`` when there is one)."""
@@ -597,11 +600,11 @@ def summary(out: Path | str, n_boot: int = 2000) -> str:
             ev = out / "trials" / t.name / name
             if ev.exists():
                 into.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
-    rows = _over_seeds(final, n_boot)
+    rows = _over_seeds(final)
     data: dict[str, Any] = {"ranked": sorted(rows, key=lambda c: -rows[c]["return"]["mean"]),
                             "configs": rows}
     if best:
-        data["best"] = _over_seeds(best, n_boot)
+        data["best"] = _over_seeds(best)
     text = summary_markdown(data)
     atomic_write_bytes(out / "summary.md", text.encode())
     atomic_write_bytes(out / "summary.json", json.dumps(data, indent=2).encode())

@@ -20,9 +20,10 @@ from flockrl.stats import (
 )
 
 # two-sided 95% Student-t quantiles t_{0.975, df} for df <= 30 (scipy is not a runtime dependency)
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
-         2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
-         2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+_T975 = (12.706205, 4.302653, 3.182446, 2.776445, 2.570582, 2.446912, 2.364624, 2.306004,
+         2.262157, 2.228139, 2.200985, 2.178813, 2.160369, 2.144787, 2.131450, 2.119905,
+         2.109816, 2.100922, 2.093024, 2.085963, 2.079614, 2.073873, 2.068658, 2.063899,
+         2.059539, 2.055529, 2.051831, 2.048407, 2.045230, 2.042272)
 
 
 def t975(df: int) -> float:
@@ -78,10 +79,8 @@ def seed_table(groups: dict[str, list[dict[str, Any]]], keys: Sequence[str],
     for k in keys:
         row = []
         for n in names:
-            mean, lo, hi = seed_band(np.array([[e[k]["mean"]] for e in groups[n]], dtype=np.float64))
-            low, high = metric_range(k)
-            row.append(format_number(mean[0]) if len(groups[n]) < 2 else
-                       format_interval(mean[0], np.clip(lo[0], low, high), np.clip(hi[0], low, high)))
+            mean, lo, hi = seed_interval([e[k]["mean"] for e in groups[n]], k)
+            row.append(format_number(mean) if len(groups[n]) < 2 else format_interval(mean, lo, hi))
         cells.append(row)
     return _markdown("group" if transpose else "metric", list(keys), [head(n) for n in names],
                      cells, transpose)
@@ -216,6 +215,19 @@ def seed_band(curves: Sequence[Sequence[float]] | np.ndarray) -> tuple[np.ndarra
     half = np.where(n >= 2, t * sd / np.sqrt(np.maximum(n, 1)), 0.0)
     return mean, mean - half, mean + half
 
+
+
+def seed_interval(values: Sequence[float] | np.ndarray, key: str) -> tuple[float, float, float]:
+    """One metric over seeds: ``(mean, lo, hi)``, the mean of the seeds' values and its 95%
+    Student-t interval (:func:`seed_band`) cut to the metric's :func:`metric_range`; lo = hi =
+    mean for one seed.
+
+    Student-t, not a bootstrap over seeds: with 2-5 seeds a percentile bootstrap of the mean
+    covers far less than 95% (about 50% at 2 seeds, 80% at 3-5, for normal data), as its
+    resamples never spread wider than the seeds themselves."""
+    mean, lo, hi = seed_band(np.asarray(values, dtype=np.float64)[:, None])
+    low, high = metric_range(key)
+    return float(mean[0]), float(np.clip(lo[0], low, high)), float(np.clip(hi[0], low, high))
 
 
 def training_window(n_episodes: int) -> int:
