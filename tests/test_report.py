@@ -720,3 +720,14 @@ def test_each_curriculum_chain_names_its_own_seed_count() -> None:
     assert seeds_note(counts["a1"]) == " (mean of 3 seeds)"
     assert seeds_note({2, 4}) == " (mean of 2–4 seeds)"  # a chain whose later stages have more
     assert seeds_note({1}) == "" and seeds_note(set()) == ""
+
+
+def test_the_interval_over_seeds_covers_95_percent_with_few_seeds() -> None:
+    """seed_interval (the sweep summary's, compare's and the reports' interval over seeds) on
+    2000 draws of 3 seeds from N(0, 1): it holds the true mean in 95% of them (a percentile
+    bootstrap of the 3 seeds does in about 75%)."""
+    from flockrl.report.stats import seed_interval
+
+    rng = np.random.default_rng(3)
+    hits = [lo <= 0.0 <= hi for _, lo, hi in (seed_interval(x, "return") for x in rng.normal(size=(2000, 3)))]
+    assert 0.93 <= np.mean(hits) <= 0.97
