@@ -349,3 +349,9 @@ def test_the_device_check_rehearses_on_the_cpu(tmp_path: Path) -> None:
     upd = json.loads((tmp_path / "update.json").read_text().strip().splitlines()[-1])
     assert upd["device"] == "cpu" and upd["matd3_update_ms"] > 0
     assert upd["projected_paper_run_min"]["matd3"] > 0
+
+
+def test_interval_coverage_runs() -> None:
+    res = _load("interval_coverage").main(["--seeds", "2", "--draws", "50", "--resamples", "20"])
+    assert set(res) == {2} and set(res[2]) == {"bootstrap", "t"}
+    assert 0.0 <= res[2]["bootstrap"] <= 1.0 and 0.0 <= res[2]["t"] <= 1.0
