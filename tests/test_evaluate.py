@@ -82,6 +82,20 @@ def test_bootstrap_interval_covers_the_mean() -> None:
     assert cover >= 50
 
 
+def test_bootstrap_draws_in_blocks_the_numbers_of_one_draw(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Resamples drawn a few rows at a time give the interval of one (n_boot, n) draw, so a
+    committed evaluation's interval does not depend on the block size."""
+    import flockrl.evaluate as ev
+
+    x = torch.randn(300, generator=torch.Generator().manual_seed(5))
+    g = torch.Generator().manual_seed(9)
+    means = x.double()[torch.randint(0, 300, (400, 300), generator=g)].mean(1)
+    want = torch.quantile(means, torch.tensor([0.025, 0.975], dtype=torch.float64)).tolist()
+    assert list(bootstrap_ci(x, n_boot=400, seed=9)) == pytest.approx(want, rel=1e-12)
+    monkeypatch.setattr(ev, "BOOT_BLOCK", 300 * 7)  # 7 rows a block, 400 = 57 * 7 + 1
+    assert list(bootstrap_ci(x, n_boot=400, seed=9)) == pytest.approx(want, rel=1e-12)
+
+
 def test_evaluation_is_deterministic_under_a_seed() -> None:
     cfg = FlockingConfig(max_steps=20)
     a = evaluate(None, policy="baseline", episodes=40, seed=123, env_cfg=cfg)

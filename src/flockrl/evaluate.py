@@ -38,16 +38,24 @@ EVAL_KEYS = ("success_rate", "in_formation_rate", "final_slot_distance", "collis
              "reward_obstacle", "reward_separation")
 
 
+BOOT_BLOCK = 2**24
+"""Indices drawn at a time by :func:`bootstrap_ci` (128 MB of int64)."""
+
+
 def bootstrap_ci(x: torch.Tensor, n_boot: int = 2000, level: float = 0.95, seed: int = 0
                  ) -> tuple[float, float]:
-    """Percentile bootstrap interval of the mean of ``x`` (1-D)."""
+    """Percentile bootstrap interval of the mean of ``x`` (1-D).
+
+    The resamples are drawn a block of rows at a time (at most about 2**24 indices, 128 MB),
+    the same numbers as one (n_boot, n) draw, so 100,000 episodes need no 3 GB of indices."""
     x = x.double().flatten().cpu()
     if x.numel() < 2:
         v = float(x.mean()) if x.numel() else float("nan")
         return v, v
     g = torch.Generator().manual_seed(seed)
-    idx = torch.randint(0, x.numel(), (n_boot, x.numel()), generator=g)
-    means = x[idx].mean(1)
+    rows = max(1, BOOT_BLOCK // x.numel())
+    means = torch.cat([x[torch.randint(0, x.numel(), (min(rows, n_boot - i), x.numel()), generator=g)].mean(1)
+                       for i in range(0, n_boot, rows)])
     lo, hi = torch.quantile(means, torch.tensor([(1 - level) / 2, (1 + level) / 2], dtype=torch.float64))
     return float(lo), float(hi)
 
