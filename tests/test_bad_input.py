@@ -4,6 +4,7 @@ types, devices, a torch file that is no checkpoint, a new run over an old one)."
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -78,8 +79,10 @@ def test_a_new_run_replaces_what_a_run_killed_before_its_first_checkpoint_left(t
     (run / "checkpoints" / "best.pt").write_bytes(b"the old run's")
     (run / "tb").mkdir()
     (run / "tb" / "events").write_text("old")
-    t = Trainer(cfg, env, run)
+    (run / "val.csv").write_text("episode,success,best\n8,0.0,1\n")  # the old run's validation
+    t = Trainer(dataclasses.replace(cfg, val_episodes=0), env, run)  # one that never validates
     assert not (run / "checkpoints" / "best.pt").exists() and not (run / "tb").exists()
+    assert not (run / "val.csv").exists()  # the old run's validations are not this one's
     assert len(json.loads((run / "system.json").read_text())) == 1  # this start's entry only
     assert t.episodes == 0
 

@@ -151,6 +151,30 @@ def test_speed_base_time_left_and_state_boundaries_by_hand(tmp_path: Path) -> No
         assert s["minutes_left"] is None, name
 
 
+def test_after_a_resume_the_speed_is_measured_from_the_resume(tmp_path: Path) -> None:
+    """Checkpoints written before the last start (system.json) are not a base: the hours a run
+    stood stopped are not training time, and a best.pt from the stretch the resume threw away
+    counts episodes of another history. Until a checkpoint of the resumed stretch is a minute
+    old, the start itself is the base."""
+    import datetime as dt
+
+    run = _run(tmp_path, "r", logged=3000, configured=9000)
+    t = (run / "metrics.csv").stat().st_mtime
+    _checkpoint(run, "latest.pt", 2000, t - 7200 - 60)  # the resume went back to it, 2 h later
+    _checkpoint(run, "best.pt", 2500, t - 7200)  # written before the kill, after latest.pt
+    started = dt.datetime.fromtimestamp(t - 100, dt.UTC).isoformat(timespec="seconds")
+    (run / "system.json").write_text(json.dumps([
+        {"started": "2026-01-01T00:00:00+00:00", "episode": 0},
+        {"started": started, "episode": 2000}]))
+    start = dt.datetime.fromisoformat(started).timestamp()  # whole seconds
+    s = run_status(run, now=t + 1)
+    assert s["episodes_per_min"] == pytest.approx(1000 / (t - start) * 60)  # about 600, not 8
+    assert s["minutes_left"] == pytest.approx(6000 / s["episodes_per_min"])
+    # once the resumed stretch has a checkpoint a minute old, that one is the base
+    _checkpoint(run, "latest.pt", 2400, t - 80)
+    assert run_status(run, now=t + 1)["episodes_per_min"] == pytest.approx(600 / 80 * 60)
+
+
 def test_recent_return_and_the_validation_kept_as_best_by_hand(tmp_path: Path) -> None:
     from flockrl.train import VAL_COLUMNS
 

@@ -561,6 +561,8 @@ def test_init_from_starts_from_another_runs_learner(tmp_path: Path) -> None:
         assert torch.equal(p, saved["actor"][name]), name
     assert [g["lr"] for g in t.learner.actor_optim.param_groups] == [1e-3]
     assert t.episodes == t.updates == 0 and t.buffer.size == 0
+    # the learner's own update counter too: the policy delay's phase is this run's
+    assert saved["n_updates"] > 0 and t.learner.n_updates == 0
     # the first actions are the loaded policy's (noise-free here), not uniform random ones
     t.cfg = dataclasses.replace(t.cfg, noise_std=0.0)
     assert torch.equal(t._actions(), t.learner.act(t.obs))

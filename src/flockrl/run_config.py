@@ -45,8 +45,11 @@ class TrainConfig:
     buffer_size: int = 1_000_000
     """Replay capacity in joint transitions."""
     learning_starts: int = 0
-    """Transitions collected (with uniform random actions) before the first update;
-    0 means batch_size * episode length."""
+    """Transitions collected before the first update; 0 means batch_size * episode length.
+    A new run collects them with uniform random actions; a run started from another's learner
+    (``init_from``), and a resume whose checkpoint holds no buffer, with its policy and
+    exploration noise (such a resume then updates about learning_starts / train_every times
+    fewer than an uninterrupted run)."""
     train_every: int = 100
     """Environment transitions collected per update of every agent (openai/maddpg: 100)."""
     noise_std: float = 0.1

@@ -19,6 +19,8 @@ run trains:
 
 from __future__ import annotations
 
+import datetime as dt
+import json
 import math
 import os
 import pickle
@@ -124,15 +126,38 @@ def _tail_rows(path: Path, block: int = 16384) -> list[dict[str, str]]:
     return rows
 
 
+def _last_start(run: Path) -> tuple[float, float] | None:
+    """(time, episodes) of the run's last start or resume, from system.json's last entry;
+    None when it does not say."""
+    try:
+        entries = json.loads((run / "system.json").read_text())
+        last = entries[-1]
+        started = dt.datetime.fromisoformat(last["started"]).timestamp()
+        return started, float(last["episode"])
+    except (OSError, ValueError, KeyError, IndexError, TypeError):
+        return None
+
+
 def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[float, float] | None:
-    """(mtime, episodes) of the newest checkpoint written at least ``span_s`` seconds before
-    ``until`` (else the oldest one), so the speed is not taken over a few seconds; None when
-    there is none that reads."""
+    """(time, episodes) to measure the speed from: the newest checkpoint written at least
+    ``span_s`` seconds before ``until`` since the run's last start (system.json), else that
+    start itself, else the oldest checkpoint; None when none reads.
+
+    Checkpoints from before the last start are not used: the time a run stood stopped is not
+    training time, and a ``best.pt`` written after the checkpoint a resume went back to
+    belongs to episodes the resume threw away. Measured from the start, the speed includes
+    the replay buffer's refill when the checkpoint did not hold the buffer (no updates: faster
+    than training, for ``learning_starts / (num_envs * max_steps)`` vector steps)."""
     folder = run / "checkpoints"
+    start = _last_start(run)
     # (mtime, path), newest first: each file is stat'ed once
     cks = sorted(((p.stat().st_mtime, p) for p in folder.glob("*.pt") if p.is_file()), reverse=True) \
         if folder.is_dir() else []
+    if start is not None:
+        cks = [c for c in cks if c[0] >= start[0]]
     old_enough = [c for c in cks if until - c[0] >= span_s]
+    if not old_enough and start is not None:
+        return start
     for mtime, path in old_enough[:1] or cks[-1:]:
         try:
             ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)

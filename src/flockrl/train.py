@@ -67,7 +67,9 @@ UPDATE_STATS = ("critic_loss", "actor_loss", "q_mean", "target_mean", "target_sp
 ``log_updates_every`` updates); :meth:`flockrl.algos.MATD3.update` documents each."""
 VAL_COLUMNS = [*METRIC_COLUMNS, "best"]
 """val.csv: the training episodes and env steps at the validation, the means over the
-validation episodes of metrics.csv's per-episode columns, and 1 where it made a new best.pt."""
+validation episodes of metrics.csv's per-episode columns, and 1 where it made a new best.pt.
+Validation episodes always run their max_steps (``terminate_on_success`` off, success judged at
+the last step, as evaluation does), so with that option on they are not training's episodes."""
 
 
 def init_checkpoint_path(source: str | Path) -> Path:
@@ -168,7 +170,7 @@ class Trainer:
         self.t_start = time.perf_counter()
 
     # what a run killed before its first checkpoint leaves, and a new run in its folder replaces
-    _LEFTOVERS = ("checkpoints/best.pt", "tb", "system.json", "wall_time.txt")
+    _LEFTOVERS = ("checkpoints/best.pt", "tb", "system.json", "wall_time.txt", "val.csv")
 
     def _clear_for_a_new_run(self) -> None:
         """A new run may not start in a folder that holds a run (a checkpoint, an evaluation):
@@ -324,6 +326,9 @@ class Trainer:
         # the source's weights and optimiser moments, but this run's own smoothing noise (the
         # loaded state carries the source run's stream: two stages from one source would share it)
         self.learner.noise_generator.set_state(own_noise)
+        # this run's own update counter: the policy delay's phase starts as in any new run (the
+        # source's odd count made every logged row's actor loss the update before's)
+        self.learner.n_updates = 0
         # the optimiser states carry the old run's learning rates: this run's apply
         for optim, lr in ((self.learner.actor_optim, self.learner.config.lr_actor),
                           (self.learner.critic_optim, self.learner.config.lr_critic)):

@@ -277,7 +277,8 @@ def _loss_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     file = "losses.png"
     nseeds = max((sum(r.label == lab and r.updates is not None for r in runs) for lab in labels), default=0)
     spread = any(_has_spread(r) for r in runs)
-    cap = ("Critic loss (TD error, importance-weighted, mean over agents; log scale when positive) and "
+    cap = ("Critic loss (TD error, importance-weighted, mean over agents; MATD3's is the sum over its "
+           "two critics, so about twice a MADDPG critic's at equal errors; log scale when positive) and "
            "the critic's mean Q on the sampled minibatch"
            + ("; bottom: how far the target critics disagree where the TD target bootstraps, "
               "max_k Q'_k - min_k Q'_k at (x', a') averaged over the minibatch and the agents (the "
