@@ -731,3 +731,27 @@ def test_the_interval_over_seeds_covers_95_percent_with_few_seeds() -> None:
     rng = np.random.default_rng(3)
     hits = [lo <= 0.0 <= hi for _, lo, hi in (seed_interval(x, "return") for x in rng.normal(size=(2000, 3)))]
     assert 0.93 <= np.mean(hits) <= 0.97
+
+
+def test_the_bias_headline_takes_each_seeds_own_last_quarter(tmp_path: Path) -> None:
+    """A seed with fewer measurements (a run still training) gives its own last quarter, as the
+    critic_bias row does, not the last quarter of the measurements all seeds share; and a
+    bias.csv without q_min (hand-made) draws no min-critic line instead of failing."""
+    from flockrl.report.figures import _bias_figure
+    from flockrl.report.runs import _load_runs
+
+    runs = [fake_run(tmp_path, "matd3", s) for s in (0, 1)]
+    lines = (runs[1] / "bias.csv").read_text().splitlines()
+    head = lines[0].split(",")
+    keep = [i for i, h in enumerate(head) if not h.startswith("q_min")]
+    (runs[1] / "bias.csv").write_text("\n".join(",".join(row.split(",")[i] for i in keep)
+                                                for row in lines[:7]) + "\n")  # 6 measurements
+    loaded = _load_runs({"MATD3": runs})
+    summary: list[str] = []
+    _bias_figure(loaded, ["MATD3"], {"MATD3": "tab:blue"}, tmp_path, summary)
+    # fake_run's bias is 0.7 k at measurement k: seed 0's last 2 of 10 give 6.65, seed 1's
+    # last 1 of 6 gives 4.2
+    assert summary == ["MATD3: mean bias (Q - MC return) over the last quarter of each seed's "
+                       "measurements (1 of 6, 2 of 10) = +5.42 [95% t-interval over 2 seeds: "
+                       f"{5.425 - 12.706205 * 2.45 / 2 ** 0.5 / 2 ** 0.5:+.3g}, "
+                       f"{5.425 + 12.706205 * 2.45 / 2 ** 0.5 / 2 ** 0.5:+.3g}; per seed: +6.65, +4.2]"]

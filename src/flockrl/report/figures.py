@@ -22,7 +22,7 @@ from flockrl.report.plotting import (
     _save,
     _stack,
 )
-from flockrl.report.runs import Run, tail_length, tail_mean
+from flockrl.report.runs import Run, critic_bias, tail_length
 from flockrl.report.stats import seed_band, training_window, windowed
 
 
@@ -168,7 +168,9 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
         rs = [r for r in runs if r.label == lab]
         tb = lambda r: r.bias
         x, q = _aligned(rs, tb, "episode", "q")
-        _, qmin = _aligned(rs, tb, "episode", "q_min")
+        xq, qmin = _aligned(rs, tb, "episode", "q_min")
+        if list(xq) != list(x):  # a bias.csv without q_min (hand-made): no min-critic lines
+            qmin = []
         _, mc = _aligned(rs, tb, "episode", "mc_return")
         if not q or not mc:
             continue
@@ -190,12 +192,17 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
             t2 = min(t, qm.shape[1])
             _draw_band(bx, x, [b for b in qm[:, :t2] - ms[:, :t2]], c, f"{lab}: {tq} - MC",
                        linestyle="--")
-        # headline: mean bias over the last quarter of the measurements
-        per_seed = np.stack(bias)  # (seeds, measurements)
-        n_tail = tail_length(per_seed.shape[1])
-        tails = np.array([tail_mean(b) for b in per_seed])  # each seed's headline
-        line = (f"{lab}: mean bias (Q - MC return) over the last {n_tail} of {per_seed.shape[1]} "
-                f"measurements = {np.nanmean(tails):+.3g}")
+        # headline: each seed's mean bias over the last quarter of its own measurements, as
+        # the evaluation table's critic_bias row and compare take it (the curves above stop
+        # at the shortest seed)
+        own = [(r.bias, len(r.bias["episode"])) for r in rs
+               if r.bias is not None and len(r.bias.get("episode", ())) > 0]
+        tails = np.array([critic_bias(b) for b, _ in own], dtype=float)
+        counts = sorted({n for _, n in own})
+        span = (f"the last {tail_length(counts[0])} of {counts[0]} measurements" if len(counts) == 1
+                else "the last quarter of each seed's measurements (" + ", ".join(
+                    f"{tail_length(n)} of {n}" for n in counts) + ")")
+        line = f"{lab}: mean bias (Q - MC return) over {span} = {np.nanmean(tails):+.3g}"
         if len(tails) > 1:
             _, lo, hi = seed_band(tails[:, None])
             line += (f" [95% t-interval over {len(tails)} seeds: {lo[0]:+.3g}, {hi[0]:+.3g}; "
