@@ -133,3 +133,28 @@ def test_compare_probability_of_improvement_and_p_value_match_scipy(tmp_path: Pa
     assert cells[KEYS.index("critic_bias")].startswith("0.67 [")
     # and the return: -100 beats all four, -150 three, -200 two and ties one: 9.5 of 12
     assert cells[KEYS.index("return")].startswith("0.79 [")
+
+
+def test_an_evaluation_older_than_its_checkpoint_is_left_out_and_named(tmp_path: Path) -> None:
+    """compare evaluates nothing, so a run trained (or validated) further since its eval.json
+    (eval_best.json) is named and left out of the tables, not counted as it stood."""
+    import os
+
+    runs = _runs(tmp_path)
+    run = runs[0]
+    (run / "checkpoints").mkdir()
+    (run / "checkpoints" / "final.pt").write_bytes(b"")
+    t = (run / "eval.json").stat().st_mtime
+    os.utime(run / "checkpoints" / "final.pt", (t + 60, t + 60))
+    text = compare_runs(runs, ["return"])
+    assert "MATD3 (2 seeds)" in text and "MADDPG (4 seeds)" in text
+    assert f"Left out, their eval.json older than the checkpoint it evaluates (trained further " \
+           f"since): `{run}`" in text
+    os.utime(run / "checkpoints" / "final.pt", (t - 60, t - 60))  # evaluated after: counted
+    assert "MATD3 (3 seeds)" in compare_runs(runs, ["return"])
+    # the best policy: eval_best.json against best.pt
+    (run / "eval_best.json").write_text((run / "eval.json").read_text())
+    (run / "checkpoints" / "best.pt").write_bytes(b"")
+    tb = (run / "eval_best.json").stat().st_mtime
+    os.utime(run / "checkpoints" / "best.pt", (tb + 5, tb + 5))
+    assert "Left out, their eval_best.json older" in compare_runs(runs, ["return"], best=True)

@@ -32,9 +32,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, for
     each field of ``by``, a row per pair of groups that differ only in that field and have two
     or more evaluated seeds each: the probability of improvement with its interval and p-value
-    (:func:`~flockrl.report.stats.improvement_table`). Runs without the
-    evaluation file are named at the end, and so are evaluations made on other episodes than
-    the first run's (another count or seed), which would not be comparable.
+    (:func:`~flockrl.report.stats.improvement_table`). Named at the end: runs without the
+    evaluation file, and runs whose file is older than the checkpoint it evaluates (both left
+    out of the tables), and evaluations made on other episodes than the first run's (another
+    count or seed: kept in the tables, but not comparable with the others).
 
     Args:
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
@@ -63,12 +64,19 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     groups = group_runs(runs)
     evals: dict[str, list[dict[str, Any]]] = {}
     missing: list[Path] = []
+    stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
+    checkpoints = ("best.pt",) if best else ("final.pt", "latest.pt")
     for label, paths in groups.items():
         for run in paths:
             path = run / name
             if not path.is_file():
                 missing.append(run)
+                continue
+            newest = max(((run / "checkpoints" / c).stat().st_mtime for c in checkpoints
+                          if (run / "checkpoints" / c).is_file()), default=-math.inf)
+            if newest > path.stat().st_mtime:  # trained (or validated) further since
+                stale.append(run)
                 continue
             try:
                 res = json.loads(path.read_text())
@@ -108,10 +116,14 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         lines.append(f"Evaluated on other episodes than the first run's ({first[0]} episodes "
                      f"from seed {first[1]}), so not comparable: "
                      + ", ".join(f"`{r}` ({episodes[r][0]} from {episodes[r][1]})" for r in other))
+    again = " --checkpoint best" if best else ""
     if missing:
-        again = " --checkpoint best" if best else ""
         lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
                      + f"; `flockrl evaluate RUN{again}` makes it.")
+    if stale:
+        lines.append(f"Left out, their {name} older than the checkpoint it evaluates (trained "
+                     "further since): " + ", ".join(f"`{r}`" for r in stale)
+                     + f"; `flockrl evaluate RUN{again}` brings it up to date.")
     return "\n".join(lines).rstrip() + "\n"
 
 
