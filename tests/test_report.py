@@ -11,6 +11,7 @@ from pathlib import Path
 import matplotlib.image as mpimg
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from flockrl.config import FlockingConfig
@@ -751,7 +752,32 @@ def test_the_bias_headline_takes_each_seeds_own_last_quarter(tmp_path: Path) -> 
     _bias_figure(loaded, ["MATD3"], {"MATD3": "tab:blue"}, tmp_path, summary)
     # fake_run's bias is 0.7 k at measurement k: seed 0's last 2 of 10 give 6.65, seed 1's
     # last 1 of 6 gives 4.2
-    assert summary == ["MATD3: mean bias (Q - MC return) over the last quarter of each seed's "
-                       "measurements (1 of 6, 2 of 10) = +5.42 [95% t-interval over 2 seeds: "
-                       f"{5.425 - 12.706205 * 2.45 / 2 ** 0.5 / 2 ** 0.5:+.3g}, "
-                       f"{5.425 + 12.706205 * 2.45 / 2 ** 0.5 / 2 ** 0.5:+.3g}; per seed: +6.65, +4.2]"]
+    half = 12.706205 * 2.45 / 2 ** 0.5 / 2 ** 0.5  # t_{.975, 1} * sd(6.65, 4.2) / sqrt(2)
+    assert summary == [("MATD3: mean bias (Q - MC return) over the last quarter of each seed's "
+                        "measurements (1 of 6, 2 of 10) = +5.42 [95% t-interval over 2 seeds: "
+                        f"{5.425 - half:+.3g}, {5.425 + half:+.3g}; per seed: +6.65, +4.2]")]
+
+
+def test_the_best_pt_marker_is_the_validation_best_pt_records(tmp_path: Path) -> None:
+    """After a resume val.csv loses the rows past the checkpoint, but a best.pt written in that
+    stretch stays: the marker follows best.pt's own record, not val.csv's last best row, and
+    is left out where that validation's row is gone."""
+    from flockrl.report.figures import _best_row
+    from flockrl.report.runs import _load_runs
+
+    run = fake_run(tmp_path, "matd3", 0)
+    (run / "val.csv").write_text("episode,reward_total,success,best\n5,-9,0,1\n10,-7,0,1\n"
+                                 "15,-5,0,1\n20,-6,0,0\n")
+
+    def marker(best_episode: int | None) -> int | None:
+        path = run / "checkpoints" / "best.pt"
+        path.parent.mkdir(exist_ok=True)
+        if best_episode is None:
+            path.unlink(missing_ok=True)
+        else:
+            torch.save({"best": {"episode": best_episode, "score": [0.0, -7.0]}}, path)
+        return _best_row(_load_runs({"MATD3": [run]})[0])
+
+    assert marker(10) == 1  # best.pt is the one of episode 10, though 15 was marked after it
+    assert marker(30) is None  # a validation the resume threw away: no marker
+    assert marker(None) == 2  # no best.pt (a copied run folder): the last row marked best

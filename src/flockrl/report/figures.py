@@ -233,6 +233,21 @@ VAL_PANELS = (
 )
 
 
+def _best_row(run: Run) -> int | None:
+    """The val.csv row of the validation run's best.pt records: where a best.pt exists, the row
+    of its own episode (None when a resume threw that validation's row away, with the stretch
+    it was in); else the last row marked best (a run whose best.pt is gone)."""
+    val = run.val
+    if val is None or "episode" not in val:
+        return None
+    if run.best_episode is not None:
+        rows = np.flatnonzero(val["episode"] == run.best_episode)
+        return int(rows[-1]) if rows.size else None
+    if "best" in val and val["best"].any():
+        return int(np.flatnonzero(val["best"] > 0)[-1])
+    return None
+
+
 def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out: Path
                        ) -> FigureEntry | None:
     """The val.csv curves; None (no section) when no run has one (runs made before validation,
@@ -252,10 +267,10 @@ def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str
         for ax, (col, _, _, clip) in zip(axes, VAL_PANELS, strict=True):
             x, ys = _aligned(rs, lambda r: r.val, "episode", col, per_agent=False)
             drew |= _draw_band(ax, x, ys, colors[lab], lab, marker="o", clip=clip)
-            for r in rs:  # the best.pt of each run
+            for r in rs:  # the best.pt of each run, at the validation it records
                 assert r.val is not None
-                if "best" in r.val and col in r.val and r.val["best"].any():
-                    i = int(np.flatnonzero(r.val["best"] > 0)[-1])
+                i = _best_row(r)
+                if i is not None and col in r.val:
                     ax.plot(r.val["episode"][i], r.val[col][i], marker="o", markersize=8,
                             markerfacecolor="none", color=colors[lab], linestyle="none")
     if not drew:

@@ -32,6 +32,8 @@ class Run:
     val: dict[str, np.ndarray] | None = None
     eval: dict[str, Any] | None = None
     eval_note: str | None = None
+    best_episode: int | None = None
+    """The training episode of the validation that checkpoints/best.pt records (None: none)."""
 
     @property
     def algo(self) -> str:
@@ -113,8 +115,25 @@ def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
         for p in paths:
             runs.append(Run(p, load_config(p), label, _read_table(p / "metrics.csv"),
                             _read_table(p / "updates.csv"), _read_table(p / "bias.csv"),
-                            _read_table(p / "val.csv")))
+                            _read_table(p / "val.csv"), best_episode=_best_episode(p)))
     return runs
+
+
+def _best_episode(run: Path) -> int | None:
+    """The episode of best.pt's own ``best`` record, or None (no best.pt, or not readable)."""
+    import pickle
+
+    import torch
+
+    path = run / "checkpoints" / "best.pt"
+    if not path.is_file():
+        return None
+    try:
+        best = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("best")
+        return int(best["episode"])
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, AttributeError, EOFError,
+            pickle.UnpicklingError):
+        return None
 
 
 def _colors(labels: Sequence[str], algos: dict[str, str]) -> dict[str, str]:
