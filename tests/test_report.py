@@ -781,3 +781,38 @@ def test_the_best_pt_marker_is_the_validation_best_pt_records(tmp_path: Path) ->
     assert marker(10) == 1  # best.pt is the one of episode 10, though 15 was marked after it
     assert marker(30) is None  # a validation the resume threw away: no marker
     assert marker(None) == 2  # no best.pt (a copied run folder): the last row marked best
+
+
+def test_stages_from_different_checkpoints_of_one_source_are_apart(tmp_path: Path) -> None:
+    """Warm starts from a source's final learner, its best.pt and an ep checkpoint are three
+    experiments, not three seeds of one; a stage from ep0000100.pt of a 1000-episode source
+    has trained 100 + 500 episodes in all, not 1500."""
+    from flockrl.report.groups import load_config
+    from flockrl.report.stages import _episodes_in_all
+
+    def run(name: str, seed: int, episodes: int, init_from: str = "") -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        (d / "config.yaml").write_text(yaml.safe_dump(
+            {"train": {"algo": "matd3", "seed": seed, "episodes": episodes, "init_from": init_from},
+             "env": {}}))
+        return d
+
+    runs = []
+    for s in (0, 1):
+        src = run(f"src-s{s}", s, 1000)
+        runs.append(src)
+        for kind, init in (("final", str(src)), ("ep100", str(src / "checkpoints" / "ep0000100.pt")),
+                           ("best", str(src / "checkpoints" / "best.pt"))):
+            runs.append(run(f"ft-{kind}-s{s}", s, 500, init))
+    groups = group_runs(runs)
+    members = sorted(sorted(p.name for p in paths) for paths in groups.values())
+    assert members == [["ft-best-s0", "ft-best-s1"], ["ft-ep100-s0", "ft-ep100-s1"],
+                       ["ft-final-s0", "ft-final-s1"], ["src-s0", "src-s1"]]
+    assert _episodes_in_all(load_config(tmp_path / "ft-ep100-s0")) == 600
+    assert _episodes_in_all(load_config(tmp_path / "ft-final-s0")) == 1500
+    # best.pt's own record says how far it had come
+    (tmp_path / "src-s0" / "checkpoints").mkdir()
+    torch.save({"best": {"episode": 700, "score": [0.0, -1.0]}, "counters": {"episodes": 900}},
+               tmp_path / "src-s0" / "checkpoints" / "best.pt")
+    assert _episodes_in_all(load_config(tmp_path / "ft-best-s0")) == 1200

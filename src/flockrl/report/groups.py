@@ -101,6 +101,17 @@ def _source_run(init_from: str, folder: str | None = None) -> Path | None:
     return None
 
 
+def source_checkpoint(init_from: str) -> str | None:
+    """The checkpoint of its source run that a ``TrainConfig.init_from`` value names, when it is
+    not the run's final one: ``"best"``, ``"ep0050000"``, ``"latest"``; None for a run folder
+    (whose final.pt a warm start loads) or its ``final.pt``. Runs started from different
+    checkpoints of one source are different experiments."""
+    path = Path(init_from)
+    if path.suffix == ".pt" and path.stem != "final":
+        return path.stem
+    return None
+
+
 def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
     """The config of the run whose learner ``cfg``'s run started from (``train.init_from``),
     or None when it has none, the source cannot be read (:func:`_source_run`), or ``depth``
@@ -113,7 +124,8 @@ def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
 def _with_lineage(cfg: dict[str, Any], depth: int = 0,
                   without: tuple[str, str] | None = None) -> dict[str, Any]:
     """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
-    key>}`` when the source run can be read: the stages of a curriculum then group across seeds
+    key>}`` (and ``"checkpoint"``: :func:`source_checkpoint`, where it is not the final one)
+    when the source run can be read: the stages of a curriculum then group across seeds
     (their init_from paths differ per seed) and apart from each other (their configs may be
     equal). An unreadable source keeps the path. With ``without`` (a ``(section, field)``), that
     field is left out (None) at every stage, the run's own and its sources' (:func:`pairs_by`)."""
@@ -124,8 +136,10 @@ def _with_lineage(cfg: dict[str, Any], depth: int = 0,
     if source is None:
         return cfg
     parent = _with_lineage(source, depth + 1, without)
-    return {**cfg, "train": {**cfg["train"], "init_from": {"stage": _stage_of(parent) + 1,
-                                                           "from": _group_key(parent)}}}
+    link: dict[str, Any] = {"stage": _stage_of(parent) + 1, "from": _group_key(parent)}
+    if (checkpoint := source_checkpoint(str(cfg["train"]["init_from"]))) is not None:
+        link["checkpoint"] = checkpoint
+    return {**cfg, "train": {**cfg["train"], "init_from": link}}
 
 
 def _stage_of(cfg: dict[str, Any]) -> int:

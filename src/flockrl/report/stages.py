@@ -10,7 +10,7 @@ from typing import Any
 import numpy as np
 
 from flockrl.algos import algo_label
-from flockrl.report.groups import _group_key, _source_config, _with_lineage
+from flockrl.report.groups import _group_key, _source_config, _with_lineage, source_checkpoint
 from flockrl.report.plotting import FigureEntry, _new_figure, _save
 from flockrl.report.runs import ALGO_COLORS, Run
 from flockrl.report.stats import seed_band
@@ -30,11 +30,38 @@ STAGE_PANELS = (
 
 
 def _episodes_in_all(cfg: dict[str, Any], depth: int = 0) -> float:
-    """Episodes configured for a run plus those of the runs its learner was started from
-    (``init_from``, followed on disk); a source that cannot be read adds nothing."""
+    """Episodes configured for a run plus those its learner had trained when it was started
+    from another run (``init_from``, followed on disk): the source's own total when it started
+    from its final checkpoint, else as far as the checkpoint it named had come
+    (:func:`_checkpoint_episodes`); a source that cannot be read adds nothing."""
     own = float(cfg["train"].get("episodes") or 0)
     source = _source_config(cfg, depth)
-    return own if source is None else own + _episodes_in_all(source, depth + 1)
+    if source is None:
+        return own
+    before = _episodes_in_all(source, depth + 1)
+    checkpoint = source_checkpoint(str(cfg["train"].get("init_from") or ""))
+    if checkpoint is not None:
+        trained = _checkpoint_episodes(Path(str(cfg["train"]["init_from"])))
+        if trained is not None:  # the source's stretch up to that checkpoint
+            before += trained - float(source["train"].get("episodes") or 0)
+    return own + before
+
+
+def _checkpoint_episodes(path: Path) -> float | None:
+    """The training episodes a checkpoint file had come to: its ``epNNNNNNN`` name, else its
+    counters (best.pt: the validation it records); None when it cannot be read."""
+    import pickle
+
+    import torch
+
+    if path.stem.startswith("ep") and path.stem[2:].isdigit():
+        return float(path.stem[2:])
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+        best = ck.get("best")
+        return float(best["episode"] if isinstance(best, dict) else ck["counters"]["episodes"])
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
+        return None
 
 
 def _stage_parents(runs: list[Run]) -> dict[str, str | None]:
