@@ -419,3 +419,19 @@ def test_observed_obstacles_must_fit_the_obstacles() -> None:
     # the observation size no longer depends on M
     assert FlockingConfig(n_obstacles=3, observed_obstacles=3).obs_dim == FlockingConfig(
         n_obstacles=10, observed_obstacles=3).obs_dim == 20
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_step_leaves_the_callers_actions_as_they_were(num_envs: int) -> None:
+    """Clipping is the env's business: with one world the worlds-last view of the actions is
+    the caller's own memory, and an in-place clip wrote into it (torch and numpy alike)."""
+    import numpy as np
+
+    env = FlockingEnv(num_envs=num_envs)
+    env.reset(seed=0)
+    a = torch.full((num_envs, 5, 2), 3.0)
+    env.step(a)
+    assert torch.equal(a, torch.full((num_envs, 5, 2), 3.0))
+    b = np.full((num_envs, 5, 2), -7.0, dtype=np.float32)
+    env.step(b)
+    assert (b == -7.0).all()

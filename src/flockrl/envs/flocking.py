@@ -606,7 +606,8 @@ class FlockingEnv:
     def _eager_step(self, actions: torch.Tensor) -> tuple[Any, ...]:
         """The step's arithmetic as eager ops, worlds-last; returns what :meth:`step` reads."""
         c = self.config
-        a = worlds_last(actions).clamp_(-1.0, 1.0)  # (N, E, 2)
+        # out of place: with one world the worlds-last view is the caller's own array
+        a = worlds_last(actions).clamp(-1.0, 1.0)  # (N, E, 2)
         s = self.state
         vel = self._wl("velocities", s.velocities).mul(1.0 - c.damping).add_(a, alpha=c.force_scale * c.dt)
         speed = _sq_norm(vel).sqrt_()  # (N, E)
