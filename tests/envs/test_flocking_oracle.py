@@ -181,30 +181,38 @@ def test_compiled_step_breaks_obstacle_ties_by_index() -> None:
 
 def oracle_place(cand: np.ndarray, goal: np.ndarray, offsets: np.ndarray, cfg: FlockingConfig,
                  k_near: int) -> np.ndarray:
-    """Greedy placement for one world, a loop over candidates (see FlockingEnv._place_obstacles)."""
+    """Greedy placement for one world, a loop over candidates (see FlockingEnv._place_obstacles):
+    the first candidate that fits (the first obstacle from the first ``k_near``); where none
+    does, the least violating, in tiers: no slot inside the obstacle zone before one inside
+    it and, for the first obstacle, a near candidate before a far one within a tier."""
     clear = np.array([min(np.sum((q - o) ** 2) for o in np.concatenate([offsets, goal + offsets]))
                       for q in cand.astype(np.float64)])
     base = np.maximum(cfg.obstacle_slot_clearance ** 2 - clear, 0)
+    in_zone = clear < cfg.obstacle_zone ** 2
     placed: list[int] = []
     for j in range(cfg.n_obstacles):
-        pool = range(k_near if j == 0 else len(cand))
-        deficit = []
-        for k in pool:
+        ranked = []
+        for k in range(len(cand)):
+            if k in placed:
+                continue
             sep = min((np.sum((cand[k] - cand[q]) ** 2) for q in placed), default=np.inf)
-            used = k in placed
-            deficit.append(np.inf if used else base[k] + max(cfg.obstacle_min_separation ** 2 - sep, 0))
-        fits = [k for k in pool if deficit[k] == 0]
-        placed.append(fits[0] if fits else int(np.argmin(deficit)))
+            deficit = base[k] + max(cfg.obstacle_min_separation ** 2 - sep, 0)
+            far = j == 0 and k >= k_near
+            ranked.append((2 * in_zone[k] + far, deficit, k))
+        fits = [k for tier, deficit, k in ranked if deficit == 0 and not (j == 0 and k >= k_near)]
+        placed.append(fits[0] if fits else min(ranked)[2])
     return cand[placed]
 
 
-@pytest.mark.parametrize("n_obstacles,arena", [(10, (5.5, 3.0)), (30, (3.0, 2.0))],
-                         ids=["paper", "crowded"])
-def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple) -> None:
+@pytest.mark.parametrize("n_obstacles,arena,n_agents", [(10, (5.5, 3.0), 5), (30, (3.0, 2.0), 5),
+                                                      (10, (5.5, 3.0), 9)],
+                         ids=["paper", "crowded", "nine"])
+def test_obstacle_placement_matches_greedy_oracle(n_obstacles: int, arena: tuple, n_agents: int) -> None:
     """The vectorised rounds (first fit by a min over keys, least violating where nothing
     fits) pick the same candidates as a plain greedy loop; the crowded arena forces the
-    least-violating branch."""
-    cfg = FlockingConfig(n_obstacles=n_obstacles, arena_width=arena[0], arena_height=arena[1])
+    least-violating branch, and nine agents' slots put candidates inside the zone."""
+    cfg = FlockingConfig(n_agents=n_agents, n_obstacles=n_obstacles, arena_width=arena[0],
+                         arena_height=arena[1])
     env = FlockingEnv(cfg, num_envs=6)
     g = torch.Generator().manual_seed(5)
     half = torch.tensor(arena) / 2
@@ -239,7 +247,8 @@ def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
     (FlockingConfig(obstacle_layout="uniform"), 256),
     (FlockingConfig(obstacle_min_separation=0.0), 256),
     (FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8), 300),
-], ids=["band", "uniform", "no-separation", "crowded"])
+    (FlockingConfig(n_agents=9), 256),
+], ids=["band", "uniform", "no-separation", "crowded", "nine"])
 def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: int) -> None:
     """The compiled reset draws the same numbers and places the same obstacles, bit for bit,
     also where no candidate fits and the least violating one is taken (a few percent of the

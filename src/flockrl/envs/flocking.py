@@ -37,7 +37,7 @@ from flockrl.envs.episodes import (
     unit_floats,
 )
 from flockrl.envs.formation import diamond_offsets, formation_extent, formation_links
-from flockrl.envs.fused import NOT_ELIGIBLE, FusedStep, even_parallel_loops
+from flockrl.envs.fused import IN_ZONE, NOT_ELIGIBLE, FusedStep, even_parallel_loops
 from flockrl.rng import restore_generator
 
 PARTS = ("goal", "comm", "obstacle", "separation")
@@ -275,8 +275,10 @@ class FlockingEnv:
         in the band and ``K_SPILL`` anywhere in the arena, in that order. Each obstacle takes
         the first unused candidate that keeps the slot clearance and the minimum separation:
         the band fills up to its capacity and later obstacles spill over the arena. Where no
-        candidate fits, the one that breaks the rules least is taken. The pool's order is
-        random, so "first fit" is a uniform draw among the candidates that fit.
+        candidate fits, the one that breaks the rules least is taken (:meth:`_least_violating`).
+        The pool's order is random within each part, so "first fit" is a uniform draw among
+        the candidates that fit in the first part that has one (the near-segment candidates
+        come first).
         """
         c = self.config
         goal = goals_from_unit(goal_floats(bits), self._goal_box_xy, self._min_goal_distance)
@@ -378,15 +380,24 @@ class FlockingEnv:
         none fits: the smallest clearance deficit plus separation deficit (squared units),
         the first on ties; used candidates (already placed, hence at distance 0) never win.
 
-        cx, cy, base: (w, K); placed: (w, j, 2) obstacles placed so far; only the first
-        ``k_pool`` candidates are eligible.
+        A candidate with a start or goal slot inside its ``obstacle_zone`` would start an
+        agent inside the zone (penalised, but never counted as a hit) or rule out a clean
+        success, so it comes last (``IN_ZONE`` added); for the first obstacle, a candidate
+        beyond the first ``k_pool`` (those near the path) comes before such a one. At nine
+        agents the near candidates rarely keep the clearance, and before this rule the first
+        obstacle covered a slot in about one world in ten.
+
+        cx, cy, base: (w, K); placed: (w, j, 2) obstacles placed so far.
         """
+        c = self.config
         deficit = base.clone()
-        deficit[:, k_pool:] = NOT_ELIGIBLE
         if placed.shape[1]:
             near_sq = ((cx[:, None] - placed[..., 0:1]).square_()
                        + (cy[:, None] - placed[..., 1:2]).square_()).amin(1)  # (w, K)
-            deficit += (self.config.obstacle_min_separation ** 2 - near_sq).clamp_min_(0)
+            deficit += (c.obstacle_min_separation ** 2 - near_sq).clamp_min_(0)
+        deficit += IN_ZONE * (base > c.obstacle_slot_clearance ** 2 - c.obstacle_zone ** 2).float()
+        deficit[:, k_pool:] += IN_ZONE / 2
+        if placed.shape[1]:
             deficit[near_sq == 0] = NOT_ELIGIBLE  # a placed obstacle's own candidate
         return (deficit + base.shape[1]).argmin(1)  # the pool size added, as ties round
 

@@ -49,10 +49,14 @@ from flockrl.envs.episodes import goal_floats, goals_from_unit, split_draws, uni
 if TYPE_CHECKING:
     from flockrl.envs.flocking import FlockingEnv
 
-__all__ = ["NOT_ELIGIBLE", "FusedStep", "even_parallel_loops", "make_fused_goals",
+__all__ = ["IN_ZONE", "NOT_ELIGIBLE", "FusedStep", "even_parallel_loops", "make_fused_goals",
            "make_fused_placement", "make_fused_step"]
 
 NOT_ELIGIBLE = 1e6
+IN_ZONE = 1e3
+"""Added to the violation of a candidate with a start or goal slot inside its obstacle zone,
+so that the least-violating fallback takes one only where every candidate has a slot there
+(violations in squared units are at most a few)."""
 """The deficit given to a candidate that may not be taken in the least-violating fallback
 (eager: ``FlockingEnv._least_violating``; fused: :func:`make_fused_placement`)."""
 
@@ -321,6 +325,7 @@ def make_fused_placement(env: FlockingEnv, k_near: int, k_pool: int, k_spill: in
     ox, oy = env.offsets[:, 0].tolist(), env.offsets[:, 1].tolist()
     lim_x, lim_y = (env._half - c.obstacle_radius).tolist()  # largest |x|, |y| of an obstacle centre
     clear2, sep2 = c.obstacle_slot_clearance ** 2, c.obstacle_min_separation ** 2
+    zone2 = c.obstacle_zone ** 2
     span = c.obstacle_band_end - c.obstacle_band_start
     near_scale = c.obstacle_near_segment / max(c.obstacle_band, 1e-9)
     uniform = c.obstacle_layout == "uniform"
@@ -352,6 +357,7 @@ def make_fused_placement(env: FlockingEnv, k_near: int, k_pool: int, k_spill: in
         gx, gy = goal[:, 0], goal[:, 1]
         clear_sq = torch.minimum(nearest_slot_sq(cx, cy), nearest_slot_sq(cx - gx, cy - gy))
         base = (clear2 - clear_sq).clamp_min(0.0)  # clearance deficit, squared units
+        in_zone = (base > clear2 - zone2).to(cx.dtype)  # a slot inside the obstacle's zone
         index = torch.arange(k_all, device=cx.device, dtype=cx.dtype)[:, None]
         key = index + k_all * (base > 0).float()  # (K, n): index + K * rules broken
         near_sq = torch.full_like(cx, math.inf)  # squared distance to the nearest placed one
@@ -361,9 +367,11 @@ def make_fused_placement(env: FlockingEnv, k_near: int, k_pool: int, k_spill: in
             best = key[:k_near].amin(0) if j == 0 else key.amin(0)  # (n,)
             if fallback:  # nothing fits: the least violating candidate, as FlockingEnv._least_violating
                 if j == 0:
-                    deficit = torch.where(index < k_near, base, NOT_ELIGIBLE)
+                    deficit = base + IN_ZONE * in_zone
+                    deficit = torch.where(index < k_near, deficit, deficit + IN_ZONE / 2)
                 else:
                     deficit = base + (sep2 - near_sq).clamp_min(0.0)
+                    deficit = deficit + IN_ZONE * in_zone
                     deficit = torch.where(near_sq == 0, NOT_ELIGIBLE, deficit)
                 pick = torch.where(best < k_all, best, (deficit + k_all).argmin(0).to(cx.dtype))
             else:
