@@ -816,3 +816,16 @@ def test_stages_from_different_checkpoints_of_one_source_are_apart(tmp_path: Pat
     torch.save({"best": {"episode": 700, "score": [0.0, -1.0]}, "counters": {"episodes": 900}},
                tmp_path / "src-s0" / "checkpoints" / "best.pt")
     assert _episodes_in_all(load_config(tmp_path / "ft-best-s0")) == 1200
+
+
+def test_an_int_written_for_a_float_field_groups_with_the_float(tmp_path: Path) -> None:
+    """YAML reads `gamma: 1` as an int; the run trained with 1.0, so it is the same experiment
+    as a run whose config.yaml says 1.0."""
+    runs = []
+    for seed, gamma in ((0, 1), (1, 1.0)):
+        d = tmp_path / f"r{seed}"
+        d.mkdir()
+        (d / "config.yaml").write_text(yaml.safe_dump(
+            {"train": {"algo": "matd3", "seed": seed, "gamma": gamma}, "env": {"dt": 1}}))
+        runs.append(d)
+    assert list(group_runs(runs).values()) == [runs]

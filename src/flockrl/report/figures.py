@@ -157,7 +157,8 @@ def _bias_figure(runs: list[Run], labels: list[str], colors: dict[str, str], out
     file = "overestimation.png"
     algos = {r.label: r.algo for r in runs}
     nseeds = max((sum(r.label == lab and r.bias is not None for r in runs) for lab in labels), default=0)
-    cap = ("Overestimation, measured: the critic's estimate Q_i(x, mu(x)) (solid; MATD3's min over its "
+    cap = ("Overestimation, measured: the critic's estimate Q_i(x, mu(x)) (solid; for MATD3 its first "
+           "critic, which the headline below uses; MATD3's min over its "
            "two critics, or a custom learner's bootstrapped value, dashed) against the discounted Monte Carlo return actually obtained from the "
            "same states by the deterministic policy (dotted), both averaged over agents and visited "
            "states; lower panel: bias = Q - MC return (above zero = overestimation; MATD3's "

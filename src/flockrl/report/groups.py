@@ -46,9 +46,18 @@ def _with_defaults(cfg: dict[str, Any]) -> dict[str, Any]:
     from flockrl.config import FlockingConfig
     from flockrl.run_config import LEGACY_DEFAULTS, TrainConfig
 
-    train = {**dataclasses.asdict(TrainConfig()), **LEGACY_DEFAULTS, **cfg["train"]}
-    env = {**dataclasses.asdict(FlockingConfig()), **(cfg.get("env") or {})}
+    train_defaults = {**dataclasses.asdict(TrainConfig()), **LEGACY_DEFAULTS}
+    env_defaults = dataclasses.asdict(FlockingConfig())
+    train = {**train_defaults, **_as_floats(cfg["train"], train_defaults)}
+    env = {**env_defaults, **_as_floats(cfg.get("env") or {}, env_defaults)}
     return {**cfg, "train": train, "env": env}
+
+
+def _as_floats(given: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    """``given`` with ints written for float fields as floats (YAML reads ``gamma: 1`` as an
+    int, which the run trained as 1.0): otherwise ``1`` and ``1.0`` would make two groups."""
+    return {k: float(v) if isinstance(defaults.get(k), float) and isinstance(v, int)
+            and not isinstance(v, bool) else v for k, v in given.items()}
 
 
 def _flatten(cfg: dict[str, Any]) -> dict[tuple[str, str], Any]:
