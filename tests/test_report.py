@@ -829,3 +829,18 @@ def test_an_int_written_for_a_float_field_groups_with_the_float(tmp_path: Path) 
             {"train": {"algo": "matd3", "seed": seed, "gamma": gamma}, "env": {"dt": 1}}))
         runs.append(d)
     assert list(group_runs(runs).values()) == [runs]
+
+
+def test_report_by_an_env_field_compares_across_the_env_sections(tmp_path: Path) -> None:
+    """Groups that differ in an env field sit in different env sections, each of which only
+    compares its own groups: the pairs of --by penalty_value are compared after them."""
+    runs = [fake_run(tmp_path, "matd3", s, logs=False, env={"penalty_value": pv})
+            for pv in (10.0, 3.0) for s in (0, 1)]
+    for r in runs:
+        ev = {k: {"mean": 1.0 if "penalty_value3" in r.name else 0.0, "ci95": [0, 0]} for k in EVAL_KEYS}
+        (r / "eval.json").write_text(json.dumps({**ev, "episodes": 4, "seed": 10_000}))
+    md = make_report(runs, tmp_path / "rep", episodes=4, gifs=False, by=["penalty_value"]).read_text()
+    assert "### Across environments" in md
+    after = md.split("### Across environments")[1]
+    assert "| metric | P(MATD3 (penalty_value=10) better than MATD3 (penalty_value=3)) |" in after
+    assert "| return | 0.00 [0.00, 0.00], p = 0.33 |" in after

@@ -229,6 +229,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
               "episodes; rewards are summed over an episode and averaged over agents; success = "
               "every agent in its slot at the end with no collision and no obstacle hit.")
     md.append("")
+    across: dict[str, list[dict[str, Any]]] = {}  # every env's seeded evaluations, by group
+    env_of: dict[str, int] = {}
     for k, cfg in enumerate(env_cfgs):
         cols: dict[str, Any] = {}
         for i, e in run_env.items():
@@ -261,6 +263,14 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                                  else "")), "",
                    seed_table(seeded, keys), ""]
         md += improvement_lines(field_pairs, seeded, keys)
+        across.update(seeded)
+        env_of.update(dict.fromkeys(seeded, k))
+    # pairs whose two groups ran in different envs (--by an env field): compared here, as
+    # each env's section above only holds its own groups
+    apart = [(f, [(a, b) for a, b in pairs if a in env_of and b in env_of and env_of[a] != env_of[b]])
+             for f, pairs in field_pairs]
+    if any(pairs for _, pairs in apart) and (lines := improvement_lines(apart, across, list(EVAL_KEYS))):
+        md += ["### Across environments", "", *lines]
     if not env_cfgs:
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 
