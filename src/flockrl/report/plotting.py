@@ -97,7 +97,8 @@ BAND_EXPLAINED = (
     "interval, mean +- t_{0.975, n-1} * sd / sqrt(n) over the n seeds at each point (counts and "
     "fractions cut to their possible range); with 2 seeds t = 12.7, so the band is wide by "
     "construction. Training curves average non-overlapping windows of episodes; the window is "
-    "in the x-axis label.")
+    "in the x-axis label. A group's curves end where its shortest seed's log ends (a run still "
+    "training shortens them all).")
 PART_TITLES = {"goal": "destination (goal) reward", "comm": "connection (comm) reward",
                "obstacle": "obstacle-avoidance reward", "separation": "collision-avoidance "
                "(separation) reward", "total": "cumulative (total) reward"}

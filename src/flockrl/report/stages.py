@@ -179,7 +179,7 @@ def _stages_figure(runs: list[Run], labels: list[str], colors: dict[str, str], o
         if key.endswith("_rate"):
             ax.set_ylim(-0.03, 1.03)
     axes[0].legend(fontsize=7, loc="best")
-    axes[-1].set_xlabel("episodes trained in all, this stage and the stages before it"
+    axes[-1].set_xlabel("episodes trained in all (as configured), this stage and the stages before it"
                         + (" (thousands)" if scale > 1 else ""))
     _save(fig, out / file)
     cap = ("Held-out evaluation after each stage of the curriculum, against the episodes "
