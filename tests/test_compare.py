@@ -158,3 +158,16 @@ def test_an_evaluation_older_than_its_checkpoint_is_left_out_and_named(tmp_path:
     tb = (run / "eval_best.json").stat().st_mtime
     os.utime(run / "checkpoints" / "best.pt", (tb + 5, tb + 5))
     assert "Left out, their eval_best.json older" in compare_runs(runs, ["return"], best=True)
+
+
+def test_compare_best_names_a_group_whose_runs_chose_best_pt_differently(tmp_path: Path) -> None:
+    runs = _runs(tmp_path)
+    for i, run in enumerate(runs):
+        cfg = yaml.safe_load((run / "config.yaml").read_text())
+        cfg["train"]["best_metric"] = "return" if i == 0 else "success"
+        (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+        (run / "eval_best.json").write_text((run / "eval.json").read_text())
+    text = compare_runs(runs, ["return"], best=True)
+    assert "MATD3: its runs chose best.pt differently (best_metric=return" in text
+    assert "MADDPG: its runs chose" not in text
+    assert "chose best.pt differently" not in compare_runs(runs, ["return"])

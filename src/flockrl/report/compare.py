@@ -26,6 +26,11 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
 """The metrics compared unless others are named: the paper's and the success rate."""
 
 
+BEST_FIELDS = ("best_metric", "val_every", "val_episodes", "val_seed")
+"""The config fields that decide which validation a run keeps as best.pt: not what a run
+trains, so grouping ignores them, but --best compares what they chose."""
+
+
 def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                  best: bool = False, by: Sequence[str] = ("algo",)) -> str:
     """Markdown, a row per group and a column per metric: each group's evaluation means over
@@ -120,6 +125,13 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     if missing:
         lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
                      + f"; `flockrl evaluate RUN{again}` makes it.")
+    if best:  # grouping ignores how best.pt was chosen: say where a group's runs chose otherwise
+        for label, paths in groups.items():
+            picks = {tuple(load_config(run)["train"].get(f) for f in BEST_FIELDS) for run in paths}
+            if len(picks) > 1:
+                lines.append(f"{label}: its runs chose best.pt differently ("
+                             + "; ".join(", ".join(f"{f}={v}" for f, v in zip(BEST_FIELDS, p, strict=True))
+                                         for p in sorted(picks, key=str)) + ")")
     if stale:
         lines.append(f"Left out, their {name} older than the checkpoint it evaluates (trained "
                      "further since): " + ", ".join(f"`{r}`" for r in stale)
