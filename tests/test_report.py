@@ -844,3 +844,19 @@ def test_report_by_an_env_field_compares_across_the_env_sections(tmp_path: Path)
     after = md.split("### Across environments")[1]
     assert "| metric | P(MATD3 (penalty_value=10) better than MATD3 (penalty_value=3)) |" in after
     assert "| return | 0.00 [0.00, 0.00], p = 0.33 |" in after
+
+
+def test_seeds_on_other_schedules_are_interpolated_not_matched_by_position() -> None:
+    """Validations every 300 and every 700 episodes share no x value: the second run is read
+    at the first run's episodes inside both ranges, not its k-th value at the first's k-th."""
+    from flockrl.report.figures import _aligned
+
+    a = {"episode": np.array([300.0, 600.0, 900.0, 1200.0, 1500.0]), "v": np.array([1.0, 2.0, 3.0, 4.0, 5.0])}
+    b = {"episode": np.array([700.0, 1400.0]), "v": np.array([10.0, 24.0])}
+    x, ys = _aligned([a, b], lambda r: r, "episode", "v", per_agent=False)
+    assert x.tolist() == [900.0, 1200.0]
+    assert ys[0].tolist() == [3.0, 4.0] and ys[1].tolist() == pytest.approx([14.0, 20.0])
+    # shared x values: matched exactly, as before
+    x, ys = _aligned([a, {"episode": np.array([600.0, 900.0]), "v": np.array([7.0, 8.0])}],
+                     lambda r: r, "episode", "v", per_agent=False)
+    assert x.tolist() == [600.0, 900.0] and ys[1].tolist() == [7.0, 8.0]

@@ -128,7 +128,9 @@ def _training_figures(runs: list[Run], labels: list[str], colors: dict[str, str]
 def _aligned(rs: list[Run], table: Callable[[Run], dict[str, np.ndarray] | None], xcol: str,
              prefix: str, per_agent: bool = True) -> tuple[np.ndarray, list[np.ndarray]]:
     """x values common to all runs of a group and each run's agent-mean of ``prefix`` there
-    (with ``per_agent=False``, the column ``prefix`` itself)."""
+    (with ``per_agent=False``, the column ``prefix`` itself). Where the runs share no x value
+    (validations on different schedules), each run is interpolated linearly onto the first
+    run's x values inside the range every run covers, rather than matched by position."""
     rows: list[tuple[np.ndarray, np.ndarray]] = []
     for r in rs:
         t = table(r)
@@ -142,8 +144,14 @@ def _aligned(rs: list[Run], table: Callable[[Run], dict[str, np.ndarray] | None]
     common = rows[0][0]
     for x, _ in rows[1:]:
         common = np.intersect1d(common, x)
-    if common.size == 0:  # different schedules: fall back on position
-        return rows[0][0], [y for _, y in rows]
+    if common.size == 0:  # different schedules: interpolate where every run has values
+        lo, hi = max(float(x.min()) for x, _ in rows), min(float(x.max()) for x, _ in rows)
+        grid = rows[0][0][(rows[0][0] >= lo) & (rows[0][0] <= hi)]
+        out = []
+        for x, y in rows:
+            order = np.argsort(x, kind="stable")
+            out.append(np.interp(grid, x[order], np.asarray(y, dtype=float)[order]))
+        return grid, out
     ys = []
     for x, y in rows:
         _, first = np.unique(x, return_index=True)
