@@ -100,6 +100,16 @@ def machine_info(device: torch.device | str = "cpu", precision: str = "fp32") ->
     return info
 
 
+def read_starts(path: Path) -> list[dict[str, Any]]:
+    """The entries of a run's ``system.json`` (:func:`record_start`), each a dict; empty where the
+    file is missing or unreadable (runs from before it, or a file edited by hand)."""
+    try:
+        starts = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return []
+    return [s for s in starts if isinstance(s, dict)] if isinstance(starts, list) else []
+
+
 def record_start(path: Path, episode: int, info: dict[str, Any]) -> list[dict[str, Any]]:
     """Append this start's :func:`machine_info` ``info`` (with the time and the episode it starts
     at) to the JSON list in ``path``, written atomically; returns the list. Training reads

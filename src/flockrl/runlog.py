@@ -171,6 +171,17 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu",
     return ck
 
 
+def peek_checkpoint(path: Path) -> dict[str, Any] | None:
+    """A checkpoint's contents, memory-mapped (its counters or ``best`` record are read without
+    loading the weights), or None where it is missing, being written or not a torch file: for
+    the readers that only describe a run (status, reports), which must not fail on one."""
+    try:
+        ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
+    except (OSError, RuntimeError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
+        return None
+    return ck if isinstance(ck, dict) else None
+
+
 CHECKPOINT_KEYS = ("format", "algo", "learner")
 """What every flockrl checkpoint holds (``Trainer.save``); :func:`load_checkpoint` checks it
 where it is passed as ``require`` (a resume, a warm start, an evaluation)."""

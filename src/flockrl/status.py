@@ -20,16 +20,15 @@ run trains:
 from __future__ import annotations
 
 import datetime as dt
-import json
 import math
 import os
-import pickle
 import time
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
 
-import torch
+from flockrl.machine import read_starts
+from flockrl.runlog import peek_checkpoint
 
 __all__ = ["best_cell", "find_runs", "format_status", "pending_trials", "run_status"]
 
@@ -130,8 +129,7 @@ def _last_start(run: Path) -> tuple[float, float] | None:
     """(time, episodes) of the run's last start or resume, from system.json's last entry;
     None when it does not say."""
     try:
-        entries = json.loads((run / "system.json").read_text())
-        last = entries[-1]
+        last = read_starts(run / "system.json")[-1]
         started = dt.datetime.fromisoformat(last["started"]).timestamp()
         return started, float(last["episode"])
     except (OSError, ValueError, KeyError, IndexError, TypeError):
@@ -159,11 +157,10 @@ def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[fl
     if not old_enough and start is not None:
         return start
     for mtime, path in old_enough[:1] or cks[-1:]:
-        try:
-            ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
-            return mtime, float(ck["counters"]["episodes"])
-        except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
-            return None  # being written, or not a flockrl checkpoint: no speed, and no error
+        try:  # being written, or not a flockrl checkpoint: no speed, and no error
+            return mtime, float((peek_checkpoint(path) or {})["counters"]["episodes"])
+        except (KeyError, TypeError, ValueError):
+            return None
     return None
 
 

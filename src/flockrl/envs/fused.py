@@ -53,12 +53,12 @@ __all__ = ["IN_ZONE", "NOT_ELIGIBLE", "FusedStep", "even_parallel_loops", "make_
            "make_fused_placement", "make_fused_step"]
 
 NOT_ELIGIBLE = 1e6
+"""The deficit given to a candidate that may not be taken in the least-violating fallback
+(eager: ``FlockingEnv._least_violating``; fused: :func:`make_fused_placement`)."""
 IN_ZONE = 1e3
 """Added to the violation of a candidate with a start or goal slot inside its obstacle zone,
 so that the least-violating fallback takes one only where every candidate has a slot there
 (violations in squared units are at most a few)."""
-"""The deficit given to a candidate that may not be taken in the least-violating fallback
-(eager: ``FlockingEnv._least_violating``; fused: :func:`make_fused_placement`)."""
 
 
 @contextlib.contextmanager

@@ -4,7 +4,6 @@ over seeds, against the references), GIFs, notes and the configurations."""
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import re
 from collections.abc import Sequence
@@ -81,14 +80,10 @@ def _wall_time(run: Path) -> str:
 def _machines(run: Path) -> list[str]:
     """The machines and kernels a run was computed on, one label per distinct stretch, from its
     ``system.json`` (``flockrl.machine``; empty for runs from before it, or unreadable)."""
-    try:
-        starts = json.loads((run / "system.json").read_text())
-    except (OSError, ValueError):
-        return []
+    from flockrl.machine import read_starts
+
     labels: list[str] = []
-    for s in starts if isinstance(starts, list) else []:
-        if not isinstance(s, dict):
-            continue
+    for s in read_starts(run / "system.json"):
         where = s.get("gpu") or f"{s.get('cpu', '?')} ({s.get('cpu_capability', '?')})"
         kernels = ", ".join(f"{k} {v}" for k, v in sorted((s.get("kernels") or {}).items()))
         threads = s.get("torch_threads", "?")

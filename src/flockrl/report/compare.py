@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import config_field, group_runs, load_config, pairs_by
-from flockrl.report.runs import counts_differ, run_critic_bias
+from flockrl.report.runs import counts_differ, evaluated_since, run_critic_bias
 from flockrl.report.stats import (
     BIAS_KEY,
     improvement_explained,
@@ -71,16 +71,14 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
-    checkpoints = ("best.pt",) if best else ("final.pt", "latest.pt")
+    configs = {run: load_config(run) for paths in groups.values() for run in paths}
     for label, paths in groups.items():
         for run in paths:
             path = run / name
             if not path.is_file():
                 missing.append(run)
                 continue
-            newest = max(((run / "checkpoints" / c).stat().st_mtime for c in checkpoints
-                          if (run / "checkpoints" / c).is_file()), default=-math.inf)
-            if newest > path.stat().st_mtime:  # trained (or validated) further since
+            if not evaluated_since(run, path, best):  # trained (or validated) further since
                 stale.append(run)
                 continue
             try:
@@ -91,7 +89,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
             except (ValueError, KeyError, TypeError) as exc:
                 raise ValueError(f"{path} is not a flockrl evaluation with {list(keys)} "
                                  f"({type(exc).__name__}: {exc})") from None
-            counts = counts_differ(res, load_config(run).get("env"))
+            counts = counts_differ(res, configs[run].get("env"))
             if counts:
                 raise ValueError(f"{path} ran with {', '.join(counts)} (the run's config.yaml), so "
                                  f"it is not the run's own evaluation; `flockrl evaluate {run}` "
@@ -127,7 +125,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                      + f"; `flockrl evaluate RUN{again}` makes it.")
     if best:  # grouping ignores how best.pt was chosen: say where a group's runs chose otherwise
         for label, paths in groups.items():
-            picks = {tuple(load_config(run)["train"].get(f) for f in BEST_FIELDS) for run in paths}
+            picks = {tuple(configs[run]["train"].get(f) for f in BEST_FIELDS) for run in paths}
             if len(picks) > 1:
                 lines.append(f"{label}: its runs chose best.pt differently ("
                              + "; ".join(", ".join(f"{f}={v}" for f, v in zip(BEST_FIELDS, p, strict=True))

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from flockrl.report.groups import load_config
-from flockrl.runlog import read_csv
+from flockrl.runlog import peek_checkpoint, read_csv
 
 ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
 PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
@@ -121,18 +121,12 @@ def _load_runs(groups: dict[str, list[Path]]) -> list[Run]:
 
 def _best_episode(run: Path) -> int | None:
     """The episode of best.pt's own ``best`` record, or None (no best.pt, or not readable)."""
-    import pickle
-
-    import torch
-
     path = run / "checkpoints" / "best.pt"
     if not path.is_file():
         return None
     try:
-        best = torch.load(path, map_location="cpu", weights_only=True, mmap=True).get("best")
-        return int(best["episode"])
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError, AttributeError, EOFError,
-            pickle.UnpicklingError):
+        return int((peek_checkpoint(path) or {})["best"]["episode"])
+    except (KeyError, TypeError, ValueError):
         return None
 
 
@@ -194,17 +188,24 @@ def _env_class(run: Run) -> Any:
         return None
 
 
+def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
+    """Whether the evaluation file ``path`` (eval.json, or eval_best.json with ``best``) is no
+    older than the checkpoint it evaluates: the newest of final.pt and latest.pt (best.pt),
+    i.e. the run has not trained (or validated a new best) since."""
+    names = ("best.pt",) if best else ("final.pt", "latest.pt")
+    ck = [run / "checkpoints" / n for n in names]
+    newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
+    return newest <= path.stat().st_mtime
+
+
 def _run_eval(run: Run, episodes: int, seed: int) -> None:
     from flockrl.evaluate import evaluate
 
     path = run.path / "eval.json"
     res = _read_json(path) if path.is_file() else None
-    if _eval_ok(res, episodes, seed, run.config.get("env")):
-        ck = [run.path / "checkpoints" / n for n in ("final.pt", "latest.pt")]
-        newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
-        if newest <= path.stat().st_mtime:  # not trained further since
-            run.eval = res
-            return
+    if _eval_ok(res, episodes, seed, run.config.get("env")) and evaluated_since(run.path, path):
+        run.eval = res
+        return
     if _env_class(run) is None:
         run.eval_note = (f"trained on {run.config['train']['env']!r}, which is not a flocking env "
                          "importable here: not evaluated")

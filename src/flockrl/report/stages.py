@@ -14,6 +14,7 @@ from flockrl.report.groups import _group_key, _source_config, _with_lineage, sou
 from flockrl.report.plotting import FigureEntry, _new_figure, _save
 from flockrl.report.runs import ALGO_COLORS, Run
 from flockrl.report.stats import seed_band
+from flockrl.runlog import peek_checkpoint
 
 STAGE_PANELS = (
     # (eval key, panel title, y label, clip)
@@ -50,17 +51,13 @@ def _episodes_in_all(cfg: dict[str, Any], depth: int = 0) -> float:
 def _checkpoint_episodes(path: Path) -> float | None:
     """The training episodes a checkpoint file had come to: its ``epNNNNNNN`` name, else its
     counters (best.pt: the validation it records); None when it cannot be read."""
-    import pickle
-
-    import torch
-
     if path.stem.startswith("ep") and path.stem[2:].isdigit():
         return float(path.stem[2:])
+    ck = peek_checkpoint(path) or {}
     try:
-        ck = torch.load(path, map_location="cpu", weights_only=True, mmap=True)
         best = ck.get("best")
         return float(best["episode"] if isinstance(best, dict) else ck["counters"]["episodes"])
-    except (OSError, RuntimeError, KeyError, TypeError, ValueError, EOFError, pickle.UnpicklingError):
+    except (KeyError, TypeError, ValueError):
         return None
 
 
