@@ -135,7 +135,9 @@ def test_evaluating_the_exported_model_gives_the_runs_numbers(tiny_run: Path, tm
         evaluate(onnx=tmp_path / "missing.onnx", episodes=2)
 
 
-def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path) -> None:
+def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from flockrl.cli import _print_best
     from flockrl.evaluate import evaluate
 
     cfg, env = resolve_config(None, {"episodes": 6, "num_envs": 2, "batch_size": 16, "buffer_size": 500,
@@ -146,6 +148,14 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path
                               None)
     run = tmp_path / "pz"
     train(cfg, env, run)
+    # a best.pt is kept, but flockrl evaluate cannot test it on this env: no hint to
+    assert (run / "checkpoints" / "best.pt").is_file()
+    capsys.readouterr()
+    _print_best(run)
+    assert "best.pt" not in capsys.readouterr().err
+    from flockrl.cli import main
+    assert main(["render", str(run), "--out", str(tmp_path / "pz.gif")]) == 2
+    assert "flockrl render works on the flocking env" in capsys.readouterr().err
     res = export_run(run)
     assert res["env"] == "flockrl.envs:parallel_env" and res["input"][1] == 2
     meta = {p.key: p.value for p in onnx.load(run / "policy.onnx").metadata_props}
@@ -165,6 +175,15 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(tmp_path: Path
                                atol=1e-5)
     with pytest.raises(ValueError, match="exported from a run on 'flockrl.envs:parallel_env'"):
         evaluate(onnx=run / "policy.onnx", episodes=2)
+    # a PettingZoo run from another package is refused as such, without asking for --trust-env
+    # first (no flocking run writes a file without flockrl.env_config)
+    model = onnx.load(run / "policy.onnx")
+    for p in model.metadata_props:
+        if p.key == "flockrl.env":
+            p.value = "mpe2:simple_spread_v4"
+    onnx.save(model, tmp_path / "mpe.onnx")
+    with pytest.raises(ValueError, match="exported from a run on 'mpe2:simple_spread_v4'"):
+        evaluate(onnx=tmp_path / "mpe.onnx", episodes=2)
 
 
 def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path: Path) -> None:

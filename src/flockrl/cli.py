@@ -129,6 +129,10 @@ def _print_best(run: Path) -> None:
     """After training: which validation best.pt holds, and how to test it."""
     from flockrl.status import best_cell, run_status
 
+    from flockrl.run_config import load_run_config, names_flocking_env
+
+    if not names_flocking_env(load_run_config(run)[0].env):
+        return  # flockrl evaluate measures the flocking env only
     cell = best_cell(run_status(run))
     if cell != "-":
         print(f"best.pt: {cell} (validation); test it with: flockrl evaluate {run} --checkpoint best",
@@ -180,6 +184,7 @@ def _render(ns: argparse.Namespace) -> int:
     from flockrl.run_config import load_run_config
 
     learner = None
+    env_class = run_env_class(ns.run_dir, "flockrl render") if ns.run_dir else FlockingEnv
     if ns.policy == "learned":
         if ns.run_dir is None:
             raise ValueError("render --policy learned needs a RUN_DIR")
@@ -190,7 +195,6 @@ def _render(ns: argparse.Namespace) -> int:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
-    env_class = run_env_class(ns.run_dir) if ns.run_dir else FlockingEnv
     metrics = record_episode(env_class(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},
                      indent=2, default=str))

@@ -85,24 +85,26 @@ def summarize(ep: dict[str, torch.Tensor], seed: int = 0) -> dict[str, dict[str,
     return out
 
 
-def env_class_of(env: str, run: Path | str | None = None) -> type[FlockingEnv]:
+def env_class_of(env: str, run: Path | str | None = None,
+                 command: str = "flockrl evaluate") -> type[FlockingEnv]:
     """The flocking env class a run's ``TrainConfig.env`` names: FlockingEnv, or the subclass
-    ``'module:Class'`` names. ValueError (naming the ``run`` folder when given) for a PettingZoo
-    env, or for a class that cannot be imported here."""
+    ``'module:Class'`` names. ValueError (naming the ``run`` folder when given, and the
+    ``command`` that needs the flocking env) for a PettingZoo env, or for a class that cannot be
+    imported here."""
     where = f"{run}: " if run is not None else ""
     try:
         cls = flocking_class(env)
     except ValueError as exc:
         raise ValueError(f"{where}{exc}") from None
     if cls is None:
-        raise ValueError(f"{where}trained on {env!r}; flockrl evaluate measures the flocking env "
-                         "(or a subclass of it)")
+        raise ValueError(f"{where}trained on {env!r}; {command} works on the flocking env "
+                         "(or a subclass of it); a PettingZoo run trains and exports only")
     return cls
 
 
-def run_env_class(run_dir: Path | str) -> type[FlockingEnv]:
+def run_env_class(run_dir: Path | str, command: str = "flockrl evaluate") -> type[FlockingEnv]:
     """The flocking env class a run folder trained on (see :func:`env_class_of`)."""
-    return env_class_of(load_run_config(Path(run_dir))[0].env, run_dir)
+    return env_class_of(load_run_config(Path(run_dir))[0].env, run_dir, command)
 
 
 def load_learner(run_dir: Path | str, checkpoint: Path | str | None = None, device: str = "cpu"

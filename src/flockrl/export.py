@@ -228,6 +228,9 @@ class OnnxPolicy:
         if "flockrl.env" not in self.metadata:
             raise ValueError(f"{self.path} has no flockrl.env metadata: not written by flockrl export")
         spec = self.metadata["flockrl.env"]
+        if "flockrl.env_config" not in self.metadata:  # written for flocking runs only
+            raise ValueError(f"{self.path} was exported from a run on {spec!r}; flockrl evaluate "
+                             "measures the flocking env (or a subclass of it)")
         if not trust_env and spec != "flocking" and not spec.startswith("flockrl."):
             raise ValueError(f"{self.path} names the env {spec!r}, not one of flockrl's: importing "
                              "it runs that module's code, so flockrl does so only when told to "

@@ -193,6 +193,13 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
         raise ValueError("TrainConfig.env_kwargs: applies to PettingZoo envs only; the flocking "
                          f"env takes env options (got {cfg.env_kwargs!r})")
     env_cfg = FlockingConfig(**env_values)
+    if not flocking:  # the flocking env's options would be recorded in config.yaml, unused
+        default = FlockingConfig()
+        given = sorted(k for k in env_values if getattr(env_cfg, k) != getattr(default, k))
+        if given:
+            raise ValueError(f"env option(s) {given}: apply to the flocking env only, and "
+                             f"TrainConfig.env is {cfg.env!r}; pass that env's own arguments "
+                             "as env_kwargs (--env-kwargs '{...}')")
     if flocking:  # a PettingZoo env's episode length is known once it is built
         learning_starts(cfg, env_cfg.max_steps)
     return cfg, env_cfg

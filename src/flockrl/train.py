@@ -136,8 +136,14 @@ class Trainer:
         self.warm_start = bool(cfg.init_from)  # the learner acts from the first step
         if self.warm_start and not resume:  # a resume restores its own, warm-started, learner
             self._init_from(cfg.init_from)
-        steps = env_cfg.max_steps if self.is_flocking else getattr(self.env, "max_steps", 25)
-        self.learning_starts = learning_starts(cfg, steps)  # buffer.size stops at buffer_size
+        steps = env_cfg.max_steps if self.is_flocking else self.env.max_steps
+        if steps is None and not cfg.learning_starts:
+            raise ValueError(f"TrainConfig.learning_starts: env {cfg.env!r} states no episode length "
+                             "(max_cycles or max_steps), so the default, batch_size x episode "
+                             "length, is unknown: set learning_starts")
+        self.learning_starts = learning_starts(cfg, steps or 1)  # buffer.size stops at buffer_size
+        # the first reset, before the run folder: an env that fails there leaves no run behind
+        self.obs = self.env.reset(seed=stream_seed(cfg.seed, "env"))
         # The run folder is made only once the env and learner exist (and init_from is loaded),
         # so a config that fails there (a missing PettingZoo package, a bad value, a checkpoint
         # that does not fit) leaves no empty run behind.
@@ -161,7 +167,6 @@ class Trainer:
         self.best_metric = cfg.best_metric if self.is_flocking else "reward_total"
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
         self._val_env: Any = None  # built at the first validation
-        self.obs = self.env.reset(seed=stream_seed(cfg.seed, "env"))
         self.wall_before = 0.0  # seconds of training before this start (from the checkpoint)
         if resume:
             self._restore()

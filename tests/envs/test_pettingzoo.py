@@ -97,8 +97,17 @@ def test_render() -> None:
     env.reset(seed=3)
     first = env.render()
     for _ in range(SMALL["max_steps"]):
-        env.step({a: env.action_space(a).sample() for a in env.agents})
+        obs, *_ = env.step({a: env.action_space(a).sample() for a in env.agents})
     last = env.render()  # the episode's last state, not the auto-reset one
+    # the oracle: the batched env has moved on to a new world; the frame is drawn from the
+    # last observation's positions and the ended episode's obstacles and goal
+    final = env._final_state
+    assert final is not None
+    np.testing.assert_array_equal(final.positions[0].numpy(), np.stack([obs[a][2:4] for a in obs]))
+    assert not torch.equal(final.obstacles, env.batched_env.state.obstacles)
+    auto = env._renderer.draw(env.batched_env.state, world=0, trails=list(env._trail))
+    assert not np.array_equal(last, auto)
+    np.testing.assert_array_equal(last, env.render())
     env.close()
     for frame in (first, last):
         assert isinstance(frame, np.ndarray) and frame.dtype == np.uint8

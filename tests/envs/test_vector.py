@@ -115,6 +115,114 @@ def test_actions_arrive_scaled_affinely_onto_each_agents_box() -> None:
         vec.step(torch.zeros(1, 2, 3))
 
 
+class Shaped(Recorder):
+    """The recorder with other spaces: ``act`` and ``obs`` replace every agent's Box."""
+
+    def __init__(self, act: spaces.Space | None = None, obs: spaces.Space | None = None,
+                 **kw: Any) -> None:
+        super().__init__(**kw)
+        if act is not None:
+            self._act_sp = {a: act for a in AGENTS}
+        if obs is not None:
+            self._obs_sp = {a: obs for a in AGENTS}
+
+
+def test_a_multi_dimensional_action_box_gets_actions_of_its_shape_and_dtype() -> None:
+    """A (2, 2) float64 Box: the learner's 4 values per agent arrive as the Box's shape and
+    dtype, in row-major order, and the env's own ``contains`` accepts them."""
+    box = spaces.Box(-1.0, 1.0, (2, 2), np.float64)
+    env = Shaped(act=box)
+    vec = PettingZooVecEnv(lambda: env, num_envs=1)
+    assert vec.act_dim == 4
+    vec.reset(seed=0)
+    vec.step(torch.tensor([[[0.5, -0.5, 0.25, 1.0], [0, 0, 0, 0]]]))
+    got = env.log[-1]["actions"]["a0"]
+    assert got.shape == (2, 2) and got.dtype == np.float64 and box.contains(got)
+    np.testing.assert_array_equal(got, [[0.5, -0.5], [0.25, 1.0]])
+
+
+@pytest.mark.parametrize("act, obs, match", [
+    (spaces.Box(-np.inf, np.inf, (2,), np.float32), None, "infinite bound"),
+    (spaces.Box(np.array([0.0, -1.0], np.float32), np.array([1.0, np.inf], np.float32)), None,
+     "infinite bound"),
+    (None, spaces.Dict({"x": spaces.Box(-1, 1, (3,))}), "observation space"),
+    (None, spaces.Discrete(4), "observation space"),
+])
+def test_spaces_the_trainer_cannot_use_are_refused_naming_the_agent(act, obs, match) -> None:
+    """An unbounded action Box would map [-1, 1] onto NaN; a Dict or Discrete observation has
+    no flat float layout. Both are refused when the wrapper is built, naming the agent."""
+    with pytest.raises(ValueError, match=f"agent 'a0'.*{match}"):
+        PettingZooVecEnv(lambda: Shaped(act=act, obs=obs), num_envs=1)
+
+
+def test_the_episode_length_is_read_from_the_env_or_refused_when_unknown(tmp_path, monkeypatch) -> None:
+    """``max_cycles`` (MPE) or flockrl's adapter's ``config.max_steps`` give the episode length
+    behind the default learning_starts (batch x episode length); an env that states none needs
+    ``learning_starts``, refused before a run folder exists."""
+    import sys
+    import types
+
+    from flockrl.envs import parallel_env
+    from flockrl.envs.vector import episode_length
+    from flockrl.train import Trainer, resolve_config
+
+    assert episode_length(Recorder(max_cycles=7)) == 7
+    assert episode_length(parallel_env(max_steps=40)) == 40
+
+    class NoLimit(Recorder):
+        def __getattribute__(self, name: str) -> Any:
+            if name == "max_cycles":
+                raise AttributeError(name)
+            return super().__getattribute__(name)
+
+    assert episode_length(NoLimit()) is None
+    monkeypatch.setitem(sys.modules, "nolimit_env", types.SimpleNamespace(parallel_env=NoLimit))
+    base = {"env": "nolimit_env:parallel_env", "episodes": 2, "num_envs": 1, "batch_size": 8,
+            "buffer_size": 100, "progress": False, "tensorboard": False, "num_units": 8,
+            "val_episodes": 0}
+    cfg, env_cfg = resolve_config(None, base)
+    with pytest.raises(ValueError, match="learning_starts.*no episode length"):
+        Trainer(cfg, env_cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+    cfg, env_cfg = resolve_config(None, {**base, "learning_starts": 16})
+    assert Trainer(cfg, env_cfg, tmp_path / "run").learning_starts == 16
+
+
+def test_flocking_env_options_for_a_pettingzoo_env_are_refused() -> None:
+    """``--agents 9`` with ``--env mpe2:...`` would be recorded in config.yaml and never used;
+    the defaults (what a saved config.yaml of such a run holds) pass."""
+    from flockrl.config import FlockingConfig
+    from flockrl.train import resolve_config
+
+    with pytest.raises(ValueError, match=r"\['max_steps', 'n_agents'\].*flocking env only"):
+        resolve_config(None, {"env": "mpe2:simple_spread_v4"}, {"agents": 9, "max_steps": 200})
+    import dataclasses
+    resolve_config(None, {"env": "mpe2:simple_spread_v4"}, dataclasses.asdict(FlockingConfig()))
+
+
+def test_an_env_whose_first_reset_fails_leaves_no_run_folder(tmp_path, monkeypatch) -> None:
+    """The first reset comes before the run folder is made: an env that returns too few agents
+    there fails with its message and leaves nothing behind."""
+    import sys
+    import types
+
+    from flockrl.train import Trainer, resolve_config
+
+    class Few(Recorder):
+        def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+            obs, info = super().reset(seed, options)
+            return {"a0": obs["a0"]}, info
+
+    monkeypatch.setitem(sys.modules, "few_env", types.SimpleNamespace(parallel_env=Few))
+    cfg, env_cfg = resolve_config(None, {
+        "env": "few_env:parallel_env", "episodes": 2, "num_envs": 1, "batch_size": 8,
+        "buffer_size": 100, "learning_starts": 16, "progress": False, "tensorboard": False,
+        "num_units": 8, "val_episodes": 0})
+    with pytest.raises(ValueError, match=r"no observation for agent\(s\) \['a1'\]"):
+        Trainer(cfg, env_cfg, tmp_path / "run")
+    assert not (tmp_path / "run").exists()
+
+
 # world k: (max_cycles, term_at). World 0 hits its time limit at step 4; world 1's agent a1
 # terminates at step 3 (before its limit of 6); world 2 terminates at step 5, the step of its
 # own time limit (a termination, not a truncation). The worlds end at different steps.
@@ -195,7 +303,9 @@ def test_flags_final_obs_and_episode_totals_of_worlds_ending_apart() -> None:
 def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monkeypatch) -> None:
     """Through the trainer, from the fake's log: the buffer's terminal flag of a step is 1 for
     the agent that terminated (a1) and 0 for the one whose episode merely ended with it (a0),
-    whose target must bootstrap; at a time limit both are 0. A resume starts new worlds."""
+    whose target must bootstrap; at a time limit (a second run whose episodes end there) both
+    are 0. A resume starts new worlds."""
+    import dataclasses
     import sys
     import types
 
@@ -220,6 +330,17 @@ def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monk
     want = [[float(e["term"][a]) for a in AGENTS] for e in steps]
     assert want == [[0, 0], [0, 0], [0, 1]] * 2 + [[0, 0], [0, 0]]
     assert t.buffer.terminated[:8].tolist() == want
+
+    # at the time limit (no termination; every agent truncated at step 3) no agent is terminal
+    cut, _ = resolve_config(None, {**dataclasses.asdict(cfg), "env_kwargs": {"max_cycles": 3}})
+    tl = Trainer(cut, env_cfg, tmp_path / "time-limit")
+    for _ in range(7):
+        tl.step()
+    steps = [e for e in made[-1].log if e["kind"] == "step"]
+    assert [e["t"] for e in steps] == [1, 2, 3] * 2 + [1]
+    assert [all(e["trunc"].values()) for e in steps] == [False, False, True] * 2 + [False]
+    assert not any(any(e["term"].values()) for e in steps)
+    assert tl.buffer.terminated[:7].tolist() == [[0.0, 0.0]] * 7
 
     # a resume cannot restore the env's episode in progress; it must not replay the run's first
     # worlds either

@@ -45,6 +45,21 @@ def pettingzoo_factory(spec: str, kwargs: dict[str, Any] | None = None) -> Calla
     return make
 
 
+def episode_length(env: Any) -> int | None:
+    """The env's time limit in steps, where it says: ``max_cycles`` (MPE, Butterfly),
+    ``max_steps`` or ``config.max_steps`` (flockrl's adapter), of the env or its ``unwrapped``;
+    None when none is found (the trainer then needs ``learning_starts``)."""
+    for obj in (env, getattr(env, "unwrapped", None)):
+        if obj is None:
+            continue
+        for holder, name in ((obj, "max_cycles"), (obj, "max_steps"),
+                             (getattr(obj, "config", None), "max_steps")):
+            value = getattr(holder, name, None) if holder is not None else None
+            if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0:
+                return int(value)
+    return None
+
+
 class PettingZooVecEnv:
     """``num_envs`` copies of a ParallelEnv stepped in turn, as batched tensors.
 
@@ -66,10 +81,18 @@ class PettingZooVecEnv:
         self.n_agents = len(self.agents)
         obs_sp = [e0.observation_space(a) for a in self.agents]
         act_sp = [e0.action_space(a) for a in self.agents]
+        for a, sp in zip(self.agents, obs_sp, strict=True):
+            if not isinstance(sp, spaces.Box):
+                raise ValueError(f"agent {a!r} has observation space {sp}: the trainer needs Box "
+                                 "observations (flatten Dict or Discrete ones with a wrapper)")
         for a, sp in zip(self.agents, act_sp, strict=True):
             if not isinstance(sp, spaces.Box):
                 raise ValueError(f"agent {a!r} has action space {sp}: the trainer needs Box actions "
                                  "(for MPE pass env_kwargs {\"continuous_actions\": true})")
+            if not (np.isfinite(sp.low).all() and np.isfinite(sp.high).all()):
+                raise ValueError(f"agent {a!r} has action space {sp} with an infinite bound: the "
+                                 "trainer maps the actors' [-1, 1] onto the Box, so both bounds "
+                                 "must be finite (rescale the env's actions with a wrapper)")
         dims = {int(np.prod(sp.shape)) for sp in obs_sp}
         adims = {int(np.prod(sp.shape)) for sp in act_sp}
         if len(dims) != 1 or len(adims) != 1:
@@ -77,7 +100,8 @@ class PettingZooVecEnv:
         self.obs_dim, self.act_dim = dims.pop(), adims.pop()
         self.action_low = torch.tensor(np.stack([sp.low.ravel() for sp in act_sp]), dtype=torch.float32)
         self.action_high = torch.tensor(np.stack([sp.high.ravel() for sp in act_sp]), dtype=torch.float32)
-        self.max_steps = int(getattr(getattr(e0, "unwrapped", e0), "max_cycles", 25))
+        self._act_shapes = [(sp.shape, sp.dtype) for sp in act_sp]
+        self.max_steps = episode_length(e0)
         self._ret = torch.zeros(num_envs, self.n_agents)
         self._len = torch.zeros(num_envs, dtype=torch.long)
         self._seed = 0
@@ -109,7 +133,8 @@ class PettingZooVecEnv:
         a = self.action_low + (a.clamp(-1, 1) + 1) * 0.5 * (self.action_high - self.action_low)
         obs_l, final_l, rew_l, term_l, trunc_l, agent_term_l = [], [], [], [], [], []
         for k, env in enumerate(self.envs):
-            act = {ag: a[k, i].numpy() for i, ag in enumerate(self.agents)}
+            act = {ag: a[k, i].numpy().reshape(shape).astype(dtype, copy=False)
+                   for i, (ag, (shape, dtype)) in enumerate(zip(self.agents, self._act_shapes, strict=True))}
             obs, rew, term, trunc, _ = env.step(act)
             o = self._obs(obs)
             agent_term = [bool(term.get(ag, False)) for ag in self.agents]
