@@ -127,9 +127,8 @@ def _compare(ns: argparse.Namespace) -> int:
 
 def _print_best(run: Path) -> None:
     """After training: which validation best.pt holds, and how to test it."""
-    from flockrl.status import best_cell, run_status
-
     from flockrl.run_config import load_run_config, names_flocking_env
+    from flockrl.status import best_cell, run_status
 
     if not names_flocking_env(load_run_config(run)[0].env):
         return  # flockrl evaluate measures the flocking env only
