@@ -79,6 +79,23 @@ def test_shared_parameters_export_with_the_one_hot_id() -> None:
     np.testing.assert_allclose(_run(path, obs.numpy()), _by_hand(learner.actor, obs, True), atol=1e-5)
 
 
+def test_one_checking_row_still_exports_a_free_batch_axis(tmp_path: Path) -> None:
+    """Traced on a batch of one, the exporter would fix the batch at 1; the model must take any
+    batch however few rows the check is given, and an empty check or a name not ending in
+    .onnx is refused before anything is written."""
+    torch.manual_seed(1)
+    learner = make_learner("matd3", 3, 14, 2, "cpu", num_units=8)
+    path = tmp_path / "one.onnx"
+    export_onnx(learner, path, torch.randn(1, 3, 14))
+    obs = torch.randn(5, 3, 14)
+    np.testing.assert_allclose(_run(path, obs.numpy()), _by_hand(learner.actor, obs, False), atol=1e-5)
+    with pytest.raises(ValueError, match="M >= 1"):
+        export_onnx(learner, tmp_path / "none.onnx", torch.randn(0, 3, 14))
+    with pytest.raises(ValueError, match="ending in .onnx"):
+        export_onnx(learner, tmp_path / "policy.txt", obs)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["one.onnx"]
+
+
 def test_cli_writes_policy_onnx_into_the_run_folder(tiny_run: Path, capsys: pytest.CaptureFixture[str]
                                                    ) -> None:
     assert main(["export", str(tiny_run)]) == 0

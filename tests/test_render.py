@@ -43,6 +43,33 @@ def test_state_before_reset_is_exact() -> None:
     torch.testing.assert_close(shown.goal, want.goal)
     torch.testing.assert_close(shown.obstacles, want.obstacles)
     assert not torch.equal(shown.positions, want.positions)
+    # the oracle: the same world with a longer time limit is not reset after step 2, so its
+    # state is the one the recorder reconstructs, positions and velocities apart
+    twin = FlockingEnv(FlockingConfig(n_agents=3, n_obstacles=2, max_steps=3), num_envs=1)
+    twin.reset(seed=1)
+    twin.step(torch.zeros(1, 3, 2))
+    twin.step(torch.full((1, 3, 2), 0.5))
+    torch.testing.assert_close(twin.state.obstacles, shown.obstacles, rtol=0, atol=0)
+    torch.testing.assert_close(shown.positions, twin.state.positions, rtol=0, atol=0)
+    torch.testing.assert_close(shown.velocities, twin.state.velocities, rtol=0, atol=0)
+    assert not torch.equal(twin.state.positions, twin.state.velocities)
+
+
+def test_agent_colours_are_distinct_and_neither_red_nor_green() -> None:
+    """Links are drawn green (held) and red (lost); no agent may wear those colours, at any N."""
+    from matplotlib.colors import rgb_to_hsv, to_rgb
+
+    from flockrl import render
+    from flockrl.render import agent_colors
+
+    assert agent_colors(14) == render._TAB20  # up to 14: tab20 less its greens, reds and greys
+    for n in (15, 17, 33, 64):  # beyond: generated hues, kept away from red (0) and green (1/3)
+        colours = agent_colors(n)
+        assert len(colours) == n and len(set(colours)) == n
+        for c in colours:
+            hue = rgb_to_hsv(to_rgb(c))[0]
+            for link in (0.0, 1 / 3):
+                assert min(abs(hue - link), 1 - abs(hue - link)) > 0.04, (n, c)
 
 
 def test_record_episode_writes_gif(tmp_path) -> None:
@@ -80,3 +107,31 @@ def test_record_episode_counts_success_as_evaluation_does(tmp_path) -> None:
         m = record_episode(env, policy, tmp_path / f"{w}.gif", seed=5, world=w, size=(96, 64))
         assert m["in_formation"] == bool(ref["in_formation"][w]), w
         assert m["success"] == bool(ref["success"][w]), w
+
+
+def test_render_draws_a_whole_evaluation_episode_of_a_terminating_run(tmp_path, capsys) -> None:
+    """A run trained with ``terminate_on_success`` is evaluated on whole episodes (flockrl
+    evaluate switches the terminal off); its GIF shows that episode, not one cut at success."""
+    import json
+
+    import yaml
+
+    from flockrl.cli import main
+    from flockrl.run_config import TrainConfig, config_to_dict
+
+    cfg = FlockingConfig(n_agents=3, n_obstacles=0, max_steps=80, terminate_on_success=True)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.yaml").write_text(yaml.safe_dump(config_to_dict(TrainConfig(), cfg)))
+    cut = record_episode(FlockingEnv(cfg, num_envs=1), _baseline(cfg), tmp_path / "cut.gif", seed=7)
+    assert cut["length"] < cfg.max_steps  # the baseline reaches its slots: the case that differs
+    assert main(["render", str(run), "--policy", "baseline", "--seed", "7",
+                 "--out", str(tmp_path / "whole.gif")]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["length"] == cfg.max_steps and shown["frames"] == cfg.max_steps + 1
+
+
+def _baseline(cfg: FlockingConfig):
+    from flockrl.baselines import PotentialFieldController
+
+    return PotentialFieldController(cfg)

@@ -194,7 +194,9 @@ def _render(ns: argparse.Namespace) -> int:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
-    metrics = record_episode(env_class(env_cfg, num_envs=1), policy, Path(ns.out), seed=ns.seed)
+    # an evaluation episode runs whole, as flockrl evaluate runs it (terminate_on_success off)
+    whole = env_cfg.replace(terminate_on_success=False)
+    metrics = record_episode(env_class(whole, num_envs=1), policy, Path(ns.out), seed=ns.seed)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},
                      indent=2, default=str))
     return 0

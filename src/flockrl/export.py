@@ -105,10 +105,10 @@ def export_onnx(learner: MATD3, path: Path | str, check_obs: torch.Tensor,
     """Write ``learner``'s deterministic policy to ``path`` as ONNX (atomically) and verify it.
 
     Args:
-        learner: a MATD3 / MADDPG learner (on any device; exported from the CPU).
+        learner: a MATD3 / MADDPG learner on the CPU (``load_learner(..., device="cpu")``).
         path: the ``.onnx`` file to write.
-        check_obs: ``(M, N, O)`` observations on which onnxruntime must reproduce
-            ``learner.act`` to within :data:`TOLERANCE`.
+        check_obs: ``(M, N, O)`` observations, M >= 1, on which onnxruntime must reproduce
+            ``learner.act`` to within :data:`TOLERANCE` (the model itself takes any batch).
         metadata: extra ``metadata_props`` (keys are stored as given).
 
     Returns:
@@ -118,26 +118,39 @@ def export_onnx(learner: MATD3, path: Path | str, check_obs: torch.Tensor,
         ValueError: the ``[export]`` extra is missing, ``check_obs`` has the wrong shape, or the
             exported model does not reproduce the learner (nothing is written then).
     """
+    if Path(path).suffix.lower() != ".onnx":
+        raise ValueError(f"{path}: the policy is written as ONNX: give a name ending in .onnx")
     _require("onnx")
     _require("onnxscript")
     ort = _require("onnxruntime")
     n, o = learner.n_agents, learner.obs_dim
-    if check_obs.dim() != 3 or tuple(check_obs.shape[1:]) != (n, o):
-        raise ValueError(f"check_obs: expected shape (M, {n}, {o}), got {tuple(check_obs.shape)}")
+    if check_obs.dim() != 3 or tuple(check_obs.shape[1:]) != (n, o) or check_obs.shape[0] < 1:
+        raise ValueError(f"check_obs: expected shape (M, {n}, {o}) with M >= 1, got "
+                         f"{tuple(check_obs.shape)}")
     if learner.device.type != "cpu":
         raise ValueError("export a learner loaded on the CPU (load_learner(..., device='cpu'))")
     module = ActorModule(learner).eval()
+    # traced on two rows: a batch of one would be specialised into the graph as a constant
+    example = check_obs[:1].float().expand(2, n, o).contiguous()
     with _quiet_exporter():
         program = torch.onnx.export(
-            module, (check_obs[:2].float(),), dynamo=True, verbose=False, input_names=["obs"],
+            module, (example,), dynamo=True, verbose=False, input_names=["obs"],
             output_names=["actions"], dynamic_shapes={"obs": {0: torch.export.Dim("batch", min=1)}},
         )
     if program is None:  # the legacy exporter's return; dynamo=True gives a program
         raise RuntimeError("torch.onnx.export returned no program")
     model = program.model_proto
     session = ort.InferenceSession(model.SerializeToString(), providers=["CPUExecutionProvider"])
-    got = torch.from_numpy(session.run(None, {"obs": check_obs.float().numpy()})[0])
-    diff = float((got - learner.act(check_obs)).abs().max())
+    # checked on the given rows and on one batch of another size, so the batch axis is free
+    checks = [check_obs.float(), check_obs[:1].float().expand(3, n, o).contiguous()]
+    diff = 0.0
+    for batch in checks:
+        try:
+            got = torch.from_numpy(session.run(None, {"obs": batch.numpy()})[0])
+        except Exception as exc:  # noqa: BLE001 (onnxruntime's errors derive from Exception only)
+            raise ValueError(f"the exported model refused a batch of shape {tuple(batch.shape)} "
+                             f"({exc}): {path} not written") from None
+        diff = max(diff, float((got - learner.act(batch)).abs().max()))
     if not diff <= TOLERANCE:
         raise ValueError(f"the exported model's actions differ from the learner's by {diff:.3g} "
                          f"(> {TOLERANCE}): {path} not written")

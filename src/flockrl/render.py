@@ -46,13 +46,26 @@ def _add_patch(ax: Axes, patch: _PatchT) -> _PatchT:
 
 
 def agent_colors(n: int) -> list[str]:
-    """n distinct agent colours (hex), avoiding the link colours green and red."""
+    """n distinct agent colours (hex), avoiding the link colours green and red: tab20's
+    fourteen without them, then hues spread over blue to magenta and orange to yellow (the
+    hue wheel less the bands around red, 0, and green, 1/3)."""
     if n <= len(_TAB20):
         return _TAB20[:n]
-    from matplotlib import colormaps
+    from matplotlib.colors import hsv_to_rgb, to_hex
 
-    cmap = colormaps["hsv"]
-    return [cmap(i / n) for i in range(n)]  # type: ignore[misc]
+    bands = [(0.05, 0.17), (0.47, 0.9)]  # hue ranges that are neither red nor green
+    width = sum(b - a for a, b in bands)
+    out = []
+    for i in range(n):
+        t = (i + 0.5) / n * width
+        for a, b in bands:
+            if t <= b - a:
+                hue = a + t
+                break
+            t -= b - a
+        r, g, b = (float(v) for v in hsv_to_rgb((hue, 0.85, 0.9)))
+        out.append(to_hex((r, g, b)))
+    return out
 
 
 def _ink(color: Any) -> str:
@@ -278,7 +291,9 @@ def record_episode(env: FlockingEnv, policy: Callable[[torch.Tensor], Any], path
         ``collisions``, ``obstacle_hits``, ``lost_links``, ``agents_in_slot`` (at the end),
         ``final_slot_distance``, ``in_formation`` (every agent in its slot), ``success`` (in
         formation with no collision and no obstacle hit, as ``flockrl evaluate`` counts it),
-        ``frames``, ``path``.
+        ``frames``, ``path``. These are the evaluation's numbers for an env built with
+        ``terminate_on_success=False``, as ``flockrl evaluate``, ``flockrl render`` and the
+        report's GIFs build it; with it on, the episode stops at its terminal step.
     """
     if Path(path).suffix.lower() != ".gif":
         raise ValueError(f"{path}: the episode is written as a GIF: give a name ending in .gif")

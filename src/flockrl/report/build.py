@@ -47,7 +47,8 @@ def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, no
         name = f"{_safe(r.label)}-s{r.seed}.gif"
         try:
             learner, env_cfg, _, _ = load_learner(r.path)
-            m = record_episode(env_class(env_cfg, num_envs=1), make_policy("learned", env_cfg, learner),
+            whole = env_cfg.replace(terminate_on_success=False)  # an evaluation episode, whole
+            m = record_episode(env_class(whole, num_envs=1), make_policy("learned", env_cfg, learner),
                                out / name, seed=seed)
         except (FileNotFoundError, ValueError) as exc:
             notes.append(f"no GIF for `{r.path}`: {exc}")
@@ -58,8 +59,8 @@ def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, no
                             f"{env_cfg.n_agents} agents in their slot at the end.")))
     for k, (env_class, env_cfg) in enumerate(envs):
         name = "baseline.gif" if len(envs) == 1 else f"baseline-{k + 1}.gif"
-        m = record_episode(env_class(env_cfg, num_envs=1), make_policy("baseline", env_cfg),
-                           out / name, seed=seed)
+        m = record_episode(env_class(env_cfg.replace(terminate_on_success=False), num_envs=1),
+                           make_policy("baseline", env_cfg), out / name, seed=seed)
         gifs.append((name, (f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
                             f"{env_cfg.n_obstacles}), same seed {seed}; "
                             f"return {m['return']:.1f}, {m['collisions']} collisions, "
