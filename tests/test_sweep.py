@@ -65,6 +65,110 @@ def test_bad_sweep_specs_name_the_problem(tmp_path: Path) -> None:
         load_spec(p)
 
 
+@pytest.mark.parametrize("spec, match", [
+    ({"train": {"seed": 7}}, "'seed'.*'seeds' list"),
+    ({"grid": {"seed": [1, 2]}}, "'seed'.*'seeds' list"),
+    ({"variants": [{}, {"seed": 3}]}, "'seed'.*'seeds' list"),
+    ({"stages": [{"name": "a"}, {"name": "b", "seed": 1}]}, "'seed'.*'seeds' list"),
+    ({"env": {"agents": 5, "n_agents": 9}}, "field 'n_agents' twice"),
+    ({"grid": {"obstacles": [1], "n_obstacles": [2]}}, "field 'n_obstacles' twice"),
+])
+def test_a_seed_outside_seeds_or_a_field_named_twice_is_refused(spec, match) -> None:
+    """Each trial's seed comes from ``seeds`` and overwrote any other; two configurations
+    differing only there were the same run twice. ``agents`` beside ``n_agents`` kept one of
+    the two values silently."""
+    with pytest.raises(ValueError, match=match):
+        expand({"algos": ["matd3"], "seeds": [0], **spec})
+
+
+def test_trial_resources_relative_paths_and_the_concurrency_default(tmp_path: Path, monkeypatch) -> None:
+    """A CUDA trial reserves a GPU (a cluster then places it on a node with one); a relative
+    init_from is made absolute on the driver, as Ray runs each trial in its own working folder;
+    without --max-concurrent the limit is left to Ray's resources, not the driver's cores."""
+    from flockrl.sweep import Trial, _trial_config, trial_resources
+
+    def bundles(device: str | None) -> list:
+        train = {} if device is None else {"device": device}
+        return trial_resources({"trial": {"train": train}}).bundles
+
+    assert bundles(None) == bundles("cpu") == [{"CPU": 1}]
+    assert bundles("cuda") == bundles("cuda:1") == [{"CPU": 1, "GPU": 1}]
+    monkeypatch.chdir(tmp_path)
+    cfg = _trial_config(Trial("t-s0", "t", {"init_from": "runs/src"}), tmp_path / "sw")
+    assert cfg["train"]["init_from"] == str(tmp_path.resolve() / "runs" / "src")
+    chained = _trial_config(Trial("t-b-s0", "t-b", {}, after="t-a-s0"), tmp_path / "sw")
+    assert chained["train"]["init_from"] == str(tmp_path / "sw" / "trials" / "t-a-s0")
+
+    import sys
+
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import run_sweep
+
+    tune = _FakeTune()
+    inits: list = []
+    ray = SimpleNamespace(tune=tune, is_initialized=lambda: False, init=lambda **kw: inits.append(kw))
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(sweep_mod, "run_trial", lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0, 1]}))
+    run_sweep(spec, tmp_path / "out")
+    assert tune.experiments[0]["max_concurrent"] is None and tune.resources == [trial_resources]
+    assert inits[0]["address"] == "local"  # its own Ray, not a `ray start` cluster of the machine
+
+
+def test_a_stage_stopped_without_errors_does_not_start_the_next(tmp_path: Path, monkeypatch) -> None:
+    """Ctrl+C reaches only Ray's driver; Tune then returns its stopped trials without errors.
+    The next stage must not start from the unfinished trial's latest.pt: the sweep stops,
+    naming it, and a resume finishes it first."""
+    import sys
+
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import TrialsFailed, run_sweep
+
+    tune = _FakeTune()
+    ray = SimpleNamespace(tune=tune, is_initialized=lambda: True, init=lambda **kw: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    started: list[str] = []
+
+    def stopped(config: dict) -> dict:  # stage a's seed 1 stops at a checkpoint; the rest finish
+        t = config["trial"]
+        started.append(t["name"])
+        if t["name"] == "matd3-a-s1":
+            (Path(t["dir"]) / "checkpoints").mkdir(parents=True)
+            (Path(t["dir"]) / "checkpoints" / "latest.pt").write_bytes(b"")
+        else:
+            _fake_eval(Path(t["dir"]), 1.0)
+        return {}
+
+    monkeypatch.setattr(sweep_mod, "run_trial", stopped)
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0, 1],
+                                    "stages": [{"name": "a"}, {"name": "b"}]}))
+    with pytest.raises(TrialsFailed, match=r"stage 1 stopped with trials not finished: \['matd3-a-s1'\]"):
+        run_sweep(spec, tmp_path / "sw")
+    assert started == ["matd3-a-s0", "matd3-a-s1"]  # stage b never started
+
+
+def test_an_evaluated_sweep_keeps_its_evaluate_block(tmp_path: Path) -> None:
+    """A spec that adds a seed but evaluates otherwise would put evaluations of 1000 episodes
+    and of 10 into one summary row: refused once any trial has its eval.json (not before)."""
+    from flockrl.sweep import _check_extends
+
+    base = {"algos": ["matd3"], "seeds": [0], "evaluate": {"episodes": 1000}}
+    other = {**base, "seeds": [0, 1], "evaluate": {"episodes": 10, "seed": 0}}
+    (tmp_path / "trials" / "matd3-s0" / "checkpoints").mkdir(parents=True)
+    (tmp_path / "trials" / "matd3-s0" / "checkpoints" / "latest.pt").write_bytes(b"")
+    _check_extends(base, other, tmp_path)  # started, not evaluated: nothing to mix yet
+    _fake_eval(tmp_path / "trials" / "matd3-s0", 1.0)
+    with pytest.raises(ValueError, match=r"evaluates with \{'episodes': 10, 'seed': 0\}.*mix"):
+        _check_extends(base, other, tmp_path)
+    _check_extends(base, {**base, "seeds": [0, 1], "evaluate": {"episodes": 1000, "seed": 10000}},
+                   tmp_path)  # the defaults spelled out are the same evaluation
+
+
 def test_shipped_sweep_files_expand() -> None:
     root = Path(__file__).resolve().parents[1] / "sweeps"
     sizes = {name: len(expand(load_spec(root / f"{name}.yaml"))) for name in ("paper", "ablation", "ablation-quick", "quick", "curriculum")}
@@ -363,11 +467,12 @@ def test_staged_sweep_starts_each_stage_from_the_previous_one(tmp_path: Path, ra
 def test_expansion_order_names_precedence_and_chaining_against_nested_loops() -> None:
     """Oracle: the documented expansion written out as plain nested loops, algorithms ×
     variants × grid points × seeds × stages, each layer's settings over the one before
-    (preset < train < algorithm < variant < grid point < stage < the trial's seed)."""
+    (preset < train < algorithm < variant < grid point < stage), the seed from ``seeds``
+    (set anywhere else it is refused)."""
     spec = {"preset": "quick", "algos": ["matd3", "maddpg"], "seeds": [3, 1],
             "variants": [{}, {"per": False, "obstacles": 4}],
             "grid": {"lr_actor": [0.01, 0.001], "agents": [5, 7]},
-            "train": {"episodes": 200, "seed": 99, "batch_size": 64},
+            "train": {"episodes": 200, "batch_size": 64},
             "env": {"obstacles": 2, "max_steps": 50},
             "stages": [{"name": "soft", "penalty_value": 1.0, "episodes": 100, "obstacles": 0},
                        {"name": "paper", "batch_size": 32, "lr_actor": 0.5}]}
@@ -384,7 +489,7 @@ def test_expansion_order_names_precedence_and_chaining_against_nested_loops() ->
                     for seed in (3, 1):
                         for k, (stage, s_train, s_env) in enumerate(stages):
                             train = {**preset, **spec["train"], "algo": algo, **v_train,
-                                     "lr_actor": lr, **s_train, "seed": seed}  # not 99
+                                     "lr_actor": lr, **s_train, "seed": seed}
                             env = {"n_obstacles": 2, "max_steps": 50, **v_env, "n_agents": agents,
                                    **s_env}
                             after = None if k == 0 else f"{config}-soft-s{seed}"
@@ -414,12 +519,14 @@ class _FakeTune:
         class Tuner:
             def __init__(self, trainable, param_space, tune_config, run_config) -> None:
                 self.trainable, self.space, self.run_config = trainable, param_space, run_config
+                self.tune_config = tune_config
 
             def fit(self) -> list:
                 trials = self.space["trial"]["grid_search"]
                 tune.experiments.append({"name": self.run_config.name,
                                          "storage": self.run_config.storage_path,
-                                         "trials": [t["name"] for t in trials]})
+                                         "trials": [t["name"] for t in trials],
+                                         "max_concurrent": self.tune_config.max_concurrent_trials})
                 results = []
                 for i, t in enumerate(trials):
                     config = {"trial": t, "evaluate": self.space["evaluate"]}
@@ -435,7 +542,8 @@ class _FakeTune:
                 return results[::-1] if tune.reverse else results
 
         self.Tuner = Tuner
-        self.with_resources = lambda fn, resources: fn
+        self.resources: list = []
+        self.with_resources = lambda fn, resources: (self.resources.append(resources), fn)[1]
         self.grid_search = lambda values: {"grid_search": list(values)}
         self.TuneConfig = lambda **kw: SimpleNamespace(**kw)
         self.RunConfig = lambda **kw: SimpleNamespace(**kw)
@@ -808,3 +916,13 @@ def test_failed_trials_are_reported_in_one_short_line(tmp_path: Path, monkeypatc
     tune.fail.clear()
     run_sweep(None, out, resume=True)
     assert tune.experiments[-1]["trials"] == ["matd3-s1", "matd3-s2"]
+
+
+def test_resume_takes_no_spec_and_no_out(tmp_path: Path, capsys) -> None:
+    """--resume continues the spec saved in its folder; a spec file or --out beside it was
+    ignored without a word."""
+    from flockrl.cli import main
+
+    for extra in (["other.yaml"], ["--out", str(tmp_path / "elsewhere")]):
+        assert main(["sweep", *extra, "--resume", str(tmp_path / "sw"), "--dry-run"]) == 2
+        assert "give no SWEEP.yaml or --out" in capsys.readouterr().err

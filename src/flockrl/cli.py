@@ -253,6 +253,10 @@ def _sweep(ns: argparse.Namespace) -> int:
 
     if ns.resume is None and (ns.spec is None or ns.out is None):
         raise ValueError("flockrl sweep needs SWEEP.yaml and --out DIR, or --resume DIR")
+    if ns.resume is not None and (ns.spec is not None or ns.out is not None):
+        raise ValueError("flockrl sweep --resume DIR continues the spec saved in DIR: give no "
+                         "SWEEP.yaml or --out with it (to extend a sweep: flockrl sweep "
+                         "SWEEP.yaml --out DIR)")
     out = ns.resume if ns.resume is not None else ns.out
     if ns.dry_run:
         from flockrl.sweep import plan
@@ -367,8 +371,11 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("spec", nargs="?", help="sweep YAML (see sweeps/)")
     w.add_argument("--out", help="sweep folder, e.g. sweeps/NAME")
     w.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep")
-    w.add_argument("--max-concurrent", type=int, help="trials at once (default: CPU count)")
-    w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS or local)")
+    w.add_argument("--max-concurrent", type=int, help="trials at once (default: as many as the "
+                   "machine's or cluster's CPUs hold, one each; a CUDA trial also takes a GPU)")
+    w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS, else a Ray "
+                   "started for this sweep); --out must then be shared storage, at the same "
+                   "absolute path on this machine and every node")
     w.add_argument("--dry-run", action="store_true",
                    help="list the trials and which are new, to resume or done; run nothing")
     w.add_argument("--only", action="append", metavar="PATTERN",

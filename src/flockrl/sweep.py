@@ -15,8 +15,10 @@ FlockingConfig fields::
     evaluate: {episodes: 1000}
 
 Every algorithm × variant × grid point × seed is one trial: an ordinary ``flockrl train`` run folder
-under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials, locally by
-default (Ray started in-process) or on a cluster with ``address`` / ``RAY_ADDRESS``. Resuming a
+under ``OUT/trials/<name>``, evaluated at the end. Ray Tune schedules the trials, on a Ray
+started for the sweep by default (``address="local"``, not a ``ray start`` cluster the machine
+may run) or on a cluster with ``address`` / ``RAY_ADDRESS``, where ``OUT`` must be shared
+storage at the same absolute path on the driver and every node. Resuming a
 sweep skips finished trials and continues the others from their own checkpoints, so nothing
 already computed is repeated. A spec that only adds trials (more seeds, algorithms, grid
 values, variants or stages) may be run into an existing sweep folder: the new trials run, the
@@ -96,13 +98,34 @@ def _route(key: str) -> tuple[str, str]:
 
 def _apply(items: Any, train: dict[str, Any], env: dict[str, Any]) -> list[str]:
     """Set each ``(key, value)`` of ``items`` in ``train`` or ``env``, whichever config has the
-    field (:func:`_route`); returns the fields' canonical names."""
-    names = []
+    field (:func:`_route`); returns the fields' canonical names. ValueError for ``seed`` (the
+    sweep's ``seeds`` set it) and for two keys naming one field (``agents`` and ``n_agents``)."""
+    names: list[str] = []
     for key, value in items:
         where, name = _route(key)
+        _check_key(name, key, names)
         (train if where == "train" else env)[name] = value
         names.append(name)
     return names
+
+
+def _check_key(name: str, key: str, earlier: Sequence[str]) -> None:
+    """Refuse ``seed`` set anywhere but ``seeds``, and a field named twice in one mapping."""
+    if name == "seed":
+        raise ValueError(f"sweep key {key!r}: the seeds of a sweep are its 'seeds' list "
+                         "(e.g. seeds: [0, 1, 2]); a seed set elsewhere would be overwritten")
+    if name in earlier:
+        raise ValueError(f"sweep keys name the field {name!r} twice ({key!r} and an alias): give one")
+
+
+def _canonical(mapping: dict[str, Any]) -> dict[str, Any]:
+    """``mapping`` with aliases replaced by the fields they name (:func:`_check_key` applied)."""
+    out: dict[str, Any] = {}
+    for key, value in mapping.items():
+        name = FIELD_ALIASES.get(key, key)
+        _check_key(name, key, list(out))
+        out[name] = value
+    return out
 
 
 def _slug(v: Any) -> str:
@@ -207,8 +230,8 @@ def expand(spec: dict[str, Any]) -> list[Trial]:
     env = _mapping(spec, "env", "FlockingConfig fields to values, e.g. {n_obstacles: 10}")
     _mapping(spec, "evaluate", "evaluation settings, e.g. {episodes: 1000, seed: 10000}")
     grid = _mapping(spec, "grid", "field names to lists of values, e.g. {lr_actor: [0.01, 0.001]}")
-    base_train = {**preset_values(preset), **train}
-    base_env = {FIELD_ALIASES.get(k, k): v for k, v in env.items()}
+    base_train = {**preset_values(preset), **_canonical(train)}
+    base_env = _canonical(env)
     algos = _listed(spec, "algos", lambda a: isinstance(a, str) and a != "",
                     "algorithm names, e.g. [matd3, maddpg]") or [base_train.get("algo", "matd3")]
     seeds = _listed(spec, "seeds", lambda s: isinstance(s, int) and not isinstance(s, bool),
@@ -285,6 +308,12 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
     that no longer expands when none of the folder's trials has started.
     """
     new = {t.name: t for t in expand(spec)}
+    evaluated = sorted(p.parent.name for p in (out / "trials").glob("*/eval.json"))
+    if evaluated and _evaluation(before) != _evaluation(spec):
+        raise ValueError(f"{out} holds a different sweep: the new spec evaluates with "
+                         f"{_evaluation(spec)}, its trials {evaluated[:3]} were evaluated with "
+                         f"{_evaluation(before)}, and one summary would mix the two; keep its "
+                         f"evaluate block, or pick another --out")
     try:
         old = expand(before)
     except ValueError as e:
@@ -307,6 +336,12 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
             raise ValueError(f"{out} holds a different sweep: the new spec changes the settings "
                              f"of its trial {t.name!r}; resume it with --resume {out}, or pick "
                              "another --out")
+
+
+def _evaluation(spec: dict[str, Any]) -> dict[str, int]:
+    """A spec's evaluation settings, the defaults filled in (see :data:`EVALUATE_KEYS`)."""
+    ev = spec.get("evaluate") or {}
+    return {"episodes": int(ev.get("episodes", 1000)), "seed": int(ev.get("seed", 10_000))}
 
 
 def _trial_state(run_dir: Path) -> str:
@@ -341,8 +376,8 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
         else:
             cfg, env_cfg = _trial_run_config(t)
             train(cfg, env_cfg, run_dir, callback=report)
-    ev = config.get("evaluate") or {}  # null in a sweep file: the defaults
-    episodes, seed = int(ev.get("episodes", 1000)), int(ev.get("seed", 10_000))
+    ev = _evaluation(config)  # null in a sweep file: the defaults
+    episodes, seed = ev["episodes"], ev["seed"]
     if (run_dir / "checkpoints" / "best.pt").is_file():  # eval_best.json, before eval.json marks done
         evaluate(run_dir, episodes=episodes, seed=seed, checkpoint="best")
     res = evaluate(run_dir, episodes=episodes, seed=seed)
@@ -365,13 +400,26 @@ def _tune_report() -> Any:
     return tune.report
 
 
+def trial_resources(config: dict[str, Any]) -> Any:
+    """What Ray reserves for one trial (``config`` as :func:`run_trial` gets it): a CPU, and a
+    GPU for a trial that trains on CUDA, so a cluster places it on a node that has one."""
+    from ray.tune import PlacementGroupFactory
+
+    device = str(config["trial"]["train"].get("device") or "cpu")
+    return PlacementGroupFactory([{"CPU": 1, **({"GPU": 1} if device.startswith("cuda") else {})}])
+
+
 def _trial_config(t: Trial, out: Path) -> dict[str, Any]:
     """What :func:`run_trial` gets of the trial ``t`` of the sweep folder ``out`` (as
     ``config["trial"]``): its name, run folder and settings, a later stage's ``init_from``
-    naming the trial it starts from."""
-    return {"name": t.name, "dir": str(out / "trials" / t.name), "env": t.env,
-            "train": t.train if t.after is None
-            else {**t.train, "init_from": str(out / "trials" / t.after)}}
+    naming the trial it starts from. A relative ``init_from`` is made absolute here, on the
+    driver: Ray runs each trial in a working folder of its own."""
+    train = dict(t.train)
+    if t.after is not None:
+        train["init_from"] = str(out / "trials" / t.after)
+    elif isinstance(train.get("init_from"), str) and train["init_from"]:
+        train["init_from"] = str(Path(train["init_from"]).expanduser().resolve())
+    return {"name": t.name, "dir": str(out / "trials" / t.name), "env": t.env, "train": train}
 
 
 def _trial_run_config(t: dict[str, Any]) -> tuple[TrainConfig, FlockingConfig]:
@@ -462,14 +510,16 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
                 for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
         if not todo:
             continue
-        address = address or os.environ.get("RAY_ADDRESS")
+        # "local" starts Ray for this sweep: None would join a `ray start` cluster of the machine
+        address = address or os.environ.get("RAY_ADDRESS") or "local"
         if not ray.is_initialized():
             ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
                      log_to_driver=False, configure_logging=False)
         tuner = tune.Tuner(
-            tune.with_resources(run_trial, {"cpu": 1}),
+            tune.with_resources(run_trial, trial_resources),
             param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate") or {}},
-            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent or os.cpu_count() or 1),
+            # without a limit, as many trials as the cluster's CPUs (GPUs for CUDA trials) hold
+            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent),
             # a fresh Tune experiment per call and stage: an extended or partial (--only) sweep
             # runs into a folder that already holds earlier calls' experiments
             run_config=tune.RunConfig(name=f"tune-{started}-stage{stage + 1}",
@@ -481,6 +531,13 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
         failed = [r for r in trial_results if r.error is not None]
         if failed:
             raise TrialsFailed(_failure_message(failed, [t["name"] for t in todo], out))
+        # a stopped Tune run (Ctrl+C reaches only the driver) returns without errors: the next
+        # stage would start from an unfinished stage's latest.pt
+        unfinished = [t["name"] for t in todo if not _trial_done(Path(t["dir"]))]
+        if unfinished:
+            raise TrialsFailed(f"sweep stage {stage + 1} stopped with trials not finished: "
+                               f"{unfinished}; the stages after it did not start (resume with "
+                               f"flockrl sweep --resume {out})")
     missing = [d for d in dirs if not _trial_done(d)]
     if missing:
         raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
