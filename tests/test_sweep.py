@@ -926,3 +926,29 @@ def test_resume_takes_no_spec_and_no_out(tmp_path: Path, capsys) -> None:
     for extra in (["other.yaml"], ["--out", str(tmp_path / "elsewhere")]):
         assert main(["sweep", *extra, "--resume", str(tmp_path / "sw"), "--dry-run"]) == 2
         assert "give no SWEEP.yaml or --out" in capsys.readouterr().err
+
+
+def test_a_second_sweep_into_a_running_sweeps_folder_is_refused(tmp_path: Path, monkeypatch) -> None:
+    """While one flockrl sweep runs into a folder, a second one (which would see its running
+    trials as 'resume' and resume them into the same logs) stops before starting anything;
+    once the first has ended the folder is free again."""
+    import sys
+
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import _sweep_lock, run_sweep
+
+    tune = _FakeTune()
+    ray = SimpleNamespace(tune=tune, is_initialized=lambda: True, init=lambda **kw: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    monkeypatch.setattr(sweep_mod, "run_trial", lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0]}))
+    out = (tmp_path / "sw").resolve()
+    out.mkdir()
+    # the first sweep, still running, holds the lock
+    with _sweep_lock(out), pytest.raises(ValueError, match="another flockrl sweep is running"):
+        run_sweep(spec, out)
+    assert tune.experiments == []
+    run_sweep(spec, out)
+    assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]

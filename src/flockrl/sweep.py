@@ -36,6 +36,7 @@ the other, each stage's trials in parallel; the summary has one row per configur
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import fnmatch
 import itertools
@@ -43,7 +44,7 @@ import json
 import os
 import re
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -500,49 +501,73 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     out = Path(out).resolve()
     spec = _resolve_spec(spec_path, out, resume)  # checked whole: nothing is written before
     trials = select(expand(spec), only)
-    if not resume:
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
-    dirs = [out / "trials" / t.name for t in trials]
-    started = time.strftime("%Y%m%d-%H%M%S")
-    for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
-        todo = [_trial_config(t, out)
-                for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
-        if not todo:
-            continue
-        # "local" starts Ray for this sweep: None would join a `ray start` cluster of the machine
-        address = address or os.environ.get("RAY_ADDRESS") or "local"
-        if not ray.is_initialized():
-            ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
-                     log_to_driver=False, configure_logging=False)
-        tuner = tune.Tuner(
-            tune.with_resources(run_trial, trial_resources),
-            param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate") or {}},
-            # without a limit, as many trials as the cluster's CPUs (GPUs for CUDA trials) hold
-            tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent),
-            # a fresh Tune experiment per call and stage: an extended or partial (--only) sweep
-            # runs into a folder that already holds earlier calls' experiments
-            run_config=tune.RunConfig(name=f"tune-{started}-stage{stage + 1}",
-                                      storage_path=str(out / "ray"), verbose=0),
-        )
-        results = tuner.fit()
-        # ResultGrid is a sequence by __len__/__getitem__ only (typed without __iter__)
-        trial_results = [results[i] for i in range(len(results))]
-        failed = [r for r in trial_results if r.error is not None]
-        if failed:
-            raise TrialsFailed(_failure_message(failed, [t["name"] for t in todo], out))
-        # a stopped Tune run (Ctrl+C reaches only the driver) returns without errors: the next
-        # stage would start from an unfinished stage's latest.pt
-        unfinished = [t["name"] for t in todo if not _trial_done(Path(t["dir"]))]
-        if unfinished:
-            raise TrialsFailed(f"sweep stage {stage + 1} stopped with trials not finished: "
-                               f"{unfinished}; the stages after it did not start (resume with "
-                               f"flockrl sweep --resume {out})")
-    missing = [d for d in dirs if not _trial_done(d)]
-    if missing:
-        raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
-    summary(out)
-    return dirs
+    out.mkdir(parents=True, exist_ok=True)
+    with _sweep_lock(out):  # one flockrl sweep per folder: a second would resume running trials
+        if not resume:
+            atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
+        dirs = [out / "trials" / t.name for t in trials]
+        started = time.strftime("%Y%m%d-%H%M%S")
+        for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
+            todo = [_trial_config(t, out)
+                    for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
+            if not todo:
+                continue
+            # "local" starts Ray for this sweep: None would join a `ray start` cluster of the machine
+            address = address or os.environ.get("RAY_ADDRESS") or "local"
+            if not ray.is_initialized():
+                ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
+                         log_to_driver=False, configure_logging=False)
+            tuner = tune.Tuner(
+                tune.with_resources(run_trial, trial_resources),
+                param_space={"trial": tune.grid_search(todo), "evaluate": spec.get("evaluate") or {}},
+                # without a limit, as many trials as the cluster's CPUs (GPUs for CUDA trials) hold
+                tune_config=tune.TuneConfig(max_concurrent_trials=max_concurrent),
+                # a fresh Tune experiment per call and stage: an extended or partial (--only) sweep
+                # runs into a folder that already holds earlier calls' experiments
+                run_config=tune.RunConfig(name=f"tune-{started}-stage{stage + 1}",
+                                          storage_path=str(out / "ray"), verbose=0),
+            )
+            results = tuner.fit()
+            # ResultGrid is a sequence by __len__/__getitem__ only (typed without __iter__)
+            trial_results = [results[i] for i in range(len(results))]
+            failed = [r for r in trial_results if r.error is not None]
+            if failed:
+                raise TrialsFailed(_failure_message(failed, [t["name"] for t in todo], out))
+            # a stopped Tune run (Ctrl+C reaches only the driver) returns without errors: the next
+            # stage would start from an unfinished stage's latest.pt
+            unfinished = [t["name"] for t in todo if not _trial_done(Path(t["dir"]))]
+            if unfinished:
+                raise TrialsFailed(f"sweep stage {stage + 1} stopped with trials not finished: "
+                                   f"{unfinished}; the stages after it did not start (resume with "
+                                   f"flockrl sweep --resume {out})")
+        missing = [d for d in dirs if not _trial_done(d)]
+        if missing:
+            raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
+        summary(out)
+        return dirs
+
+
+@contextlib.contextmanager
+def _sweep_lock(out: Path) -> Iterator[None]:
+    """Hold ``out/.sweep.lock`` (an advisory ``flock``) while a sweep runs into ``out``; a
+    second ``flockrl sweep`` on the folder meanwhile raises ValueError instead of resuming the
+    first one's running trials into the same logs. The lock goes with the process, however it
+    ends. Without ``fcntl`` (Windows) nothing is locked."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(out / ".sweep.lock", "a+b") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"{out}: another flockrl sweep is running into this folder (it "
+                             "holds .sweep.lock); wait for it, or stop it first") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
 
 
 def _result_trial(result: Any) -> str | None:
