@@ -135,3 +135,42 @@ def _baseline(cfg: FlockingConfig):
     from flockrl.baselines import PotentialFieldController
 
     return PotentialFieldController(cfg)
+
+
+def test_the_frame_draws_the_worlds_geometry_and_the_envs_lost_links() -> None:
+    """What the renderer draws against the env itself: obstacles at their centres with the
+    obstacle radius and the critical zone around them, a slot for each agent at goal +
+    offsets with the goal radius, an agent circle per agent, and a link drawn red exactly where
+    the env counts the formation link as lost."""
+    from matplotlib.colors import to_hex
+
+    from flockrl.envs.flocking import WorldState
+    from flockrl.render import LINK_LOST, LINK_OK
+
+    cfg = FlockingConfig(n_agents=5, n_obstacles=2)
+    env = FlockingEnv(cfg, num_envs=1)
+    env.reset(seed=0)
+    pos = env.offsets + torch.tensor([0.5, 0.2])
+    pos[1] += torch.tensor([cfg.comm_range, 0.0])  # agent 1 out of reach of its neighbours
+    state = WorldState(positions=pos[None], velocities=torch.zeros(1, 5, 2),
+                       obstacles=torch.tensor([[[1.0, 1.0], [-1.0, -1.2]]]),
+                       goal=torch.tensor([[2.0, 0.5]]), step=torch.tensor([3]))
+    env.set_state(state)
+    broken = env.state_dict()["broken"][0]  # (N, N): the env's lost formation links
+    r = Renderer(cfg, env.offsets, env.adjacency, size=(400, 260))
+    r.draw(state)
+    for k, centre in enumerate(state.obstacles[0].tolist()):
+        assert r.obstacles[k].radius == cfg.obstacle_radius and r.zones[k].radius == cfg.obstacle_zone
+        np.testing.assert_allclose(r.obstacles[k].center, centre)
+        np.testing.assert_allclose(r.zones[k].center, centre)
+    np.testing.assert_allclose([s.center for s in r.slots], (state.goal[0] + env.offsets).numpy(), atol=1e-6)
+    assert all(s.radius == cfg.goal_radius for s in r.slots)
+    np.testing.assert_allclose([a.center for a in r.agents], pos.numpy(), atol=1e-6)
+    drawn_lost = {tuple(sorted(p)) for p, c in zip(r.pairs.tolist(), r.links.get_colors(), strict=True)
+                  if to_hex(c) == LINK_LOST}
+    drawn_ok = {tuple(sorted(p)) for p, c in zip(r.pairs.tolist(), r.links.get_colors(), strict=True)
+                if to_hex(c) == LINK_OK}
+    env_lost = {(i, j) for i, j in broken.nonzero().tolist() if i < j}
+    assert drawn_lost == env_lost and drawn_lost and drawn_ok  # both kinds in this frame
+    assert len(drawn_lost) + len(drawn_ok) == int(env.adjacency.sum()) // 2
+    r.close()
