@@ -14,7 +14,7 @@ TINY = ["--episodes", "8", "--num-envs", "4", "--batch-size", "16", "--buffer-si
         "--agents", "3", "--obstacles", "2", "--max-steps", "10"]
 
 
-def test_train_saves_resolved_config_and_resumes(tmp_path: Path) -> None:
+def test_train_saves_resolved_config_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     out = tmp_path / "run"
     assert main(["train", "--algo", "maddpg", "--preset", "quick", *TINY, "--lr-actor", "0.003",
                  "--penalty", "linear", "--no-per", "--out", str(out)]) == 0
@@ -24,16 +24,28 @@ def test_train_saves_resolved_config_and_resumes(tmp_path: Path) -> None:
     assert cfg["env"]["n_agents"] == 3 and cfg["env"]["penalty"] == "linear"
     # a finished run refuses a second start into the same folder, and resumes cleanly
     assert main(["train", *TINY, "--out", str(out)]) == 2
-    assert main(["train", "--resume", str(out)]) == 0
-    # --resume takes --device (to go on elsewhere) and nothing else
+    starts = len(json.loads((out / "system.json").read_text()))
+    capsys.readouterr()
+    assert main(["train", "--resume", str(out)]) == 0  # finished: says so, starts nothing
+    assert "has finished" in capsys.readouterr().err
+    assert len(json.loads((out / "system.json").read_text())) == starts
+    # --resume takes --device (to go on elsewhere), --[no-]progress and nothing else
     assert main(["train", "--resume", str(out), "--lr-actor", "0.1"]) == 2
-    assert main(["train", "--resume", str(out), "--device", "cpu"]) == 0
+    assert main(["train", "--resume", str(out), "--device", "cpu", "--no-progress"]) == 0
     # the saved config restarts a new run
     assert main(["train", "--config", str(out / "config.yaml"), "--out", str(tmp_path / "again")]) == 0
     assert (tmp_path / "again" / "metrics.csv").read_text() == (out / "metrics.csv").read_text()
 
 
 def test_bad_option_values_give_clear_errors(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    for bad, says in (("{bad json", "not valid JSON"), ("[1, 2]", "expected a JSON object")):
+        with pytest.raises(SystemExit):
+            main(["train", *TINY, "--env-kwargs", bad, "--out", str(tmp_path / "j")])
+        assert says in capsys.readouterr().err
+    for bad in ("0", "-1"):
+        with pytest.raises(SystemExit):
+            main(["sweep", "s.yaml", "--out", str(tmp_path / "w"), "--max-concurrent", bad])
+        assert "must be at least 1" in capsys.readouterr().err
     assert main(["train", *TINY, "--comm-range", "-1", "--out", str(tmp_path / "x")]) == 2
     assert "comm_range" in capsys.readouterr().err
     assert main(["train", *TINY, "--batch-size", "0", "--out", str(tmp_path / "y")]) == 2

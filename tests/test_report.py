@@ -339,6 +339,7 @@ def test_make_report_from_fake_runs(tmp_path: Path) -> None:
     md_path = make_report(runs, out, episodes=EVAL_EPISODES, gifs=False)
     assert md_path == out / "report.md"
     md = md_path.read_text()
+    assert md.splitlines()[0] == "# flockrl report: MATD3 vs MADDPG"  # the algorithms it holds
     for f in FIGURES:
         _check_png(out / f)
         assert f"]({f})" in md, f

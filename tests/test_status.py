@@ -204,3 +204,50 @@ def test_recent_return_and_the_validation_kept_as_best_by_hand(tmp_path: Path) -
     (run / "config.yaml").write_text(yaml.safe_dump(cfg))
     s = run_status(run)
     assert (s["best_metric"], s["best_value"], s["best_episode"]) == ("in_formation", 0.7, 20)
+
+
+def test_a_run_stopped_by_a_signal_is_stopped_at_once(tmp_path: Path) -> None:
+    """The trainer marks its start in system.json as ended, however it ends: a run stopped by
+    SIGINT or SIGTERM a second ago is 'stopped', not 'training' for two minutes; a resume
+    starts a new, unmarked, entry. A start without the mark (a run killed outright) is still
+    judged by the age of its logs."""
+    import signal
+
+    from flockrl.machine import read_starts
+    from flockrl.train import Trainer, resolve_config
+
+    cfg, env_cfg = resolve_config(None, {
+        "episodes": 400, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+        "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
+        "num_units": 8, "val_episodes": 0, "checkpoint_every": 8},
+        {"n_agents": 2, "n_obstacles": 0, "max_steps": 10})
+    run = tmp_path / "run"
+    t = Trainer(cfg, env_cfg, run)
+    calls = []
+
+    def stop_after_first_checkpoint(metrics: dict) -> None:
+        calls.append(metrics)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    with pytest.raises(KeyboardInterrupt, match="stopped by signal"):
+        t.run(stop_after_first_checkpoint)
+    starts = read_starts(run / "system.json")
+    assert len(starts) == 1 and starts[0]["stopped_episode"] == t.episodes
+    s = run_status(run)  # the logs were written just now
+    assert s["state"] == "stopped" and s["episodes"] == t.episodes < 400
+    resumed = Trainer(cfg, env_cfg, run, resume=True)
+    assert "stopped" not in read_starts(run / "system.json")[-1]
+    assert run_status(run)["state"] == "training"  # unmarked, logs fresh
+    resumed.run()
+    assert run_status(run)["state"] == "done"
+    assert [("stopped" in e) for e in read_starts(run / "system.json")] == [True, True]
+
+
+def test_an_unreadable_run_shows_dashes_not_none(tmp_path: Path) -> None:
+    run = tmp_path / "bad"
+    run.mkdir()
+    (run / "config.yaml").write_text("train: [unclosed\n")
+    row = run_status(run)
+    assert row["state"] == "unreadable" and row["error"]
+    line = format_status([row]).splitlines()[1]
+    assert "None" not in line and line.split()[1:4] == ["-", "-", "-"]

@@ -952,3 +952,28 @@ def test_a_second_sweep_into_a_running_sweeps_folder_is_refused(tmp_path: Path, 
     assert tune.experiments == []
     run_sweep(spec, out)
     assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]
+
+
+def test_a_local_sweep_refuses_a_device_this_machine_lacks(tmp_path: Path, monkeypatch) -> None:
+    """Without --address every trial runs here; Ray would queue a CUDA trial on a machine
+    without a GPU for ever (printing a warning a minute). Refused before anything is written;
+    with an address (a cluster whose nodes may have GPUs) it is Ray's to place."""
+    import sys
+
+    import flockrl.sweep as sweep_mod
+    from flockrl.sweep import run_sweep
+
+    monkeypatch.setattr("torch.cuda.is_available", lambda: False)
+    tune = _FakeTune()
+    ray = SimpleNamespace(tune=tune, is_initialized=lambda: True, init=lambda **kw: None)
+    monkeypatch.setitem(sys.modules, "ray", ray)
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    monkeypatch.delenv("RAY_ADDRESS", raising=False)
+    monkeypatch.setattr(sweep_mod, "run_trial", lambda config: _fake_eval(Path(config["trial"]["dir"]), 1.0))
+    spec = tmp_path / "s.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0], "train": {"device": "cuda"}}))
+    with pytest.raises(ValueError, match="trial 'matd3-s0': TrainConfig.device.*CUDA is not available.*--address"):
+        run_sweep(spec, tmp_path / "sw")
+    assert not (tmp_path / "sw").exists() and tune.experiments == []
+    run_sweep(spec, tmp_path / "sw", address="ray://head:10001")
+    assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]

@@ -63,8 +63,29 @@ def _add_dataclass_flags(p: argparse.ArgumentParser, cls: type, dest_prefix: str
         elif typing.get_origin(t) is typing.Literal:
             group.add_argument(*flags, dest=dest, choices=typing.get_args(t), default=None, help=text)
         else:  # dicts: JSON
-            group.add_argument(*flags, dest=dest, type=json.loads, default=None, metavar="JSON",
+            group.add_argument(*flags, dest=dest, type=_json_mapping, default=None, metavar="JSON",
                                help=text)
+
+
+def _json_mapping(text: str) -> dict[str, Any]:
+    """An option's JSON object (``--env-kwargs '{"continuous_actions": true}'``)."""
+    try:
+        value = json.loads(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not valid JSON ({exc}): {text!r}") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"expected a JSON object {{...}}, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
 
 
 def _collect(ns: argparse.Namespace, prefix: str) -> dict[str, Any]:
@@ -81,12 +102,20 @@ def _train(ns: argparse.Namespace) -> int:
         run = Path(ns.resume)
         cfg, env_cfg = load_run_config(run)
         device = train_over.pop("device", None)
+        progress = train_over.pop("progress", None)  # shown or not: the run is the same
         if train_over or env_over:
-            raise ValueError("--resume takes no other options than --device: the run's "
-                             "config.yaml is used")
+            raise ValueError("--resume takes no other options than --device and "
+                             "--[no-]progress: the run's config.yaml is used")
         if device is not None:  # go on elsewhere, e.g. on the CPU after a GPU was taken away
             cfg = dataclasses.replace(cfg, device=device)
             validate_train_config(cfg)
+        if progress is not None:
+            cfg = dataclasses.replace(cfg, progress=progress)
+        final = run / "checkpoints" / "final.pt"
+        if final.is_file():
+            print(f"{run} has finished ({final} exists): nothing to resume; flockrl evaluate "
+                  f"{run} tests it", file=sys.stderr)
+            return 0
         train(cfg, env_cfg, run, resume=True)
         _print_best(run)
         return 0
@@ -371,7 +400,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("spec", nargs="?", help="sweep YAML (see sweeps/)")
     w.add_argument("--out", help="sweep folder, e.g. sweeps/NAME")
     w.add_argument("--resume", metavar="SWEEP_DIR", help="continue an interrupted sweep")
-    w.add_argument("--max-concurrent", type=int, help="trials at once (default: as many as the "
+    w.add_argument("--max-concurrent", type=_positive_int, help="trials at once (default: as many as the "
                    "machine's or cluster's CPUs hold, one each; a CUDA trial also takes a GPU)")
     w.add_argument("--address", help="Ray cluster, e.g. ray://HOST:10001 (default: RAY_ADDRESS, else a Ray "
                    "started for this sweep); --out must then be shared storage, at the same "
@@ -416,12 +445,22 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _one_line_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                      file: Any = None, line: str | None = None) -> None:
+    """The CLI's warnings, one line each (``flockrl: warning: ...``), without a source path."""
+    print(f"flockrl: warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: list[str] | None = None) -> int:
+    import warnings
+
     ns = build_parser().parse_args(argv)
     if ns.command == "render" and ns.run_dir is None and ns.policy == "learned":
         ns.policy = "baseline"
     try:
-        return int(ns.func(ns))
+        with warnings.catch_warnings():  # restores the caller's warning display afterwards
+            warnings.showwarning = _one_line_warning
+            return int(ns.func(ns))
     except (ValueError, FileNotFoundError, MemoryError) as exc:
         print(f"flockrl {ns.command}: error: {exc}", file=sys.stderr)
         return 2

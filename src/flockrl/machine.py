@@ -137,6 +137,19 @@ def record_start(path: Path, episode: int, info: dict[str, Any]) -> list[dict[st
     return starts
 
 
+def record_stop(path: Path, episode: int) -> None:
+    """Mark the last start in ``path`` (:func:`record_start`) as ended, however it ended (done,
+    a signal, an error), with the time and the episode it stopped at, so ``flockrl status``
+    can tell a stopped run from a running one at once. A run killed outright (SIGKILL, a
+    crash of the machine) leaves its start unmarked; status then judges by the logs' age."""
+    starts = read_starts(path)
+    if not starts or "stopped" in starts[-1]:
+        return
+    starts[-1].update(stopped=dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+                      stopped_episode=int(episode))
+    atomic_write_bytes(path, (json.dumps(starts, indent=1) + "\n").encode())
+
+
 def main(argv: list[str] | None = None) -> None:
     """``python -m flockrl.machine [--device D] [--precision P]``: print :func:`machine_info`
     as one JSON line (what a bug report or a benchmark's machine line should carry)."""

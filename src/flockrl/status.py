@@ -7,8 +7,10 @@ run trains:
 
 * the episodes logged, from the last line of ``metrics.csv`` (read from the end of the file);
 * the episodes configured, from ``config.yaml``;
-* the state: ``done`` (``checkpoints/final.pt``), ``training`` (``metrics.csv`` written in the
-  last ``active_s`` seconds) or ``stopped`` (``flockrl train --resume RUN`` continues it), or
+* the state: ``done`` (``checkpoints/final.pt``), ``stopped`` (the trainer marked its last
+  start in ``system.json`` as ended: a signal, an error; ``flockrl train --resume RUN``
+  continues it), ``training`` (not marked, and ``metrics.csv`` written in the last
+  ``active_s`` seconds: a run killed outright shows as training that long), or
   ``unreadable`` (a ``config.yaml`` or ``sweep.yaml`` that cannot be read, with the reason);
 * the validation that made ``checkpoints/best.pt``, from ``val.csv`` (its episode and the value
   of the run's ``best_metric``);
@@ -164,6 +166,14 @@ def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[fl
     return None
 
 
+def _stop_recorded(run: Path) -> bool:
+    """Whether the last start in the run's system.json is marked as ended
+    (:func:`flockrl.machine.record_stop`); False for a start still running, one killed
+    outright, and runs without the file."""
+    starts = read_starts(run / "system.json")
+    return bool(starts) and "stopped" in starts[-1]
+
+
 def run_status(run: Path | str, now: float | None = None, active_s: float = ACTIVE_S) -> dict[str, Any]:
     """The state of one run folder (see the module docstring).
 
@@ -191,6 +201,8 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
     configured = train.get("episodes")
     if (run / "checkpoints" / "final.pt").is_file():
         state = "done"
+    elif _stop_recorded(run):  # the trainer marked its last start as ended
+        state = "stopped"
     elif logged_at is not None and now - logged_at <= active_s:
         state = "training"
     else:
@@ -232,7 +244,12 @@ def format_status(rows: Sequence[dict[str, Any]]) -> str:
 
     head = ["run", "algo", "seed", "episodes", "state", "ep/min", "left", "recent return",
             "best.pt (validation)"]
-    body = [[r["run"], str(r["algo"]), str(r["seed"]), f"{r['episodes']}/{r['configured']}", r["state"],
+    def text(v: Any) -> str:
+        return "-" if v is None else str(v)
+
+    body = [[r["run"], text(r["algo"]), text(r["seed"]),
+             f"{r['episodes']}/{text(r['configured'])}" if r["configured"] is not None or r["episodes"]
+             else "-", r["state"],
              cell(r["episodes_per_min"], ".0f"),
              "-" if r["minutes_left"] is None else f"{r['minutes_left']:.0f} min",
              cell(r["recent_return"], ".1f"),

@@ -498,9 +498,15 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
     import ray
     from ray import tune
 
+    if max_concurrent is not None and (isinstance(max_concurrent, bool) or max_concurrent < 1):
+        raise ValueError(f"max_concurrent: at least 1 trial at once, got {max_concurrent!r}")
     out = Path(out).resolve()
     spec = _resolve_spec(spec_path, out, resume)  # checked whole: nothing is written before
     trials = select(expand(spec), only)
+    # "local" starts Ray for this sweep: None would join a `ray start` cluster of the machine
+    address = address or os.environ.get("RAY_ADDRESS") or "local"
+    if address == "local":  # this machine runs every trial: a device it lacks would wait forever
+        _check_devices_here(trials)
     out.mkdir(parents=True, exist_ok=True)
     with _sweep_lock(out):  # one flockrl sweep per folder: a second would resume running trials
         if not resume:
@@ -512,8 +518,6 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
                     for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
             if not todo:
                 continue
-            # "local" starts Ray for this sweep: None would join a `ray start` cluster of the machine
-            address = address or os.environ.get("RAY_ADDRESS") or "local"
             if not ray.is_initialized():
                 ray.init(address=address, include_dashboard=False, ignore_reinit_error=True,
                          log_to_driver=False, configure_logging=False)
@@ -545,6 +549,20 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
             raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
         summary(out)
         return dirs
+
+
+def _check_devices_here(trials: Sequence[Trial]) -> None:
+    """ValueError naming the first trial whose device this machine lacks (``cuda`` without a
+    GPU): Ray would queue it for a GPU that never comes instead of failing."""
+    from flockrl.devices import check_device
+
+    for t in trials:
+        try:
+            check_device(str(t.train.get("device") or "cpu"), "TrainConfig.device")
+        except ValueError as e:
+            raise ValueError(f"trial {t.name!r}: {e}; a sweep without --address runs every "
+                             "trial on this machine (give --address for a cluster that has "
+                             "the device)") from None
 
 
 @contextlib.contextmanager

@@ -26,7 +26,7 @@ from flockrl.config import FlockingConfig
 from flockrl.devices import check_device
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
-from flockrl.machine import machine_info, record_start
+from flockrl.machine import machine_info, record_start, record_stop
 from flockrl.rng import restore_generator, stream_seed
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
@@ -462,6 +462,7 @@ class Trainer:
                 log.close()
             if self.tb is not None:
                 self.tb.close()
+            record_stop(self.out / "system.json", self.episodes)  # status: stopped, not training
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()

@@ -180,7 +180,9 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     gif_list = _gifs(loaded, envs, out, eval_seed, notes) if gifs else []
 
     # ---- report.md
-    md: list[str] = ["# flockrl report: MATD3 vs MADDPG flocking", ""]
+    shown = {"matd3": "MATD3", "maddpg": "MADDPG"}
+    titled = list(dict.fromkeys(shown.get(r.algo, r.algo) for r in loaded))
+    md: list[str] = [f"# flockrl report: {' vs '.join(titled)}", ""]
     header = "| group | algo | seed | path | episodes trained / configured | wall time | machine |"
     md += ["## Runs", "", header, "|---|---|---|---|---|---|---|"]
     machines = {r.path: _machines(r.path) for r in loaded}
