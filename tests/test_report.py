@@ -435,6 +435,25 @@ def _checkpoint(run: Path) -> None:
                     {"format": 1, "algo": cfg.algo, "learner": learner.state_dict()})
 
 
+def test_a_report_on_other_episodes_keeps_the_runs_own_evaluation(tmp_path: Path) -> None:
+    """A run's current eval.json on 999 episodes is what compare and sweep summaries read; a
+    report asked for 8 evaluates beside it (eval_8ep_seed10000.json), and reuses that file
+    the next time, instead of writing over the run's own evaluation."""
+    a = fake_run(tmp_path, "matd3", 0)
+    _checkpoint(a)
+    res = json.loads((a / "eval.json").read_text())
+    res["episodes"] = 999
+    (a / "eval.json").write_text(json.dumps(res))  # after the checkpoint: current
+    own = (a / "eval.json").read_text()
+    make_report([a], tmp_path / "rep", episodes=8, gifs=False)
+    assert (a / "eval.json").read_text() == own
+    beside = a / "eval_8ep_seed10000.json"
+    assert json.loads(beside.read_text())["episodes"] == 8
+    stamp = beside.stat().st_mtime_ns
+    make_report([a], tmp_path / "rep2", episodes=8, gifs=False)
+    assert beside.stat().st_mtime_ns == stamp  # reused
+
+
 def test_make_report_missing_logs_and_stale_eval(tmp_path: Path) -> None:
     """Missing / empty CSVs skip their figures with a note; a stale eval.json is recomputed; a
     run without a checkpoint becomes a note, not a crash (GIFs: see test_make_report_real_runs)."""

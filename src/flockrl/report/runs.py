@@ -201,17 +201,28 @@ def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
 def _run_eval(run: Run, episodes: int, seed: int) -> None:
     from flockrl.evaluate import evaluate
 
+    env = run.config.get("env")
     path = run.path / "eval.json"
     res = _read_json(path) if path.is_file() else None
-    if _eval_ok(res, episodes, seed, run.config.get("env")) and evaluated_since(run.path, path):
+    if _eval_ok(res, episodes, seed, env) and evaluated_since(run.path, path):
         run.eval = res
         return
+    if (isinstance(res, dict) and evaluated_since(run.path, path)
+            and _eval_ok(res, res.get("episodes", -1), res.get("seed", -1), env)):
+        # the run's own, current evaluation on other episodes: kept, as compare and sweep
+        # summaries read it; this report's goes beside it
+        path = run.path / f"eval_{episodes}ep_seed{seed}.json"
+        res = _read_json(path) if path.is_file() else None
+        if _eval_ok(res, episodes, seed, env) and evaluated_since(run.path, path):
+            run.eval = res
+            return
     if _env_class(run) is None:
         run.eval_note = (f"trained on {run.config['train']['env']!r}, which is not a flocking env "
                          "importable here: not evaluated")
         return
     try:
-        run.eval = evaluate(run.path, episodes=episodes, seed=seed)
+        run.eval = evaluate(run.path, episodes=episodes, seed=seed,
+                            out=None if path.name == "eval.json" else path)
     except (FileNotFoundError, ValueError) as exc:
         run.eval_note = f"not evaluated: {exc}"
 
