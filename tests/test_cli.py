@@ -34,6 +34,12 @@ def test_train_saves_resolved_config_and_resumes(tmp_path: Path, capsys: pytest.
     assert main(["train", "--resume", str(out), "--device", "cpu", "--no-progress"]) == 0
     # the saved config restarts a new run
     assert main(["train", "--config", str(out / "config.yaml"), "--out", str(tmp_path / "again")]) == 0
+    # a preset beside a full config.yaml changes nothing: said in one line, not silently
+    capsys.readouterr()
+    assert main(["train", "--config", str(out / "config.yaml"), "--preset", "paper-matd3",
+                 "--out", str(tmp_path / "third")]) == 0
+    err = capsys.readouterr().err
+    assert "flockrl: warning: --config" in err and "over --preset paper-matd3's values" in err
     assert (tmp_path / "again" / "metrics.csv").read_text() == (out / "metrics.csv").read_text()
 
 

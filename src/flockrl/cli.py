@@ -126,6 +126,17 @@ def _train(ns: argparse.Namespace) -> int:
         from flockrl.runlog import read_yaml
 
         base_train, base_env = config_sections(read_yaml(ns.config, "--config"), ns.config)
+        if ns.preset is not None:  # preset < config < options: say what the preset lost
+            from flockrl.run_config import preset_values
+
+            lost = sorted(k for k, v in preset_values(ns.preset).items()
+                          if k in base_train and base_train[k] != v)
+            if lost:
+                import warnings
+
+                warnings.warn(f"--config {ns.config} sets {', '.join(lost)} over --preset "
+                              f"{ns.preset}'s values (options on the command line win over "
+                              "both)", UserWarning, stacklevel=1)
     cfg, env_cfg = resolve_config(ns.preset, {**base_train, **train_over}, {**base_env, **env_over})
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
     # the trainer refuses a folder that holds a run (flockrl.train.Trainer)
