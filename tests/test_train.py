@@ -409,8 +409,9 @@ def test_init_from_draws_this_runs_own_smoothing_noise(tmp_path: Path) -> None:
 
 
 def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
-    cfg, env = _cfg(env="flockrl.envs:parallel_env", env_kwargs={"n_agents": 2, "n_obstacles": 0,
-                                                                   "max_steps": 10}, episodes=12)
+    # the env's own arguments go in env_kwargs; the flocking env's options would be unused
+    cfg, env = resolve_config(None, {**TINY, "env": "flockrl.envs:parallel_env", "episodes": 12,
+                                     "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10}})
     train(cfg, env, tmp_path)
     rows = _rows(tmp_path / "metrics.csv")
     assert len(rows) == 12 and rows[0]["collisions"] == "nan"
@@ -418,7 +419,7 @@ def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
     from flockrl.evaluate import evaluate
 
     with pytest.raises(ValueError, match="trained on 'flockrl.envs:parallel_env'; flockrl evaluate "
-                                         "measures the flocking env"):
+                                         "works on the flocking env"):
         evaluate(tmp_path, episodes=2)
 
 
