@@ -11,6 +11,7 @@ import itertools
 import math
 import shutil
 import signal
+import sys
 import time
 import warnings
 from pathlib import Path
@@ -462,7 +463,10 @@ class Trainer:
                 log.close()
             if self.tb is not None:
                 self.tb.close()
-            record_stop(self.out / "system.json", self.episodes)  # status: stopped, not training
+            try:  # status: stopped, not training; bookkeeping that must not hide why run ended
+                record_stop(self.out / "system.json", self.episodes)
+            except OSError as exc:
+                print(f"{self.out / 'system.json'}: the stop was not recorded ({exc})", file=sys.stderr)
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()
