@@ -170,7 +170,10 @@ def table(results: dict[str, Any]) -> str:
             if upd.get(f"{key}_train_env_steps_per_s"):
                 lines.append(f"| {algo} {prec} training loop | {upd[f'{key}_train_env_steps_per_s']:,.0f} "
                              f"env steps/s, paper run {upd[f'{key}_projected_paper_run_min']:.0f} min |")
-    lines.append(f"| peak FP32 matmul | {upd['peak_gflops']:.0f} GFLOP/s |")
+    routes = upd.get("peak_gflops_by_route", {})
+    by_route = (" (" + ", ".join(f"{r} {g:.0f}" for r, g in routes.items()) + "; the best counts)"
+                if len(routes) > 1 else "")
+    lines.append(f"| peak FP32 matmul | {upd['peak_gflops']:.0f} GFLOP/s{by_route} |")
     if "peak_bf16_gflops" in upd:
         lines.append(f"| peak BF16 matmul | {upd['peak_bf16_gflops']:.0f} GFLOP/s |")
     for algo, label in (("matd3", "MATD3"), ("maddpg", "MADDPG")):

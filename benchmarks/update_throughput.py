@@ -8,7 +8,11 @@ What is timed (median over ``--repeats`` after warm-up):
 * ``per_cycle`` (if ``flockrl.buffers.ReplayBuffer`` imports): ``sample`` from a
   prioritized buffer of capacity 1e6 holding ``--buffer-fill`` random transitions,
   ``update`` and ``update_priorities`` -- one training step's learning work;
-* ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs);
+* ``peak``: FP32 GFLOP/s of a large square matmul (the ceiling for these MLPs), on each float32
+  route torch has here (its default BLAS and, where oneDNN's switch keeps float32, oneDNN),
+  the faster one counting: on AMD CPUs MKL's large GEMM runs at about half of what the cores
+  can do (a Zen 5 VM: 176 GFLOP/s against oneDNN's 367), and a fraction of MKL's figure
+  would overstate how close the update comes to the machine's limit;
 * ``agilerl`` (optional ``[bench]`` extra): AgileRL's ``MATD3.learn()`` and ``MADDPG.learn()``
   at the same shapes, timed in turn with flockrl's update and its ``per_cycle`` in every round
   (this VM's speed drifts by 10-15% over minutes); the speed-ups are the median of the rounds'
@@ -50,7 +54,13 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import flockrl
 from flockrl.algos import make_learner
 from flockrl.buffers import ReplaySample
-from flockrl.nets import fp32_matmul_route, narrow_kernel, native_bf16
+from flockrl.nets import (
+    fp32_matmul_route,
+    narrow_kernel,
+    native_bf16,
+    onednn_fp32_matmuls,
+    onednn_switch_rounds,
+)
 
 # Same fields as flockrl.buffers.ReplaySample (defined here so the benchmark runs without it).
 Batch = namedtuple("Batch", "indices weights obs actions rewards next_obs terminated")
@@ -129,6 +139,24 @@ def synth_batch(n: int, b: int, obs_dim: int, act_dim: int, device: torch.device
     if not joint:
         return Batch(**{k: v.contiguous() for k, v in fields.items()})
     return ReplaySample(**fields, joint=rows, next_joint=next_rows)
+
+
+def peak_routes(device: torch.device) -> list[str]:
+    """The float32 matmul routes whose large-GEMM speed the peak takes the best of: torch's
+    default BLAS everywhere, and oneDNN's float32 kernels on CPUs where its switch keeps
+    float32 (:func:`flockrl.nets.onednn_switch_rounds` is False)."""
+    if device.type == "cpu" and onednn_switch_rounds() is False:
+        return ["default", "onednn"]
+    return ["default"]
+
+
+def fp32_peak_samples(device: torch.device, size: int) -> dict[str, list[float]]:
+    """FP32 GFLOP/s samples of a ``size``-square matmul on each of :func:`peak_routes`."""
+    out = {}
+    for route in peak_routes(device):
+        with onednn_fp32_matmuls(route == "onednn"):
+            out[route] = matmul_gflops(device, size)
+    return out
 
 
 def matmul_gflops(device: torch.device, size: int = 4096, repeats: int = 5,
@@ -511,7 +539,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
 
     # Peak = median of samples taken before and after the updates: on a shared machine
     # the load drifts, and this brackets the period the updates ran in.
-    peak_samples = matmul_gflops(device, args.peak_size)
+    peak_samples = fp32_peak_samples(device, args.peak_size)
     res: dict[str, Any] = {
         "device": str(device),
         "threads": torch.get_num_threads(),
@@ -535,8 +563,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     res["fp32_matmul_route"] = fp32_matmul_route() if device.type == "cpu" else None
     timings = {(algo, prec): time_update(algo, args, device, prec)
                for prec in precisions for algo in ("matd3", "maddpg")}
-    peak_samples += matmul_gflops(device, args.peak_size)
-    res["peak_gflops"] = peak = statistics.median(peak_samples)
+    for route, samples in fp32_peak_samples(device, args.peak_size).items():
+        peak_samples[route] += samples
+    res["peak_gflops_by_route"] = {r: statistics.median(v) for r, v in peak_samples.items()}
+    res["peak_route"] = max(res["peak_gflops_by_route"], key=res["peak_gflops_by_route"].get)
+    res["peak_gflops"] = peak = res["peak_gflops_by_route"][res["peak_route"]]
     if "bf16" in precisions:
         res["peak_bf16_gflops"] = statistics.median(matmul_gflops(device, args.peak_size, dtype=torch.bfloat16))
     for (algo, prec), t in timings.items():
@@ -601,7 +632,10 @@ def print_table(res: dict[str, Any]) -> None:
         f"N={s['n_agents']} obs={s['obs_dim']} act={s['act_dim']} B={s['batch']} "
         f"units={s['units']}"
     )
-    print(f"peak FP32 matmul: {res['peak_gflops']:.1f} GFLOP/s"
+    routes = res.get("peak_gflops_by_route", {})
+    by_route = (" (" + ", ".join(f"{r} {g:.1f}" for r, g in routes.items()) + ")"
+                if len(routes) > 1 else "")
+    print(f"peak FP32 matmul: {res['peak_gflops']:.1f} GFLOP/s{by_route}"
           + (f", BF16: {res['peak_bf16_gflops']:.1f} GFLOP/s" if "peak_bf16_gflops" in res else ""))
     keys = [(a if p == "fp32" else f"{a}_{p}", a, p) for p in res["precisions"] for a in ("matd3", "maddpg")]
     for key, algo, prec in keys:

@@ -106,10 +106,12 @@ def test_wall_time_sums_the_starts_of_a_resumed_run(tmp_path: Path, monkeypatch)
     t = Trainer(cfg, env, run)
     now[0] = 1000.0
     t.save("latest")  # 1000 s in, then killed: 500 more s that the resume redoes
+    t.close()
     now[0] = 1500.0
     assert load_checkpoint(run / "checkpoints" / "latest.pt")["counters"]["wall_s"] == 1000.0
     resumed = Trainer(cfg, env, run, resume=True)
     assert resumed.wall_before == 1000.0
+    resumed.close()
     now[0] = 1800.0  # 300 s more at the next start, then killed without a checkpoint
     train(cfg, env, run, resume=True)  # this start takes no time on the clock
     assert float((run / "wall_time.txt").read_text()) == 1000.0  # the checkpoints' count
@@ -266,6 +268,7 @@ def test_a_resume_from_a_checkpoint_without_a_part_names_the_file_and_the_part(t
     run = tmp_path / "run"
     t = Trainer(cfg, env, run)
     t.save("latest")
+    t.close()
     ck = load_checkpoint(run / "checkpoints" / "latest.pt")
     del ck["rng"]
     torch.save(ck, run / "checkpoints" / "latest.pt")
@@ -353,7 +356,7 @@ def test_a_resume_says_when_the_log_lost_episodes(tmp_path: Path) -> None:
     while t.episodes < 4:
         t.step()
     t.save("latest")
-    t.metrics.close()
+    t.close()
     lines = (run / "metrics.csv").read_text().splitlines()
     (run / "metrics.csv").write_text("\n".join(lines[:1] + lines[2:]) + "\n")  # episode 1 gone
     with pytest.warns(RuntimeWarning, match=rf"holds {t.episodes - 1} of the {t.episodes} episodes"):
@@ -499,3 +502,36 @@ def test_evaluate_says_when_it_replaces_a_larger_evaluation(tmp_path: Path) -> N
         warnings.simplefilter("error")
         evaluate(run, episodes=2)  # the same again: nothing to say
         evaluate(run, episodes=3)  # more episodes: nothing lost
+
+
+# ------------------------------------------------------------------ one process per run folder
+def test_a_second_trainer_on_a_running_runs_folder_is_refused(tmp_path: Path) -> None:
+    """Two flockrl train processes on one run folder (a resume typed while the run still
+    trains, a sweep trial resumed by hand) would both write metrics.csv and latest.pt; the
+    second one's resume would first cut the running one's logs back to its last checkpoint.
+    The running trainer holds RUN/.train.lock: a second one, new or resuming, stops before it
+    touches anything, and once the first has ended the folder is free again."""
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    first = Trainer(cfg, env, run)
+    first.save("latest")
+    before = {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+    for resume in (False, True):
+        with pytest.raises(ValueError, match=r"run: a flockrl train is running in this run folder"):
+            Trainer(cfg, env, run, resume=resume)
+    assert {p.name: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before
+    first.run()  # ends, and frees the folder
+    resumed = Trainer(cfg, env, run, resume=True)
+    assert resumed.episodes == cfg.episodes
+    resumed.close()
+    resumed.close()  # idempotent
+    Trainer(cfg, env, run, resume=True).close()
+
+
+def test_a_trainer_that_fails_to_start_frees_its_folder(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    train(cfg, env, run)
+    with pytest.raises(ValueError, match="already holds a run"):
+        Trainer(cfg, env, run)  # refused under the lock, which it lets go
+    Trainer(cfg, env, run, resume=True).close()

@@ -46,6 +46,10 @@ def test_update_throughput_runs() -> None:
     else:
         assert res["precisions"] == ["fp32"] and "matd3_bf16_update_ms" not in res
     assert res["narrow_kernel"] in ("bmm", "transposed")
+    # the peak is the faster of the float32 routes measured, each one recorded
+    routes = res["peak_gflops_by_route"]
+    assert set(routes) == set(mod.peak_routes(torch.device("cpu"))) and "default" in routes
+    assert res["peak_gflops"] == max(routes.values()) == routes[res["peak_route"]]
 
 
 def test_buffer_throughput_runs(capsys: pytest.CaptureFixture) -> None:

@@ -277,6 +277,7 @@ def test_local_sweep_end_to_end_and_resume(tmp_path: Path, ray_local) -> None:
     while t.episodes < 6:
         t.step()
     t.metrics.flush()
+    t._lock.close()  # killed: the process and its lock are gone, the logs stay as they are
     out.mkdir(exist_ok=True)
     (out / "sweep.yaml").write_text(yaml.safe_dump(spec, sort_keys=False))
 

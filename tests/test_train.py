@@ -653,8 +653,7 @@ def test_a_run_saved_on_another_device_resumes_and_evaluates_here(tmp_path: Path
         for _ in range(12):
             r.step()
         runs.append(r)
-        for log in r.logs:
-            log.close()
+        r.close()
     assert runs[0].updates > 2
     assert torch.equal(runs[0].obs, runs[1].obs)
     for (name, p), q in zip(runs[0].learner.critic.state_dict().items(),

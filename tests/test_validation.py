@@ -160,6 +160,7 @@ def test_a_copy_of_a_run_resumes_from_a_checkpoint_without_validation_counters(
     save_checkpoint(tmp_path / "a" / "checkpoints" / "latest.pt", payload)
     assert not (tmp_path / "a" / "checkpoints" / "best.pt").exists()  # step() alone validates nothing
     (tmp_path / "a" / "val.csv").unlink()
+    t.close()
     r = Trainer(cfg, env, tmp_path / "a", resume=True)
     assert r.next_val == 12 and r.best is None
 

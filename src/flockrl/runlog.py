@@ -47,6 +47,29 @@ def atomic_open(path: Path) -> Iterator[BinaryIO]:
     _sync_dir(path.parent)
 
 
+@contextmanager
+def folder_lock(folder: Path, name: str, busy: str) -> Iterator[None]:
+    """Hold ``folder/name`` (an advisory ``flock``) while the block runs; if another process
+    holds it, ValueError(``f"{folder}: {busy}"``) before the block starts. The lock goes with
+    the process however it ends (a kill included), so nothing stale is left to clear. Without
+    ``fcntl`` (Windows) nothing is locked. Shared file systems (NFS) may not honour ``flock``
+    between machines."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        yield
+        return
+    with open(folder / name, "a+b") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise ValueError(f"{folder}: {busy}") from None
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
 def _sync_dir(folder: Path) -> None:
     """Make a rename in ``folder`` durable (a power cut after ``os.replace`` could otherwise
     lose it); a no-op where directories cannot be opened (Windows)."""

@@ -44,7 +44,7 @@ import json
 import os
 import re
 import time
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -53,7 +53,7 @@ import numpy as np
 import yaml
 
 from flockrl.config import FIELD_ALIASES, FlockingConfig
-from flockrl.runlog import atomic_write_bytes
+from flockrl.runlog import atomic_write_bytes, folder_lock
 from flockrl.stats import format_interval, format_number
 
 if TYPE_CHECKING:
@@ -565,27 +565,12 @@ def _check_devices_here(trials: Sequence[Trial]) -> None:
                              "the device)") from None
 
 
-@contextlib.contextmanager
-def _sweep_lock(out: Path) -> Iterator[None]:
-    """Hold ``out/.sweep.lock`` (an advisory ``flock``) while a sweep runs into ``out``; a
-    second ``flockrl sweep`` on the folder meanwhile raises ValueError instead of resuming the
-    first one's running trials into the same logs. The lock goes with the process, however it
-    ends. Without ``fcntl`` (Windows) nothing is locked."""
-    try:
-        import fcntl
-    except ImportError:  # pragma: no cover - not POSIX
-        yield
-        return
-    with open(out / ".sweep.lock", "a+b") as fh:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ValueError(f"{out}: another flockrl sweep is running into this folder (it "
-                             "holds .sweep.lock); wait for it, or stop it first") from None
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+def _sweep_lock(out: Path) -> contextlib.AbstractContextManager[None]:
+    """Hold ``out/.sweep.lock`` while a sweep runs into ``out`` (:func:`flockrl.runlog.folder_lock`):
+    a second ``flockrl sweep`` on the folder meanwhile raises ValueError instead of resuming the
+    first one's running trials into the same logs."""
+    return folder_lock(out, ".sweep.lock", "another flockrl sweep is running into this folder "
+                       "(it holds .sweep.lock); wait for it, or stop it first")
 
 
 def _result_trial(result: Any) -> str | None:

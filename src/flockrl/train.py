@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import math
@@ -47,6 +48,7 @@ from flockrl.runlog import (
     CHECKPOINT_KEYS,
     CsvLog,
     atomic_write_bytes,
+    folder_lock,
     keep_copy,
     load_checkpoint,
     run_checkpoint,
@@ -151,9 +153,26 @@ class Trainer:
         # which machine and kernels compute this stretch of the run (flockrl.machine); read here,
         # so a bad FLOCKRL_*_MATMUL variable fails before the run folder is made
         machine = machine_info(self.device, cfg.precision)
+        self.out.mkdir(parents=True, exist_ok=True)
+        # one process per run folder, from before anything in it is touched until run() ends
+        # (close()): a second train or resume would clear it, or cut its logs back to its last
+        # checkpoint and write the same episodes into them again
+        self._lock = contextlib.ExitStack()
+        self._lock.enter_context(folder_lock(
+            self.out, ".train.lock", "a flockrl train is running in this run folder (it holds "
+            ".train.lock); wait for it or stop it (Ctrl+C saves a checkpoint), then resume"))
+        try:
+            self._open_folder(resume, machine)
+        except BaseException:
+            self._lock.close()
+            raise
+
+    def _open_folder(self, resume: bool, machine: dict[str, Any]) -> None:
+        """The run folder's side of ``__init__``, under the lock: cleared for a new run (or
+        restored from its checkpoint), config.yaml, the counters and the logs."""
+        cfg, env_cfg = self.cfg, self.env_cfg
         if not resume:
             self._clear_for_a_new_run()
-        self.out.mkdir(parents=True, exist_ok=True)
         atomic_write_bytes(self.out / "config.yaml",
                            yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
         self.explore_gen = torch.Generator(self.device).manual_seed(stream_seed(cfg.seed, "explore"))
@@ -459,14 +478,21 @@ class Trainer:
             return self.save("final")
         finally:
             bar.close()
-            for log in self.logs:
-                log.close()
-            if self.tb is not None:
-                self.tb.close()
             try:  # status: stopped, not training; bookkeeping that must not hide why run ended
                 record_stop(self.out / "system.json", self.episodes)
             except OSError as exc:
                 print(f"{self.out / 'system.json'}: the stop was not recorded ({exc})", file=sys.stderr)
+            self.close()
+
+    def close(self) -> None:
+        """Close the logs and free the run folder for another process (``run`` ends with it;
+        a trainer that is never run should be closed, or its folder stays locked until it is
+        garbage-collected). Idempotent."""
+        for log in self.logs:
+            log.close()
+        if self.tb is not None:
+            self.tb.close()
+        self._lock.close()
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()

@@ -345,6 +345,7 @@ def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monk
     # a resume cannot restore the env's episode in progress; it must not replay the run's first
     # worlds either
     t.save("latest")
+    t.close()  # the process ends (its folder is locked while it runs)
     first = [e["seed"] for e in made[0].log if e["kind"] == "reset"]
     resumed = Trainer(cfg, env_cfg, tmp_path / "run", resume=True)
     assert made[-1] is not made[0]
