@@ -132,3 +132,71 @@ def test_system_prints_the_machine_and_names_a_bad_kernel_variable(
     monkeypatch.setenv("FLOCKRL_FP32_MATMUL", "fastest")
     assert main(["system"]) == 2
     assert "FLOCKRL_FP32_MATMUL='fastest'" in capsys.readouterr().err
+
+
+def test_audit_of_the_config_layer(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The cases of a read-only audit of the config layer (2026-12-24), each of which was
+    accepted, silently ignored or a raw traceback before."""
+    out = tmp_path / "run"
+    assert main(["train", *TINY, "--out", str(out)]) == 0
+    capsys.readouterr()
+    # --resume keeps the run's folder and config: --out, --config and --preset are refused
+    for extra in (["--out", str(tmp_path / "elsewhere")], ["--preset", "quick"],
+                  ["--config", str(out / "config.yaml")]):
+        assert main(["train", "--resume", str(out), *extra]) == 2
+        assert f"(got {extra[0]})" in capsys.readouterr().err
+    assert not (tmp_path / "elsewhere").exists()
+    # values refused with the config, naming the field, before a run folder exists
+    for flag, value, field in (("--val-seed", "-3", "val_seed"), ("--per-alpha", "-1", "per_alpha"),
+                               ("--per-alpha", "nan", "per_alpha"), ("--per-eps", "0", "per_eps"),
+                               ("--noise-std", "inf", "noise_std"),
+                               ("--target-noise", "nan", "target_noise")):
+        assert main(["train", *TINY, flag, value, "--out", str(tmp_path / "bad")]) == 2
+        assert f"TrainConfig.{field}:" in capsys.readouterr().err
+        assert not (tmp_path / "bad").exists()
+    # prioritized replay and parameter sharing can be set either way over a --config file
+    cfg = yaml.safe_load((out / "config.yaml").read_text())
+    cfg["train"].update(per=False, share_params=True)
+    no_per = tmp_path / "no-per.yaml"
+    no_per.write_text(yaml.safe_dump(cfg))
+    assert main(["train", "--config", str(no_per), "--per", "--no-share-params",
+                 "--out", str(tmp_path / "per")]) == 0
+    again = yaml.safe_load((tmp_path / "per" / "config.yaml").read_text())["train"]
+    assert again["per"] is True and again["share_params"] is False
+    # an old run's config.yaml (saved before action_reg existed) re-runs without the
+    # regulariser, as resuming it does; a hand-written --config naming a few fields is not one
+    del cfg["train"]["action_reg"]
+    old = tmp_path / "old.yaml"
+    old.write_text(yaml.safe_dump(cfg))
+    assert main(["train", "--config", str(old), "--out", str(tmp_path / "old")]) == 0
+    assert yaml.safe_load((tmp_path / "old" / "config.yaml").read_text())["train"]["action_reg"] == 0.0
+    few = tmp_path / "few.yaml"
+    few.write_text(yaml.safe_dump({"train": {"episodes": 8, "num_envs": 4, "batch_size": 16,
+                                             "buffer_size": 500, "learning_starts": 40}}))
+    assert main(["train", "--config", str(few), "--out", str(tmp_path / "few"), "--no-progress"]) == 0
+    assert yaml.safe_load((tmp_path / "few" / "config.yaml").read_text())["train"]["action_reg"] > 0
+    # a --config file's bad value names the file; odd keys are named, not a TypeError
+    bad = tmp_path / "typo.yaml"
+    bad.write_text(yaml.safe_dump({"train": {"lr_actr": 0.1}}))
+    capsys.readouterr()
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "t")]) == 2
+    err = capsys.readouterr().err
+    assert "lr_actr" in err and str(bad) in err
+    bad.write_text("train: {1: 2, foo: 3}\n")
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "t")]) == 2
+    assert "not words: [1]" in capsys.readouterr().err
+    # a run's config.yaml without its env section is not read as the default world
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    (out / "config.yaml").write_text(yaml.safe_dump({"train": saved["train"]}))
+    assert main(["evaluate", str(out), "--episodes", "2"]) == 2
+    assert "no 'env' section" in capsys.readouterr().err
+    (out / "config.yaml").write_text(yaml.safe_dump({"train": None, "env": saved["env"]}))
+    assert main(["train", "--resume", str(out)]) == 2
+    assert "no 'train' section" in capsys.readouterr().err
+    # built-in algorithm names in any case are one name in folders and reports
+    assert main(["train", *TINY, "--algo", "MADDPG", "--out", str(tmp_path / "upper")]) == 0
+    assert yaml.safe_load((tmp_path / "upper" / "config.yaml").read_text())["train"]["algo"] == "maddpg"
+    # no shortened flags: '--noise' is not --noise-std
+    with pytest.raises(SystemExit):
+        main(["train", *TINY, "--noise", "0.3", "--out", str(tmp_path / "abbrev")])
+    assert "unrecognized arguments: --noise" in capsys.readouterr().err

@@ -300,3 +300,22 @@ def test_episodes_of_a_run_that_ends_on_success_are_evaluated_whole(tmp_path: Pa
     cfg = FlockingConfig(n_agents=3, n_obstacles=1, max_steps=6, terminate_on_success=True)
     res = evaluate(None, policy="baseline", env_cfg=cfg, episodes=3, out=tmp_path / "e.json")
     assert res["env"]["terminate_on_success"] is False and res["episodes"] == 3
+
+
+def test_random_actions_do_not_reuse_the_worlds_random_numbers() -> None:
+    """The random reference was seeded with the evaluation seed, as the env's reset is: its
+    first actions, read as (a + 1) / 2, were the very uniforms that placed world 0's goal."""
+    from flockrl.config import FlockingConfig
+    from flockrl.envs.flocking import FlockingEnv
+    from flockrl.evaluate import make_policy
+
+    seed = 10_000
+    env = FlockingEnv(FlockingConfig(), num_envs=1)
+    obs = env.reset(seed=seed)
+    worlds = torch.Generator().manual_seed(seed)
+    first_uniforms = torch.rand(64, generator=worlds)  # what the reset's stream starts with
+    u = (make_policy("random", env.config, seed=seed)(obs).flatten() + 1) / 2
+    near = (u[:, None] - first_uniforms[None, :]).abs() < 1e-6
+    assert not near.any(), "random actions repeat the world stream's numbers"
+    again = make_policy("random", env.config, seed=seed)(obs)
+    assert torch.equal(again, u.mul(2).sub(1).view_as(again))  # still reproducible by seed

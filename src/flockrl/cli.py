@@ -96,16 +96,16 @@ def _train(ns: argparse.Namespace) -> int:
     from flockrl.train import load_run_config, resolve_config, train, validate_train_config
 
     train_over, env_over = _collect(ns, "t_"), _collect(ns, "e_")
-    if ns.share_params_flag:
-        train_over["share_params"] = True
     if ns.resume is not None:
         run = Path(ns.resume)
-        cfg, env_cfg = load_run_config(run)
         device = train_over.pop("device", None)
         progress = train_over.pop("progress", None)  # shown or not: the run is the same
-        if train_over or env_over:
+        files = [f"--{name}" for name in ("out", "config", "preset") if getattr(ns, name) is not None]
+        if train_over or env_over or files:
             raise ValueError("--resume takes no other options than --device and "
-                             "--[no-]progress: the run's config.yaml is used")
+                             "--[no-]progress: the run's config.yaml is used"
+                             + (f" and the run stays in {run} (got {', '.join(files)})" if files else ""))
+        cfg, env_cfg = load_run_config(run)
         if device is not None:  # go on elsewhere, e.g. on the CPU after a GPU was taken away
             cfg = dataclasses.replace(cfg, device=device)
             validate_train_config(cfg)
@@ -122,10 +122,11 @@ def _train(ns: argparse.Namespace) -> int:
     base_train: dict[str, Any] = {}
     base_env: dict[str, Any] = {}
     if ns.config is not None:
-        from flockrl.run_config import config_sections
+        from flockrl.run_config import config_sections, saved_train_values
         from flockrl.runlog import read_yaml
 
         base_train, base_env = config_sections(read_yaml(ns.config, "--config"), ns.config)
+        base_train = saved_train_values(base_train)  # an old run's config.yaml, as it trained
         if ns.preset is not None:  # preset < config < options: say what the preset lost
             from flockrl.run_config import preset_values
 
@@ -137,7 +138,13 @@ def _train(ns: argparse.Namespace) -> int:
                 warnings.warn(f"--config {ns.config} sets {', '.join(lost)} over --preset "
                               f"{ns.preset}'s values (options on the command line win over "
                               "both)", UserWarning, stacklevel=1)
-    cfg, env_cfg = resolve_config(ns.preset, {**base_train, **train_over}, {**base_env, **env_over})
+    try:
+        cfg, env_cfg = resolve_config(ns.preset, {**base_train, **train_over}, {**base_env, **env_over})
+    except ValueError as exc:
+        if ns.config is None:
+            raise
+        # name the file: the bad value may be in it (the options are checked together)
+        raise ValueError(f"{exc} (with --config {ns.config})") from None
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
     # the trainer refuses a folder that holds a run (flockrl.train.Trainer)
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
@@ -336,11 +343,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--out", help="run folder (default runs/ALGO-sSEED)")
     t.add_argument("--resume", metavar="RUN_DIR",
                    help="continue a run from its last checkpoint (with --device, on another device)")
-    t.add_argument("--no-per", dest="t_per", action="store_false", default=None,
-                   help="uniform replay instead of prioritized")
-    t.add_argument("--share-params", dest="share_params_flag", action="store_true",
-                   help="one actor and critic for all agents (one-hot agent id)")
-    _add_dataclass_flags(t, TrainConfig, "t_", skip={"per", "share_params"})
+    _add_dataclass_flags(t, TrainConfig, "t_")  # --[no-]per, --[no-]share-params among them
     _add_dataclass_flags(t, FlockingConfig, "e_")
     t.set_defaults(func=_train)
 
@@ -453,6 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
     m.add_argument("--episodes", type=int, default=None, help="episodes per algorithm (default: the quick preset)")
     m.add_argument("--seed", type=int, default=0)
     m.set_defaults(func=_run)
+    # no shortened flags: with about 90 of them, '--noise 0.3' would quietly set noise_std
+    for parser in (p, *sub.choices.values()):
+        parser.allow_abbrev = False
     return p
 
 

@@ -190,5 +190,5 @@ class FlockingConfig:
         """A copy with some fields changed (validated again)."""
         unknown = set(changes) - {f.name for f in dataclasses.fields(self)}
         if unknown:
-            raise ValueError(f"FlockingConfig has no field(s) {sorted(unknown)}")
+            raise ValueError(f"FlockingConfig has no field(s) {sorted(unknown, key=str)}")
         return dataclasses.replace(self, **changes)

@@ -21,6 +21,7 @@ from flockrl.config import FlockingConfig
 from flockrl.devices import check_device
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
+from flockrl.rng import stream_seed
 from flockrl.rollout import Policy, run_episodes
 from flockrl.run_config import TrainConfig, learner_overrides, load_run_config
 from flockrl.runlog import (
@@ -172,7 +173,9 @@ def make_policy(kind: str, env_cfg: FlockingConfig, learner: MATD3 | None = None
     if kind == "baseline":
         return PotentialFieldController(env_cfg, device=device)
     if kind == "random":
-        return RandomController(seed=seed)
+        # its own stream: seeded with the evaluation seed itself, its actions were the numbers
+        # that drew the evaluation worlds (env.reset(seed=seed)) over again
+        return RandomController(seed=stream_seed(seed, "random_policy"))
     raise ValueError(f"policy must be 'learned', 'baseline' or 'random', got {kind!r}")
 
 

@@ -5,6 +5,7 @@ config.yaml."""
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -175,7 +176,9 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
     values = {**preset_values(preset), **(train or {})}
     unknown = set(values) - _field_names(TrainConfig)
     if unknown:
-        raise ValueError(f"unknown training option(s): {sorted(unknown)}")
+        raise ValueError(f"unknown training option(s): {sorted(unknown, key=str)}")
+    if isinstance(values.get("algo"), str) and values["algo"].lower() in ("matd3", "maddpg"):
+        values["algo"] = values["algo"].lower()  # 'MATD3' is matd3: one name in folders and reports
     cfg = TrainConfig(**values)
     validate_train_config(cfg)
     env_values = dict(env or {})
@@ -186,7 +189,7 @@ def resolve_config(preset: str | None = None, train: dict[str, Any] | None = Non
             env_values[name] = env_values.pop(short)
     unknown = set(env_values) - _field_names(FlockingConfig)
     if unknown:
-        raise ValueError(f"unknown env option(s): {sorted(unknown)} (FlockingConfig's fields are "
+        raise ValueError(f"unknown env option(s): {sorted(unknown, key=str)} (FlockingConfig's fields are "
                          "listed in docs/environment.md)")
     flocking = names_flocking_env(cfg.env)
     if cfg.env_kwargs and flocking:
@@ -220,22 +223,55 @@ def learning_starts(cfg: TrainConfig, episode_steps: int) -> int:
     return starts
 
 
-def config_sections(data: dict[str, Any], path: Path | str) -> tuple[dict[str, Any], dict[str, Any]]:
+def config_sections(data: dict[str, Any], path: Path | str,
+                    required: bool = False) -> tuple[dict[str, Any], dict[str, Any]]:
     """The ``train`` and ``env`` mappings of a config file's contents (``--config``,
-    ``config.yaml``); ValueError naming ``path`` for any other top-level key or a section that
-    is not a mapping."""
+    ``config.yaml``); ValueError naming ``path`` for any other top-level key, a section that
+    is not a mapping of option names, or (``required``, a run's saved config) a missing or
+    empty section: read as the defaults, it would resume or evaluate another experiment."""
     unknown = set(data) - {"train", "env"}
     if unknown:
-        raise ValueError(f"{path}: unknown section(s) {sorted(unknown)}: a config file holds "
-                         "'train' and 'env'")
+        raise ValueError(f"{path}: unknown section(s) {sorted(unknown, key=str)}: a config "
+                         "file holds 'train' and 'env'")
     sections = []
     for name in ("train", "env"):
-        part = data.get(name) or {}
+        part = data.get(name)
+        if required and not part:
+            raise ValueError(f"{path}: no '{name}' section (a run's config.yaml holds the "
+                             "mappings 'train' and 'env', as flockrl train writes them)")
+        part = part or {}
         if not isinstance(part, dict):
             raise ValueError(f"{path}: '{name}' must be a mapping of option names to values, "
                              f"got a {type(part).__name__}")
+        odd = sorted((k for k in part if not isinstance(k, str)), key=repr)
+        if odd:
+            raise ValueError(f"{path}: '{name}' holds option name(s) that are not words: "
+                             f"{odd}")
         sections.append(dict(part))
     return sections[0], sections[1]
+
+
+SAVED_TRAIN_FIELDS = frozenset({
+    "algo", "batch_size", "bias_every", "bias_worlds", "buffer_size", "checkpoint_buffer",
+    "checkpoint_every", "device", "env", "env_kwargs", "episodes", "gamma", "grad_clip",
+    "learning_starts", "log_updates_every", "lr_actor", "lr_critic", "n_critics", "noise_std",
+    "num_envs", "num_units", "per", "per_alpha", "per_beta0", "per_eps", "policy_delay",
+    "precision", "progress", "seed", "share_params", "target_noise", "target_noise_clip", "tau",
+    "tensorboard", "train_every"})
+"""The ``train`` fields every config.yaml flockrl has saved holds (those of the oldest runs in
+docs/results): a section with all of them is a saved run's config, which
+:func:`saved_train_values` reads with :data:`LEGACY_DEFAULTS`; a hand-written ``--config``
+naming a few fields is not."""
+
+
+def saved_train_values(train: dict[str, Any]) -> dict[str, Any]:
+    """A config file's ``train`` section as the run it describes trained: a saved run's
+    config (:data:`SAVED_TRAIN_FIELDS`) without a field added since takes that field's
+    :data:`LEGACY_DEFAULTS` value, so resuming or re-running (``--config``) an old run does
+    not switch on what it trained without; any other section is returned as it is."""
+    if SAVED_TRAIN_FIELDS <= set(train):
+        return {**LEGACY_DEFAULTS, **train}
+    return dict(train)
 
 
 def names_flocking_env(spec: str) -> bool:
@@ -268,8 +304,13 @@ def validate_train_config(c: TrainConfig) -> None:
     need(c.learning_starts >= 0, "learning_starts", "must be >= 0")
     need(c.n_critics >= 0, "n_critics", "must be >= 0 (0: the algorithm's own)")
     need(c.policy_delay >= 0, "policy_delay", "must be >= 0 (0: the algorithm's own)")
-    need(c.noise_std >= 0, "noise_std", "must be >= 0")
+    need(math.isfinite(c.noise_std) and c.noise_std >= 0, "noise_std", "must be finite and >= 0")
+    need(not math.isnan(c.target_noise), "target_noise", "must be a number (< 0: the algorithm's own)")
     need(0 <= c.per_beta0 <= 1, "per_beta0", "must be in [0, 1]")
+    need(math.isfinite(c.per_alpha) and c.per_alpha >= 0, "per_alpha", "must be finite and >= 0")
+    need(math.isfinite(c.per_eps) and c.per_eps > 0, "per_eps", "must be finite and > 0")
+    # the validation worlds' seed: refused here, not at the first validation hours in
+    need(0 <= c.val_seed < 2**64, "val_seed", "must be in [0, 2**64)")
     need(c.batch_size <= c.buffer_size, "batch_size", "must not exceed buffer_size")
     if c.compile_env:
         need(names_flocking_env(c.env), "compile_env",
@@ -312,9 +353,7 @@ def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
     if not path.is_file():
         raise FileNotFoundError(f"no config.yaml in run folder {run_dir}")
     data = read_yaml(path, "config")
-    if "train" not in data:
-        raise ValueError(f"{path}: expected mappings 'train' and 'env'")
-    train, env = config_sections(data, path)
+    train, env = config_sections(data, path, required=True)
     try:
         return resolve_config(None, {**LEGACY_DEFAULTS, **train}, env)
     except ValueError as exc:

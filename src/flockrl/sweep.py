@@ -143,7 +143,7 @@ def load_spec(path: Path | str, what: str = "sweep file") -> dict[str, Any]:
     spec = read_yaml(path, what)
     unknown = set(spec) - SPEC_KEYS
     if unknown:
-        raise ValueError(f"{path}: unknown sweep key(s) {sorted(unknown)}; allowed: {sorted(SPEC_KEYS)}")
+        raise ValueError(f"{path}: unknown sweep key(s) {sorted(unknown, key=str)}; allowed: {sorted(SPEC_KEYS)}")
     try:
         expand(spec)
     except ValueError as e:
@@ -434,7 +434,7 @@ def _trial_run_config(t: dict[str, Any]) -> tuple[TrainConfig, FlockingConfig]:
 def _check_evaluate(evaluate: dict[str, Any], where: str) -> None:
     unknown = set(evaluate) - set(EVALUATE_KEYS)
     if unknown:
-        raise ValueError(f"{where}: unknown evaluate option(s) {sorted(unknown)}; allowed: "
+        raise ValueError(f"{where}: unknown evaluate option(s) {sorted(unknown, key=str)}; allowed: "
                          f"{list(EVALUATE_KEYS)}")
     for key, least in (("episodes", 1), ("seed", 0)):
         value = evaluate.get(key, least)
