@@ -535,3 +535,108 @@ def test_a_trainer_that_fails_to_start_frees_its_folder(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="already holds a run"):
         Trainer(cfg, env, run)  # refused under the lock, which it lets go
     Trainer(cfg, env, run, resume=True).close()
+
+
+# ------------------------------------------------------------------ kills, from a read-only audit
+def test_a_kill_between_best_pt_and_the_next_checkpoint_keeps_val_csv_and_status_right(
+        tmp_path: Path) -> None:
+    """Killed after a validation wrote best.pt but before the next latest.pt, an exact resume
+    (--checkpoint-buffer) replays that validation and scores it again: it is still the best,
+    so val.csv reads as the uninterrupted run's (it said best=0 before), and status names the
+    validation best.pt holds."""
+    from flockrl.status import run_status
+
+    cfg, env = _cfg(checkpoint_buffer=True, val_episodes=2, val_every=6, checkpoint_every=4)
+    train(cfg, env, tmp_path / "a")
+
+    class Killed(Exception):
+        pass
+
+    b = Trainer(cfg, env, tmp_path / "b")
+    real, val_log = b.validate, b.val_log
+
+    def validate():
+        real()
+        val_log.flush()
+        raise Killed  # after best.pt, before the checkpoint of the same episode
+
+    b.validate = validate
+    with pytest.raises(Killed):
+        b.run()
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "latest.pt")["counters"]["episodes"] == 4
+    assert load_checkpoint(tmp_path / "b" / "checkpoints" / "best.pt")["best"]["episode"] == 8
+    train(cfg, env, tmp_path / "b", resume=True)
+    assert (tmp_path / "b" / "val.csv").read_bytes() == (tmp_path / "a" / "val.csv").read_bytes()
+    # status reads best.pt's own record: right even where val.csv lost the row that made it
+    (tmp_path / "b" / "val.csv").write_text((tmp_path / "b" / "val.csv").read_text().splitlines()[0] + "\n")
+    st = run_status(tmp_path / "b")
+    record = load_checkpoint(tmp_path / "b" / "checkpoints" / "best.pt")["best"]
+    assert (st["best_episode"], st["best_value"], st["best_return"]) == (
+        record["episode"], pytest.approx(record["score"][0]), pytest.approx(record["score"][1]))
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_again_on_resume(tmp_path: Path) -> None:
+    """'Continues a run killed at any moment': before its first checkpoint (5000 episodes into
+    a paper run) there is nothing to continue from, and --resume said only 'checkpoint not
+    found'; it now starts the run again in its folder, every episode logged once."""
+    cfg, env = _cfg(episodes=8, checkpoint_every=8)
+    run = tmp_path / "run"
+    t = Trainer(cfg, env, run)
+    while t.episodes < 4:
+        t.step()
+    t.close()  # killed
+    assert not (run / "checkpoints" / "latest.pt").exists() and (run / "metrics.csv").is_file()
+    with pytest.warns(RuntimeWarning, match="no checkpoint yet .* starts again from episode 0"):
+        train(cfg, env, run, resume=True)
+    assert [int(float(e)) for e in read_csv(run / "metrics.csv")["episode"]] == list(range(1, 9))
+    assert len(json.loads((run / "system.json").read_text())) == 1
+
+
+def test_the_temporary_files_of_writes_a_kill_cut_off_are_removed_on_the_next_start(
+        tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    run = tmp_path / "run"
+    t = Trainer(cfg, env, run)
+    t.save("latest")
+    t.close()
+    cut = [run / "checkpoints" / ".latest.pt.k2j4.tmp", run / ".config.yaml.x1.tmp",
+           run / ".system.json.q.tmp"]
+    others = [run / ".eval.json.e7.tmp", run / "checkpoints" / "notes.tmp"]  # not the trainer's
+    for p in (*cut, *others):
+        p.write_bytes(b"half a file")
+    Trainer(cfg, env, run, resume=True).close()
+    assert not any(p.exists() for p in cut) and all(p.exists() for p in others)
+
+
+def test_a_checkpoint_that_cannot_be_written_names_the_file_and_the_cause(
+        tmp_path: Path, monkeypatch, capsys) -> None:
+    """A full disk: torch's zip writer raises RuntimeError('[enforce fail at
+    inline_container.cc] ... unexpected pos'), with the OSError only as its context."""
+    import errno
+
+    from flockrl import cli, runlog
+    from flockrl.runlog import save_checkpoint
+
+    path = tmp_path / "latest.pt"
+    save_checkpoint(path, {"x": torch.zeros(2)})
+    before = path.read_bytes()
+
+    def full(payload, f):
+        f.write(b"PK")
+        try:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        except OSError:
+            raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 36") from None
+
+    monkeypatch.setattr(runlog.torch, "save", full)
+    with pytest.raises(OSError, match=r"cannot write checkpoint .*latest.pt \(the one there before "
+                                      r"is kept\): No space left on device") as info:
+        save_checkpoint(path, {"x": torch.ones(2)})
+    assert info.value.errno == errno.ENOSPC
+    assert path.read_bytes() == before and list(tmp_path.iterdir()) == [path]
+    # the CLI says it in one line, not with a traceback
+    monkeypatch.setattr(cli, "_train", lambda ns: save_checkpoint(path, {}))
+    assert cli.main(["train"]) == 1
+    assert capsys.readouterr().err.strip().splitlines() == [
+        (f"flockrl train: error: cannot write checkpoint {path} (the one there before is kept): "
+         "No space left on device")]

@@ -484,6 +484,10 @@ def main(argv: list[str] | None = None) -> int:
     except FloatingPointError as exc:  # a diverged loss: the trainer's message says what is kept
         print(f"flockrl {ns.command}: stopped: {exc}", file=sys.stderr)
         return 1
+    except OSError as exc:  # a full disk, a folder without write permission: the file and why
+        print(f"flockrl {ns.command}: error: {exc.strerror or exc}"
+              + (f": {exc.filename}" if exc.filename else ""), file=sys.stderr)
+        return 1
     except Exception as exc:
         from flockrl.sweep import TrialsFailed  # Ray's traceback is in each trial's error file
 

@@ -128,9 +128,21 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 def save_checkpoint(path: Path, payload: dict[str, Any]) -> None:
     """``torch.save`` atomically; the payload must hold only tensors and plain containers.
     Streamed to the temporary file, so a checkpoint holding the replay buffer does not need a
-    second copy of it in memory."""
-    with atomic_open(path) as f:
-        torch.save(payload, f)
+    second copy of it in memory. A write that fails (a full disk: torch's zip writer reports
+    it as a RuntimeError, with the OSError as its context) raises OSError naming the file and
+    the cause; the checkpoint that was there stays."""
+    try:
+        with atomic_open(path) as f:
+            torch.save(payload, f)
+    except (OSError, RuntimeError) as exc:
+        cause: BaseException | None = exc
+        while cause is not None and not isinstance(cause, OSError):
+            cause = cause.__cause__ or cause.__context__
+        if cause is None:
+            raise
+        kept = " (the one there before is kept)" if path.exists() else ""
+        raise OSError(cause.errno, f"cannot write checkpoint {path}{kept}: "
+                      f"{cause.strerror or cause}") from exc
 
 
 def keep_copy(src: Path, dst: Path) -> None:

@@ -12,8 +12,8 @@ run trains:
   continues it), ``training`` (not marked, and ``metrics.csv`` written in the last
   ``active_s`` seconds: a run killed outright shows as training that long), or
   ``unreadable`` (a ``config.yaml`` or ``sweep.yaml`` that cannot be read, with the reason);
-* the validation that made ``checkpoints/best.pt``, from ``val.csv`` (its episode and the value
-  of the run's ``best_metric``);
+
+
 * the speed, in episodes per minute between the newest checkpoint at least a minute older than
   the newest log row and that row (the checkpoint's own counters, read memory-mapped, so a
   checkpoint holding the replay buffer costs nothing to look at), and the time left at it.
@@ -215,18 +215,40 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
             rate = (episodes - point[1]) / dt * 60.0
             if isinstance(configured, (int, float)):
                 left = max(0.0, configured - episodes) / rate
-    metric = str(train.get("best_metric", "success"))
-    best = [r for r in _tail_rows(run / "val.csv") if r.get("best") == "1" and r.get(metric)]
-    if best and math.isnan(float(best[-1][metric])):  # a PettingZoo run: only the return is known
-        metric = "reward_total"
+    metric, value, at, ret = _best_validation(run, train)
     returns = [float(r["reward_total"]) for r in tail if r.get("reward_total")]
     recent = float(sum(returns) / len(returns)) if returns else math.nan
     return _row(run, train.get("algo"), train.get("seed"), configured, state, episodes=episodes,
                 episodes_per_min=rate, minutes_left=left,
                 recent_return=None if math.isnan(recent) else recent, recent_episodes=len(returns),
-                best_metric=metric, best_value=float(best[-1][metric]) if best else None,
-                best_episode=int(float(best[-1]["episode"])) if best else None,
-                best_return=float(best[-1]["reward_total"]) if best else None)
+                best_metric=metric, best_value=value, best_episode=at, best_return=ret)
+
+
+def _best_validation(run: Path, train: dict[str, Any]) -> tuple[str, float | None, int | None,
+                                                                  float | None]:
+    """``(metric, value, episode, return)`` of the validation best.pt holds: from best.pt's own
+    record, which says what it scored (after a kill, val.csv may have lost the row that made it:
+    the resume cuts the log back to its checkpoint); from val.csv's last ``best`` row while
+    best.pt cannot be read (being written)."""
+    metric = str(train.get("best_metric", "success"))
+    ck = peek_checkpoint(run / "checkpoints" / "best.pt")
+    record = ck.get("best") if ck is not None else None
+    if isinstance(record, dict) and isinstance(record.get("score"), (list, tuple)):
+        value, ret = (float(v) for v in record["score"][:2])
+        env = str(train.get("env", "flocking"))
+        if env != "flocking" and ":" in env:  # a PettingZoo run's best.pt maximises the return
+            from flockrl.run_config import names_flocking_env
+
+            if not names_flocking_env(env):
+                metric = "reward_total"
+        return metric, value, int(record["episode"]), ret
+    rows = [r for r in _tail_rows(run / "val.csv") if r.get("best") == "1" and r.get(metric)]
+    if not rows:
+        return metric, None, None, None
+    if math.isnan(float(rows[-1][metric])):  # a PettingZoo run: only the return is known
+        metric = "reward_total"
+    return (metric, float(rows[-1][metric]), int(float(rows[-1]["episode"])),
+            float(rows[-1]["reward_total"]))
 
 
 def best_cell(r: dict[str, Any]) -> str:

@@ -127,6 +127,10 @@ class Trainer:
                  resume: bool = False) -> None:
         self.cfg, self.env_cfg, self.out = cfg, env_cfg, Path(out_dir)
         self.device = check_device(cfg.device, "TrainConfig.device")
+        if resume and self._killed_before_its_first_checkpoint():
+            warnings.warn(f"{self.out}: no checkpoint yet (the run was stopped before its first "
+                          "one): it starts again from episode 0", RuntimeWarning, stacklevel=2)
+            resume = False
         # every stream its own seed (flockrl.rng.stream_seed): the global RNG draws the networks
         torch.manual_seed(stream_seed(cfg.seed, "torch"))
         self.env = make_env(cfg, env_cfg)
@@ -171,6 +175,13 @@ class Trainer:
         """The run folder's side of ``__init__``, under the lock: cleared for a new run (or
         restored from its checkpoint), config.yaml, the counters and the logs."""
         cfg, env_cfg = self.cfg, self.env_cfg
+        # what a kill in the middle of an atomic write left (a checkpoint with the replay buffer
+        # can be GBs); only this process writes these files, and it holds the folder
+        leftovers = [*(self.out / "checkpoints").glob(".*.pt.*.tmp"),
+                     *(t for name in ("config.yaml", "system.json", "wall_time.txt")
+                       for t in self.out.glob(f".{name}.*.tmp"))]
+        for tmp in leftovers:
+            tmp.unlink(missing_ok=True)
         if not resume:
             self._clear_for_a_new_run()
         atomic_write_bytes(self.out / "config.yaml",
@@ -193,6 +204,13 @@ class Trainer:
         self._open_logs(resume)
         record_start(self.out / "system.json", self.episodes, machine)
         self.t_start = time.perf_counter()
+
+    def _killed_before_its_first_checkpoint(self) -> bool:
+        """A run folder with its config.yaml and logs but no checkpoint to resume from (the
+        first comes after ``checkpoint_every`` episodes: 5000 in the paper presets)."""
+        ck = self.out / "checkpoints"
+        return ((self.out / "config.yaml").is_file() and not (ck / "latest.pt").exists()
+                and not any(p.name != "best.pt" for p in ck.glob("*.pt")))
 
     # what a run killed before its first checkpoint leaves, and a new run in its folder replaces
     _LEFTOVERS = ("checkpoints/best.pt", "tb", "system.json", "wall_time.txt", "val.csv")
@@ -507,7 +525,11 @@ class Trainer:
         """
         means = self._flocking_validation() if self.is_flocking else self._pettingzoo_validation()
         score = [means[self.best_metric], means["reward_total"]]
-        improved = self.best is None or score > list(self.best["score"])
+        # a resume that replays the validation which made best.pt (cut off by a kill before
+        # the next latest.pt) scores it again: it is still the best, as val.csv must say
+        replayed = self.best is not None and self.best.get("episode") == self.episodes
+        improved = (self.best is None or score > list(self.best["score"])
+                    or (replayed and score == list(self.best["score"])))
         self.last_val = self.episodes
         self.val_log.write([[self.episodes, self.env_steps, *means.values(), int(improved)]])
         if self.tb is not None:
