@@ -204,7 +204,8 @@ def test_the_buffer_stores_each_step_as_the_env_returned_it(tmp_path: Path) -> N
 def test_updates_follow_the_schedule_and_write_their_priorities_back(tmp_path: Path) -> None:
     """One update per ``train_every`` transitions once the buffer holds ``learning_starts``
     (the remainder carried over), each agent's sampled leaves set to (|TD| + eps)^alpha from
-    that update's TD errors, and beta annealed linearly from beta0 to 1 over the episodes."""
+    that update's TD errors, and beta annealed linearly from beta0 to 1 over the episodes,
+    the annealed value being the one each update samples its batch with."""
     cfg, env = _cfg(episodes=40, learning_starts=30, train_every=6, batch_size=16)
     t = Trainer(cfg, env, tmp_path)
     calls = []
@@ -215,12 +216,25 @@ def test_updates_follow_the_schedule_and_write_their_priorities_back(tmp_path: P
         real(indices, td_abs)
 
     t.buffer.update_priorities = spy
+    samples = []  # (beta passed to sample, the trainer's annealed beta at that moment)
+    real_sample = t.buffer.sample
+
+    def sample_spy(batch_size: int, beta: float = 0.4, generator=None):
+        samples.append((beta, t._beta()))
+        return real_sample(batch_size, beta, generator)
+
+    t.buffer.sample = sample_spy
     paid = 0
     for _ in range(20):
         t.step()
         paid += t.buffer.size >= 30  # 4 worlds: from the 8th step on
-        assert t.updates == len(calls) == (cfg.num_envs * paid) // 6
+        assert t.updates == len(calls) == len(samples) == (cfg.num_envs * paid) // 6
     assert t.updates == 8  # 13 paid steps of 4 worlds: 52 // 6
+    for beta, annealed in samples:
+        assert beta == annealed
+    # episodes end during the run (10 steps each), so beta grows: 0 then 4 episodes done
+    assert len({beta for beta, _ in samples}) >= 2
+    assert samples[0][0] == pytest.approx(cfg.per_beta0) and samples[-1][0] > cfg.per_beta0
     for indices, td in calls[-1:]:
         for i in range(env.n_agents):
             last = dict(zip(indices[i].tolist(), td[i].double().tolist(), strict=True))  # last write wins

@@ -227,6 +227,7 @@ def _render(ns: argparse.Namespace) -> int:
     from flockrl.envs.flocking import FlockingEnv
     from flockrl.evaluate import load_learner, make_policy, run_env_class, with_counts
     from flockrl.render import record_episode
+    from flockrl.rollout import whole_episodes
     from flockrl.run_config import load_run_config
 
     learner = None
@@ -241,9 +242,8 @@ def _render(ns: argparse.Namespace) -> int:
         env_cfg = load_run_config(Path(ns.run_dir))[1] if ns.run_dir else FlockingConfig()
     env_cfg = with_counts(env_cfg, ns.agents, ns.obstacles, learned=learner is not None)
     policy = make_policy(ns.policy, env_cfg, learner, seed=ns.seed)
-    # an evaluation episode runs whole, as flockrl evaluate runs it (terminate_on_success off)
-    whole = env_cfg.replace(terminate_on_success=False)
-    metrics = record_episode(env_class(whole, num_envs=1), policy, Path(ns.out), seed=ns.seed)
+    # an evaluation episode runs whole, as flockrl evaluate runs it
+    metrics = record_episode(env_class(whole_episodes(env_cfg), num_envs=1), policy, Path(ns.out), seed=ns.seed)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in metrics.items() if k != "path"}},
                      indent=2, default=str))
     return 0
@@ -328,6 +328,14 @@ def _run(ns: argparse.Namespace) -> int:
 
     main_job(Path(ns.out), episodes=ns.episodes, seed=ns.seed)
     return 0
+
+
+def _subcommands(parser: argparse.ArgumentParser) -> dict[str, argparse.ArgumentParser]:
+    """The subcommands' parsers of :func:`build_parser`'s parser, by name."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            return dict(action.choices)
+    return {}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -471,7 +479,10 @@ def _one_line_warning(message: Warning | str, category: type[Warning], filename:
 def main(argv: list[str] | None = None) -> int:
     import warnings
 
-    ns = build_parser().parse_args(argv)
+    parser = build_parser()
+    ns, extra = parser.parse_known_args(argv)
+    if extra:  # said by the subcommand, with its own usage (not the top-level one)
+        _subcommands(parser)[ns.command].error(f"unrecognized arguments: {' '.join(extra)}")
     if ns.command == "render" and ns.run_dir is None and ns.policy == "learned":
         ns.policy = "baseline"
     try:

@@ -22,7 +22,7 @@ from flockrl.devices import check_device
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.rng import stream_seed
-from flockrl.rollout import Policy, run_episodes
+from flockrl.rollout import Policy, run_episodes, whole_episodes
 from flockrl.run_config import TrainConfig, learner_overrides, load_run_config
 from flockrl.runlog import (
     CHECKPOINT_KEYS,
@@ -245,7 +245,7 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     if pol is None:
         pol = make_policy(policy, env_cfg, learner, seed=seed, device=device)
     # whole episodes of max_steps, as validation runs them: success is judged at the last step
-    ran = env_cfg.replace(terminate_on_success=False)
+    ran = whole_episodes(env_cfg)
     env = (env_class or run_class)(ran, num_envs=min(num_envs, episodes), device=device)
     ep = run_episodes(env, pol, episodes, seed=seed)
     result: dict[str, Any] = summarize(ep, seed=seed)

@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import torch
 
+from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import PARTS, FlockingEnv
 
 Policy = Callable[[torch.Tensor], torch.Tensor]
@@ -35,6 +36,14 @@ def episode_metrics(episode: dict[str, torch.Tensor], n_agents: int) -> dict[str
     return out
 
 
+def whole_episodes(cfg: FlockingConfig) -> FlockingConfig:
+    """The config an evaluation episode runs in: ``cfg`` with ``terminate_on_success`` off, so
+    every episode lasts ``max_steps`` and success is judged at its last step. Validation,
+    ``flockrl evaluate``, ``flockrl render`` and the report's GIFs all run their episodes in
+    it, whatever the run trained with."""
+    return cfg.replace(terminate_on_success=False)
+
+
 @torch.no_grad()
 def run_episodes(env: FlockingEnv, policy: Policy, n_episodes: int, seed: int | None = None
                  ) -> dict[str, torch.Tensor]:
@@ -42,7 +51,8 @@ def run_episodes(env: FlockingEnv, policy: Policy, n_episodes: int, seed: int | 
     them, keeping the first ``n_episodes`` (the last round's extra worlds are dropped).
 
     Returns a dict of (n_episodes,) tensors, keys ``EPISODE_KEYS``. Needs fixed-length
-    episodes (``terminate_on_success=False``) so that every world finishes together.
+    episodes (``terminate_on_success=False``, :func:`whole_episodes`) so that every world
+    finishes together.
     """
     if env.config.terminate_on_success:
         raise ValueError("run_episodes needs fixed-length episodes: terminate_on_success=False")

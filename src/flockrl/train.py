@@ -30,7 +30,7 @@ from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
 from flockrl.machine import machine_info, record_start, record_stop
 from flockrl.rng import restore_generator, stream_seed
-from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes
+from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes, whole_episodes
 from flockrl.run_config import (  # the run's config API, re-exported: flockrl.train.TrainConfig
     BEST_METRICS,
     LEGACY_DEFAULTS,
@@ -544,7 +544,7 @@ class Trainer:
         """Means of metrics.csv's per-episode columns over the validation episodes."""
         cfg = self.cfg
         if self._val_env is None:
-            self._val_env = type(self.env)(self.env_cfg.replace(terminate_on_success=False),
+            self._val_env = type(self.env)(whole_episodes(self.env_cfg),
                                            num_envs=min(cfg.val_episodes, 500), device=self.device)
         ep = run_episodes(self._val_env, self.learner.act, cfg.val_episodes, seed=cfg.val_seed)
         # metrics.csv's names for rollout's per-episode keys ('return' is 'reward_total')

@@ -79,7 +79,9 @@ def test_uniform_mode_frequencies_weights_and_shapes():
 @pytest.mark.parametrize("device", DEVICES)
 def test_importance_weights_match_hand_formula(device):
     alpha, beta, eps = 0.7, 0.55, 1e-3
-    cap, size = 16, 11  # partially filled: size (not capacity) enters the formula
+    # partially filled, so only the `size` filled slots may be drawn. (`size` itself cancels
+    # in weights normalised by the batch maximum: they cannot tell it from capacity.)
+    cap, size = 16, 11
     buf = ReplayBuffer(cap, N, OBS, ACT, device=device, alpha=alpha, eps=eps)
     buf.add(**{k: v.to(device) for k, v in make_batch(0, size).items()})
     g = torch.Generator().manual_seed(3)
@@ -100,6 +102,34 @@ def test_importance_weights_match_hand_formula(device):
     # Max priority starts at 1.0 and only ever grows.
     expected_max = torch.maximum(torch.ones(N, dtype=torch.float64), td.abs().amax(1) + eps)
     torch.testing.assert_close(buf.max_priority.cpu(), expected_max)
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_importance_weights_are_normalised_by_the_batch_maximum_not_the_buffers(device):
+    # The spec: w_j = (size * P(j))^-beta / max_i w_i, the max over the sampled batch. A batch
+    # of 64 (as above) always holds the least likely slot, whose weight is the largest of the
+    # whole buffer, so there the two normalisations agree; a batch of 4 that misses a slot at
+    # priority eps tells them apart (normalised by the buffer's max, no weight would be 1).
+    alpha, beta, eps = 0.7, 0.55, 1e-6
+    cap, size, batch = 16, 11, 4
+    buf = ReplayBuffer(cap, N, OBS, ACT, device=device, alpha=alpha, eps=eps)
+    buf.add(**{k: v.to(device) for k, v in make_batch(0, size).items()})
+    td = 1.0 + torch.rand(N, size, generator=torch.Generator().manual_seed(3), dtype=torch.float64)
+    td[:, 0] = 0.0  # slot 0 at priority eps: P(0) ~ 1e-5 of the others', never drawn
+    buf.update_priorities(torch.arange(size).expand(N, -1).to(device), td.to(device))
+
+    s = buf.sample(batch, beta, generator=torch.Generator(device=device).manual_seed(4))
+    idx = s.indices.cpu()
+    assert not (idx == 0).any()  # the premise: no batch holds the least likely slot
+    leaf = (td + eps) ** alpha
+    prob = leaf / leaf.sum(1, keepdim=True)
+    w = (size * prob.gather(1, idx)) ** (-beta)
+    w = w / w.max(dim=1, keepdim=True).values
+    torch.testing.assert_close(s.weights.cpu(), w.float(), rtol=1e-5, atol=1e-6)
+    assert torch.all(s.weights.amax(dim=1) == 1.0)  # each agent's likeliest-drawn slot: 1
+    # the buffer-wide maximum would be slot 0's weight, far above the batch's
+    w_global = (size * prob.gather(1, idx)) ** (-beta) / (size * prob[:, :1]) ** (-beta)
+    assert torch.all(w_global.amax(dim=1) < 0.1)
 
 
 def test_wraparound_overwrites_oldest_and_new_items_get_max_priority():
@@ -264,6 +294,58 @@ def test_bad_arguments_raise_value_error_naming_argument():
         buf.update_priorities(torch.zeros(N + 1, 4, dtype=torch.long), torch.zeros(N + 1, 4))
     with pytest.raises(ValueError, match="td_abs"):
         buf.update_priorities(torch.zeros(N, 4, dtype=torch.long), torch.zeros(N, 5))
+
+
+def _tree_state(buf: ReplayBuffer) -> list[torch.Tensor]:
+    """Every stored node of every agent's tree (root to padded leaves) and the max priorities."""
+    return [t.clone() for t in buf.tree.levels().values()] + [buf.max_priority.clone()]
+
+
+# capacity 6 holding 5 transitions: P = 8 leaves per tree, slot 5 unfilled, 6 and 7 padding.
+@pytest.mark.parametrize(
+    "indices, match",
+    [
+        # agent 1's -1 wrote agent 0's last padding leaf (the trees are one flat array)
+        ([[0, 1], [2, -1]],
+         r"indices: expected values in \[0, 5\) \(size, .*\), got -1 at agent 1, column 1"),
+        ([[6, 1], [2, 3]], r"\[0, 5\).*got 6 at agent 0, column 0"),  # == capacity: padding
+        ([[0, 1], [5, 3]], r"\[0, 5\).*got 5 at agent 1, column 0"),  # == size: unfilled slot
+        ([[0, 8], [2, 3]], r"\[0, 5\).*got 8 at agent 0, column 1"),  # >= P: agent 1's tree
+        ([[0, 1], [2, -5]], r"got -5 at agent 1"),  # agent 1's -5 wrote agent 0's slot 3
+        ([[0.0, 2.7], [2.0, 0.2]], r"indices: expected an integer dtype.*got torch\.float32"),
+        ([[True, False], [False, True]], r"indices: expected an integer dtype.*got torch\.bool"),
+    ],
+)
+def test_update_priorities_refuses_bad_indices_leaving_every_tree_unchanged(indices, match):
+    buf = ReplayBuffer(6, N, OBS, ACT, alpha=1.0)
+    buf.add(**make_batch(0, 5))
+    buf.update_priorities(torch.tensor([[0, 4], [1, 3]]), torch.tensor([[2.0, 3.0], [4.0, 5.0]]))
+    before = _tree_state(buf)
+    td = torch.full((N, 2), 1e3)  # valid entries too: any partial write would show
+    with pytest.raises(ValueError, match=match):
+        buf.update_priorities(torch.tensor(indices), td)
+    for a, b in zip(before, _tree_state(buf), strict=True):
+        assert torch.equal(a, b)
+    assert_consistent(buf.tree)
+    # still usable: valid indices of another integer dtype go through
+    buf.update_priorities(torch.tensor([[0, 1], [2, 3]], dtype=torch.int32), td)
+    leaves = buf.tree.leaves()
+    assert torch.all(leaves[0, :2] == 1e3 + buf.eps) and torch.all(leaves[1, 2:4] == 1e3 + buf.eps)
+
+
+def test_update_priorities_checks_indices_also_when_uniform_or_empty_batch():
+    uni = filled(4, prioritized=False)
+    with pytest.raises(ValueError, match=r"indices: expected values in \[0, 4\).*got 4"):
+        uni.update_priorities(torch.tensor([[0], [4]]), torch.zeros(N, 1))
+    with pytest.raises(ValueError, match="integer dtype"):
+        uni.update_priorities(torch.zeros(N, 1), torch.zeros(N, 1))
+    per = filled(4)
+    before = _tree_state(per)
+    per.update_priorities(torch.zeros(N, 0, dtype=torch.long), torch.zeros(N, 0))  # no-op
+    with pytest.raises(ValueError, match="integer dtype"):  # dtype refused even when empty
+        per.update_priorities(torch.zeros(N, 0), torch.zeros(N, 0))
+    for a, b in zip(before, _tree_state(per), strict=True):
+        assert torch.equal(a, b)
 
 
 def test_add_accepts_numpy_and_casts():

@@ -165,6 +165,25 @@ def test_bad_arguments():
         st.find(torch.zeros(5))
 
 
+@pytest.mark.parametrize(
+    "indices, match",
+    [
+        ([[0], [-1]], r"indices: expected values in \[0, 5\) \(capacity\), got -1 at tree 1"),
+        ([[5], [0]], r"\[0, 5\).*got 5 at tree 0, column 0"),  # a padding leaf
+        ([[8], [0]], r"\[0, 5\).*got 8 at tree 0"),  # tree 1's first leaf
+        ([[0.5], [1.0]], r"indices: expected an integer dtype.*got torch\.float32"),
+    ],
+)
+def test_update_refuses_bad_indices_before_writing(indices, match):
+    st = SumTree(2, 5)  # 8 leaves per tree, 5 to 7 padding
+    st.update(torch.arange(5).expand(2, -1), torch.arange(1.0, 11.0).view(2, 5))
+    before = all_nodes(st).clone()
+    with pytest.raises(ValueError, match=match):
+        st.update(torch.tensor(indices), torch.full((2, 1), 1e3))
+    assert torch.equal(all_nodes(st), before)
+    assert_consistent(st)
+
+
 # ------------------------------------------------------------------------------
 # find(): k-ary descent vs the cumsum + searchsorted oracle, update_range() vs update()
 

@@ -9,7 +9,9 @@ the same shapes with unit weights, so learner code is identical in both modes.
 
 Everything lives in preallocated torch tensors on one device. ``add``,
 ``sample`` and ``update_priorities`` are pure tensor ops (no ``.item()``, no
-per-sample Python loops), so they never synchronise a CUDA device.
+per-sample Python loops), so they never synchronise a CUDA device. The one value
+read back is the range check of ``update_priorities``' indices, done only where
+they are on the CPU (where reading them costs microseconds and syncs nothing).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from typing import NamedTuple
 import torch
 
 from flockrl.buffers import memory
-from flockrl.buffers.sum_tree import SumTree
+from flockrl.buffers.sum_tree import SumTree, _check_indices
 
 __all__ = ["ReplayBuffer", "ReplaySample"]
 
@@ -331,12 +333,24 @@ class ReplayBuffer:
         """Set per-agent priorities from TD errors: ``p = |td| + eps``, leaf ``p ** alpha``.
 
         Args:
-            indices: ``(N, B)`` long, as returned in :attr:`ReplaySample.indices`
-                (values are not range-checked, to avoid a device sync).
+            indices: ``(N, B)`` long, as returned in :attr:`ReplaySample.indices`:
+                row ``i`` holds agent ``i``'s slots, each in ``[0, size)``.
             td_abs: ``(N, B)`` TD errors (absolute value taken here; detached).
 
-        Duplicate indices in a row: the last occurrence wins. No-op when not
-        prioritized.
+        Duplicate indices in a row: the last occurrence wins. When not prioritized the
+        arguments are still checked, and nothing else happens.
+
+        Raises:
+            ValueError: naming the argument, if a shape does not match, if ``indices``
+                is not of an integer dtype (a float index would be truncated), or, for
+                ``indices`` on the CPU, if a value is outside ``[0, size)``. Nothing is
+                modified then (trees and :attr:`max_priority`).
+
+        Indices on a CUDA device are not range-checked: reading their values back would
+        synchronise the device on every learner step. There an out-of-range index silently
+        corrupts the trees (``-1`` or ``capacity`` writes a padding leaf, which sampling
+        then returns; ``>= P`` writes the next agent's tree; ``[size, capacity)`` gives an
+        unfilled slot mass), so pass back only :attr:`ReplaySample.indices`.
         """
         if indices.dim() != 2 or indices.shape[0] != self.n_agents:
             raise ValueError(
@@ -347,6 +361,8 @@ class ReplayBuffer:
                 f"td_abs: expected shape {tuple(indices.shape)} (same as indices), "
                 f"got {tuple(td_abs.shape)}"
             )
+        # size, not capacity: a slot not yet filled must not get mass either.
+        _check_indices(indices, self.size, "size, the transitions held", row="agent")
         if self.tree is None:
             return
         p = td_abs.detach().to(device=self.device, dtype=torch.float64).abs() + self.eps

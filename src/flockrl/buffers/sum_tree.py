@@ -71,6 +71,34 @@ def _write(flat: torch.Tensor, pos: torch.Tensor, values: torch.Tensor) -> None:
     flat.scatter_(0, pos.reshape(-1), values.reshape(-1))
 
 
+# Index dtypes accepted by update(): a float index would be truncated silently by the cast to
+# long, a bool one read as 0/1.
+_INDEX_DTYPES = frozenset({torch.uint8, torch.int8, torch.int16, torch.int32, torch.int64})
+
+
+def _check_indices(indices: torch.Tensor, high: int, bound: str, row: str = "row") -> None:
+    """Raise ``ValueError`` naming ``indices`` unless it has an integer dtype and, where it
+    lives on the CPU, every value is in ``[0, high)`` (``bound`` says what ``high`` is).
+
+    The dtype check is free everywhere. The range check reads two values back, which on the
+    CPU costs a few microseconds and on a CUDA device would be a host/device synchronisation,
+    so indices on a device are not range-checked (an out-of-range one there corrupts the
+    trees, see :meth:`SumTree.update`). ``indices`` must be 2-D (checked before)."""
+    if indices.dtype not in _INDEX_DTYPES:
+        raise ValueError(
+            f"indices: expected an integer dtype (torch.long), got {indices.dtype}"
+        )
+    if indices.device.type != "cpu" or indices.numel() == 0:
+        return
+    lo, hi = torch.aminmax(indices)
+    if int(lo) < 0 or int(hi) >= high:
+        i, j = ((indices < 0) | (indices >= high)).nonzero()[0].tolist()
+        raise ValueError(
+            f"indices: expected values in [0, {high}) ({bound}), "
+            f"got {int(indices[i, j])} at {row} {i}, column {j}"
+        )
+
+
 def _dedupe_keep_last(
     indices: torch.Tensor, values: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -250,14 +278,21 @@ class SumTree:
         """Set leaves and refresh their ancestors.
 
         Args:
-            indices: ``(n_trees, B)`` integer leaf indices in ``[0, capacity)``
-                (not range-checked, to avoid a device sync).
+            indices: ``(n_trees, B)`` integer leaf indices in ``[0, capacity)``.
             priorities: ``(n_trees, B)`` new leaf values (>= 0), any float dtype.
             assume_unique: skip the duplicate handling (a sort) when the caller
                 knows each row has distinct indices.
 
         Duplicate indices within a row are allowed: the value of the last
         occurrence wins (deterministically, also on CUDA).
+
+        Raises:
+            ValueError: naming ``indices`` if its dtype is not an integer one (always), or,
+                for indices on the CPU, if a value is outside ``[0, capacity)``; nothing is
+                modified then. Indices on a CUDA device are not range-checked, since reading
+                their values back would synchronise the device: there an out-of-range index
+                silently writes a padding leaf (which ``find`` then returns) or, past ``P``,
+                another tree's leaves.
         """
         self._check_batch("indices", indices)
         self._check_batch("priorities", priorities)
@@ -266,6 +301,7 @@ class SumTree:
                 f"priorities: expected shape {tuple(indices.shape)} (same as indices), "
                 f"got {tuple(priorities.shape)}"
             )
+        _check_indices(indices, self.capacity, "capacity", row="tree")
         if indices.shape[1] == 0:
             return
         indices = indices.to(device=self.device, dtype=torch.long)

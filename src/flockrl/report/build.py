@@ -27,6 +27,7 @@ from flockrl.report.plotting import BAND_EXPLAINED
 from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval, critic_bias
 from flockrl.report.stages import _stages_figure
 from flockrl.report.stats import BIAS_KEY, seed_table
+from flockrl.rollout import whole_episodes
 from flockrl.runlog import atomic_write_bytes
 
 
@@ -47,8 +48,7 @@ def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, no
         name = f"{_safe(r.label)}-s{r.seed}.gif"
         try:
             learner, env_cfg, _, _ = load_learner(r.path)
-            whole = env_cfg.replace(terminate_on_success=False)  # an evaluation episode, whole
-            m = record_episode(env_class(whole, num_envs=1), make_policy("learned", env_cfg, learner),
+            m = record_episode(env_class(whole_episodes(env_cfg), num_envs=1), make_policy("learned", env_cfg, learner),
                                out / name, seed=seed)
         except (FileNotFoundError, ValueError) as exc:
             notes.append(f"no GIF for `{r.path}`: {exc}")
@@ -59,7 +59,7 @@ def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, no
                             f"{env_cfg.n_agents} agents in their slot at the end.")))
     for k, (env_class, env_cfg) in enumerate(envs):
         name = "baseline.gif" if len(envs) == 1 else f"baseline-{k + 1}.gif"
-        m = record_episode(env_class(env_cfg.replace(terminate_on_success=False), num_envs=1),
+        m = record_episode(env_class(whole_episodes(env_cfg), num_envs=1),
                            make_policy("baseline", env_cfg), out / name, seed=seed)
         gifs.append((name, (f"Scripted potential-field baseline (N = {env_cfg.n_agents}, M = "
                             f"{env_cfg.n_obstacles}), same seed {seed}; "
