@@ -33,7 +33,7 @@ import matplotlib.pyplot as plt
 import torch
 
 from flockrl.evaluate import evaluate
-from flockrl.runlog import atomic_write_bytes
+from flockrl.runlog import atomic_write_bytes, peek_checkpoint
 
 PANELS = (("return", "return per episode"), ("collisions_per_1000", "collisions / 1000 episodes"),
           ("obstacle_hits_per_1000", "obstacle hits / 1000 episodes"),
@@ -41,9 +41,17 @@ PANELS = (("return", "return per episode"), ("collisions_per_1000", "collisions 
 
 
 def checkpoints(run: Path) -> list[Path]:
+    """The kept checkpoints of ``run``, then ``final.pt`` unless a kept one is of the same
+    episode (the last periodic checkpoint of a run is its final policy: evaluated once)."""
     paths = sorted((run / "checkpoints").glob("ep*.pt")) + sorted((run / "snapshots").glob("*.pt"))
     final = run / "checkpoints" / "final.pt"
-    return paths + ([final] if final.exists() else [])
+    if not final.exists():
+        return paths
+    ck = peek_checkpoint(final)
+    episodes = ck.get("counters", {}).get("episodes") if ck is not None else None
+    if episodes is not None and (run / "checkpoints" / f"ep{int(episodes):07d}.pt").exists():
+        return paths
+    return [*paths, final]
 
 
 def _stamp(ck: Path) -> str:

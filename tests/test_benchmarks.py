@@ -136,7 +136,9 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     assert evaluated == ["a.pt"]
     again = json.loads((tmp_path / "out" / "checkpoints.json").read_text())["runs"][str(run)]
     assert [r["episodes_trained"] for r in again] == [4, 8]
-    assert again[1]["checkpoint"] == "final.pt"  # the 8-episode row now comes from final.pt only
+    # final.pt is of the same episode as the last kept checkpoint: evaluated once, as that one
+    assert again[1]["checkpoint"] == "ep0000008.pt"
+    assert "final.pt" not in [p.name for p in mod.checkpoints(run)]
 
     # --also draws an earlier file's curves, and refuses one made on other episodes
     earlier = tmp_path / "earlier.json"
