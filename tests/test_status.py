@@ -2,6 +2,7 @@
 
 import json
 import os
+import time
 from pathlib import Path
 
 import pytest
@@ -251,3 +252,45 @@ def test_an_unreadable_run_shows_dashes_not_none(tmp_path: Path) -> None:
     assert row["state"] == "unreadable" and row["error"]
     line = format_status([row]).splitlines()[1]
     assert "None" not in line and line.split()[1:4] == ["-", "-", "-"]
+
+
+def test_a_run_on_this_machine_is_judged_by_its_lock_not_the_age_of_its_logs(tmp_path: Path) -> None:
+    """A start recorded on this host is training exactly while a process holds its
+    .train.lock: killed outright a second ago (lock gone, start not marked, logs fresh) it is
+    stopped at once, and training with logs an hour old it is training. A start on another
+    host, or from before hosts were recorded, is still judged by the age of its logs."""
+    import json
+
+    from flockrl.runlog import folder_lock
+    from flockrl.train import Trainer, resolve_config
+
+    cfg, env_cfg = resolve_config(None, {
+        "episodes": 400, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+        "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
+        "num_units": 8, "val_episodes": 0, "checkpoint_every": 8},
+        {"n_agents": 2, "n_obstacles": 0, "max_steps": 10})
+    run = tmp_path / "run"
+    t = Trainer(cfg, env_cfg, run)
+    while t.episodes < 8:
+        t.step()
+    t.metrics.flush()
+    assert run_status(run)["state"] == "training"  # held by t
+    later = time.time() + 3600  # the logs an hour old: still training, the lock says so
+    assert run_status(run, now=later)["state"] == "training"
+    t._lock.close()  # killed outright: the kernel drops the lock, nothing marks the start
+    assert "stopped" not in json.loads((run / "system.json").read_text())[-1]
+    assert run_status(run)["state"] == "stopped"
+    # the probe does not get in a starting trainer's way
+    with folder_lock(run, ".train.lock", "busy"):
+        assert run_status(run, now=later)["state"] == "training"
+    # another host's start: only its logs' age tells
+    starts = json.loads((run / "system.json").read_text())
+    for host in ("another-machine", None):
+        if host is None:
+            del starts[-1]["host"]
+        else:
+            starts[-1]["host"] = host
+        (run / "system.json").write_text(json.dumps(starts))
+        assert run_status(run)["state"] == "training"
+        assert run_status(run, now=later)["state"] == "stopped"
+    t.close()

@@ -130,8 +130,9 @@ def record_start(path: Path, episode: int, info: dict[str, Any]) -> list[dict[st
             print(f"{path}: unreadable ({exc}); kept as {path.name}.corrupt, starting a new list",
                   file=sys.stderr)
             path.replace(path.with_name(path.name + ".corrupt"))
+    # host: where the start runs, so status can ask that machine's kernel whether it still does
     entry = {"started": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
-             "episode": episode, **info}
+             "episode": episode, "host": platform.node(), **info}
     starts.append(entry)
     atomic_write_bytes(path, (json.dumps(starts, indent=1) + "\n").encode())
     return starts

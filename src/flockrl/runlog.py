@@ -13,6 +13,7 @@ import io
 import os
 import pickle
 import tempfile
+import time
 import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -60,14 +61,41 @@ def folder_lock(folder: Path, name: str, busy: str) -> Iterator[None]:
         yield
         return
     with open(folder / name, "a+b") as fh:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise ValueError(f"{folder}: {busy}") from None
+        for attempt in range(4):  # a moment's grace: folder_locked() probes with a shared lock
+            try:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if attempt == 3:
+                    raise ValueError(f"{folder}: {busy}") from None
+                time.sleep(0.05)
         try:
             yield
         finally:
             fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
+def folder_locked(folder: Path, name: str) -> bool | None:
+    """Whether a process holds ``folder/name`` (:func:`folder_lock`) now, asked of this
+    machine's kernel with a non-blocking shared lock taken and dropped at once; None where
+    that cannot be asked (no such file, no ``fcntl``, a file that cannot be opened)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX
+        return None
+    try:
+        fh = open(folder / name, "rb")  # noqa: SIM115 - closed below
+    except OSError:
+        return None
+    with fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return True
+        except OSError:
+            return None
+        fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+        return False
 
 
 def _sync_dir(folder: Path) -> None:

@@ -9,11 +9,14 @@ run trains:
 * the episodes configured, from ``config.yaml``;
 * the state: ``done`` (``checkpoints/final.pt``), ``stopped`` (the trainer marked its last
   start in ``system.json`` as ended: a signal, an error; ``flockrl train --resume RUN``
-  continues it), ``training`` (not marked, and ``metrics.csv`` written in the last
-  ``active_s`` seconds: a run killed outright shows as training that long), or
-  ``unreadable`` (a ``config.yaml`` or ``sweep.yaml`` that cannot be read, with the reason);
-
-
+  continues it), ``training`` or ``stopped`` for a start not marked as ended: where it runs
+  on this machine (its ``host``), by whether a process holds the run's ``.train.lock``, so a
+  run killed outright shows as stopped at once; for a start on another machine (a cluster's
+  trial) or one recorded before hosts were, ``training`` while ``metrics.csv`` was written in
+  the last ``active_s`` seconds; or ``unreadable`` (a ``config.yaml`` or ``sweep.yaml`` that
+  cannot be read, with the reason);
+* the validation kept as ``checkpoints/best.pt``, from its own record (its episode, the value
+  of the run's ``best_metric`` and the return), or from ``val.csv`` while it is being written;
 * the speed, in episodes per minute between the newest checkpoint at least a minute older than
   the newest log row and that row (the checkpoint's own counters, read memory-mapped, so a
   checkpoint holding the replay buffer costs nothing to look at), and the time left at it.
@@ -30,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.machine import read_starts
-from flockrl.runlog import peek_checkpoint
+from flockrl.runlog import folder_locked, peek_checkpoint
 
 __all__ = ["best_cell", "find_runs", "format_status", "pending_trials", "run_status"]
 
@@ -174,6 +177,18 @@ def _stop_recorded(run: Path) -> bool:
     return bool(starts) and "stopped" in starts[-1]
 
 
+def _lock_held_here(run: Path) -> bool | None:
+    """Whether the trainer of the run's last start holds ``.train.lock``, where that start
+    runs on this machine (``host`` in ``system.json``); None where this machine cannot tell
+    (another host, a start recorded before hosts were, no lock file)."""
+    import platform
+
+    starts = read_starts(run / "system.json")
+    if not starts or starts[-1].get("host") != platform.node():
+        return None
+    return folder_locked(run, ".train.lock")
+
+
 def run_status(run: Path | str, now: float | None = None, active_s: float = ACTIVE_S) -> dict[str, Any]:
     """The state of one run folder (see the module docstring).
 
@@ -203,6 +218,8 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
         state = "done"
     elif _stop_recorded(run):  # the trainer marked its last start as ended
         state = "stopped"
+    elif (held := _lock_held_here(run)) is not None:  # this machine knows: no guessing
+        state = "training" if held else "stopped"
     elif logged_at is not None and now - logged_at <= active_s:
         state = "training"
     else:
