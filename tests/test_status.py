@@ -207,6 +207,17 @@ def test_recent_return_and_the_validation_kept_as_best_by_hand(tmp_path: Path) -
     assert (s["best_metric"], s["best_value"], s["best_episode"]) == ("in_formation", 0.7, 20)
 
 
+def _long_tiny_run():
+    """A tiny run configured for far more episodes than a test trains of it."""
+    from flockrl.train import resolve_config
+
+    return resolve_config(None, {
+        "episodes": 400, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+        "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
+        "num_units": 8, "val_episodes": 0, "checkpoint_every": 8},
+        {"n_agents": 2, "n_obstacles": 0, "max_steps": 10})
+
+
 def test_a_run_stopped_by_a_signal_is_stopped_at_once(tmp_path: Path) -> None:
     """The trainer marks its start in system.json as ended, however it ends: a run stopped by
     SIGINT or SIGTERM a second ago is 'stopped', not 'training' for two minutes; a resume
@@ -215,13 +226,9 @@ def test_a_run_stopped_by_a_signal_is_stopped_at_once(tmp_path: Path) -> None:
     import signal
 
     from flockrl.machine import read_starts
-    from flockrl.train import Trainer, resolve_config
+    from flockrl.train import Trainer
 
-    cfg, env_cfg = resolve_config(None, {
-        "episodes": 400, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
-        "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
-        "num_units": 8, "val_episodes": 0, "checkpoint_every": 8},
-        {"n_agents": 2, "n_obstacles": 0, "max_steps": 10})
+    cfg, env_cfg = _long_tiny_run()
     run = tmp_path / "run"
     t = Trainer(cfg, env_cfg, run)
     calls = []
@@ -262,13 +269,9 @@ def test_a_run_on_this_machine_is_judged_by_its_lock_not_the_age_of_its_logs(tmp
     import json
 
     from flockrl.runlog import folder_lock
-    from flockrl.train import Trainer, resolve_config
+    from flockrl.train import Trainer
 
-    cfg, env_cfg = resolve_config(None, {
-        "episodes": 400, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
-        "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
-        "num_units": 8, "val_episodes": 0, "checkpoint_every": 8},
-        {"n_agents": 2, "n_obstacles": 0, "max_steps": 10})
+    cfg, env_cfg = _long_tiny_run()
     run = tmp_path / "run"
     t = Trainer(cfg, env_cfg, run)
     while t.episodes < 8:
