@@ -287,3 +287,22 @@ def test_transposed_narrow_kernel_computes_only_the_gradients_asked_for(monkeypa
     w, b = torch.randn(2, 5, 1), torch.randn(2, 1, 1)
     stacked_linear(x, w, b).sum().backward()
     torch.testing.assert_close(x.grad, w.transpose(1, 2).expand(2, 6, 5))
+
+
+@pytest.mark.parametrize("kernel", ["bmm", "transposed"])
+@pytest.mark.parametrize("units,batch", [(1, 16), (4, 1)])
+def test_tiny_hidden_layers_and_one_row_batches_train_with_either_kernel(units, batch, kernel,
+                                                                           monkeypatch):
+    """Hidden layers of at most NARROW_MAX units go through the narrow kernel too: with one
+    unit, or one row, its transposed output was already contiguous, so it returned a view,
+    and the in-place ReLU after it raised."""
+    from batches import random_batch
+
+    from flockrl.algos import make_learner
+
+    monkeypatch.setenv(NARROW_KERNEL_ENV, kernel)
+    torch.manual_seed(7)
+    learner = make_learner("matd3", 2, 3, 2, num_units=units)
+    for _ in range(2):
+        out = learner.update(random_batch(2, batch, 3, 2, terminal_rate=0.1))
+        assert torch.isfinite(out["critic_loss"]).all()

@@ -366,7 +366,9 @@ class _NarrowLinear(torch.autograd.Function):
         ctx.save_for_backward(x, w)
         # (S, out, in) @ (S, in, B) -> (S, out, B), returned as (S, B, out)
         y_t = torch.bmm(w.transpose(1, 2), x.transpose(1, 2)).add_(b.transpose(1, 2))
-        return y_t.transpose(1, 2).contiguous()
+        # always a new tensor: where out or B is 1 the transpose is already contiguous, and a
+        # view returned from here cannot take the in-place ReLU that follows a hidden layer
+        return y_t.transpose(1, 2).clone(memory_format=torch.contiguous_format)
 
     @staticmethod
     def backward(ctx: Any, *grads: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
