@@ -167,3 +167,18 @@ def test_the_docs_show_the_shipped_reward_example() -> None:
     block = doc.split("```python\n# examples/smooth_flock.py", 1)[1].split("```", 1)[0]
     block = block.split("\n", 1)[1]  # past the rest of the file-name line
     assert code(block) == code((root / "examples" / "smooth_flock.py").read_text())
+
+
+def test_a_reward_hook_of_the_wrong_shape_is_named() -> None:
+    """reward_parts must return (4, N, E); a transposed (4, E, N) failed inside the episode
+    sums with a bare broadcast error, after the run folder was made."""
+
+    class Transposed(FlockingEnv):
+        def reward_parts(self, f):
+            return super().reward_parts(f).transpose(1, 2)
+
+    env = Transposed(FlockingConfig(n_agents=3, n_obstacles=0), num_envs=2)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"Transposed.reward_parts: expected shape \(4, 3, 2\) "
+                                         r"\(parts, agents, worlds\), got \(4, 2, 3\)"):
+        env.step(torch.zeros(2, 3, 2))

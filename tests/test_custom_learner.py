@@ -28,6 +28,23 @@ class Shifted(MADDPG):
         return next_q[0] + 100.0
 
 
+class Wide(MATD3):
+    """Its own defaults: wider networks, no regulariser."""
+
+    @staticmethod
+    def default_config(**over):
+        from flockrl.algos.matd3 import MATD3Config
+
+        return MATD3Config(**{"num_units": 128, "action_reg": 0.0, **over})
+
+
+class BadTarget(MATD3):
+    """Returns the twins' values unreduced, (K, N, B) instead of (N, B)."""
+
+    def target_value(self, next_q):
+        return next_q
+
+
 NOT_A_LEARNER = 3
 '''
 
@@ -94,6 +111,7 @@ def test_train_resume_evaluate_report_and_sweep_use_the_subclass(module: str, tm
 
     text = make_report([run], tmp_path / "rep", episodes=4, gifs=False).read_text()
     assert "| MeanTwin |" in text and "MeanTwin s0" in text
+    assert text.splitlines()[0] == "# flockrl report: MeanTwin"  # its class name, as the groups
 
     names = [t.name for t in expand({"name": "x", "algos": ["matd3", spec], "seeds": [1]})]
     assert names == ["matd3-s1", "myalgos_MeanTwin-s1"]
@@ -122,3 +140,37 @@ def test_the_shipped_example_learner_is_a_valid_algo(monkeypatch: pytest.MonkeyP
     next_q = torch.tensor([[[1.0, 4.0]], [[3.0, 0.0]]]).expand(2, 2, 2)  # (K=2, N=2, B=2)
     assert torch.equal(learner.target_value(next_q), torch.tensor([[2.0, 2.0], [2.0, 2.0]]))
     assert learner.config == learner_config("matd3")  # MATD3's defaults
+
+
+def test_a_class_default_the_run_gives_another_value_is_said(module: str, tmp_path: Path) -> None:
+    """TrainConfig passes every learner field it has, so a subclass's own default_config
+    (num_units 128, action_reg 0) is replaced by the run's values (64, 1e-3): the run's config
+    is the record, and the trainer says which class defaults it replaced."""
+    from flockrl.train import Trainer, resolve_config
+
+    small = {"episodes": 4, "num_envs": 2, "batch_size": 8, "buffer_size": 200,
+             "learning_starts": 20, "progress": False, "tensorboard": False, "val_episodes": 0}
+    cfg, env = resolve_config(None, {**small, "algo": f"{module}:Wide"},
+                              {"n_agents": 2, "n_obstacles": 0, "max_steps": 5})
+    with pytest.warns(UserWarning, match=r"num_units=64 \(its default_config says 128\), "
+                                         r"action_reg=0.001 \(its default_config says 0.0\)"):
+        t = Trainer(cfg, env, tmp_path / "wide")
+    assert t.learner.config.num_units == 64
+    t.close()
+    cfg, env = resolve_config(None, {**small, "algo": f"{module}:Wide", "num_units": 128,
+                                     "action_reg": 0.0},
+                              {"n_agents": 2, "n_obstacles": 0, "max_steps": 5})
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        Trainer(cfg, env, tmp_path / "wide2").close()  # the class's values given: nothing said
+
+
+def test_a_target_value_hook_of_the_wrong_shape_is_named(module: str) -> None:
+    from batches import random_batch
+
+    learner = make_learner(f"{module}:BadTarget", 2, 3, 2, num_units=8)
+    with pytest.raises(ValueError, match=r"BadTarget.target_value: expected shape \(2, 4\) "
+                                         r"\(agents, batch\), got \(2, 2, 4\)"):
+        learner.update(random_batch(2, 4, 3, 2, terminal_rate=0.0))

@@ -978,3 +978,18 @@ def test_a_local_sweep_refuses_a_device_this_machine_lacks(tmp_path: Path, monke
     assert not (tmp_path / "sw").exists() and tune.experiments == []
     run_sweep(spec, tmp_path / "sw", address="ray://head:10001")
     assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]
+
+
+def test_a_sweep_over_a_pettingzoo_env_is_refused_before_anything_runs(tmp_path: Path) -> None:
+    """Every trial ends with a held-out evaluation on the flocking env; a PettingZoo trial
+    passed --dry-run, trained to the end, and then failed there (an audit's case)."""
+    from flockrl.sweep import plan
+
+    spec = tmp_path / "pz.yaml"
+    spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0],
+                                    "train": {"env": "flockrl.envs:parallel_env",
+                                              "learning_starts": 40}}))
+    with pytest.raises(ValueError, match=r"trial 'matd3-s0': env 'flockrl.envs:parallel_env' "
+                                         r"is a PettingZoo env"):
+        plan(spec, tmp_path / "out")
+    assert not (tmp_path / "out").exists()

@@ -53,7 +53,8 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
         if t < t_eval:
             q = learner.q_values(obs, act)  # (K, N, E)
             qs.append(q[0])
-            qmins.append(learner.target_value(q))  # what the TD target bootstraps from
+            # what the TD target bootstraps from (shape-checked where the learner is a MATD3)
+            qmins.append(getattr(learner, "bootstrap_value", learner.target_value)(q))
         obs, r, terminated, _, _ = env.step(act)
         rewards.append(r)
         ends.append(terminated)

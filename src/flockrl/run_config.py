@@ -337,6 +337,25 @@ def learner_overrides(c: TrainConfig) -> dict[str, Any]:
     return out
 
 
+def overridden_class_defaults(c: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """The fields a custom learner class (``algo = 'module:Class'``) sets in its own
+    ``default_config`` that the run's TrainConfig gives other values: ``{field: (the
+    class's, the run's)}``. The run's values are the ones used and recorded in config.yaml
+    (:func:`learner_overrides` passes every TrainConfig field the learner has, except
+    ``n_critics``, ``policy_delay`` and ``target_noise`` left at 0 / -1: those take the
+    class's own). Empty for the built-in learners."""
+    from flockrl.algos import BUILTIN
+    from flockrl.algos.maddpg import MADDPG
+
+    cls = learner_class(c.algo)
+    if c.algo.lower() in BUILTIN:
+        return {}
+    parent = BUILTIN["maddpg"] if issubclass(cls, MADDPG) else BUILTIN["matd3"]
+    own, base = cls.default_config(), parent.default_config()
+    return {k: (getattr(own, k), v) for k, v in learner_overrides(c).items()
+            if getattr(own, k) != getattr(base, k) and getattr(own, k) != v}
+
+
 LEGACY_DEFAULTS: dict[str, Any] = {"action_reg": 0.0}
 """Values of TrainConfig fields added after runs were already saved, as those runs trained:
 a config.yaml without ``action_reg`` (written before 2026-12-13) trained without the

@@ -446,12 +446,20 @@ def _check_trials(spec: dict[str, Any], where: str, out: Path) -> None:
     """Every trial's settings as training resolves them (:func:`_trial_run_config`), and the
     ``evaluate`` block, so a bad value is refused before anything is written or Ray starts;
     a ValueError names ``where`` (the spec's file), the trial and the setting."""
+    from flockrl.run_config import names_flocking_env
+
     _check_evaluate(_mapping(spec, "evaluate", "evaluation settings"), where)
     for t in expand(spec):
         try:
-            _trial_run_config(_trial_config(t, out))
+            cfg, _ = _trial_run_config(_trial_config(t, out))
         except (ValueError, TypeError) as e:
             raise ValueError(f"{where}: trial {t.name!r}: {e}") from None
+        # every trial ends with a held-out evaluation, which measures the flocking env only:
+        # a PettingZoo trial would train to the end and then fail
+        if not names_flocking_env(cfg.env):
+            raise ValueError(f"{where}: trial {t.name!r}: env {cfg.env!r} is a PettingZoo env; a "
+                             "sweep evaluates every trial on the flocking env (or a subclass), "
+                             "so it takes those only (train a PettingZoo env with flockrl train)")
 
 
 def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict[str, Any]:

@@ -40,6 +40,7 @@ from flockrl.run_config import (  # the run's config API, re-exported: flockrl.t
     learner_overrides,
     learning_starts,
     load_run_config,
+    overridden_class_defaults,
     preset_values,
     resolve_config,
     validate_train_config,
@@ -141,6 +142,14 @@ class Trainer:
         self.buffer = ReplayBuffer(cfg.buffer_size, self.n_agents, self.obs_dim, self.act_dim,
                                    self.device, prioritized=cfg.per, alpha=cfg.per_alpha, eps=cfg.per_eps)
         self.warm_start = bool(cfg.init_from)  # the learner acts from the first step
+        lost = overridden_class_defaults(cfg) if not resume else {}
+        if lost:  # the run's config is the record; a class default it replaces is said
+            warnings.warn(
+                f"TrainConfig gives {cfg.algo}: " + ", ".join(
+                    f"{k}={run!r} (its default_config says {own!r})" for k, (own, run) in lost.items())
+                + "; the run's values are used and recorded in config.yaml: set them "
+                "(--" + " --".join(k.replace('_', '-') for k in lost) + ") to train with the class's",
+                UserWarning, stacklevel=2)
         if self.warm_start and not resume:  # a resume restores its own, warm-started, learner
             self._init_from(cfg.init_from)
         steps = env_cfg.max_steps if self.is_flocking else self.env.max_steps

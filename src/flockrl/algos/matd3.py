@@ -448,9 +448,25 @@ class MATD3:
             joint[..., n * self.obs_dim:].view(n, b, n, self.act_dim).copy_(next_actions)
         z_next = self._critic_input(batch.next_obs, next_actions, joint)
         next_q = self._critic_values(self.critic_target, z_next)  # (K, N, B)
-        y = bootstrap_target(batch.rewards, batch.terminated, self.target_value(next_q),
+        y = bootstrap_target(batch.rewards, batch.terminated, self.bootstrap_value(next_q),
                              self.config.gamma)
         return y, (next_q.amax(0) - next_q.amin(0)).mean(1)
+
+    def bootstrap_value(self, next_q: torch.Tensor) -> torch.Tensor:
+        """:meth:`target_value`, with its shape checked: ``(K, N, B)`` -> ``(N, B)``. A hook that
+        returned another shape would broadcast against the rewards (an unreduced ``(K, N, B)``
+        bootstraps each twin from itself) and fail far from its cause, or not at all.
+
+        Raises:
+            ValueError: naming the class's hook, the shape expected and the shape returned.
+        """
+        v = self.target_value(next_q)
+        if tuple(v.shape) != tuple(next_q.shape[1:]):
+            raise ValueError(
+                f"{type(self).__name__}.target_value: expected shape {tuple(next_q.shape[1:])} "
+                f"(agents, batch), got {tuple(v.shape)} from next_q of shape "
+                f"{tuple(next_q.shape)} (critics, agents, batch)")
+        return v
 
     def target_value(self, next_q: torch.Tensor) -> torch.Tensor:
         """The value the TD target bootstraps from, given every target critic's estimate.

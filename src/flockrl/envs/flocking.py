@@ -632,6 +632,11 @@ class FlockingEnv:
 
         frame = self._frame(s, clamped, vel)
         parts_wl = self.reward_parts(frame)  # (4, N, E), weighted
+        if type(self).reward_parts is not FlockingEnv.reward_parts:  # a subclass's reward
+            want = (len(PARTS), self.n_agents, self.num_envs)
+            if tuple(parts_wl.shape) != want:
+                raise ValueError(f"{type(self).__name__}.reward_parts: expected shape {want} "
+                                 f"(parts, agents, worlds), got {tuple(parts_wl.shape)}")
         events = {
             "collisions": self._entries(frame.in_sep, self._in_sep, self._triu_wl),
             "obstacle_hits": self._entries(frame.in_obs, self._in_obs),

@@ -180,8 +180,9 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     gif_list = _gifs(loaded, envs, out, eval_seed, notes) if gifs else []
 
     # ---- report.md
-    shown = {"matd3": "MATD3", "maddpg": "MADDPG"}
-    titled = list(dict.fromkeys(shown.get(r.algo, r.algo) for r in loaded))
+    from flockrl.algos import algo_label
+
+    titled = list(dict.fromkeys(algo_label(r.algo) for r in loaded))  # as the groups name them
     md: list[str] = [f"# flockrl report: {' vs '.join(titled)}", ""]
     header = "| group | algo | seed | path | episodes trained / configured | wall time | machine |"
     md += ["## Runs", "", header, "|---|---|---|---|---|---|---|"]

@@ -121,8 +121,15 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                      + ", ".join(f"`{r}` ({episodes[r][0]} from {episodes[r][1]})" for r in other))
     again = " --checkpoint best" if best else ""
     if missing:
+        from flockrl.run_config import names_flocking_env
+
+        other_env = [r for r in missing
+                     if not names_flocking_env(str(configs[r]["train"].get("env", "flocking")))]
         lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
-                     + f"; `flockrl evaluate RUN{again}` makes it.")
+                     + (f"; `flockrl evaluate RUN{again}` makes it" if len(other_env) < len(missing)
+                        else "")
+                     + (f"; {', '.join(f'`{r}`' for r in other_env)}: a PettingZoo env's run, "
+                        "which flockrl trains and exports only" if other_env else "") + ".")
     if best:  # grouping ignores how best.pt was chosen: say where a group's runs chose otherwise
         for label, paths in groups.items():
             picks = {tuple(configs[run]["train"].get(f) for f in BEST_FIELDS) for run in paths}
