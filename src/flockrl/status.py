@@ -169,21 +169,19 @@ def _checkpoint_point(run: Path, until: float, span_s: float = 60.0) -> tuple[fl
     return None
 
 
-def _stop_recorded(run: Path) -> bool:
-    """Whether the last start in the run's system.json is marked as ended
+def _stop_recorded(starts: list[dict[str, Any]]) -> bool:
+    """Whether the last of a run's starts (its system.json) is marked as ended
     (:func:`flockrl.machine.record_stop`); False for a start still running, one killed
     outright, and runs without the file."""
-    starts = read_starts(run / "system.json")
     return bool(starts) and "stopped" in starts[-1]
 
 
-def _lock_held_here(run: Path) -> bool | None:
-    """Whether the trainer of the run's last start holds ``.train.lock``, where that start
-    runs on this machine (``host`` in ``system.json``); None where this machine cannot tell
-    (another host, a start recorded before hosts were, no lock file)."""
+def _lock_held_here(run: Path, starts: list[dict[str, Any]]) -> bool | None:
+    """Whether the trainer of the run's last start (``starts``: its system.json) holds
+    ``.train.lock``, where that start runs on this machine (its ``host``); None where this
+    machine cannot tell (another host, a start recorded before hosts were, no lock file)."""
     import platform
 
-    starts = read_starts(run / "system.json")
     if not starts or starts[-1].get("host") != platform.node():
         return None
     return folder_locked(run, ".train.lock")
@@ -216,9 +214,9 @@ def run_status(run: Path | str, now: float | None = None, active_s: float = ACTI
     configured = train.get("episodes")
     if (run / "checkpoints" / "final.pt").is_file():
         state = "done"
-    elif _stop_recorded(run):  # the trainer marked its last start as ended
+    elif _stop_recorded(starts := read_starts(run / "system.json")):  # marked as ended
         state = "stopped"
-    elif (held := _lock_held_here(run)) is not None:  # this machine knows: no guessing
+    elif (held := _lock_held_here(run, starts)) is not None:  # this machine knows: no guessing
         state = "training" if held else "stopped"
     elif logged_at is not None and now - logged_at <= active_s:
         state = "training"
@@ -252,12 +250,10 @@ def _best_validation(run: Path, train: dict[str, Any]) -> tuple[str, float | Non
     record = ck.get("best") if ck is not None else None
     if isinstance(record, dict) and isinstance(record.get("score"), (list, tuple)):
         value, ret = (float(v) for v in record["score"][:2])
-        env = str(train.get("env", "flocking"))
-        if env != "flocking" and ":" in env:  # a PettingZoo run's best.pt maximises the return
-            from flockrl.run_config import names_flocking_env
+        from flockrl.run_config import names_flocking_env
 
-            if not names_flocking_env(env):
-                metric = "reward_total"
+        if not names_flocking_env(str(train.get("env", "flocking"))):
+            metric = "reward_total"  # a PettingZoo run's best.pt maximises the return
         return metric, value, int(record["episode"]), ret
     rows = [r for r in _tail_rows(run / "val.csv") if r.get("best") == "1" and r.get(metric)]
     if not rows:

@@ -215,11 +215,16 @@ class Trainer:
         self.t_start = time.perf_counter()
 
     def _killed_before_its_first_checkpoint(self) -> bool:
-        """A run folder with its config.yaml and logs but no checkpoint to resume from (the
-        first comes after ``checkpoint_every`` episodes: 5000 in the paper presets)."""
-        ck = self.out / "checkpoints"
-        return ((self.out / "config.yaml").is_file() and not (ck / "latest.pt").exists()
-                and not any(p.name != "best.pt" for p in ck.glob("*.pt")))
+        """A run folder with its config.yaml and logs but nothing a run holds (no checkpoint
+        to resume from: the first comes after ``checkpoint_every`` episodes, 5000 in the paper
+        presets)."""
+        return (self.out / "config.yaml").is_file() and not self._held_by_a_run()
+
+    def _held_by_a_run(self) -> list[str]:
+        """What in the folder only a run that got somewhere leaves: its checkpoints (but
+        ``best.pt``, which a validation writes before the first checkpoint) and evaluations."""
+        return sorted({*(p.name for p in (self.out / "checkpoints").glob("*.pt") if p.name != "best.pt"),
+                       *(p.name for p in self.out.glob("eval*.json"))})
 
     # what a run killed before its first checkpoint leaves, and a new run in its folder replaces
     _LEFTOVERS = ("checkpoints/best.pt", "tb", "system.json", "wall_time.txt", "val.csv")
@@ -229,8 +234,7 @@ class Trainer:
         it would replace that run's logs and leave its ``best.pt`` and ``eval.json`` to be read
         as this run's. What a flockrl run killed before its first checkpoint left there is
         removed (its logs are rewritten anyway)."""
-        held = sorted({*(p.name for p in (self.out / "checkpoints").glob("*.pt") if p.name != "best.pt"),
-                       *(p.name for p in self.out.glob("eval*.json"))})
+        held = self._held_by_a_run()
         if held:
             raise ValueError(f"{self.out} already holds a run ({', '.join(held)}): resume it with "
                              f"--resume {self.out}, or pick another output folder")
