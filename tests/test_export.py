@@ -165,11 +165,11 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(
                               None)
     run = tmp_path / "pz"
     train(cfg, env, run)
-    # a best.pt is kept, but flockrl evaluate cannot test it on this env: no hint to
+    # a best.pt is kept, and flockrl evaluate tests it on its return: the hint says how
     assert (run / "checkpoints" / "best.pt").is_file()
     capsys.readouterr()
     _print_best(run)
-    assert "best.pt" not in capsys.readouterr().err
+    assert "best.pt: reward_total" in capsys.readouterr().err
     from flockrl.cli import main
     assert main(["render", str(run), "--out", str(tmp_path / "pz.gif")]) == 2
     assert "flockrl render works on the flocking env" in capsys.readouterr().err

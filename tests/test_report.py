@@ -695,14 +695,13 @@ def test_compare_reads_the_runs_evaluations(tmp_path: Path, capsys) -> None:
     (runs[3] / "eval.json").write_text(json.dumps({**res, "episodes": 50}))
     text = compare_runs([*runs, fresh], ["return"])
     assert f"Not evaluated (no eval.json): `{fresh}`; `flockrl evaluate RUN` makes it." in text
-    # a PettingZoo env's run is not told to run flockrl evaluate, which refuses it
+    # a PettingZoo env's run is evaluated too (its return), so it is told the same
     saved = (fresh / "config.yaml").read_text()
     cfg = yaml.safe_load(saved)
     cfg["train"]["env"] = "flockrl.envs:parallel_env"
     (fresh / "config.yaml").write_text(yaml.safe_dump(cfg))
     text = compare_runs([*runs, fresh], ["return"])
-    assert (f"Not evaluated (no eval.json): `{fresh}`; `{fresh}`: a PettingZoo env's run, which "
-            "flockrl trains and exports only.") in text
+    assert f"Not evaluated (no eval.json): `{fresh}`; `flockrl evaluate RUN` makes it." in text
     (fresh / "config.yaml").write_text(saved)
     assert f"so not comparable: `{runs[3]}` (50 from 10000)" in text
     assert "No run has eval_best.json." in compare_runs(runs, best=True)

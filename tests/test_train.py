@@ -432,9 +432,8 @@ def test_trains_on_a_pettingzoo_env(tmp_path: Path) -> None:
     assert math.isfinite(float(rows[-1]["reward_total"]))
     from flockrl.evaluate import evaluate
 
-    with pytest.raises(ValueError, match="trained on 'flockrl.envs:parallel_env'; flockrl evaluate "
-                                         "works on the flocking env"):
-        evaluate(tmp_path, episodes=2)
+    res = evaluate(tmp_path, episodes=2)  # its return (tests/test_pettingzoo_eval.py)
+    assert res["episode_length"]["mean"] == 10 and "success_rate" not in res
 
 
 def test_config_saved_before_a_field_existed_keeps_its_old_behaviour(tmp_path: Path) -> None:

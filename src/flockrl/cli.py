@@ -164,21 +164,18 @@ def _names(text: str) -> list[str]:
 
 
 def _compare(ns: argparse.Namespace) -> int:
-    from flockrl.report.compare import DEFAULT_KEYS, compare_runs
+    from flockrl.report.compare import compare_runs
     from flockrl.status import find_runs
 
-    keys = _names(ns.metrics) if ns.metrics else DEFAULT_KEYS
+    keys = _names(ns.metrics) if ns.metrics else None
     print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=_names(ns.by)), end="")
     return 0
 
 
 def _print_best(run: Path) -> None:
     """After training: which validation best.pt holds, and how to test it."""
-    from flockrl.run_config import load_run_config, names_flocking_env
     from flockrl.status import best_cell, run_status
 
-    if not names_flocking_env(load_run_config(run)[0].env):
-        return  # flockrl evaluate measures the flocking env only
     cell = best_cell(run_status(run))
     if cell != "-":
         print(f"best.pt: {cell} (validation); test it with: flockrl evaluate {run} --checkpoint best",
@@ -394,7 +391,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--metrics", help="comma-separated metrics of eval.json, or critic_bias (Q - "
                    "Monte Carlo return from bias.csv, its last quarter; nearer zero is better) "
                    "(default: success_rate,in_formation_rate,collisions_per_1000,"
-                   "obstacle_hits_per_1000,return)")
+                   "obstacle_hits_per_1000,return; return,episode_length when every run is on a "
+                   "PettingZoo env)")
     c.add_argument("--best", action="store_true",
                    help="the best validated policies (eval_best.json) instead of the final ones")
     c.add_argument("--by", default="algo", help=BY_HELP)

@@ -99,7 +99,8 @@ def env_class_of(env: str, run: Path | str | None = None,
         raise ValueError(f"{where}{exc}") from None
     if cls is None:
         raise ValueError(f"{where}trained on {env!r}; {command} works on the flocking env "
-                         "(or a subclass of it); a PettingZoo run trains and exports only")
+                         "(or a subclass of it); a PettingZoo run trains, exports, and is "
+                         "evaluated on its return by flockrl evaluate")
     return cls
 
 
@@ -232,6 +233,14 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         trained = {"onnx": str(onnx), "trained": json.loads(deployed.metadata.get("flockrl.trained", "{}"))}
     if run_dir is not None:
         run_cfg, run_env = load_run_config(Path(run_dir))
+        if flocking_class(run_cfg.env) is None and onnx is None:
+            if env_cfg is not None or env_class is not None or n_agents is not None \
+                    or n_obstacles is not None:
+                raise ValueError(f"{run_dir}: trained on the PettingZoo env {run_cfg.env!r}, which "
+                                 "is evaluated as it trained: no other agent or obstacle "
+                                 "counts, env config or env class")
+            return _evaluate_pettingzoo(Path(run_dir), run_cfg, policy, episodes, seed, num_envs,
+                                        device, out, checkpoint)
         run_class = env_class_of(run_cfg.env, run_dir)  # the run's reward, for every policy
         if policy == "learned":
             learner, _, ck_path, counters = _load_learner(Path(run_dir), run_cfg, run_env, checkpoint,
@@ -254,17 +263,59 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
                   **trained)
     if out is None and run_dir is not None:
         counts = _counts_suffix(env_cfg, run_env) if env_class in (None, run_class) else None
-        if counts is not None and checkpoint is None:
-            out = Path(run_dir) / (("eval" if policy == "learned" else f"eval_{policy}") + counts + ".json")
-        elif counts is not None and checkpoint is not None and (
-                named_checkpoint(run_dir, checkpoint).resolve()
-                == (Path(run_dir) / "checkpoints" / "best.pt").resolve()):
-            out = Path(run_dir) / f"eval_best{counts}.json"  # as a sweep writes it
+        if counts is not None:
+            out = _default_out(Path(run_dir), policy, checkpoint, counts)
+    return _written(result, out)
+
+
+def _default_out(run_dir: Path, policy: str, checkpoint: Path | str | None, counts: str = ""
+                 ) -> Path | None:
+    """Where an evaluation of a run folder goes unless ``--out`` says: ``eval{counts}.json`` for
+    its final policy, ``eval_{policy}{counts}.json`` for another policy, ``eval_best{counts}.json``
+    for best.pt (as a sweep writes it), nowhere for another checkpoint."""
+    if checkpoint is None:
+        return run_dir / (("eval" if policy == "learned" else f"eval_{policy}") + counts + ".json")
+    if named_checkpoint(run_dir, checkpoint).resolve() == (run_dir / "checkpoints" / "best.pt").resolve():
+        return run_dir / f"eval_best{counts}.json"
+    return None
+
+
+def _written(result: dict[str, Any], out: Path | str | None) -> dict[str, Any]:
+    """``result`` written to ``out`` (atomically; nothing for None), with ``file`` added."""
     if out is not None:
         _say_what_is_replaced(Path(out), result)
         atomic_write_bytes(Path(out), json.dumps(result, indent=2).encode())
         result["file"] = str(out)  # where it went (not in the file itself)
     return result
+
+
+def _evaluate_pettingzoo(run_dir: Path, cfg: TrainConfig, policy: str, episodes: int, seed: int,
+                         num_envs: int, device: str, out: Path | str | None,
+                         checkpoint: Path | str | None) -> dict[str, Any]:
+    """:func:`evaluate` of a run on a PettingZoo env (:mod:`flockrl.pettingzoo_eval`): the final
+    policy (or ``checkpoint``) or random actions, in worlds built as the run built them."""
+    from flockrl.pettingzoo_eval import UniformPolicy, run_seeded_episodes, summarize_returns
+    from flockrl.train import make_env
+
+    if policy not in ("learned", "random"):
+        raise ValueError(f"{run_dir}: trained on the PettingZoo env {cfg.env!r}, which has no "
+                         f"scripted controller: policy must be 'learned' or 'random', got {policy!r}")
+    env = make_env(dataclasses.replace(cfg, num_envs=max(1, min(num_envs, episodes, 32)),
+                                       device="cpu"), FlockingConfig())
+    trained: dict[str, Any] = {}
+    if policy == "learned":
+        learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, device,
+                               **learner_overrides(cfg))
+        ck_path, counters = restore_learner(learner, run_dir, checkpoint)
+        trained = {"checkpoint": str(ck_path), "trained": counters}
+        pol: Policy = learner.act
+    else:
+        pol = UniformPolicy(env.act_dim, stream_seed(seed, "random_policy"))
+    ep = run_seeded_episodes(env, pol, episodes, seed)
+    result = summarize_returns(ep, env.agents, seed=seed)
+    result.update(episodes=episodes, seed=seed, policy=policy, run=str(run_dir),
+                  env={"env": cfg.env, "env_kwargs": cfg.env_kwargs}, **trained)
+    return _written(result, out if out is not None else _default_out(run_dir, policy, checkpoint))
 
 
 def _counts_suffix(env_cfg: FlockingConfig, run_env: FlockingConfig) -> str | None:

@@ -564,27 +564,22 @@ class Trainer:
         return dict(zip(METRIC_COLUMNS[2:], torch.stack([ep[k].float().mean() for k in EPISODE_KEYS])
                         .tolist(), strict=True))
 
-    def _pettingzoo_validation(self, max_steps: int = 1_000_000) -> dict[str, float]:
-        """The mean return (over agents, then episodes) of the first ``val_episodes`` episodes
-        that end in a separate copy of the run's PettingZoo env, the rest of the columns NaN."""
+    def _pettingzoo_validation(self) -> dict[str, float]:
+        """The mean return (over agents, then episodes) of the validation episodes (seeded
+        ``val_seed``, ``val_seed + 1``, ... as ``flockrl evaluate`` seeds its episodes) in a
+        separate copy of the run's PettingZoo env, the rest of the columns NaN."""
+        from flockrl.pettingzoo_eval import run_seeded_episodes
+
         cfg = self.cfg
         if self._val_env is None:
             self._val_env = make_env(dataclasses.replace(cfg, num_envs=min(cfg.val_episodes, 16)),
                                      self.env_cfg)
-        env = self._val_env
-        obs = env.reset(seed=cfg.val_seed)
-        returns: list[float] = []
-        for _ in range(max_steps):
-            obs, _, terminated, truncated, info = env.step(self.learner.act(obs))
-            if "episode" in info:
-                returns += info["episode"]["reward"].mean(1)[terminated | truncated].tolist()
-            if len(returns) >= cfg.val_episodes:
-                break
-        else:
-            raise RuntimeError(f"TrainConfig.val_episodes: {cfg.val_episodes} validation episodes "
-                               f"did not end within {max_steps} steps of {cfg.env}")
+        try:
+            ep = run_seeded_episodes(self._val_env, self.learner.act, cfg.val_episodes, cfg.val_seed)
+        except RuntimeError as exc:
+            raise RuntimeError(f"TrainConfig.val_episodes: {exc} of {cfg.env}") from None
         means = dict.fromkeys(METRIC_COLUMNS[2:], math.nan)
-        means["reward_total"] = sum(returns[: cfg.val_episodes]) / cfg.val_episodes
+        means["reward_total"] = float(ep["return"].double().mean(1).mean())
         return means
 
     # ------------------------------------------------------------------ overestimation bias

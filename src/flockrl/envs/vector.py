@@ -105,6 +105,10 @@ class PettingZooVecEnv:
         self._ret = torch.zeros(num_envs, self.n_agents)
         self._len = torch.zeros(num_envs, dtype=torch.long)
         self._seed = 0
+        self.episode_seeds: list[int | None] = [None] * num_envs
+        """The seed each world's current episode was reset with (None before the first reset):
+        ``reset(seed=s)`` seeds world ``k`` with ``s + k``, and each later episode takes the next
+        unused seed, in the order the worlds end."""
 
     def _obs(self, obs: dict[str, Any]) -> torch.Tensor:
         missing = [a for a in self.agents if a not in obs]
@@ -119,6 +123,7 @@ class PettingZooVecEnv:
         out = []
         for k, env in enumerate(self.envs):
             obs, _ = env.reset(seed=self._seed + k)
+            self.episode_seeds[k] = self._seed + k
             out.append(self._obs(obs))
         self._seed += self.num_envs
         self._ret.zero_()
@@ -143,6 +148,7 @@ class PettingZooVecEnv:
             final_l.append(o)
             if t or tr:
                 o = self._obs(env.reset(seed=self._seed)[0])
+                self.episode_seeds[k] = self._seed
                 self._seed += 1
             obs_l.append(o)
             rew_l.append(torch.tensor([float(rew[ag]) for ag in self.agents]))

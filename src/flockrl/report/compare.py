@@ -25,13 +25,17 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
 """The metrics compared unless others are named: the paper's and the success rate."""
 
+PETTINGZOO_KEYS = ("return", "episode_length")
+"""What a PettingZoo run's evaluation holds (:mod:`flockrl.pettingzoo_eval`), and what is
+compared when every run is one and no metrics are named."""
+
 
 BEST_FIELDS = ("best_metric", "val_every", "val_episodes", "val_seed")
 """The config fields that decide which validation a run keeps as best.pt: not what a run
 trains, so grouping ignores them, but --best compares what they chose."""
 
 
-def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
+def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                  best: bool = False, by: Sequence[str] = ("algo",)) -> str:
     """Markdown, a row per group and a column per metric: each group's evaluation means over
     its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, for
@@ -44,7 +48,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
 
     Args:
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
-        keys: metrics of ``flockrl.evaluate.EVAL_KEYS``, or :data:`BIAS_KEY` (from bias.csv).
+        keys: metrics of ``flockrl.evaluate.EVAL_KEYS``, or :data:`BIAS_KEY` (from bias.csv);
+            of :data:`PETTINGZOO_KEYS` for runs on a PettingZoo env. Default:
+            :data:`DEFAULT_KEYS`, or :data:`PETTINGZOO_KEYS` when every run is on a PettingZoo
+            env.
         best: compare the best validated policies (``eval_best.json``), not the final ones.
         by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
             ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
@@ -56,8 +63,15 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
         FileNotFoundError: a folder without config.yaml.
     """
     from flockrl.evaluate import EVAL_KEYS
+    from flockrl.run_config import names_flocking_env
 
-    known = [*EVAL_KEYS, BIAS_KEY]
+    groups = group_runs(runs)
+    configs = {run: load_config(run) for paths in groups.values() for run in paths}
+    on_pettingzoo = {run for run, c in configs.items()
+                     if not names_flocking_env(str(c["train"].get("env", "flocking")))}
+    if keys is None:
+        keys = PETTINGZOO_KEYS if configs and len(on_pettingzoo) == len(configs) else DEFAULT_KEYS
+    known = list(dict.fromkeys([*EVAL_KEYS, *PETTINGZOO_KEYS, BIAS_KEY]))
     unknown = [k for k in keys if k not in known]
     if unknown or not keys:
         raise ValueError(f"unknown metric(s) {unknown}; choose from {known}")
@@ -66,12 +80,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                          "to the final policy, not to best.pt: compare it without --best")
     fields = [config_field(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
-    groups = group_runs(runs)
     evals: dict[str, list[dict[str, Any]]] = {}
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
-    configs = {run: load_config(run) for paths in groups.values() for run in paths}
     for label, paths in groups.items():
         for run in paths:
             path = run / name
@@ -81,6 +93,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
             if not evaluated_since(run, path, best):  # trained (or validated) further since
                 stale.append(run)
                 continue
+            lacking = [k for k in keys if k not in PETTINGZOO_KEYS]
+            if run in on_pettingzoo and lacking:
+                raise ValueError(f"{path}: a PettingZoo env's run is evaluated on "
+                                 f"{list(PETTINGZOO_KEYS)} only, not {lacking} (--metrics return)")
             try:
                 res = json.loads(path.read_text())
                 for k in keys:
@@ -121,15 +137,8 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] = DEFAULT_KEYS,
                      + ", ".join(f"`{r}` ({episodes[r][0]} from {episodes[r][1]})" for r in other))
     again = " --checkpoint best" if best else ""
     if missing:
-        from flockrl.run_config import names_flocking_env
-
-        other_env = [r for r in missing
-                     if not names_flocking_env(str(configs[r]["train"].get("env", "flocking")))]
         lines.append(f"Not evaluated (no {name}): " + ", ".join(f"`{r}`" for r in missing)
-                     + (f"; `flockrl evaluate RUN{again}` makes it" if len(other_env) < len(missing)
-                        else "")
-                     + (f"; {', '.join(f'`{r}`' for r in other_env)}: a PettingZoo env's run, "
-                        "which flockrl trains and exports only" if other_env else "") + ".")
+                     + f"; `flockrl evaluate RUN{again}` makes it.")
     if best:  # grouping ignores how best.pt was chosen: say where a group's runs chose otherwise
         for label, paths in groups.items():
             picks = {tuple(configs[run]["train"].get(f) for f in BEST_FIELDS) for run in paths}

@@ -1,0 +1,91 @@
+"""Held-out evaluation of a run trained on a PettingZoo env: its return, with intervals.
+
+A PettingZoo env reports rewards and nothing else flockrl knows how to count, so the result
+holds the return (summed over an episode, averaged over agents), each agent's return and the
+episode length, each a mean with a 95% percentile-bootstrap interval over episodes, in the
+same ``{"mean", "ci95"}`` entries as the flocking env's ``eval.json`` (``flockrl compare
+--metrics return`` reads them).
+
+Episode ``k`` of an evaluation from ``seed`` is the one its world was reset with ``seed + k``
+(:attr:`~flockrl.envs.vector.PettingZooVecEnv.episode_seeds`), whatever the number of worlds
+and however long the episodes are, so two policies meet the same episodes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+from flockrl.envs.vector import PettingZooVecEnv
+
+PZ_EVAL_KEYS = ("return", "episode_length")
+"""The metrics of a PettingZoo run's evaluation (besides ``return_per_agent``)."""
+
+PolicyFn = Callable[[torch.Tensor], torch.Tensor]
+
+
+def run_seeded_episodes(env: PettingZooVecEnv, policy: PolicyFn, episodes: int, seed: int,
+                        max_steps: int = 1_000_000) -> dict[str, torch.Tensor]:
+    """Episodes ``seed .. seed + episodes - 1`` of ``env`` under ``policy``.
+
+    Args:
+        env: the vector env (its worlds are reset here).
+        policy: ``obs (E, N, O)`` -> actions ``(E, N, A)`` in [-1, 1].
+        episodes: how many (>= 1).
+        seed: the first episode's seed.
+        max_steps: vector steps after which a run whose episodes do not end is refused.
+
+    Returns:
+        ``return (episodes, N)`` each agent's summed reward and ``length (episodes,)``, row
+        ``k`` the episode seeded ``seed + k``.
+
+    Raises:
+        RuntimeError: the episodes did not all end within ``max_steps`` steps.
+    """
+    returns = torch.full((episodes, env.n_agents), float("nan"))
+    length = torch.zeros(episodes, dtype=torch.long)
+    done_count = 0
+    obs = env.reset(seed=seed)
+    for _ in range(max_steps):
+        running = list(env.episode_seeds)  # the episodes this step may end
+        obs, _, terminated, truncated, info = env.step(policy(obs))
+        if "episode" in info:
+            ended = (terminated | truncated).cpu().tolist()
+            for k, (end, s) in enumerate(zip(ended, running, strict=True)):
+                if end and s is not None and seed <= s < seed + episodes:
+                    returns[s - seed] = info["episode"]["reward"][k].cpu()
+                    length[s - seed] = int(info["episode"]["length"][k])
+                    done_count += 1
+        if done_count == episodes:
+            return {"return": returns, "length": length}
+    raise RuntimeError(f"{episodes - done_count} of {episodes} evaluation episodes did not end "
+                       f"within {max_steps} steps")
+
+
+class UniformPolicy:
+    """Uniform random actions in [-1, 1] (the whole Box, once the vector env maps them), from
+    its own generator on the CPU."""
+
+    def __init__(self, act_dim: int, seed: int) -> None:
+        self.act_dim = act_dim
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __call__(self, obs: torch.Tensor) -> torch.Tensor:
+        shape = (*obs.shape[:-1], self.act_dim)
+        return (torch.rand(shape, generator=self.generator) * 2 - 1).to(obs.device)
+
+
+def summarize_returns(ep: dict[str, torch.Tensor], agents: list[str], seed: int = 0
+                      ) -> dict[str, Any]:
+    """:func:`run_seeded_episodes`'s output -> eval.json's metric entries."""
+    from flockrl.evaluate import bootstrap_ci
+
+    def entry(x: torch.Tensor) -> dict[str, Any]:
+        x = x.double()
+        lo, hi = bootstrap_ci(x, seed=seed)
+        return {"mean": float(x.mean()), "ci95": [lo, hi]}
+
+    return {"return": entry(ep["return"].mean(1)), "episode_length": entry(ep["length"]),
+            "return_per_agent": {a: entry(ep["return"][:, i]) for i, a in enumerate(agents)}}

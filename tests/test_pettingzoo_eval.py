@@ -1,0 +1,154 @@
+"""flockrl evaluate on a run trained on a PettingZoo env: which episodes it runs, their returns
+against a hand roll-out, the files it writes, what it refuses, and compare reading them."""
+
+import json
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import pytest
+import torch
+from gymnasium import spaces
+
+from flockrl.envs.vector import PettingZooVecEnv
+from flockrl.evaluate import evaluate
+from flockrl.pettingzoo_eval import UniformPolicy, run_seeded_episodes
+from flockrl.train import resolve_config, train
+
+PZ = {"env": "flockrl.envs:parallel_env", "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10}}
+
+
+class SeedEchoEnv:
+    """A ParallelEnv whose episode seeded ``s`` lasts ``1 + s % 4`` steps and pays agent ``i``
+    ``s + i / 10`` per step (``+ action[0]`` for the action check), so a return names its seed."""
+
+    possible_agents: ClassVar[list[str]] = ["a", "b"]
+
+    def __init__(self) -> None:
+        self.agents: list[str] = []
+
+    def observation_space(self, agent: str) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, (3,), np.float32)
+
+    def action_space(self, agent: str) -> spaces.Box:
+        return spaces.Box(0.0, 1.0, (1,), np.float32)
+
+    def reset(self, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
+        self.seed, self.t, self.agents = int(seed or 0), 0, list(self.possible_agents)
+        return {a: np.zeros(3, np.float32) for a in self.agents}, {}
+
+    def step(self, actions: dict) -> tuple[dict, ...]:
+        self.t += 1
+        end = self.t >= 1 + self.seed % 4
+        rew = {a: self.seed + i / 10 + float(actions[a][0]) for i, a in enumerate(self.agents)}
+        obs = {a: np.zeros(3, np.float32) for a in self.agents}
+        trunc = dict.fromkeys(self.agents, end)
+        if end:
+            self.agents = []
+        return obs, rew, dict.fromkeys(self.possible_agents, False), trunc, {}
+
+
+@pytest.mark.parametrize("num_envs", [1, 3, 5])
+def test_episode_k_is_the_one_seeded_seed_plus_k(num_envs: int) -> None:
+    env = PettingZooVecEnv(SeedEchoEnv, num_envs)
+    zero = lambda obs: torch.full((*obs.shape[:-1], 1), -1.0)  # the Box's low end: action 0
+    ep = run_seeded_episodes(env, zero, episodes=7, seed=40)
+    seeds = np.arange(40, 47)
+    length = 1 + seeds % 4
+    assert ep["length"].tolist() == length.tolist()
+    expected = np.stack([seeds * length, (seeds + 0.1) * length], 1)
+    np.testing.assert_allclose(ep["return"].numpy(), expected, rtol=1e-6)
+
+
+def test_episodes_that_never_end_are_refused() -> None:
+    env = PettingZooVecEnv(SeedEchoEnv, 2)
+    with pytest.raises(RuntimeError, match="1 of 2 evaluation episodes did not end within 1 steps"):
+        run_seeded_episodes(env, UniformPolicy(1, 0), episodes=2, seed=3, max_steps=1)
+
+
+def test_uniform_policy_covers_the_box_and_repeats_under_its_seed() -> None:
+    obs = torch.zeros(4000, 2, 3)
+    a = UniformPolicy(1, 5)(obs)
+    assert a.shape == (4000, 2, 1) and -1 <= a.min() < -0.99 and 0.99 < a.max() <= 1
+    assert torch.equal(a, UniformPolicy(1, 5)(obs)) and not torch.equal(a, UniformPolicy(1, 6)(obs))
+
+
+@pytest.fixture(scope="module")
+def pz_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("pz") / "run"
+    tiny = {"episodes": 12, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+            "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
+            "num_units": 16, "checkpoint_every": 4, "val_every": 4, "val_episodes": 2}
+    train(*resolve_config(None, {**tiny, **PZ}), run)
+    return run
+
+
+def test_a_learned_policy_scores_what_a_hand_roll_out_scores(pz_run: Path) -> None:
+    from flockrl.algos import make_learner
+    from flockrl.envs import parallel_env
+    from flockrl.evaluate import restore_learner
+    from flockrl.run_config import learner_overrides, load_run_config
+
+    res = evaluate(pz_run, episodes=5, seed=321, num_envs=2)
+    assert res["file"] == str(pz_run / "eval.json")
+    on_disk = json.loads((pz_run / "eval.json").read_text())
+    assert on_disk["episodes"] == 5 and on_disk["policy"] == "learned"
+    assert on_disk["env"] == {"env": PZ["env"], "env_kwargs": PZ["env_kwargs"]}
+    assert on_disk["trained"]["episodes"] == 12
+    # oracle: each episode by hand in a plain ParallelEnv, seeded 321 + k
+    cfg, _ = load_run_config(pz_run)
+    learner = make_learner(cfg.algo, 2, 8, 2, "cpu", **learner_overrides(cfg))
+    restore_learner(learner, pz_run)
+    returns = []
+    for k in range(5):
+        env = parallel_env(**PZ["env_kwargs"])
+        obs, _ = env.reset(seed=321 + k)
+        total = np.zeros(2)
+        while env.agents:
+            o = torch.as_tensor(np.stack([obs[a] for a in env.possible_agents]), dtype=torch.float32)
+            act = learner.act(o).numpy()
+            obs, rew, _, _, _ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
+            total += [rew[a] for a in env.possible_agents]
+        returns.append(total)
+    per_agent = np.mean(returns, 0)
+    assert on_disk["return"]["mean"] == pytest.approx(float(per_agent.mean()), rel=1e-5)
+    assert [v["mean"] for v in on_disk["return_per_agent"].values()] == pytest.approx(per_agent.tolist(), rel=1e-5)
+    assert list(on_disk["return_per_agent"]) == ["uav_0", "uav_1"]
+    assert on_disk["episode_length"]["mean"] == 10
+    lo, hi = on_disk["return"]["ci95"]
+    assert lo <= on_disk["return"]["mean"] <= hi
+    # the same episodes whatever the number of worlds
+    again = evaluate(pz_run, episodes=5, seed=321, num_envs=5, out=pz_run / "again.json")
+    assert again["return"] == on_disk["return"]
+
+
+def test_random_actions_and_best_pt_go_to_their_own_files(pz_run: Path) -> None:
+    rnd = evaluate(pz_run, policy="random", episodes=4, seed=9)
+    assert rnd["file"] == str(pz_run / "eval_random.json") and "checkpoint" not in rnd
+    assert rnd["return"] == evaluate(pz_run, policy="random", episodes=4, seed=9,
+                                     out=pz_run / "r2.json")["return"]
+    best = evaluate(pz_run, episodes=2, checkpoint="best")
+    assert best["file"] == str(pz_run / "eval_best.json")
+    assert best["checkpoint"].endswith("best.pt")
+
+
+def test_what_a_pettingzoo_run_cannot_be_evaluated_with_is_named(pz_run: Path) -> None:
+    with pytest.raises(ValueError, match="no scripted controller: policy must be 'learned' or 'random'"):
+        evaluate(pz_run, policy="baseline", episodes=2)
+    with pytest.raises(ValueError, match="evaluated as it trained: no other agent or obstacle counts"):
+        evaluate(pz_run, episodes=2, n_obstacles=3)
+
+
+def test_compare_reads_pettingzoo_evaluations(pz_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    from flockrl.report.compare import compare_runs
+
+    evaluate(pz_run, episodes=5, seed=321)
+    twin = tmp_path / "twin"
+    shutil.copytree(pz_run, twin)
+    text = compare_runs([pz_run, twin])  # default metrics for PettingZoo runs
+    assert "| return |" in text and "| episode_length |" in text and "success_rate" not in text
+    with pytest.raises(ValueError, match="evaluated on \\['return', 'episode_length'\\] only, not "
+                                         "\\['success_rate'\\]"):
+        compare_runs([pz_run], ["success_rate", "return"])
