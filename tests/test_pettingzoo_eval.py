@@ -152,3 +152,29 @@ def test_compare_reads_pettingzoo_evaluations(pz_run: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="evaluated on \\['return', 'episode_length'\\] only, not "
                                          "\\['success_rate'\\]"):
         compare_runs([pz_run], ["success_rate", "return"])
+
+
+def test_a_report_evaluates_pettingzoo_runs_against_random_actions(pz_run: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import yaml
+
+    from flockrl.report import make_report
+
+    runs = [tmp_path / "s0", tmp_path / "s1"]
+    for seed, run in enumerate(runs):
+        shutil.copytree(pz_run, run)
+        for f in run.glob("eval*.json"):
+            f.unlink()
+        cfg = yaml.safe_load((run / "config.yaml").read_text())
+        cfg["train"]["seed"] = seed
+        (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    text = make_report(runs, tmp_path / "report", episodes=4, gifs=False).read_text()
+    section = text[text.index("### PettingZoo env `flockrl.envs:parallel_env`"):]
+    assert "| metric | MATD3 s0 | MATD3 s1 | random |" in section
+    assert "| episode_length | 10 [10, 10] | 10 [10, 10] | 10 [10, 10] |" in section
+    assert "Over seeds" in section and "No flocking-env run" not in text
+    rnd = json.loads((tmp_path / "report" / "eval_random_pettingzoo.json").read_text())
+    assert rnd["policy"] == "random" and rnd["episodes"] == 4 and rnd["seed"] == 10_000
+    assert json.loads((runs[0] / "eval.json").read_text())["return"] == \
+        json.loads((runs[1] / "eval.json").read_text())["return"]  # the same policy, same episodes

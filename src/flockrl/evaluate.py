@@ -104,6 +104,12 @@ def env_class_of(env: str, run: Path | str | None = None,
     return cls
 
 
+def on_pettingzoo(env: str) -> bool:
+    """Whether a run's ``TrainConfig.env`` names a PettingZoo factory (not the flocking env or a
+    subclass); ValueError where it cannot be imported here."""
+    return flocking_class(env) is None
+
+
 def run_env_class(run_dir: Path | str, command: str = "flockrl evaluate") -> type[FlockingEnv]:
     """The flocking env class a run folder trained on (see :func:`env_class_of`)."""
     return env_class_of(load_run_config(Path(run_dir))[0].env, run_dir, command)
@@ -233,7 +239,7 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         trained = {"onnx": str(onnx), "trained": json.loads(deployed.metadata.get("flockrl.trained", "{}"))}
     if run_dir is not None:
         run_cfg, run_env = load_run_config(Path(run_dir))
-        if flocking_class(run_cfg.env) is None and onnx is None:
+        if on_pettingzoo(run_cfg.env) and onnx is None:
             if env_cfg is not None or env_class is not None or n_agents is not None \
                     or n_obstacles is not None:
                 raise ValueError(f"{run_dir}: trained on the PettingZoo env {run_cfg.env!r}, which "
@@ -351,11 +357,17 @@ def _say_what_is_replaced(path: Path, new: dict[str, Any]) -> None:
                       "elsewhere)", UserWarning, stacklevel=3)
 
 
-def format_table(results: dict[str, dict[str, Any]]) -> str:
-    """A Markdown table: one column per named result, one row per metric."""
+def format_table(results: dict[str, dict[str, Any]], keys: tuple[str, ...] | None = None) -> str:
+    """A Markdown table: one column per named result, one row per metric of ``keys`` (default:
+    :data:`EVAL_KEYS`, or a PettingZoo run's keys where every result is one's)."""
+    if keys is None:
+        from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+
+        pz = bool(results) and all("return_per_agent" in r for r in results.values())
+        keys = PZ_EVAL_KEYS if pz else EVAL_KEYS
     names = list(results)
     lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
-    for k in EVAL_KEYS:
+    for k in keys:
         cells = []
         for n in names:
             v = results[n][k]

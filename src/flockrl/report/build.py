@@ -4,6 +4,7 @@ over seeds, against the references), GIFs, notes and the configurations."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import re
 from collections.abc import Sequence
@@ -24,7 +25,15 @@ from flockrl.report.groups import (
     pairs_by,
 )
 from flockrl.report.plotting import BAND_EXPLAINED
-from flockrl.report.runs import Run, _colors, _env_class, _load_runs, _run_eval, critic_bias
+from flockrl.report.runs import (
+    Run,
+    _colors,
+    _env_class,
+    _load_runs,
+    _run_eval,
+    critic_bias,
+    pettingzoo_run,
+)
 from flockrl.report.stages import _stages_figure
 from flockrl.report.stats import BIAS_KEY, seed_table
 from flockrl.rollout import whole_episodes
@@ -105,6 +114,44 @@ def _episodes_trained(r: Run) -> str:
     return f"{got} / {want}"
 
 
+def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: int, seed: int,
+                         out: Path) -> list[str]:
+    """The evaluation of the runs on PettingZoo envs, a section per env and env_kwargs: each
+    run's return and episode length, uniformly random actions on the same episodes (written to
+    ``out/eval_random_pettingzoo*.json``), and over seeds where a group has several."""
+    from flockrl.evaluate import evaluate, format_table
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+
+    envs: dict[str, list[Run]] = {}
+    for r in loaded:
+        if pettingzoo_run(r) and r.eval is not None:
+            train = r.config["train"]
+            key = f"{train.get('env')} {json.dumps(train.get('env_kwargs') or {}, sort_keys=True)}"
+            envs.setdefault(key, []).append(r)
+    md: list[str] = []
+    for k, (key, runs) in enumerate(envs.items()):
+        suffix = "" if len(envs) == 1 else f"_{k + 1}"
+        cols: dict[str, Any] = {}
+        for r in runs:
+            cols[r.name if r.name not in cols else f"{r.name} ({r.path.name})"] = r.eval
+        cols["random"] = evaluate(runs[0].path, policy="random", episodes=episodes, seed=seed,
+                                  out=out / f"eval_random_pettingzoo{suffix}.json")
+        env, kwargs = key.split(" ", 1)
+        md += [f"### PettingZoo env `{env}`, env_kwargs `{kwargs}`", "",
+               ("The return (summed over an episode, averaged over agents) and the episode length, "
+               f"on the episodes seeded {seed} to {seed + episodes - 1}; random: uniform actions "
+               "on the env's Box (no scripted controller for another env)."), "",
+               format_table(cols, PZ_EVAL_KEYS), ""]
+        seeded: dict[str, list[dict[str, Any]]] = {}
+        for r in runs:
+            seeded.setdefault(r.label, []).append(r.eval)  # type: ignore[arg-type]
+        if any(len(v) > 1 for v in seeded.values()):
+            md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
+                   "Student-t interval over seeds]."), "", seed_table(seeded, PZ_EVAL_KEYS), ""]
+        md += improvement_lines(field_pairs, seeded, list(PZ_EVAL_KEYS))
+    return md
+
+
 def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 1000, gifs: bool = True,
                 eval_seed: int = 10_000, by: Sequence[str] = ("algo",)) -> Path:
     """Figures, evaluation table and GIFs of ``runs`` in ``out``; returns ``out/report.md``.
@@ -176,7 +223,9 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
     baseline_of: dict[str, dict[str, Any]] = {}  # a group's env is its first run's
     for i, e in run_env.items():
         baseline_of.setdefault(loaded[i].label, refs[e]["baseline"])
-    stages = _stages_figure(loaded, labels, colors, out, baseline_of)
+    # a curriculum's stages on the flocking env (a PettingZoo run's evaluation holds its return only)
+    stages = _stages_figure([r for r in loaded if not pettingzoo_run(r)], labels, colors, out,
+                            baseline_of)
     gif_list = _gifs(loaded, envs, out, eval_seed, notes) if gifs else []
 
     # ---- report.md
@@ -270,7 +319,8 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
              for f, pairs in field_pairs]
     if any(pairs for _, pairs in apart) and (lines := improvement_lines(apart, across, list(EVAL_KEYS))):
         md += ["### Across environments", "", *lines]
-    if not env_cfgs:
+    md += _pettingzoo_sections(loaded, field_pairs, episodes, eval_seed, out)
+    if not env_cfgs and not any(pettingzoo_run(r) for r in loaded):
         md += ["*No flocking-env run: nothing evaluated.*", ""]
 
     if gif_list:

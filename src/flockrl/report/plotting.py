@@ -41,6 +41,8 @@ def _legend(ax: Any, fontsize: int = 8, ncol: int = 1) -> None:
     """The axes' legend: inside where it fits best, or beside the axes when it is long (a
     sweep's groups times Q, min-Q and MC lines would cover the data)."""
     n = len(ax.get_legend_handles_labels()[1])
+    if n == 0:  # nothing labelled on these axes (matplotlib would warn, and draw an empty box)
+        return
     if n <= LEGEND_INSIDE_MAX:
         ax.legend(fontsize=fontsize, loc="best", ncol=ncol)
         return

@@ -152,11 +152,13 @@ def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int,
     section), which an evaluation with ``--agents`` / ``--obstacles`` written by an earlier
     version under the same name would not have."""
     from flockrl.evaluate import EVAL_KEYS
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
 
     if not isinstance(res, dict):
         return False
+    keys = PZ_EVAL_KEYS if "return_per_agent" in res else EVAL_KEYS
     return (res.get("episodes") == episodes and res.get("seed", seed) == seed
-            and all(k in res for k in EVAL_KEYS) and not counts_differ(res, env))
+            and all(k in res for k in keys) and not counts_differ(res, env))
 
 
 def counts_differ(res: dict[str, Any], env: dict[str, Any] | None) -> list[str]:
@@ -188,6 +190,16 @@ def _env_class(run: Run) -> Any:
         return None
 
 
+def pettingzoo_run(run: Run) -> bool:
+    """Whether a run trained on a PettingZoo env (False where its env cannot be imported)."""
+    from flockrl.evaluate import on_pettingzoo
+
+    try:
+        return on_pettingzoo(str(run.config["train"].get("env", "flocking")))
+    except ValueError:
+        return False
+
+
 def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
     """Whether the evaluation file ``path`` (eval.json, or eval_best.json with ``best``) is no
     older than the checkpoint it evaluates: the newest of final.pt and latest.pt (best.pt),
@@ -216,9 +228,9 @@ def _run_eval(run: Run, episodes: int, seed: int) -> None:
         if _eval_ok(res, episodes, seed, env) and evaluated_since(run.path, path):
             run.eval = res
             return
-    if _env_class(run) is None:
-        run.eval_note = (f"trained on {run.config['train']['env']!r}, which is not a flocking env "
-                         "importable here: not evaluated")
+    if _env_class(run) is None and not pettingzoo_run(run):
+        run.eval_note = (f"trained on {run.config['train']['env']!r}, which cannot be imported "
+                         "here: not evaluated")
         return
     try:
         run.eval = evaluate(run.path, episodes=episodes, seed=seed,
