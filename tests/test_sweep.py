@@ -980,16 +980,46 @@ def test_a_local_sweep_refuses_a_device_this_machine_lacks(tmp_path: Path, monke
     assert [e["trials"] for e in tune.experiments] == [["matd3-s0"]]
 
 
-def test_a_sweep_over_a_pettingzoo_env_is_refused_before_anything_runs(tmp_path: Path) -> None:
-    """Every trial ends with a held-out evaluation on the flocking env; a PettingZoo trial
-    passed --dry-run, trained to the end, and then failed there (an audit's case)."""
+def test_a_sweep_mixing_pettingzoo_and_flocking_trials_is_refused_before_anything_runs(
+        tmp_path: Path) -> None:
+    """A PettingZoo run's evaluation holds its return only, so one summary cannot rank both."""
     from flockrl.sweep import plan
 
-    spec = tmp_path / "pz.yaml"
+    spec = tmp_path / "mixed.yaml"
     spec.write_text(yaml.safe_dump({"algos": ["matd3"], "seeds": [0],
-                                    "train": {"env": "flockrl.envs:parallel_env",
-                                              "learning_starts": 40}}))
-    with pytest.raises(ValueError, match=r"trial 'matd3-s0': env 'flockrl.envs:parallel_env' "
-                                         r"is a PettingZoo env"):
+                                    "grid": {"env": ["flocking", "flockrl.envs:parallel_env"]},
+                                    "train": {"learning_starts": 40}}))
+    with pytest.raises(ValueError, match=r"is on the flocking env and trial .* on a PettingZoo "
+                                         r"env; their evaluations hold different metrics"):
         plan(spec, tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+def test_a_pettingzoo_sweeps_trials_are_evaluated_and_summarised(tmp_path: Path) -> None:
+    """Each trial as Ray would run it (run_trial, here in this process), then the summary."""
+    from flockrl.sweep import _trial_config, expand, plan, run_trial, summary
+
+    spec = {"algos": ["matd3", "maddpg"], "seeds": [0, 1], "evaluate": {"episodes": 3, "seed": 50},
+            "train": {"env": "flockrl.envs:parallel_env",
+                      "env_kwargs": {"n_agents": 2, "n_obstacles": 0, "max_steps": 10},
+                      "episodes": 8, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
+                      "learning_starts": 40, "train_every": 10, "tensorboard": False,
+                      "num_units": 8, "checkpoint_every": 4, "val_every": 4, "val_episodes": 2}}
+    path = tmp_path / "pz.yaml"
+    path.write_text(yaml.safe_dump(spec))
+    out = tmp_path / "sw"
+    assert [state for _, state in plan(path, out)] == ["new"] * 4
+    out.mkdir()
+    (out / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    for t in expand(spec):
+        final = run_trial({"trial": _trial_config(t, out), "evaluate": spec["evaluate"]})
+        assert set(final) == {"return", "episode_length"}
+        assert (out / "trials" / t.name / "eval_best.json").is_file()
+    text = summary(out)
+    assert "| rank | config | seeds | return | episode_length |" in text
+    assert "success_rate" not in text
+    data = json.loads((out / "summary.json").read_text())
+    assert sorted(data["configs"]) == ["maddpg", "matd3"] and data["configs"]["matd3"]["seeds"] == 2
+    ev = [json.loads((out / "trials" / f"matd3-s{s}" / "eval.json").read_text())["return"]["mean"]
+          for s in (0, 1)]
+    assert data["configs"]["matd3"]["return"]["mean"] == pytest.approx(sum(ev) / 2)

@@ -44,6 +44,7 @@ import json
 import os
 import re
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -394,7 +395,10 @@ def _tune_report() -> Any:
         from ray import tune
         from ray.tune import get_context
 
-        if get_context().get_trial_name() is None:
+        with warnings.catch_warnings():  # outside a trial Ray warns that it returns None
+            warnings.simplefilter("ignore", UserWarning)
+            name = get_context().get_trial_name()
+        if name is None:
             return None
     except Exception:  # noqa: BLE001 -- not inside Ray Tune
         return None
@@ -449,17 +453,19 @@ def _check_trials(spec: dict[str, Any], where: str, out: Path) -> None:
     from flockrl.run_config import names_flocking_env
 
     _check_evaluate(_mapping(spec, "evaluate", "evaluation settings"), where)
+    kinds: dict[bool, str] = {}  # on the flocking env or not -> the first such trial
     for t in expand(spec):
         try:
             cfg, _ = _trial_run_config(_trial_config(t, out))
         except (ValueError, TypeError) as e:
             raise ValueError(f"{where}: trial {t.name!r}: {e}") from None
-        # every trial ends with a held-out evaluation, which measures the flocking env only:
-        # a PettingZoo trial would train to the end and then fail
-        if not names_flocking_env(cfg.env):
-            raise ValueError(f"{where}: trial {t.name!r}: env {cfg.env!r} is a PettingZoo env; a "
-                             "sweep evaluates every trial on the flocking env (or a subclass), "
-                             "so it takes those only (train a PettingZoo env with flockrl train)")
+        kinds.setdefault(names_flocking_env(cfg.env), t.name)
+    # a PettingZoo run's evaluation holds its return only (flockrl.pettingzoo_eval): one summary
+    # table cannot rank trials of both kinds
+    if len(kinds) > 1:
+        raise ValueError(f"{where}: trial {kinds[True]!r} is on the flocking env and trial "
+                         f"{kinds[False]!r} on a PettingZoo env; their evaluations hold different "
+                         "metrics, so a sweep takes trials of one kind (run two sweeps)")
 
 
 def _resolve_spec(spec_path: Path | str | None, out: Path, resume: bool) -> dict[str, Any]:
@@ -637,26 +643,38 @@ def _over_seeds(by_cfg: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, 
     """Per config, each evaluation metric's mean, 95% Student-t interval over seeds (cut to the
     metric's range, as ``flockrl compare`` and reports give it: :func:`seed_interval`) and IQM
     over the config's seeds (one eval.json-like dict per seed)."""
-    from flockrl.evaluate import EVAL_KEYS
     from flockrl.report.stats import seed_interval
     from flockrl.stats import iqm
 
     rows: dict[str, dict[str, Any]] = {}
     for cfg, evals in by_cfg.items():
         rows[cfg] = {"seeds": len(evals)}
-        for k in EVAL_KEYS:
+        for k in _metric_keys(evals):
             v = np.array([e[k]["mean"] for e in evals])
             mean, lo, hi = seed_interval(v, k)
             rows[cfg][k] = {"mean": mean, "ci95": [lo, hi], "iqm": iqm(v)}
     return rows
 
 
+def _metric_keys(evals: Sequence[dict[str, Any]]) -> tuple[str, ...]:
+    """The metrics of a config's evaluations: a PettingZoo run's (its return and episode
+    length) or the flocking env's."""
+    from flockrl.evaluate import EVAL_KEYS
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+
+    return PZ_EVAL_KEYS if evals and "return_per_agent" in evals[0] else EVAL_KEYS
+
+
 def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[str]:
-    lines = ["| rank | config | seeds | " + " | ".join(SUMMARY_SHOWN) + " |",
-             "|---|---|---|" + "---|" * len(SUMMARY_SHOWN)]
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+
+    shown = [k for k in SUMMARY_SHOWN if all(k in rows[c] for c in ranked)]
+    shown += [k for k in PZ_EVAL_KEYS if k not in shown and all(k in rows[c] for c in ranked)]
+    lines = ["| rank | config | seeds | " + " | ".join(shown) + " |",
+             "|---|---|---|" + "---|" * len(shown)]
     for i, c in enumerate(ranked, 1):
         cells = [f"{format_interval(rows[c][k]['mean'], *rows[c][k]['ci95'])} "
-                 f"({format_number(rows[c][k]['iqm'])})" for k in SUMMARY_SHOWN]
+                 f"({format_number(rows[c][k]['iqm'])})" for k in shown]
         lines.append(f"| {i} | {c} | {rows[c]['seeds']} | " + " | ".join(cells) + " |")
     return lines
 
