@@ -361,3 +361,19 @@ def test_interval_coverage_runs() -> None:
     res = _load("interval_coverage").main(["--seeds", "2", "--draws", "50", "--resamples", "20"])
     assert set(res) == {2} and set(res[2]) == {"bootstrap", "t"}
     assert 0.0 <= res[2]["bootstrap"] <= 1.0 and 0.0 <= res[2]["t"] <= 1.0
+
+
+def test_peer_training_trains_validates_and_evaluates_the_peer(tmp_path: Path) -> None:
+    """AgileRL's loop on simple_spread at a tiny budget; skipped without the [bench] peers."""
+    pytest.importorskip("agilerl")
+    pytest.importorskip("mpe2")
+    peer_training = _load("peer_training")
+
+    res = peer_training.main(["--episodes", "6", "--batch-size", "32", "--learning-starts", "0",
+                              "--val-every", "3",
+                              "--val-episodes", "2", "--eval-episodes", "3", "--out", str(tmp_path)])
+    assert json.loads((tmp_path / "result.json").read_text()) == res
+    assert res["env_steps"] == 6 * 25 and res["learn_calls"] == 1  # at step 100
+    assert [v["episode"] for v in res["validation"]] == [3, 6]
+    lo, hi = res["eval"]["return"]["ci95"]
+    assert lo <= res["eval"]["return"]["mean"] <= hi and len(res["eval"]["return_per_agent"]) == 3
