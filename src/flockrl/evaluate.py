@@ -216,6 +216,11 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     onnxruntime, in the env class and config its metadata names (``env_cfg``, ``n_agents`` and
     ``n_obstacles`` as for a learned policy); the result is written only where ``out`` says.
     An env class outside flockrl is imported only with ``trust_env`` (:class:`OnnxPolicy`).
+
+    A run trained on a PettingZoo env is evaluated in that env, on its return, episode length
+    and each agent's return (:mod:`flockrl.pettingzoo_eval`), with policy 'learned' or
+    'random', into the same default files; other agent or obstacle counts, ``env_cfg`` and
+    ``env_class`` are refused for it.
     """
     check_device(device, "--device")
     for name, value, low in (("--episodes", episodes, 1), ("--seed", seed, 0)):
