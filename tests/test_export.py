@@ -171,8 +171,8 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(
     _print_best(run)
     assert "best.pt: reward_total" in capsys.readouterr().err
     from flockrl.cli import main
-    assert main(["render", str(run), "--out", str(tmp_path / "pz.gif")]) == 2
-    assert "flockrl render works on the flocking env" in capsys.readouterr().err
+    assert main(["render", str(run), "--out", str(tmp_path / "pz.gif")]) == 0  # the env's own frames
+    assert (tmp_path / "pz.gif").is_file()
     res = export_run(run)
     assert res["env"] == "flockrl.envs:parallel_env" and res["input"][1] == 2
     meta = {p.key: p.value for p in onnx.load(run / "policy.onnx").metadata_props}

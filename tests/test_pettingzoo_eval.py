@@ -178,3 +178,22 @@ def test_a_report_evaluates_pettingzoo_runs_against_random_actions(pz_run: Path,
     assert rnd["policy"] == "random" and rnd["episodes"] == 4 and rnd["seed"] == 10_000
     assert json.loads((runs[0] / "eval.json").read_text())["return"] == \
         json.loads((runs[1] / "eval.json").read_text())["return"]  # the same policy, same episodes
+
+
+def test_render_writes_the_envs_frames_of_the_episode_evaluate_scores(
+        pz_run: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import imageio.v3 as iio
+
+    from flockrl.cli import main
+
+    gif = tmp_path / "pz.gif"
+    assert main(["render", str(pz_run), "--out", str(gif), "--seed", "77"]) == 0
+    shown = json.loads(capsys.readouterr().out)
+    assert shown["length"] == 10 and shown["frames"] == 11
+    assert iio.imread(gif, index=0).ndim == 3
+    one = evaluate(pz_run, episodes=1, seed=77, out=tmp_path / "one.json")
+    assert shown["return"] == pytest.approx(one["return"]["mean"], rel=1e-5)
+    assert main(["render", str(pz_run), "--policy", "random", "--out", str(gif)]) == 0
+    capsys.readouterr()
+    assert main(["render", str(pz_run), "--policy", "baseline", "--out", str(gif)]) == 2
+    assert "render takes --policy learned or random" in capsys.readouterr().err

@@ -1,4 +1,5 @@
-"""Held-out evaluation of a run trained on a PettingZoo env: its return, with intervals.
+"""Held-out evaluation of a run trained on a PettingZoo env: its return, with intervals, and
+an episode of it as a GIF.
 
 A PettingZoo env reports rewards and nothing else flockrl knows how to count, so the result
 holds the return (summed over an episode, averaged over agents), each agent's return and the
@@ -13,9 +14,12 @@ and however long the episodes are, so two policies meet the same episodes.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 
 from flockrl.envs.vector import PettingZooVecEnv
@@ -89,3 +93,51 @@ def summarize_returns(ep: dict[str, torch.Tensor], agents: list[str], seed: int 
 
     return {"return": entry(ep["return"].mean(1)), "episode_length": entry(ep["length"]),
             "return_per_agent": {a: entry(ep["return"][:, i]) for i, a in enumerate(agents)}}
+
+
+def record_pettingzoo_episode(make_env: Callable[[], Any], policy: PolicyFn, path: str | os.PathLike,
+                              seed: int, fps: int = 10) -> dict[str, Any]:
+    """One episode of the ParallelEnv ``make_env`` builds (with ``render_mode='rgb_array'``),
+    seeded ``seed``, written as a GIF of ``env.render()`` before the first step and after each.
+
+    The actions are mapped onto the Box as in training (:class:`PettingZooVecEnv`), and the
+    episode ends where a vector env's world ends: at the first step where an agent terminates
+    or truncates, or no agent is left.
+
+    Returns:
+        ``length``, ``return`` (the mean over agents of their summed rewards), ``returns`` (per
+        agent), ``frames`` and ``path``.
+
+    Raises:
+        ValueError: ``path`` does not end in ``.gif``, or the env does not render frames.
+    """
+    if Path(path).suffix.lower() != ".gif":
+        raise ValueError(f"{path}: the episode is written as a GIF: give a name ending in .gif")
+    vec = PettingZooVecEnv(make_env, 1)  # checks the spaces; its one world is the one recorded
+    env = vec.envs[0]
+    obs, _ = env.reset(seed=seed)
+    first = env.render()
+    if not isinstance(first, np.ndarray) or first.ndim != 3:
+        raise ValueError(f"{type(env).__name__} gave no RGB frame from render() with "
+                         f"render_mode='rgb_array' (got {type(first).__name__})")
+    frames = [first]
+    total = np.zeros(vec.n_agents)
+    length = 0
+    while env.agents:
+        with torch.no_grad():
+            a = policy(vec.observations(obs)[None])[0]
+        obs, rew, term, trunc, _ = env.step(vec.env_actions(a))
+        frames.append(env.render())
+        total += [float(rew.get(ag, 0.0)) for ag in vec.agents]
+        length += 1
+        if any(term.get(ag, False) or trunc.get(ag, False) for ag in vec.agents):
+            break
+
+    import imageio.v3 as iio
+
+    from flockrl.runlog import atomic_write_bytes
+
+    gif = iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=1000.0 / fps, loop=0)
+    atomic_write_bytes(Path(path), gif)
+    return {"length": length, "return": float(total.mean()), "returns": total.tolist(),
+            "frames": len(frames), "path": os.fspath(path)}

@@ -117,6 +117,17 @@ class PettingZooVecEnv:
                              "needs every one of possible_agents in every step until the episode ends")
         return torch.as_tensor(np.stack([np.asarray(obs[a], dtype=np.float32).ravel() for a in self.agents]))
 
+    def env_actions(self, a: torch.Tensor) -> dict[str, np.ndarray]:
+        """One world's actions ``(N, act_dim)`` in [-1, 1] (clipped there) -> the ParallelEnv's
+        action dict, scaled onto each agent's Box and shaped and typed as it is."""
+        a = self.action_low + (a.detach().cpu().clamp(-1, 1) + 1) * 0.5 * (self.action_high - self.action_low)
+        return {ag: a[i].numpy().reshape(shape).astype(dtype, copy=False)
+                for i, (ag, (shape, dtype)) in enumerate(zip(self.agents, self._act_shapes, strict=True))}
+
+    def observations(self, obs: dict[str, Any]) -> torch.Tensor:
+        """A ParallelEnv's observation dict -> ``(N, obs_dim)`` float32, in agent order."""
+        return self._obs(obs)
+
     def reset(self, seed: int | None = None) -> torch.Tensor:
         if seed is not None:
             self._seed = seed
@@ -135,12 +146,9 @@ class PettingZooVecEnv:
         if tuple(a.shape) != (self.num_envs, self.n_agents, self.act_dim):
             raise ValueError(f"actions must have shape {(self.num_envs, self.n_agents, self.act_dim)}, "
                              f"got {tuple(a.shape)}")
-        a = self.action_low + (a.clamp(-1, 1) + 1) * 0.5 * (self.action_high - self.action_low)
         obs_l, final_l, rew_l, term_l, trunc_l, agent_term_l = [], [], [], [], [], []
         for k, env in enumerate(self.envs):
-            act = {ag: a[k, i].numpy().reshape(shape).astype(dtype, copy=False)
-                   for i, (ag, (shape, dtype)) in enumerate(zip(self.agents, self._act_shapes, strict=True))}
-            obs, rew, term, trunc, _ = env.step(act)
+            obs, rew, term, trunc, _ = env.step(self.env_actions(a[k]))
             o = self._obs(obs)
             agent_term = [bool(term.get(ag, False)) for ag in self.agents]
             t = any(agent_term)
