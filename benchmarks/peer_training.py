@@ -15,8 +15,8 @@ prioritized replay: compare with ``flockrl train --no-per``), no uniform random 
 learning starts, no action regulariser, no gradient clipping, and AgileRL 2.58's
 ``MATD3.learn`` takes the target actors' actions without target policy smoothing.
 
-Writes ``OUT/result.json``: the training's wall seconds (the loop only: the validations are
-timed apart), env steps and ``learn()`` calls; the validation curve (``--val-episodes``
+Writes ``OUT/result.json``: the training's wall seconds (the loop only; the validations are
+timed apart, ``validation_seconds``: flockrl's ``wall_time.txt`` holds both), env steps and ``learn()`` calls; the validation curve (``--val-episodes``
 episodes seeded from 20000 every ``--val-every`` episodes, as flockrl validates); and the final
 policy's return on ``--eval-episodes`` episodes seeded 10000, 10001, ... (the mean over agents
 of each episode's summed reward, with a 95% bootstrap interval), which is what ``flockrl
@@ -101,7 +101,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
     sample = Sampler(memory=memory).sample
     agent.set_training_mode(True)
     steps = learns = 0
-    train_s = 0.0
+    train_s = val_s = 0.0
     curve: list[dict[str, float]] = []
     t0 = time.perf_counter()
     for ep in range(1, args.episodes + 1):
@@ -123,11 +123,13 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
             obs = nxt
         agent.reset_action_noise([0])
         if args.val_every and ep % args.val_every == 0:
-            train_s += time.perf_counter() - t0
+            t1 = time.perf_counter()
+            train_s += t1 - t0
             r = episode_returns(agent, make_env, range(20_000, 20_000 + args.val_episodes))
             curve.append({"episode": ep, "env_steps": steps, "reward_total": float(r.mean())})
             print(f"episode {ep}: validation return {r.mean():.2f} ({train_s:.0f} s)", flush=True)
             t0 = time.perf_counter()
+            val_s += t0 - t1
     train_s += time.perf_counter() - t0
     r = episode_returns(agent, make_env, range(10_000, 10_000 + args.eval_episodes))
     per_ep = r.mean(1)
@@ -135,7 +137,7 @@ def train(args: argparse.Namespace) -> dict[str, Any]:
         "peer": "agilerl", "algo": args.algo, "seed": args.seed, "episodes": args.episodes,
         "env": {"env": "mpe2:simple_spread_v4", "env_kwargs": {"continuous_actions": True}},
         "batch_size": args.batch_size, "learning_starts": args.learning_starts,
-        "train_seconds": train_s, "env_steps": steps, "learn_calls": learns,
+        "train_seconds": train_s, "validation_seconds": val_s, "env_steps": steps, "learn_calls": learns,
         "threads": torch.get_num_threads(), "validation": curve,
         "eval": {"episodes": args.eval_episodes, "seed": 10_000,
                  "return": {"mean": float(per_ep.mean()), "ci95": bootstrap(per_ep)},
