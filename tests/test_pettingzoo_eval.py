@@ -84,8 +84,9 @@ def pz_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_a_learned_policy_scores_what_a_hand_roll_out_scores(pz_run: Path) -> None:
+    from pz_oracle import hand_returns
+
     from flockrl.algos import make_learner
-    from flockrl.envs import parallel_env
     from flockrl.evaluate import restore_learner
     from flockrl.run_config import learner_overrides, load_run_config
 
@@ -99,17 +100,7 @@ def test_a_learned_policy_scores_what_a_hand_roll_out_scores(pz_run: Path) -> No
     cfg, _ = load_run_config(pz_run)
     learner = make_learner(cfg.algo, 2, 8, 2, "cpu", **learner_overrides(cfg))
     restore_learner(learner, pz_run)
-    returns = []
-    for k in range(5):
-        env = parallel_env(**PZ["env_kwargs"])
-        obs, _ = env.reset(seed=321 + k)
-        total = np.zeros(2)
-        while env.agents:
-            o = torch.as_tensor(np.stack([obs[a] for a in env.possible_agents]), dtype=torch.float32)
-            act = learner.act(o).numpy()
-            obs, rew, _, _, _ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
-            total += [rew[a] for a in env.possible_agents]
-        returns.append(total)
+    returns = hand_returns(learner.act, PZ["env_kwargs"], range(321, 326))
     per_agent = np.mean(returns, 0)
     assert on_disk["return"]["mean"] == pytest.approx(float(per_agent.mean()), rel=1e-5)
     assert [v["mean"] for v in on_disk["return_per_agent"].values()] == pytest.approx(per_agent.tolist(), rel=1e-5)

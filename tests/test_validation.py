@@ -228,27 +228,16 @@ def test_a_pettingzoo_run_validates_its_return_and_trains_the_same(tmp_path: Pat
     assert best["episode"] == val["episode"][top]
     # oracle for the last row (the final policy): its three episodes run by hand, one plain
     # ParallelEnv per world, seeded as the validation's vector env seeds its worlds
-    import numpy as np
+    from pz_oracle import hand_returns
 
-    from flockrl.envs import parallel_env
     from flockrl.evaluate import restore_learner
     from flockrl.run_config import learner_overrides, load_run_config
 
     cfg, _ = load_run_config(on)
     learner = make_learner(cfg.algo, 2, 6 + 2 * 1, 2, "cpu", **learner_overrides(cfg))
     restore_learner(learner, on, on / "checkpoints" / "final.pt")
-    returns = []
-    for k in range(3):
-        env = parallel_env(n_agents=2, n_obstacles=0, max_steps=10)
-        obs, _ = env.reset(seed=cfg.val_seed + k)
-        total = np.zeros(2)
-        while env.agents:
-            o = torch.as_tensor(np.stack([obs[a] for a in env.possible_agents]), dtype=torch.float32)
-            act = learner.act(o).numpy()
-            obs, rew, _, _, _ = env.step({a: act[i] for i, a in enumerate(env.possible_agents)})
-            total += [rew[a] for a in env.possible_agents]
-        returns.append(total.mean())
-    assert val["reward_total"][-1] == pytest.approx(float(np.mean(returns)), rel=1e-5)
+    returns = hand_returns(learner.act, over["env_kwargs"], range(cfg.val_seed, cfg.val_seed + 3))
+    assert val["reward_total"][-1] == pytest.approx(float(returns.mean()), rel=1e-5)
 
 
 def test_best_pt_leaves_the_replay_buffer_out(tmp_path: Path, tiny_train: dict, tiny_env: dict) -> None:
