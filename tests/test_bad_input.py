@@ -437,12 +437,12 @@ def test_trust_env_reaches_the_onnx_loader_from_evaluate_and_the_cli(tmp_path: P
     onnx.save(model, path)
     with pytest.raises(ValueError, match="not one of flockrl's"):
         evaluate(onnx=path, episodes=2)
-    with pytest.raises(ValueError, match="exported from a run on 'json:JSONDecoder'"):
+    with pytest.raises(ValueError, match="has a flocking env config but names 'json:JSONDecoder'"):
         evaluate(onnx=path, episodes=2, trust_env=True)  # trusted: imported, then no flocking env
     assert main(["evaluate", "--onnx", str(path), "--episodes", "2"]) == 2
     assert "not one of flockrl's" in capsys.readouterr().err
     assert main(["evaluate", "--onnx", str(path), "--episodes", "2", "--trust-env"]) == 2
-    assert "exported from a run on" in capsys.readouterr().err
+    assert "not a flocking env class" in capsys.readouterr().err
 
 
 def test_status_reads_a_log_saved_with_a_byte_order_mark(tmp_path: Path) -> None:

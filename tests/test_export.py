@@ -190,17 +190,35 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(
     obs = torch.randn(9, 2, res["input"][2])
     np.testing.assert_allclose(_run(run / "policy.onnx", obs.numpy()), _by_hand(learner.actor, obs, False),
                                atol=1e-5)
-    with pytest.raises(ValueError, match="exported from a run on 'flockrl.envs:parallel_env'"):
-        evaluate(onnx=run / "policy.onnx", episodes=2)
-    # a PettingZoo run from another package is refused as such, without asking for --trust-env
-    # first (no flocking run writes a file without flockrl.env_config)
+    # the deployed model scores what the run's own policy scores, in the env its metadata names
+    deployed = evaluate(onnx=run / "policy.onnx", episodes=3, seed=40)
+    own = evaluate(run, episodes=3, seed=40, out=tmp_path / "own.json")
+    assert deployed["return"]["mean"] == pytest.approx(own["return"]["mean"], rel=1e-4)
+    assert deployed["policy"] == "onnx" and deployed["env"] == own["env"] and "file" not in deployed
+    with pytest.raises(ValueError, match="evaluated as it trained: no other agent"):
+        evaluate(onnx=run / "policy.onnx", episodes=2, n_obstacles=4)
+    # a factory from another package is imported only when trusted
     model = onnx.load(run / "policy.onnx")
     for p in model.metadata_props:
         if p.key == "flockrl.env":
             p.value = "mpe2:simple_spread_v4"
     onnx.save(model, tmp_path / "mpe.onnx")
-    with pytest.raises(ValueError, match="exported from a run on 'mpe2:simple_spread_v4'"):
+    with pytest.raises(ValueError, match="names the env 'mpe2:simple_spread_v4', not one of flockrl's"):
         evaluate(onnx=tmp_path / "mpe.onnx", episodes=2)
+    # and the env it names must still take the model's observations and actions
+    model = onnx.load(run / "policy.onnx")
+    for p in model.metadata_props:
+        if p.key == "flockrl.env_kwargs":
+            p.value = json.dumps({"n_agents": 3, "n_obstacles": 0, "max_steps": 10})
+    onnx.save(model, tmp_path / "three.onnx")
+    with pytest.raises(ValueError, match="the model takes 2 agents' observations of 8 values"):
+        evaluate(onnx=tmp_path / "three.onnx", episodes=2)
+    for p in model.metadata_props:
+        if p.key == "flockrl.env_kwargs":
+            p.value = "[1]"
+    onnx.save(model, tmp_path / "broken.onnx")
+    with pytest.raises(ValueError, match="its PettingZoo env metadata .* is unusable"):
+        evaluate(onnx=tmp_path / "broken.onnx", episodes=2)
 
 
 def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path: Path) -> None:
@@ -229,7 +247,7 @@ def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path
         OnnxPolicy(foreign)
     with pytest.raises(ValueError, match="not one of flockrl's"):  # a name that only starts alike
         OnnxPolicy(edited("flockrl.env", "flockrl_extras:Flock"))
-    with pytest.raises(ValueError, match="exported from a run on 'json:JSONDecoder'"):
+    with pytest.raises(ValueError, match="has a flocking env config but names 'json:JSONDecoder'"):
         OnnxPolicy(foreign, trust_env=True)  # imported when trusted, then found no flocking env
     with pytest.raises(ValueError, match="env_config metadata is unusable: expected a mapping"):
         OnnxPolicy(edited("flockrl.env_config", "[1]"))

@@ -240,6 +240,14 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
         from flockrl.export import OnnxPolicy
 
         pol = deployed = OnnxPolicy(onnx, trust_env=trust_env)
+        if deployed.pettingzoo:
+            if env_cfg is not None or env_class is not None or n_agents is not None \
+                    or n_obstacles is not None:
+                raise ValueError(f"{onnx}: a model of a run on the PettingZoo env "
+                                 f"{deployed.env_spec!r} is evaluated as it trained: no other "
+                                 "agent or obstacle counts, env config or env class")
+            return _evaluate_onnx_pettingzoo(deployed, episodes, seed, num_envs, out)
+        assert deployed.env_config is not None and deployed.env_class is not None
         env_cfg, run_class, policy = env_cfg or deployed.env_config, deployed.env_class, "onnx"
         trained = {"onnx": str(onnx), "trained": json.loads(deployed.metadata.get("flockrl.trained", "{}"))}
     if run_dir is not None:
@@ -327,6 +335,34 @@ def _evaluate_pettingzoo(run_dir: Path, cfg: TrainConfig, policy: str, episodes:
     result.update(episodes=episodes, seed=seed, policy=policy, run=str(run_dir),
                   env={"env": cfg.env, "env_kwargs": cfg.env_kwargs}, **trained)
     return _written(result, out if out is not None else _default_out(run_dir, policy, checkpoint))
+
+
+def _evaluate_onnx_pettingzoo(deployed: Any, episodes: int, seed: int, num_envs: int,
+                              out: Path | str | None) -> dict[str, Any]:
+    """:func:`evaluate` of an exported model of a run on a PettingZoo env (``deployed``, an
+    :class:`~flockrl.export.OnnxPolicy`), in the env its metadata names, written only to
+    ``out``. ValueError when that env's action Box is not the one the model was trained on."""
+    from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
+    from flockrl.pettingzoo_eval import run_seeded_episodes, summarize_returns
+
+    env = PettingZooVecEnv(pettingzoo_factory(deployed.env_spec, deployed.env_kwargs),
+                           max(1, min(num_envs, episodes, 32)))
+    shape = [deployed.metadata.get(f"flockrl.{k}") for k in ("n_agents", "obs_dim")]
+    if shape != [str(env.n_agents), str(env.obs_dim)]:
+        raise ValueError(f"{deployed.path}: the model takes {shape[0]} agents' observations of "
+                         f"{shape[1]} values; {deployed.env_spec!r} now gives {env.n_agents} of "
+                         f"{env.obs_dim}")
+    if not (torch.equal(env.action_low, deployed.action_low)
+            and torch.equal(env.action_high, deployed.action_high)):
+        raise ValueError(f"{deployed.path}: {deployed.env_spec!r} now has the action bounds "
+                         f"{env.action_low.tolist()} to {env.action_high.tolist()}, the model was "
+                         f"trained on {deployed.action_low.tolist()} to {deployed.action_high.tolist()}")
+    result = summarize_returns(run_seeded_episodes(env, deployed, episodes, seed), env.agents, seed=seed)
+    result.update(episodes=episodes, seed=seed, policy="onnx", run=None,
+                  env={"env": deployed.env_spec, "env_kwargs": deployed.env_kwargs},
+                  onnx=str(deployed.path),
+                  trained=json.loads(deployed.metadata.get("flockrl.trained", "{}")))
+    return _written(result, out)
 
 
 def _counts_suffix(env_cfg: FlockingConfig, run_env: FlockingConfig) -> str | None:

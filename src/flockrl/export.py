@@ -36,6 +36,7 @@ import torch
 from torch import nn
 
 from flockrl.algos import MATD3
+from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
 from flockrl.runlog import atomic_write_bytes
 
@@ -213,8 +214,12 @@ class OnnxPolicy:
 
     Attributes:
         path: the .onnx file.
-        env_config: the run's :class:`~flockrl.config.FlockingConfig` (``flockrl.env_config``).
-        env_class: the run's flocking env class (``flockrl.env``).
+        env_config: the run's :class:`~flockrl.config.FlockingConfig` (``flockrl.env_config``);
+            None for a model of a run on a PettingZoo env.
+        env_class: the run's flocking env class (``flockrl.env``); None for a PettingZoo env's.
+        pettingzoo: the model is a PettingZoo env's: ``env_spec`` names its factory,
+            ``env_kwargs`` its arguments, ``action_low`` / ``action_high`` ``(N, A)`` the Box
+            the trainer mapped the actions onto.
         metadata: every ``metadata_props`` entry.
     """
 
@@ -240,18 +245,23 @@ class OnnxPolicy:
         self.metadata = {p.key: p.value for p in model.metadata_props}
         if "flockrl.env" not in self.metadata:
             raise ValueError(f"{self.path} has no flockrl.env metadata: not written by flockrl export")
-        spec = self.metadata["flockrl.env"]
-        if "flockrl.env_config" not in self.metadata:  # written for flocking runs only
-            raise ValueError(f"{self.path} was exported from a run on {spec!r}; flockrl evaluate "
-                             "measures the flocking env (or a subclass of it)")
+        spec = self.env_spec = self.metadata["flockrl.env"]
         if not trust_env and spec != "flocking" and not spec.startswith("flockrl."):
             raise ValueError(f"{self.path} names the env {spec!r}, not one of flockrl's: importing "
                              "it runs that module's code, so flockrl does so only when told to "
                              "(flockrl evaluate --onnx FILE --trust-env)")
+        self.pettingzoo = "flockrl.env_config" not in self.metadata  # written for flocking runs only
+        self._session = ort.InferenceSession(model.SerializeToString(),
+                                             providers=["CPUExecutionProvider"])
+        self.env_config: FlockingConfig | None = None
+        self.env_class: type[FlockingEnv] | None = None
+        if self.pettingzoo:
+            self._pettingzoo_metadata()
+            return
         cls = flocking_class(spec)
-        if cls is None or "flockrl.env_config" not in self.metadata:
-            raise ValueError(f"{self.path} was exported from a run on {spec!r}; flockrl evaluate "
-                             "measures the flocking env (or a subclass of it)")
+        if cls is None:
+            raise ValueError(f"{self.path} has a flocking env config but names {spec!r}, which is "
+                             "not a flocking env class: not written by flockrl export")
         try:
             env_values = json.loads(self.metadata["flockrl.env_config"])
             if not isinstance(env_values, dict):
@@ -263,9 +273,19 @@ class OnnxPolicy:
         if obs_dim is not None and obs_dim != str(self.env_config.obs_dim):
             raise ValueError(f"{self.path}: the model takes observations of {obs_dim} values, its "
                              f"env config gives {self.env_config.obs_dim}")
-        self.env_class: type[FlockingEnv] = cls
-        self._session = ort.InferenceSession(model.SerializeToString(),
-                                             providers=["CPUExecutionProvider"])
+        self.env_class = cls
+
+    def _pettingzoo_metadata(self) -> None:
+        """A PettingZoo run's model: its env's arguments and the Box bounds, read and checked."""
+        try:
+            self.env_kwargs = json.loads(self.metadata["flockrl.env_kwargs"])
+            self.action_low = torch.tensor(json.loads(self.metadata["flockrl.action_low"]))
+            self.action_high = torch.tensor(json.loads(self.metadata["flockrl.action_high"]))
+            if not isinstance(self.env_kwargs, dict) or self.action_low.shape != self.action_high.shape:
+                raise ValueError("env_kwargs must be a mapping and the action bounds of one shape")
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{self.path}: its PettingZoo env metadata (flockrl.env_kwargs, "
+                             f"flockrl.action_low, flockrl.action_high) is unusable: {exc}") from None
 
     def __call__(self, obs: torch.Tensor) -> torch.Tensor:
         out = self._session.run(None, {"obs": obs.detach().to("cpu", torch.float32).numpy()})[0]
