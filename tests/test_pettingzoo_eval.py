@@ -160,7 +160,9 @@ def test_a_report_evaluates_pettingzoo_runs_against_random_actions(pz_run: Path,
         cfg = yaml.safe_load((run / "config.yaml").read_text())
         cfg["train"]["seed"] = seed
         (run / "config.yaml").write_text(yaml.safe_dump(cfg))
-    text = make_report(runs, tmp_path / "report", episodes=4, gifs=False).read_text()
+    text = make_report(runs, tmp_path / "report", episodes=4).read_text()
+    assert (tmp_path / "report" / "MATD3-s0.gif").is_file() and "drawn by the env" in text
+    assert "scripted potential-field baseline" not in text  # the flocking env's references
     section = text[text.index("### PettingZoo env `flockrl.envs:parallel_env`"):]
     assert "| metric | MATD3 s0 | MATD3 s1 | random |" in section
     assert "| episode_length | 10 [10, 10] | 10 [10, 10] | 10 [10, 10] |" in section

@@ -251,12 +251,9 @@ def _render(ns: argparse.Namespace) -> int:
 def _render_pettingzoo(ns: argparse.Namespace) -> bool:
     """``flockrl render`` of a run on a PettingZoo env (False for any other run): the env's own
     frames (``render_mode='rgb_array'``), the learned policy or random actions."""
-    from flockrl.algos import make_learner
-    from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
-    from flockrl.evaluate import on_pettingzoo, restore_learner
-    from flockrl.pettingzoo_eval import UniformPolicy, record_pettingzoo_episode
-    from flockrl.rng import stream_seed
-    from flockrl.run_config import learner_overrides, load_run_config
+    from flockrl.evaluate import on_pettingzoo
+    from flockrl.pettingzoo_eval import render_pettingzoo_run
+    from flockrl.run_config import load_run_config
 
     cfg, _ = load_run_config(Path(ns.run_dir))
     if not on_pettingzoo(cfg.env):
@@ -264,18 +261,7 @@ def _render_pettingzoo(ns: argparse.Namespace) -> bool:
     if ns.policy not in ("learned", "random") or ns.agents is not None or ns.obstacles is not None:
         raise ValueError(f"{ns.run_dir}: trained on the PettingZoo env {cfg.env!r}: render takes "
                          "--policy learned or random, and no --agents / --obstacles")
-    make = pettingzoo_factory(cfg.env, {**cfg.env_kwargs, "render_mode": "rgb_array"})
-    probe = PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), 1)
-    if ns.policy == "learned":
-        learner = make_learner(cfg.algo, probe.n_agents, probe.obs_dim, probe.act_dim, "cpu",
-                               **learner_overrides(cfg))
-        restore_learner(learner, ns.run_dir, ns.checkpoint)
-        policy: Any = learner.act
-    else:
-        if ns.checkpoint is not None:
-            raise ValueError("render --checkpoint applies to a learned policy")
-        policy = UniformPolicy(probe.act_dim, stream_seed(ns.seed, "random_policy"))
-    ep = record_pettingzoo_episode(make, policy, ns.out, seed=ns.seed)
+    ep = render_pettingzoo_run(ns.run_dir, ns.out, ns.seed, ns.policy, ns.checkpoint)
     print(json.dumps({"gif": str(ns.out), **{k: v for k, v in ep.items() if k != "path"}}, indent=2))
     return True
 

@@ -141,3 +141,39 @@ def record_pettingzoo_episode(make_env: Callable[[], Any], policy: PolicyFn, pat
     atomic_write_bytes(Path(path), gif)
     return {"length": length, "return": float(total.mean()), "returns": total.tolist(),
             "frames": len(frames), "path": os.fspath(path)}
+
+
+def render_pettingzoo_run(run_dir: str | os.PathLike, path: str | os.PathLike, seed: int,
+                          policy: str = "learned", checkpoint: str | os.PathLike | None = None
+                          ) -> dict[str, Any]:
+    """:func:`record_pettingzoo_episode` of a run folder trained on a PettingZoo env: its final
+    policy (or ``checkpoint``), or random actions (``policy='random'``), in the env the run
+    names with ``render_mode='rgb_array'`` added to its kwargs.
+
+    Raises:
+        ValueError: another policy, a checkpoint with random actions, a checkpoint that does not
+            fit, or an env that does not take ``render_mode`` or gives no frames.
+    """
+    from flockrl.algos import make_learner
+    from flockrl.envs.vector import pettingzoo_factory
+    from flockrl.evaluate import restore_learner
+    from flockrl.rng import stream_seed
+    from flockrl.run_config import learner_overrides, load_run_config
+
+    if policy not in ("learned", "random"):
+        raise ValueError(f"{run_dir}: a PettingZoo env's run is drawn with policy 'learned' or "
+                         f"'random', got {policy!r}")
+    cfg, _ = load_run_config(Path(run_dir))
+    probe = PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), 1)
+    act: PolicyFn
+    if policy == "learned":
+        learner = make_learner(cfg.algo, probe.n_agents, probe.obs_dim, probe.act_dim, "cpu",
+                               **learner_overrides(cfg))
+        restore_learner(learner, Path(run_dir), None if checkpoint is None else os.fspath(checkpoint))
+        act = learner.act
+    elif checkpoint is not None:
+        raise ValueError("a checkpoint is drawn with policy 'learned'")
+    else:
+        act = UniformPolicy(probe.act_dim, stream_seed(seed, "random_policy"))
+    make = pettingzoo_factory(cfg.env, {**cfg.env_kwargs, "render_mode": "rgb_array"})
+    return record_pettingzoo_episode(make, act, path, seed=seed)

@@ -52,9 +52,12 @@ def _gifs(runs: list[Run], envs: list[tuple[Any, Any]], out: Path, seed: int, no
 
     gifs: list[tuple[str, str]] = []
     for r in runs:
+        name = f"{_safe(r.label)}-s{r.seed}.gif"
+        if pettingzoo_run(r):
+            gifs += _pettingzoo_gif(r, out, name, seed, notes)
+            continue
         if (env_class := _env_class(r)) is None:
             continue
-        name = f"{_safe(r.label)}-s{r.seed}.gif"
         try:
             learner, env_cfg, _, _ = load_learner(r.path)
             m = record_episode(env_class(whole_episodes(env_cfg), num_envs=1), make_policy("learned", env_cfg, learner),
@@ -112,6 +115,19 @@ def _episodes_trained(r: Run) -> str:
     elif r.eval is not None and "episodes" in r.eval.get("trained", {}):
         got = int(r.eval["trained"]["episodes"])  # a folder kept without its metrics.csv
     return f"{got} / {want}"
+
+
+def _pettingzoo_gif(r: Run, out: Path, name: str, seed: int, notes: list[str]) -> list[tuple[str, str]]:
+    """A PettingZoo run's GIF, drawn by its env (none, and a note, where the env does not draw)."""
+    from flockrl.pettingzoo_eval import render_pettingzoo_run
+
+    try:
+        m = render_pettingzoo_run(r.path, out / name, seed)
+    except (FileNotFoundError, ValueError) as exc:
+        notes.append(f"no GIF for `{r.path}`: {exc}")
+        return []
+    return [(name, (f"{r.name}: one deterministic evaluation episode (seed {seed}), drawn by the "
+                   f"env; return {m['return']:.1f} over {m['length']} steps."))]
 
 
 def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: int, seed: int,
@@ -270,12 +286,13 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
         md += ["### Along the curriculum", "", f"![{stages.file[:-4]}]({stages.file})", "",
                f"*{stages.caption}*", ""]
     md.append(f"Every policy is run for {episodes} episodes on the same held-out seeds (from "
-              f"{eval_seed}); learned policies act without exploration noise. Columns: each run "
-              "(group label and training seed), the scripted potential-field baseline, and "
-              "uniformly random actions. Cells: mean over evaluation episodes [95% percentile-"
-              "bootstrap confidence interval over evaluation episodes]. Rates are per 1000 "
-              "episodes; rewards are summed over an episode and averaged over agents; success = "
-              "every agent in its slot at the end with no collision and no obstacle hit.")
+              f"{eval_seed}); learned policies act without exploration noise. Cells: mean over "
+              "evaluation episodes [95% percentile-bootstrap confidence interval over evaluation "
+              "episodes]." + (" Columns: each run (group label and training seed), the scripted "
+                              "potential-field baseline, and uniformly random actions. Rates are "
+                              "per 1000 episodes; rewards are summed over an episode and averaged "
+                              "over agents; success = every agent in its slot at the end with no "
+                              "collision and no obstacle hit." if env_cfgs else ""))
     md.append("")
     across: dict[str, list[dict[str, Any]]] = {}  # every env's seeded evaluations, by group
     env_of: dict[str, int] = {}

@@ -269,11 +269,16 @@ def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str
            "validation (val.csv; seed val_seed, not the evaluation's), against the training "
            "episodes so far; open circles: the validation each run kept as checkpoints/best.pt. "
            + _band_text(nseeds))
-    fig, axes = _new_figure(len(VAL_PANELS), (7.5, 8.5))
+    # the panels some run has values for: a PettingZoo run validates its return only
+    panels = [p for p in VAL_PANELS
+              if any(r.val is not None and p[0] in r.val and np.isfinite(r.val[p[0]]).any() for r in runs)]
+    if not panels:
+        return FigureEntry(file, cap, "skipped: no run has a val.csv with rows")
+    fig, axes = _new_figure(len(panels), (7.5, max(3.2, 8.5 * len(panels) / len(VAL_PANELS))))
     drew = False
     for lab in labels:
         rs = [r for r in runs if r.label == lab and r.val is not None]
-        for ax, (col, _, _, clip) in zip(axes, VAL_PANELS, strict=True):
+        for ax, (col, _, _, clip) in zip(axes, panels, strict=True):
             x, ys = _aligned(rs, lambda r: r.val, "episode", col, per_agent=False)
             drew |= _draw_band(ax, x, ys, colors[lab], lab, marker="o", clip=clip)
             for r in rs:  # the best.pt of each run, at the validation it records
@@ -285,7 +290,7 @@ def _validation_figure(runs: list[Run], labels: list[str], colors: dict[str, str
     if not drew:
         fig.clear()
         return FigureEntry(file, cap, "skipped: no run has a val.csv with rows")
-    for ax, (_, title, ylabel, clip) in zip(axes, VAL_PANELS, strict=True):
+    for ax, (_, title, ylabel, clip) in zip(axes, panels, strict=True):
         if clip == (0.0, 1.0):
             ax.set_ylim(-0.03, 1.03)
         ax.set_title(title)
