@@ -197,28 +197,25 @@ def test_a_run_on_a_pettingzoo_env_exports_with_its_action_bounds(
     assert deployed["policy"] == "onnx" and deployed["env"] == own["env"] and "file" not in deployed
     with pytest.raises(ValueError, match="evaluated as it trained: no other agent"):
         evaluate(onnx=run / "policy.onnx", episodes=2, n_obstacles=4)
+
+    def edited(key: str, value: str) -> Path:
+        model = onnx.load(run / "policy.onnx")
+        for p in model.metadata_props:
+            if p.key == key:
+                p.value = value
+        path = tmp_path / f"edited-{len(list(tmp_path.glob('edited-*')))}.onnx"
+        onnx.save(model, path)
+        return path
+
     # a factory from another package is imported only when trusted
-    model = onnx.load(run / "policy.onnx")
-    for p in model.metadata_props:
-        if p.key == "flockrl.env":
-            p.value = "mpe2:simple_spread_v4"
-    onnx.save(model, tmp_path / "mpe.onnx")
     with pytest.raises(ValueError, match="names the env 'mpe2:simple_spread_v4', not one of flockrl's"):
-        evaluate(onnx=tmp_path / "mpe.onnx", episodes=2)
+        evaluate(onnx=edited("flockrl.env", "mpe2:simple_spread_v4"), episodes=2)
     # and the env it names must still take the model's observations and actions
-    model = onnx.load(run / "policy.onnx")
-    for p in model.metadata_props:
-        if p.key == "flockrl.env_kwargs":
-            p.value = json.dumps({"n_agents": 3, "n_obstacles": 0, "max_steps": 10})
-    onnx.save(model, tmp_path / "three.onnx")
+    three = edited("flockrl.env_kwargs", json.dumps({"n_agents": 3, "n_obstacles": 0, "max_steps": 10}))
     with pytest.raises(ValueError, match="the model takes 2 agents' observations of 8 values"):
-        evaluate(onnx=tmp_path / "three.onnx", episodes=2)
-    for p in model.metadata_props:
-        if p.key == "flockrl.env_kwargs":
-            p.value = "[1]"
-    onnx.save(model, tmp_path / "broken.onnx")
+        evaluate(onnx=three, episodes=2)
     with pytest.raises(ValueError, match="its PettingZoo env metadata .* is unusable"):
-        evaluate(onnx=tmp_path / "broken.onnx", episodes=2)
+        evaluate(onnx=edited("flockrl.env_kwargs", "[1]"), episodes=2)
 
 
 def test_a_models_metadata_is_checked_before_it_is_used(tiny_run: Path, tmp_path: Path) -> None:
