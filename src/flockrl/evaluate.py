@@ -241,11 +241,8 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
 
         pol = deployed = OnnxPolicy(onnx, trust_env=trust_env)
         if deployed.pettingzoo:
-            if env_cfg is not None or env_class is not None or n_agents is not None \
-                    or n_obstacles is not None:
-                raise ValueError(f"{onnx}: a model of a run on the PettingZoo env "
-                                 f"{deployed.env_spec!r} is evaluated as it trained: no other "
-                                 "agent or obstacle counts, env config or env class")
+            _refuse_another_world(f"{onnx}: a model of a run on", deployed.env_spec,
+                                  env_cfg, env_class, n_agents, n_obstacles)
             return _evaluate_onnx_pettingzoo(deployed, episodes, seed, num_envs, out)
         assert deployed.env_config is not None and deployed.env_class is not None
         env_cfg, run_class, policy = env_cfg or deployed.env_config, deployed.env_class, "onnx"
@@ -253,11 +250,8 @@ def evaluate(run_dir: Path | str | None = None, policy: str = "learned", episode
     if run_dir is not None:
         run_cfg, run_env = load_run_config(Path(run_dir))
         if on_pettingzoo(run_cfg.env) and onnx is None:
-            if env_cfg is not None or env_class is not None or n_agents is not None \
-                    or n_obstacles is not None:
-                raise ValueError(f"{run_dir}: trained on the PettingZoo env {run_cfg.env!r}, which "
-                                 "is evaluated as it trained: no other agent or obstacle "
-                                 "counts, env config or env class")
+            _refuse_another_world(f"{run_dir}: trained on", run_cfg.env,
+                                  env_cfg, env_class, n_agents, n_obstacles)
             return _evaluate_pettingzoo(Path(run_dir), run_cfg, policy, episodes, seed, num_envs,
                                         device, out, checkpoint)
         run_class = env_class_of(run_cfg.env, run_dir)  # the run's reward, for every policy
@@ -308,6 +302,20 @@ def _written(result: dict[str, Any], out: Path | str | None) -> dict[str, Any]:
     return result
 
 
+def _refuse_another_world(what: str, env: str, *changes: Any) -> None:
+    """ValueError unless every one of ``changes`` (env config, env class, agent and obstacle
+    counts) is None: a PettingZoo run, or its model, is evaluated in the world it trained in."""
+    if any(c is not None for c in changes):
+        raise ValueError(f"{what} the PettingZoo env {env!r}, which is evaluated as it trained: "
+                         "no other agent or obstacle counts, env config or env class")
+
+
+def _pettingzoo_worlds(num_envs: int, episodes: int) -> int:
+    """Worlds of a PettingZoo evaluation: each is a Python env stepped in turn, so a few dozen
+    at most, and never more than there are episodes."""
+    return max(1, min(num_envs, episodes, 32))
+
+
 def _evaluate_pettingzoo(run_dir: Path, cfg: TrainConfig, policy: str, episodes: int, seed: int,
                          num_envs: int, device: str, out: Path | str | None,
                          checkpoint: Path | str | None) -> dict[str, Any]:
@@ -319,7 +327,7 @@ def _evaluate_pettingzoo(run_dir: Path, cfg: TrainConfig, policy: str, episodes:
     if policy not in ("learned", "random"):
         raise ValueError(f"{run_dir}: trained on the PettingZoo env {cfg.env!r}, which has no "
                          f"scripted controller: policy must be 'learned' or 'random', got {policy!r}")
-    env = make_env(dataclasses.replace(cfg, num_envs=max(1, min(num_envs, episodes, 32)),
+    env = make_env(dataclasses.replace(cfg, num_envs=_pettingzoo_worlds(num_envs, episodes),
                                        device="cpu"), FlockingConfig())
     trained: dict[str, Any] = {}
     if policy == "learned":
@@ -346,7 +354,7 @@ def _evaluate_onnx_pettingzoo(deployed: Any, episodes: int, seed: int, num_envs:
     from flockrl.pettingzoo_eval import run_seeded_episodes, summarize_returns
 
     env = PettingZooVecEnv(pettingzoo_factory(deployed.env_spec, deployed.env_kwargs),
-                           max(1, min(num_envs, episodes, 32)))
+                           _pettingzoo_worlds(num_envs, episodes))
     shape = [deployed.metadata.get(f"flockrl.{k}") for k in ("n_agents", "obs_dim")]
     if shape != [str(env.n_agents), str(env.obs_dim)]:
         raise ValueError(f"{deployed.path}: the model takes {shape[0]} agents' observations of "
@@ -398,14 +406,21 @@ def _say_what_is_replaced(path: Path, new: dict[str, Any]) -> None:
                       "elsewhere)", UserWarning, stacklevel=3)
 
 
+def metric_keys(result: dict[str, Any]) -> tuple[str, ...]:
+    """The metrics an evaluation (an eval.json) holds: a PettingZoo run's
+    (:data:`flockrl.pettingzoo_eval.PZ_EVAL_KEYS`, told by its ``return_per_agent``) or
+    :data:`EVAL_KEYS`."""
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+
+    return PZ_EVAL_KEYS if "return_per_agent" in result else EVAL_KEYS
+
+
 def format_table(results: dict[str, dict[str, Any]], keys: tuple[str, ...] | None = None) -> str:
     """A Markdown table: one column per named result, one row per metric of ``keys`` (default:
     :data:`EVAL_KEYS`, or a PettingZoo run's keys where every result is one's)."""
     if keys is None:
-        from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
-
-        pz = bool(results) and all("return_per_agent" in r for r in results.values())
-        keys = PZ_EVAL_KEYS if pz else EVAL_KEYS
+        kinds = {metric_keys(r) for r in results.values()}
+        keys = kinds.pop() if len(kinds) == 1 else EVAL_KEYS
     names = list(results)
     lines = ["| metric | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
     for k in keys:

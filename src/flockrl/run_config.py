@@ -285,6 +285,15 @@ def names_flocking_env(spec: str) -> bool:
         return False
 
 
+def names_pettingzoo_env(spec: str) -> bool:
+    """Whether ``spec`` names a PettingZoo factory importable here (not the flocking env or a
+    subclass of it); False where it cannot be imported."""
+    try:
+        return flocking_class(spec) is None
+    except ValueError:
+        return False
+
+
 def validate_train_config(c: TrainConfig) -> None:
     def need(ok: bool, name: str, rule: str) -> None:
         if not ok:

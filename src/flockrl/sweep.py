@@ -659,10 +659,9 @@ def _over_seeds(by_cfg: dict[str, list[dict[str, Any]]]) -> dict[str, dict[str, 
 def _metric_keys(evals: Sequence[dict[str, Any]]) -> tuple[str, ...]:
     """The metrics of a config's evaluations: a PettingZoo run's (its return and episode
     length) or the flocking env's."""
-    from flockrl.evaluate import EVAL_KEYS
-    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+    from flockrl.evaluate import EVAL_KEYS, metric_keys
 
-    return PZ_EVAL_KEYS if evals and "return_per_agent" in evals[0] else EVAL_KEYS
+    return metric_keys(evals[0]) if evals else EVAL_KEYS
 
 
 def _summary_table(rows: dict[str, dict[str, Any]], ranked: list[str]) -> list[str]:

@@ -138,21 +138,20 @@ def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: in
     from flockrl.evaluate import evaluate, format_table
     from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
 
-    envs: dict[str, list[Run]] = {}
+    envs: dict[tuple[str, str], list[Run]] = {}  # (env, its kwargs as JSON) -> runs
     for r in loaded:
         if pettingzoo_run(r) and r.eval is not None:
             train = r.config["train"]
-            key = f"{train.get('env')} {json.dumps(train.get('env_kwargs') or {}, sort_keys=True)}"
+            key = (str(train.get("env")), json.dumps(train.get("env_kwargs") or {}, sort_keys=True))
             envs.setdefault(key, []).append(r)
     md: list[str] = []
-    for k, (key, runs) in enumerate(envs.items()):
+    for k, ((env, kwargs), runs) in enumerate(envs.items()):
         suffix = "" if len(envs) == 1 else f"_{k + 1}"
         cols: dict[str, Any] = {}
         for r in runs:
             cols[r.name if r.name not in cols else f"{r.name} ({r.path.name})"] = r.eval
         cols["random"] = evaluate(runs[0].path, policy="random", episodes=episodes, seed=seed,
                                   out=out / f"eval_random_pettingzoo{suffix}.json")
-        env, kwargs = key.split(" ", 1)
         md += [f"### PettingZoo env `{env}`, env_kwargs `{kwargs}`", "",
                ("The return (summed over an episode, averaged over agents) and the episode length, "
                f"on the episodes seeded {seed} to {seed + episodes - 1}; random: uniform actions "

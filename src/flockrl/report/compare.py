@@ -25,9 +25,6 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")
 """The metrics compared unless others are named: the paper's and the success rate."""
 
-PETTINGZOO_KEYS = ("return", "episode_length")
-"""What a PettingZoo run's evaluation holds (:mod:`flockrl.pettingzoo_eval`), and what is
-compared when every run is one and no metrics are named."""
 
 
 BEST_FIELDS = ("best_metric", "val_every", "val_episodes", "val_seed")
@@ -49,9 +46,8 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     Args:
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
         keys: metrics of ``flockrl.evaluate.EVAL_KEYS``, or :data:`BIAS_KEY` (from bias.csv);
-            of :data:`PETTINGZOO_KEYS` for runs on a PettingZoo env. Default:
-            :data:`DEFAULT_KEYS`, or :data:`PETTINGZOO_KEYS` when every run is on a PettingZoo
-            env.
+            of :data:`flockrl.pettingzoo_eval.PZ_EVAL_KEYS` for runs on a PettingZoo env.
+            Default: :data:`DEFAULT_KEYS`, or those when every run is on a PettingZoo env.
         best: compare the best validated policies (``eval_best.json``), not the final ones.
         by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
             ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
@@ -63,15 +59,16 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
         FileNotFoundError: a folder without config.yaml.
     """
     from flockrl.evaluate import EVAL_KEYS
-    from flockrl.run_config import names_flocking_env
+    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+    from flockrl.run_config import names_pettingzoo_env
 
     groups = group_runs(runs)
     configs = {run: load_config(run) for paths in groups.values() for run in paths}
     on_pettingzoo = {run for run, c in configs.items()
-                     if not names_flocking_env(str(c["train"].get("env", "flocking")))}
+                     if names_pettingzoo_env(str(c["train"].get("env", "flocking")))}
     if keys is None:
-        keys = PETTINGZOO_KEYS if configs and len(on_pettingzoo) == len(configs) else DEFAULT_KEYS
-    known = list(dict.fromkeys([*EVAL_KEYS, *PETTINGZOO_KEYS, BIAS_KEY]))
+        keys = PZ_EVAL_KEYS if configs and len(on_pettingzoo) == len(configs) else DEFAULT_KEYS
+    known = list(dict.fromkeys([*EVAL_KEYS, *PZ_EVAL_KEYS, BIAS_KEY]))
     unknown = [k for k in keys if k not in known]
     if unknown or not keys:
         raise ValueError(f"unknown metric(s) {unknown}; choose from {known}")
@@ -93,10 +90,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
             if not evaluated_since(run, path, best):  # trained (or validated) further since
                 stale.append(run)
                 continue
-            lacking = [k for k in keys if k not in PETTINGZOO_KEYS]
+            lacking = [k for k in keys if k not in PZ_EVAL_KEYS]
             if run in on_pettingzoo and lacking:
                 raise ValueError(f"{path}: a PettingZoo env's run is evaluated on "
-                                 f"{list(PETTINGZOO_KEYS)} only, not {lacking} (--metrics return)")
+                                 f"{list(PZ_EVAL_KEYS)} only, not {lacking} (--metrics return)")
             try:
                 res = json.loads(path.read_text())
                 for k in keys:

@@ -151,14 +151,12 @@ def _eval_ok(res: dict[str, Any] | None, episodes: int, seed: int,
     the run's own world: the agent and obstacle counts of ``env`` (the run's config's env
     section), which an evaluation with ``--agents`` / ``--obstacles`` written by an earlier
     version under the same name would not have."""
-    from flockrl.evaluate import EVAL_KEYS
-    from flockrl.pettingzoo_eval import PZ_EVAL_KEYS
+    from flockrl.evaluate import metric_keys
 
     if not isinstance(res, dict):
         return False
-    keys = PZ_EVAL_KEYS if "return_per_agent" in res else EVAL_KEYS
     return (res.get("episodes") == episodes and res.get("seed", seed) == seed
-            and all(k in res for k in keys) and not counts_differ(res, env))
+            and all(k in res for k in metric_keys(res)) and not counts_differ(res, env))
 
 
 def counts_differ(res: dict[str, Any], env: dict[str, Any] | None) -> list[str]:
@@ -192,12 +190,9 @@ def _env_class(run: Run) -> Any:
 
 def pettingzoo_run(run: Run) -> bool:
     """Whether a run trained on a PettingZoo env (False where its env cannot be imported)."""
-    from flockrl.evaluate import on_pettingzoo
+    from flockrl.run_config import names_pettingzoo_env
 
-    try:
-        return on_pettingzoo(str(run.config["train"].get("env", "flocking")))
-    except ValueError:
-        return False
+    return names_pettingzoo_env(str(run.config["train"].get("env", "flocking")))
 
 
 def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
