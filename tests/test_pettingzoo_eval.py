@@ -78,7 +78,8 @@ def pz_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     run = tmp_path_factory.mktemp("pz") / "run"
     tiny = {"episodes": 12, "num_envs": 4, "batch_size": 16, "buffer_size": 500,
             "learning_starts": 40, "train_every": 10, "tensorboard": False, "progress": False,
-            "num_units": 16, "checkpoint_every": 4, "val_every": 4, "val_episodes": 2}
+            "num_units": 16, "checkpoint_every": 4, "val_every": 4, "val_episodes": 2,
+            "bias_every": 4, "bias_worlds": 3}
     train(*resolve_config(None, {**tiny, **PZ}), run)
     return run
 
@@ -140,9 +141,39 @@ def test_compare_reads_pettingzoo_evaluations(pz_run: Path, tmp_path: Path) -> N
     shutil.copytree(pz_run, twin)
     text = compare_runs([pz_run, twin])  # default metrics for PettingZoo runs
     assert "| return |" in text and "| episode_length |" in text and "success_rate" not in text
-    with pytest.raises(ValueError, match="evaluated on \\['return', 'episode_length'\\] only, not "
-                                         "\\['success_rate'\\]"):
+    assert "| critic_bias |" in compare_runs([pz_run, twin], ["return", "critic_bias"])
+    with pytest.raises(ValueError, match="evaluated on \\['return', 'episode_length'\\] \\(and "
+                                         "critic_bias from bias.csv\\) only, not \\['success_rate'\\]"):
         compare_runs([pz_run], ["success_rate", "return"])
+
+
+def test_a_pettingzoo_run_measures_its_critics_bias(pz_run: Path) -> None:
+    """bias.csv: a row per bias_every episodes, the Monte Carlo returns of episodes run 10 +
+    100 steps (flockrl's adapter is told max_steps=110), as negative as its rewards."""
+    import pandas as pd
+
+    bias = pd.read_csv(pz_run / "bias.csv")
+    assert bias["episode"].tolist() == [4, 8, 12]
+    assert set(bias.columns) >= {f"{k}_{i}" for k in ("q", "q_min", "mc_return", "bias") for i in (0, 1)}
+    np.testing.assert_allclose(bias["bias_0"], bias["q_0"] - bias["mc_return_0"], rtol=1e-5)
+    assert (bias["mc_return_0"] < 0).all() and bias.notna().all().all()
+
+
+class SmallEchoEnv(SeedEchoEnv):
+    """SeedEchoEnv on ``seed % 7``: rewards a float32 critic can square."""
+
+    def reset(self, seed: int | None = None, options: Any = None) -> tuple[dict, dict]:
+        return super().reset(None if seed is None else seed % 7, options)
+
+
+def test_an_env_that_cannot_run_longer_is_trained_without_the_measurement(tmp_path: Path) -> None:
+    tiny = {"episodes": 4, "num_envs": 2, "batch_size": 8, "buffer_size": 100, "learning_starts": 8,
+            "train_every": 4, "tensorboard": False, "progress": False, "num_units": 8,
+            "checkpoint_every": 4, "val_episodes": 0, "bias_every": 1}
+    with pytest.warns(RuntimeWarning, match="'test_pettingzoo_eval:SmallEchoEnv': the overestimation "
+                                            "bias is not measured .* the env states no episode length"):
+        train(*resolve_config(None, {**tiny, "env": "test_pettingzoo_eval:SmallEchoEnv"}), tmp_path / "r")
+    assert (tmp_path / "r" / "bias.csv").read_text().count("\n") == 1  # the header only
 
 
 def test_a_report_evaluates_pettingzoo_runs_against_random_actions(pz_run: Path, tmp_path: Path) -> None:
@@ -167,6 +198,8 @@ def test_a_report_evaluates_pettingzoo_runs_against_random_actions(pz_run: Path,
     assert "| metric | MATD3 s0 | MATD3 s1 | random |" in section
     assert "| episode_length | 10 [10, 10] | 10 [10, 10] | 10 [10, 10] |" in section
     assert "Over seeds" in section and "No flocking-env run" not in text
+    assert "| critic_bias |" in section and "Q - Monte Carlo return" in section
+    assert "overestimation.png" in text and (tmp_path / "report" / "overestimation.png").is_file()
     rnd = json.loads((tmp_path / "report" / "eval_random_pettingzoo.json").read_text())
     assert rnd["policy"] == "random" and rnd["episodes"] == 4 and rnd["seed"] == 10_000
     assert json.loads((runs[0] / "eval.json").read_text())["return"] == \

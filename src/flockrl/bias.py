@@ -4,12 +4,14 @@ visits, against the discounted return it then obtains from them."""
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import torch
 
 from flockrl.algos import MATD3
 from flockrl.config import FlockingConfig
 from flockrl.envs.flocking import FlockingEnv
+from flockrl.envs.vector import PettingZooVecEnv
 
 
 def bias_tail(gamma: float) -> int:
@@ -45,8 +47,32 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
     gamma = learner.config.gamma
     tail = bias_tail(gamma) if tail is None else tail
     env = env_class(env_cfg.replace(max_steps=env_cfg.max_steps + tail), num_envs=worlds, device=device)
-    obs = env.reset(seed=seed)
-    t_eval = env_cfg.max_steps
+    return _roll_out(learner, env, env.reset(seed=seed), env_cfg.max_steps, tail)
+
+
+@torch.no_grad()
+def measure_bias_pettingzoo(learner: MATD3, env: PettingZooVecEnv, steps: int, seed: int,
+                            tail: int | None = None) -> dict[str, list[float]]:
+    """:func:`measure_bias` in a PettingZoo env: ``env`` is a vector env of the run's env whose
+    episodes last ``steps + tail`` steps (:func:`flockrl.envs.vector.longer_episodes` makes its
+    worlds), so the returns of the states visited in the run's ``steps`` are complete up to
+    gamma**tail. World ``k`` is reset with ``seed + k``; a world where an agent terminates ends
+    every agent's return there (the world's episode ends), and its next episode is left out.
+
+    Raises:
+        ValueError: ``env``'s episodes do not last ``steps + tail`` steps.
+    """
+    tail = bias_tail(learner.config.gamma) if tail is None else tail
+    if env.max_steps != steps + tail:
+        raise ValueError(f"the bias measurement's env runs {env.max_steps} steps an episode, not "
+                         f"the run's {steps} + {tail} (its tail)")
+    return _roll_out(learner, env, env.reset(seed=seed), steps, tail)
+
+
+def _roll_out(learner: MATD3, env: Any, obs: torch.Tensor, t_eval: int, tail: int
+              ) -> dict[str, list[float]]:
+    """Run the greedy policy ``t_eval + tail`` steps from ``obs`` (E, N, O), recording the
+    critics at the first ``t_eval``; the means of :func:`measure_bias`."""
     qs, qmins, rewards, ends = [], [], [], []
     for t in range(t_eval + tail):
         act = learner.act(obs)
@@ -58,8 +84,27 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
         obs, r, terminated, _, _ = env.step(act)
         rewards.append(r)
         ends.append(terminated)
-    r = torch.stack(rewards)  # (T, E, N)
-    done = torch.stack(ends).to(r.dtype)  # (T, E): the world's episode ended at this step
+    return bias_means(torch.stack(qs), torch.stack(qmins), torch.stack(rewards),
+                      torch.stack(ends), learner.config.gamma)
+
+
+def bias_means(q: torch.Tensor, q_min: torch.Tensor, rewards: torch.Tensor, ends: torch.Tensor,
+               gamma: float) -> dict[str, list[float]]:
+    """Per agent, the mean critic estimate and Monte Carlo discounted return over the states of
+    each world's first episode among the first ``T_eval`` steps.
+
+    Args:
+        q, q_min: ``(T_eval, N, E)`` the first critic's and the bootstrapped value.
+        rewards: ``(T, E, N)`` with ``T >= T_eval``: the rewards of every step run.
+        ends: ``(T, E)`` bool, the world's episode ended (terminated) at this step.
+        gamma: the discount.
+
+    Returns:
+        Lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
+    """
+    t_eval = q.shape[0]
+    r = rewards
+    done = ends.to(r.dtype)
     # the states of each world's first episode: no termination at an earlier step
     first = torch.cumsum(done, 0) - done == 0  # (T, E)
     ret = torch.zeros_like(r[0])
@@ -71,6 +116,6 @@ def measure_bias(learner: MATD3, env_cfg: FlockingConfig, worlds: int, seed: int
     w = first[:t_eval].to(r.dtype)  # (T_eval, E)
     count = w.sum()
     mc = (torch.stack(returns[::-1]) * w[:, :, None]).sum((0, 1)) / count  # (N,)
-    q = (torch.stack(qs) * w[:, None, :]).sum((0, 2)) / count
-    qmin = (torch.stack(qmins) * w[:, None, :]).sum((0, 2)) / count
-    return {"q": q.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (q - mc).tolist()}
+    qm = (q.to(r.dtype) * w[:, None, :]).sum((0, 2)) / count
+    qmin = (q_min.to(r.dtype) * w[:, None, :]).sum((0, 2)) / count
+    return {"q": qm.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (qm - mc).tolist()}

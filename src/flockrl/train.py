@@ -22,7 +22,7 @@ import torch
 import yaml
 
 from flockrl.algos import MATD3, make_learner
-from flockrl.bias import measure_bias
+from flockrl.bias import bias_tail, measure_bias, measure_bias_pettingzoo
 from flockrl.buffers import ReplayBuffer
 from flockrl.config import FlockingConfig
 from flockrl.devices import check_device
@@ -158,6 +158,9 @@ class Trainer:
                              "(max_cycles or max_steps), so the default, batch_size x episode "
                              "length, is unknown: set learning_starts")
         self.learning_starts = learning_starts(cfg, steps or 1)  # buffer.size stops at buffer_size
+        self._bias_env: Any = None  # a PettingZoo run's, built at the first measurement
+        self._bias_make = None if self.is_flocking else self._longer_pettingzoo_env(steps)
+        self.measures_bias = self.is_flocking or self._bias_make is not None
         # the first reset, before the run folder: an env that fails there leaves no run behind
         self.obs = self.env.reset(seed=stream_seed(cfg.seed, "env"))
         # The run folder is made only once the env and learner exist (and init_from is loaded),
@@ -485,7 +488,7 @@ class Trainer:
                         bar.update(self.episodes - before)
                         bar.set_postfix(reward=f"{self.last_reward:.1f}", updates=self.updates, refresh=False)
                         # each at most once per step, and next at the following multiple
-                        if self.is_flocking and self.episodes >= self.next_bias:
+                        if self.measures_bias and self.episodes >= self.next_bias:
                             self.measure_bias()
                             self.next_bias = (self.episodes // self.bias_every + 1) * self.bias_every
                         if self.validating and self.episodes >= self.next_val:
@@ -583,12 +586,40 @@ class Trainer:
         return means
 
     # ------------------------------------------------------------------ overestimation bias
+    def _longer_pettingzoo_env(self, steps: int | None) -> Any:
+        """The constructor of the run's PettingZoo env with episodes ``bias_tail`` steps longer
+        than ``steps`` (:func:`flockrl.envs.vector.longer_episodes`), or None, with a warning
+        that bias.csv stays empty, where the env cannot be made to run longer."""
+        from flockrl.envs.vector import longer_episodes
+
+        cfg = self.cfg
+        make = None
+        if steps is not None:
+            make = longer_episodes(cfg.env, cfg.env_kwargs, steps + bias_tail(self.learner.config.gamma))
+        if make is None:
+            warnings.warn(
+                f"env {cfg.env!r}: the overestimation bias is not measured (bias.csv stays empty): "
+                "it needs episodes run past the time limit, through a max_cycles or max_steps "
+                "keyword, and " + ("the env states no episode length" if steps is None else
+                                   "the env takes neither or keeps its own length"),
+                RuntimeWarning, stacklevel=3)
+        return make
+
     @torch.no_grad()
     def measure_bias(self) -> dict[str, list[float]]:
-        """Critic estimates against the Monte Carlo discounted return of the greedy policy."""
-        row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds,
-                           seed=1_000_003 + self.episodes, device=self.device,
-                           env_class=type(self.env))
+        """Critic estimates against the Monte Carlo discounted return of the greedy policy (in a
+        PettingZoo run, in ``bias_worlds`` copies of its env run ``bias_tail`` steps longer)."""
+        seed = 1_000_003 + self.episodes
+        if self.is_flocking:
+            row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds, seed=seed,
+                               device=self.device, env_class=type(self.env))
+        else:
+            from flockrl.envs.vector import PettingZooVecEnv
+
+            if self._bias_env is None:
+                assert self._bias_make is not None  # measures_bias says so
+                self._bias_env = PettingZooVecEnv(self._bias_make, self.cfg.bias_worlds, self.device)
+            row = measure_bias_pettingzoo(self.learner, self._bias_env, self.env.max_steps, seed)
         vals = [row[k] for k in ("q", "q_min", "mc_return", "bias")]
         self.bias_log.write([[self.episodes, self.env_steps, *itertools.chain.from_iterable(vals)]])
         if self.tb is not None:

@@ -60,6 +60,28 @@ def episode_length(env: Any) -> int | None:
     return None
 
 
+def longer_episodes(spec: str, kwargs: dict[str, Any] | None, steps: int) -> Callable[[], Any] | None:
+    """A constructor of env ``spec`` (with ``kwargs``) whose episodes last ``steps`` steps, set
+    through the time-limit keyword it takes: ``max_cycles`` (MPE, Butterfly) or ``max_steps``
+    (flockrl's adapter). None where the env takes neither, or takes one and keeps its own
+    length (:func:`episode_length` of an instance says which).
+    """
+    for keyword in ("max_cycles", "max_steps"):
+        make = pettingzoo_factory(spec, {**(kwargs or {}), keyword: steps})
+        try:
+            env = make()
+        except ValueError:  # refused the keyword
+            continue
+        try:
+            if episode_length(env) == steps:
+                return make
+        finally:
+            close = getattr(env, "close", None)
+            if callable(close):
+                close()
+    return None
+
+
 class PettingZooVecEnv:
     """``num_envs`` copies of a ParallelEnv stepped in turn, as batched tensors.
 

@@ -130,6 +130,25 @@ def _pettingzoo_gif(r: Run, out: Path, name: str, seed: int, notes: list[str]) -
                    f"env; return {m['return']:.1f} over {m['length']} steps."))]
 
 
+BIAS_ROW = (f" `{BIAS_KEY}`: the critics' Q - Monte Carlo return over the last quarter of the "
+            "run's measurements (bias.csv).")
+
+
+def _seeded_with_bias(runs: list[Run], keys: Sequence[str]
+                      ) -> tuple[dict[str, list[dict[str, Any]]], list[str]]:
+    """Each group's evaluations (``runs`` are evaluated), each with its run's critic bias
+    (bias.csv, read once by ``_load_runs``) beside it; ``keys`` and :data:`BIAS_KEY` where
+    every run measured it, else ``keys``."""
+    seeded: dict[str, list[dict[str, Any]]] = {}
+    biases = []
+    for r in runs:
+        bias = critic_bias(r.bias)
+        biases.append(bias)
+        seeded.setdefault(r.label, []).append({**r.eval, BIAS_KEY: {"mean": bias}})  # type: ignore[dict-item]
+    measured = all(b is not None and not math.isnan(b) for b in biases)
+    return seeded, [*keys, BIAS_KEY] if measured else list(keys)
+
+
 def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: int, seed: int,
                          out: Path) -> list[str]:
     """The evaluation of the runs on PettingZoo envs, a section per env and env_kwargs: each
@@ -157,13 +176,12 @@ def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: in
                f"on the episodes seeded {seed} to {seed + episodes - 1}; random: uniform actions "
                "on the env's Box (no scripted controller for another env)."), "",
                format_table(cols, PZ_EVAL_KEYS), ""]
-        seeded: dict[str, list[dict[str, Any]]] = {}
-        for r in runs:
-            seeded.setdefault(r.label, []).append(r.eval)  # type: ignore[arg-type]
+        seeded, keys = _seeded_with_bias(runs, PZ_EVAL_KEYS)
         if any(len(v) > 1 for v in seeded.values()):
             md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
-                   "Student-t interval over seeds]."), "", seed_table(seeded, PZ_EVAL_KEYS), ""]
-        md += improvement_lines(field_pairs, seeded, list(PZ_EVAL_KEYS))
+                   "Student-t interval over seeds]." + (BIAS_ROW if BIAS_KEY in keys else "")), "",
+                   seed_table(seeded, keys), ""]
+        md += improvement_lines(field_pairs, seeded, keys)
     return md
 
 
@@ -307,24 +325,13 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
             md += [f"### {_env_heading(cfg, env_cfgs)}"
                    + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
-        seeded: dict[str, list[dict[str, Any]]] = {}
-        biases = []
-        for i, e in run_env.items():
-            if e == k and loaded[i].eval is not None:
-                bias = critic_bias(loaded[i].bias)  # bias.csv, read once by _load_runs
-                biases.append(bias)
-                seeded.setdefault(loaded[i].label, []).append(
-                    {**loaded[i].eval, BIAS_KEY: {"mean": bias}})  # type: ignore[dict-item]
-        # the critics' bias beside the evaluation where every run measured it
-        keys = [*EVAL_KEYS, BIAS_KEY] if all(b is not None and not math.isnan(b) for b in biases) \
-            else list(EVAL_KEYS)
+        seeded, keys = _seeded_with_bias(
+            [loaded[i] for i, e in run_env.items() if e == k and loaded[i].eval is not None], EVAL_KEYS)
         if any(len(v) > 1 for v in seeded.values()):
             md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
                     "Student-t interval of that mean over seeds, cut to the metric's range]. With "
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
-                    "for 3)." + (f" `{BIAS_KEY}`: the critics' Q - Monte Carlo return over the last "
-                                 "quarter of the run's measurements (bias.csv)." if BIAS_KEY in keys
-                                 else "")), "",
+                    "for 3)." + (BIAS_ROW if BIAS_KEY in keys else "")), "",
                    seed_table(seeded, keys), ""]
         md += improvement_lines(field_pairs, seeded, keys)
         across.update(seeded)

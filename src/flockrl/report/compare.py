@@ -46,7 +46,8 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     Args:
         runs: run folders (:func:`flockrl.report.group_runs` groups them).
         keys: metrics of ``flockrl.evaluate.EVAL_KEYS``, or :data:`BIAS_KEY` (from bias.csv);
-            of :data:`flockrl.pettingzoo_eval.PZ_EVAL_KEYS` for runs on a PettingZoo env.
+            of :data:`flockrl.pettingzoo_eval.PZ_EVAL_KEYS` (or :data:`BIAS_KEY`) for runs on a
+            PettingZoo env.
             Default: :data:`DEFAULT_KEYS`, or those when every run is on a PettingZoo env.
         best: compare the best validated policies (``eval_best.json``), not the final ones.
         by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
@@ -90,10 +91,11 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
             if not evaluated_since(run, path, best):  # trained (or validated) further since
                 stale.append(run)
                 continue
-            lacking = [k for k in keys if k not in PZ_EVAL_KEYS]
+            lacking = [k for k in keys if k not in (*PZ_EVAL_KEYS, BIAS_KEY)]
             if run in on_pettingzoo and lacking:
                 raise ValueError(f"{path}: a PettingZoo env's run is evaluated on "
-                                 f"{list(PZ_EVAL_KEYS)} only, not {lacking} (--metrics return)")
+                                 f"{list(PZ_EVAL_KEYS)} (and {BIAS_KEY} from bias.csv) only, not "
+                                 f"{lacking} (--metrics return)")
             try:
                 res = json.loads(path.read_text())
                 for k in keys:
