@@ -1,6 +1,7 @@
 """flockrl evaluate on a run trained on a PettingZoo env: which episodes it runs, their returns
 against a hand roll-out, the files it writes, what it refuses, and compare reading them."""
 
+import dataclasses
 import json
 from pathlib import Path
 from typing import Any, ClassVar
@@ -145,6 +146,25 @@ def test_compare_reads_pettingzoo_evaluations(pz_run: Path, tmp_path: Path) -> N
     with pytest.raises(ValueError, match="evaluated on \\['return', 'episode_length'\\] \\(and "
                                          "critic_bias from bias.csv\\) only, not \\['success_rate'\\]"):
         compare_runs([pz_run], ["success_rate", "return"])
+
+
+def test_a_pettingzoo_runs_config_holds_no_flocking_options(pz_run: Path, tmp_path: Path) -> None:
+    """config.yaml's env section is empty (the flocking env's options would not apply); a run
+    saved before, with the default flocking options there, reads the same."""
+    import shutil
+
+    import yaml
+
+    from flockrl.config import FlockingConfig
+    from flockrl.run_config import load_run_config
+
+    saved = yaml.safe_load((pz_run / "config.yaml").read_text())
+    assert saved["env"] == {} and saved["train"]["env_kwargs"] == PZ["env_kwargs"]
+    older = tmp_path / "older"
+    shutil.copytree(pz_run, older)
+    cfg, env_cfg = load_run_config(pz_run)
+    (older / "config.yaml").write_text(yaml.safe_dump({**saved, "env": dataclasses.asdict(FlockingConfig())}))
+    assert load_run_config(older) == (cfg, env_cfg) and env_cfg == FlockingConfig()
 
 
 def test_a_pettingzoo_run_measures_its_critics_bias(pz_run: Path) -> None:

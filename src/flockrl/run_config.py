@@ -228,7 +228,8 @@ def config_sections(data: dict[str, Any], path: Path | str,
     """The ``train`` and ``env`` mappings of a config file's contents (``--config``,
     ``config.yaml``); ValueError naming ``path`` for any other top-level key, a section that
     is not a mapping of option names, or (``required``, a run's saved config) a missing or
-    empty section: read as the defaults, it would resume or evaluate another experiment."""
+    empty section: read as the defaults, it would resume or evaluate another experiment. The
+    env section of a run on a PettingZoo env is empty (:func:`config_to_dict`)."""
     unknown = set(data) - {"train", "env"}
     if unknown:
         raise ValueError(f"{path}: unknown section(s) {sorted(unknown, key=str)}: a config "
@@ -236,7 +237,7 @@ def config_sections(data: dict[str, Any], path: Path | str,
     sections = []
     for name in ("train", "env"):
         part = data.get(name)
-        if required and not part:
+        if required and not part and (name == "train" or _flocking_run(data)):
             raise ValueError(f"{path}: no '{name}' section (a run's config.yaml holds the "
                              "mappings 'train' and 'env', as flockrl train writes them)")
         part = part or {}
@@ -272,6 +273,14 @@ def saved_train_values(train: dict[str, Any]) -> dict[str, Any]:
     if SAVED_TRAIN_FIELDS <= set(train):
         return {**LEGACY_DEFAULTS, **train}
     return dict(train)
+
+
+def _flocking_run(data: dict[str, Any]) -> bool:
+    """Whether a config file's contents name the flocking env (or a subclass), or cannot say:
+    a run on a PettingZoo env saves an empty env section."""
+    train = data.get("train")
+    spec = train.get("env", "flocking") if isinstance(train, dict) else "flocking"
+    return not isinstance(spec, str) or names_flocking_env(spec)
 
 
 def names_flocking_env(spec: str) -> bool:
@@ -372,7 +381,10 @@ regulariser, so resuming or re-running it must not switch it on."""
 
 
 def config_to_dict(cfg: TrainConfig, env_cfg: FlockingConfig) -> dict[str, Any]:
-    return {"train": dataclasses.asdict(cfg), "env": dataclasses.asdict(env_cfg)}
+    """A run's config.yaml: both sections, the env one empty for a run on a PettingZoo env
+    (the flocking env's options do not apply there, and its env_kwargs are in ``train``)."""
+    env = dataclasses.asdict(env_cfg) if names_flocking_env(cfg.env) else {}
+    return {"train": dataclasses.asdict(cfg), "env": env}
 
 
 def load_run_config(run_dir: Path) -> tuple[TrainConfig, FlockingConfig]:
