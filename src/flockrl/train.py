@@ -588,8 +588,9 @@ class Trainer:
     # ------------------------------------------------------------------ overestimation bias
     def _longer_pettingzoo_env(self, steps: int | None) -> Any:
         """The constructor of the run's PettingZoo env with episodes ``bias_tail`` steps longer
-        than ``steps`` (:func:`flockrl.envs.vector.longer_episodes`), or None, with a warning
-        that bias.csv stays empty, where the env cannot be made to run longer."""
+        than ``steps`` (:func:`flockrl.envs.vector.longer_episodes`, which makes and closes an
+        instance or two to find the keyword), or None, with a warning that bias.csv stays
+        empty, where the env cannot be made to run longer."""
         from flockrl.envs.vector import longer_episodes
 
         cfg = self.cfg

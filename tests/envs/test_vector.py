@@ -333,10 +333,11 @@ def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monk
 
     # at the time limit (no termination; every agent truncated at step 3) no agent is terminal
     cut, _ = resolve_config(None, {**dataclasses.asdict(cfg), "env_kwargs": {"max_cycles": 3}})
+    world = len(made)  # the trainer's world; a probe of the bias measurement's env follows it
     tl = Trainer(cut, env_cfg, tmp_path / "time-limit")
     for _ in range(7):
         tl.step()
-    steps = [e for e in made[-1].log if e["kind"] == "step"]
+    steps = [e for e in made[world].log if e["kind"] == "step"]
     assert [e["t"] for e in steps] == [1, 2, 3] * 2 + [1]
     assert [all(e["trunc"].values()) for e in steps] == [False, False, True] * 2 + [False]
     assert not any(any(e["term"].values()) for e in steps)
@@ -347,8 +348,8 @@ def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monk
     t.save("latest")
     t.close()  # the process ends (its folder is locked while it runs)
     first = [e["seed"] for e in made[0].log if e["kind"] == "reset"]
+    world = len(made)
     resumed = Trainer(cfg, env_cfg, tmp_path / "run", resume=True)
-    assert made[-1] is not made[0]
-    seeds = [e["seed"] for e in made[-1].log if e["kind"] == "reset"]
+    seeds = [e["seed"] for e in made[world].log if e["kind"] == "reset"]
     assert seeds[0] == first[0] and seeds[-1] not in first  # constructed, then reset anew
     assert torch.equal(resumed.obs[0, :, 1], torch.zeros(2))  # at the start of an episode
