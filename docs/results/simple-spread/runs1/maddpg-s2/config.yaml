@@ -1,0 +1,46 @@
+train:
+  algo: maddpg
+  env: mpe2:simple_spread_v4
+  env_kwargs:
+    continuous_actions: true
+  episodes: 60000
+  num_envs: 1
+  seed: 2
+  device: cpu
+  compile_env: false
+  batch_size: 1024
+  buffer_size: 1000000
+  learning_starts: 0
+  train_every: 100
+  noise_std: 0.1
+  per: false
+  per_alpha: 0.6
+  per_beta0: 0.4
+  per_eps: 1.0e-06
+  lr_actor: 0.01
+  lr_critic: 0.01
+  gamma: 0.95
+  tau: 0.01
+  grad_clip: 0.5
+  num_units: 64
+  share_params: false
+  n_critics: 0
+  policy_delay: 0
+  target_noise: -1.0
+  target_noise_clip: 0.5
+  action_reg: 0.001
+  precision: fp32
+  init_from: ''
+  checkpoint_every: 5000
+  checkpoint_buffer: false
+  keep_checkpoints: false
+  log_updates_every: 100
+  bias_every: 0
+  bias_worlds: 32
+  val_every: 5000
+  val_episodes: 200
+  val_seed: 20000
+  best_metric: success
+  tensorboard: true
+  progress: false
+env: {}
