@@ -118,9 +118,10 @@ def hand_bias(q: np.ndarray, rewards: np.ndarray, ends: np.ndarray, t_eval: int,
 def test_a_pettingzoo_measurement_matches_a_hand_roll_out_of_the_learner() -> None:
     """A real MATD3's critics on flockrl's own ParallelEnv run 6 + 4 steps, against each world
     rolled out by hand in a plain env (seeded seed + k) and the returns summed forward."""
+    from pz_oracle import hand_episode
+
     from flockrl.algos import make_learner
     from flockrl.bias import measure_bias_pettingzoo
-    from flockrl.envs import parallel_env
     from flockrl.envs.vector import PettingZooVecEnv, longer_episodes
 
     torch.manual_seed(0)
@@ -132,22 +133,13 @@ def test_a_pettingzoo_measurement_matches_a_hand_roll_out_of_the_learner() -> No
     row = measure_bias_pettingzoo(learner, env, t_eval, seed, tail=tail)
     q, qmin, rew = [], [], []
     for k in range(worlds):
-        plain = parallel_env(**{**kw, "max_steps": t_eval + tail})
-        obs, _ = plain.reset(seed=seed + k)
-        qk, mk, rk = [], [], []
-        for t in range(t_eval + tail):
-            o = torch.as_tensor(np.stack([obs[a] for a in plain.possible_agents]))[None]
-            a = learner.act(o)
-            if t < t_eval:
-                both = learner.q_values(o, a)[:, :, 0].double().numpy()  # (K, N)
-                qk.append(both[0])
-                mk.append(both.min(0))
-            obs, r, _, _, _ = plain.step({ag: a[0, i].numpy() for i, ag in enumerate(plain.possible_agents)})
-            rk.append([r[ag] for ag in plain.possible_agents])
-        q.append(qk), qmin.append(mk), rew.append(rk)
+        obs, r = hand_episode(lambda o: learner.act(o[None])[0], {**kw, "max_steps": t_eval + tail},
+                              seed + k)
+        both = learner.q_values(obs[:t_eval], learner.act(obs[:t_eval])).double().numpy()  # (K, N, T)
+        q.append(both[0].T), qmin.append(both.min(0).T), rew.append(r)
     ends = np.full(worlds, t_eval + tail)
-    q_hand, mc_hand = hand_bias(np.array(q), np.array(rew, dtype=np.float64), ends, t_eval, 0.95)
-    qmin_hand, _ = hand_bias(np.array(qmin), np.array(rew, dtype=np.float64), ends, t_eval, 0.95)
+    q_hand, mc_hand = hand_bias(np.array(q), np.array(rew), ends, t_eval, 0.95)
+    qmin_hand, _ = hand_bias(np.array(qmin), np.array(rew), ends, t_eval, 0.95)
     np.testing.assert_allclose(row["mc_return"], mc_hand, rtol=1e-5)
     np.testing.assert_allclose(row["q"], q_hand, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(row["q_min"], qmin_hand, rtol=1e-5, atol=1e-6)

@@ -103,19 +103,18 @@ def bias_means(q: torch.Tensor, q_min: torch.Tensor, rewards: torch.Tensor, ends
         Lists of length N under 'q', 'q_min', 'mc_return', 'bias' (= q - mc_return).
     """
     t_eval = q.shape[0]
-    r = rewards
-    done = ends.to(r.dtype)
+    done = ends.to(rewards.dtype)
     # the states of each world's first episode: no termination at an earlier step
     first = torch.cumsum(done, 0) - done == 0  # (T, E)
-    ret = torch.zeros_like(r[0])
+    ret = torch.zeros_like(rewards[0])
     returns = []
-    for t in range(r.shape[0] - 1, -1, -1):
-        ret = r[t] + gamma * (1.0 - done[t, :, None]) * ret
+    for t in range(rewards.shape[0] - 1, -1, -1):
+        ret = rewards[t] + gamma * (1.0 - done[t, :, None]) * ret
         if t < t_eval:
             returns.append(ret)
-    w = first[:t_eval].to(r.dtype)  # (T_eval, E)
+    w = first[:t_eval].to(rewards.dtype)  # (T_eval, E)
     count = w.sum()
     mc = (torch.stack(returns[::-1]) * w[:, :, None]).sum((0, 1)) / count  # (N,)
-    qm = (q.to(r.dtype) * w[:, None, :]).sum((0, 2)) / count
-    qmin = (q_min.to(r.dtype) * w[:, None, :]).sum((0, 2)) / count
+    qm = (q.to(rewards.dtype) * w[:, None, :]).sum((0, 2)) / count
+    qmin = (q_min.to(rewards.dtype) * w[:, None, :]).sum((0, 2)) / count
     return {"q": qm.tolist(), "q_min": qmin.tolist(), "mc_return": mc.tolist(), "bias": (qm - mc).tolist()}
