@@ -35,6 +35,7 @@ __all__ = [
     "clip_grad_norm_per_stack_",
     "cpuinfo_field",
     "fp32_matmul_route",
+    "linear_grads",
     "mlp_forward",
     "mlp_forward_shared_input",
     "narrow_kernel",
@@ -374,17 +375,45 @@ class _NarrowLinear(torch.autograd.Function):
     def backward(ctx: Any, *grads: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
         (g,) = grads  # (S, B, out)
         x, w = ctx.saved_tensors
-        dx = dw = db = None
-        if ctx.needs_input_grad[0]:
-            if w.shape[-1] == 1:  # an outer product, not a K = 1 GEMM
-                dx = g * w.transpose(1, 2)
-            else:
-                dx = torch.bmm(g, w.transpose(1, 2))
-        if ctx.needs_input_grad[1]:
-            dw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)  # (S, in, out)
-        if ctx.needs_input_grad[2]:
-            db = g.sum(1, keepdim=True)
-        return dx, dw, db
+        return _turned_around_grads(g, x, w, *ctx.needs_input_grad)
+
+
+def _turned_around_grads(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor, need_dx: bool,
+                         need_dw: bool, need_db: bool) -> tuple[torch.Tensor | None, ...]:
+    """:class:`_NarrowLinear`'s gradients (see :func:`linear_grads`)."""
+    dx = dw = db = None
+    if need_dx:
+        if w.shape[-1] == 1:  # an outer product, not a K = 1 GEMM
+            dx = g * w.transpose(1, 2)
+        else:
+            dx = torch.bmm(g, w.transpose(1, 2))
+    if need_dw:
+        dw = torch.bmm(g.transpose(1, 2), x).transpose(1, 2)  # (S, in, out)
+    if need_db:
+        db = g.sum(1, keepdim=True)
+    return dx, dw, db
+
+
+def linear_grads(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor, need_dx: bool = True,
+                 need_dw: bool = True) -> tuple[torch.Tensor | None, ...]:
+    """The gradients of ``y = x @ w + b`` (:func:`stacked_linear`) given ``g = dL/dy``.
+
+    Args:
+        g: ``(S, B, out)``; x: ``(S, B, in)``; w: ``(S, in, out)``.
+        need_dx, need_dw: which gradients to form (``need_dw`` gives the bias's too).
+
+    Returns:
+        ``dx (S, B, in)``, ``dw (S, in, out)``, ``db (S, 1, out)``; None where not needed.
+        Narrow float32 CPU layers use the products :func:`narrow_kernel` picks, as autograd
+        does through :func:`stacked_linear`.
+    """
+    if (x.device.type == "cpu" and w.shape[-1] <= NARROW_MAX
+            and not torch.is_autocast_enabled("cpu") and narrow_kernel() == "transposed"):
+        return _turned_around_grads(g, x, w, need_dx, need_dw, need_dw)
+    dx = torch.bmm(g, w.transpose(1, 2)) if need_dx else None
+    dw = torch.bmm(x.transpose(1, 2), g) if need_dw else None
+    db = g.sum(1, keepdim=True) if need_dw else None
+    return dx, dw, db
 
 
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -2,7 +2,13 @@
 
 import torch
 
-from flockrl.algos.core import polyak_update, smoothed_actions, td_target, weighted_mse
+from flockrl.algos.core import (
+    polyak_update,
+    smoothed_actions,
+    td_target,
+    weighted_mse,
+    weighted_mse_grad,
+)
 
 
 def test_td_target_twin_min_and_terminal_mask():
@@ -60,3 +66,11 @@ def test_weighted_mse_per_agent():
     # Leading critic axis broadcasts over the targets.
     out = weighted_mse(torch.stack([q, y]), y, w)
     torch.testing.assert_close(out, torch.tensor([[1.5, 1.0], [0.0, 0.0]]))
+
+
+def test_weighted_mse_grad_is_the_gradient_of_the_summed_loss():
+    torch.manual_seed(0)
+    q = torch.randn(2, 3, 5, requires_grad=True)  # (K, N, B)
+    y, w = torch.randn(3, 5), torch.rand(3, 5)
+    weighted_mse(q, y, w).sum().backward()
+    torch.testing.assert_close(weighted_mse_grad(q.detach(), y, w), q.grad)

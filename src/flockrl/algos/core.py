@@ -10,7 +10,14 @@ from collections.abc import Sequence
 
 import torch
 
-__all__ = ["bootstrap_target", "polyak_update", "smoothed_actions", "td_target", "weighted_mse"]
+__all__ = [
+    "bootstrap_target",
+    "polyak_update",
+    "smoothed_actions",
+    "td_target",
+    "weighted_mse",
+    "weighted_mse_grad",
+]
 
 
 @torch.no_grad()
@@ -106,3 +113,15 @@ def weighted_mse(q: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> tor
         ``(..., N)``, the mean over the batch axis.
     """
     return (weights * (q - y).square()).mean(dim=-1)
+
+
+def weighted_mse_grad(q: torch.Tensor, y: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """The gradient of :func:`weighted_mse`'s sum with respect to ``q``: ``2 w (q - y) / B``.
+
+    Args:
+        q, y, weights: as in :func:`weighted_mse`, ``B`` the size of the last axis.
+
+    Returns:
+        Tensor shaped like ``q``.
+    """
+    return (q - y).mul_(weights).mul_(2.0 / q.shape[-1])

@@ -23,7 +23,8 @@ by batched matmuls): the K critics of an agent share one fused first-layer matmu
 (:func:`~flockrl.nets.mlp_forward_shared_input`), every layer is one batched matmul
 with the bias handled the fastest way per device (:func:`~flockrl.nets.stacked_linear`),
 the actor loss evaluates only critic 1 with detached weights and reuses the critic
-input, and Adam is fused.
+input, both losses back-propagate by hand (:mod:`flockrl.backprop`: no graph, gradients
+written into buffers kept from step to step; autograd only under autocast), and Adam is fused.
 ``torch.compile`` of the update stages was tried and was ~10% *slower* on CPU (and
 took ~40 s to compile), so the update is plain eager PyTorch.
 """
@@ -33,6 +34,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import itertools
 import math
 import warnings
 from collections.abc import Callable
@@ -41,7 +43,14 @@ from typing import Any, ClassVar, Protocol
 
 import torch
 
-from flockrl.algos.core import bootstrap_target, polyak_update, smoothed_actions, weighted_mse
+from flockrl import backprop
+from flockrl.algos.core import (
+    bootstrap_target,
+    polyak_update,
+    smoothed_actions,
+    weighted_mse,
+    weighted_mse_grad,
+)
 from flockrl.nets import (
     StackedMLP,
     bf16_matmuls,
@@ -254,6 +263,11 @@ class MATD3:
         self._onednn_fp32 = self.kernels.fp32_matmul_route == "onednn"
         # said at the first update (acting and evaluation never multiply in bf16)
         self._warn_emulated_bf16 = self.kernels.bf16 == "autocast-emulated" and dev.type == "cpu"
+        # The critic and actor losses back-propagate by hand (flockrl.backprop) into these
+        # buffers; under autocast (its casts are autograd's to follow) autograd does it.
+        self.hand_backward = not self._autocast_enabled()
+        self._critic_grads = backprop.grad_buffers(list(self.critic.parameters()))
+        self._actor_grads = backprop.grad_buffers(list(self.actor.parameters()))
         self.noise_generator = torch.Generator(dev)
         self.noise_generator.manual_seed(int(torch.randint(0, 2**62, (1,)).item()))
         self.n_updates = 0
@@ -399,24 +413,28 @@ class MATD3:
         cfg = self.config
         self.n_updates += 1
 
+        hand = self.hand_backward
         with self._autocast():
             y, spread = self._td_targets(batch)  # (N, B), (N,); no grad
             z = self._critic_input(batch.obs, batch.actions, getattr(batch, "joint", None))
             # (G, R, D), reused by the actor loss
-            q = self._critic_values(self.critic, z)  # (K, N, B), float32 in any precision
-        critic_loss = weighted_mse(q, y, batch.weights).sum(0)  # (N,)
+            if hand:
+                q, critic_loss = self._critic_loss_by_hand(z, y, batch.weights)
+            else:
+                q = self._critic_values(self.critic, z)  # (K, N, B), float32 in any precision
+                critic_loss = weighted_mse(q, y, batch.weights).sum(0)  # (N,)
         if cfg.check_finite:
             _raise_if_nonfinite("critic", critic_loss)
-        self._step(self.critic, self.critic_optim, critic_loss)
+        self._step(self.critic, self.critic_optim, critic_loss, self._critic_grads if hand else None)
         q = q.detach()
 
         actor_updated = self.n_updates % cfg.policy_delay == 0
         if actor_updated:
             with self._autocast():
-                actor_loss = self._actor_loss(batch, z)
+                actor_loss = (self._actor_loss_by_hand if hand else self._actor_loss)(batch, z)
             if cfg.check_finite:
                 _raise_if_nonfinite("actor", actor_loss)
-            self._step(self.actor, self.actor_optim, actor_loss)
+            self._step(self.actor, self.actor_optim, actor_loss, self._actor_grads if hand else None)
             self._last_actor_loss = actor_loss.detach()
             self._update_targets()
 
@@ -433,9 +451,11 @@ class MATD3:
     def _autocast(self) -> torch.autocast:
         """The forward passes' autocast: 'bf16' where oneDNN's bf16 matmuls are not available
         (a no-op context for 'fp32' and on CPUs that have them)."""
-        dtype = PRECISIONS[self.config.precision]
-        enabled = dtype is not None and not self._bf16_matmuls
-        return torch.autocast(self.device.type, dtype=dtype, enabled=enabled)
+        return torch.autocast(self.device.type, dtype=PRECISIONS[self.config.precision],
+                              enabled=self._autocast_enabled())
+
+    def _autocast_enabled(self) -> bool:
+        return PRECISIONS[self.config.precision] is not None and not self._bf16_matmuls
 
     @torch.no_grad()
     def _td_targets(self, batch: BatchLike) -> tuple[torch.Tensor, torch.Tensor]:
@@ -491,30 +511,91 @@ class MATD3:
         columns change, so ``h1 = [x, a] W1 + b1 + (mu_i - a_i) W1[a_i rows]``: the
         big ``[x, a] W1`` product needs no gradient at all.
         """
-        g, n = self.n_groups, self.n_agents
-        own_obs = torch.diagonal(batch.obs, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, O)
-        own_act = torch.diagonal(batch.actions, dim1=0, dim2=2).permute(2, 0, 1)  # (N, B, A)
+        n = self.n_agents
+        own_obs, own_act = self._own_rows(batch)
         pre = self._policy(self.actor, own_obs, pre_tanh=True)  # (N, B, A)
         mu = torch.tanh(pre)
 
-        layers = self.critic.layer_params(slice(0, g), detach=True)  # critic k = 1
-        (w1, b1), rest = layers[0], layers[1:]
         if z is None:
             z = self._critic_input(batch.obs, batch.actions, getattr(batch, "joint", None))
-        with torch.no_grad():
-            h = stacked_linear(z, w1, b1)  # (G, R, H)
-        w_own = w1[self._group_of[:, None], self._own_act_cols]  # (N, A, H)
-        h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
+        rest, _, h = self._actor_critic_first_layer(z, mu, own_act, detach=True)
         q = mlp_forward(torch.relu_(h), rest).view(n, -1)  # (N, B)
         loss = -q.mean(1)
         if self.config.action_reg > 0:
             loss = loss + self.config.action_reg * pre.square().mean((1, 2))
         return loss
 
-    def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor) -> None:
-        """Backward the per-agent losses' sum (agents' params are disjoint), clip per net, step."""
-        optim.zero_grad(set_to_none=True)
-        loss.sum().backward()
+    def _own_rows(self, batch: BatchLike) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each agent's own observations ``(N, B, O)`` and actions ``(N, B, A)`` in its batch."""
+        own_obs = torch.diagonal(batch.obs, dim1=0, dim2=2).permute(2, 0, 1)
+        own_act = torch.diagonal(batch.actions, dim1=0, dim2=2).permute(2, 0, 1)
+        return own_obs, own_act
+
+    def _actor_critic_first_layer(
+        self, z: torch.Tensor, mu: torch.Tensor, own_act: torch.Tensor, detach: bool = False
+    ) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor, torch.Tensor]:
+        """Critic 1's first layer with agent ``i``'s own action replaced by ``mu_i``, before
+        its ReLU: ``h = [x, a] W1 + b1 + (mu_i - a_i) W1[a_i rows]``, ``(G, R, H)``; with the
+        critic's other layers and the rows ``W1[a_i rows]``, ``(N, A, H)``."""
+        layers = self.critic.layer_params(slice(0, self.n_groups), detach=detach)  # k = 1
+        (w1, b1), rest = layers[0], layers[1:]
+        with torch.no_grad():
+            h = stacked_linear(z, w1, b1)
+        w_own = w1[self._group_of[:, None], self._own_act_cols]
+        h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
+        return rest, w_own, h
+
+    @torch.no_grad()
+    def _critic_loss_by_hand(
+        self, z: torch.Tensor, y: torch.Tensor, weights: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """All critics' values ``(K, N, B)`` and the critic losses ``(N,)``, as the autograd
+        path forms them, with the losses' gradients written into ``self._critic_grads``."""
+        k = self.config.n_critics
+        layers = self.critic.layer_params()
+        out, inputs = backprop.forward(z, layers, k)  # (K*G, R, 1)
+        q = out.view(k, self.n_agents, -1)
+        loss = weighted_mse(q, y, weights).sum(0)
+        backprop.backward(inputs, layers, weighted_mse_grad(q, y, weights).view(out.shape),
+                          self._critic_grads, n_copies=k)
+        return q, loss
+
+    @torch.no_grad()
+    def _actor_loss_by_hand(self, batch: BatchLike, z: torch.Tensor) -> torch.Tensor:
+        """:meth:`_actor_loss` ``(N,)``, with its gradients for the actors written into
+        ``self._actor_grads``: back through critic 1's layers (no weight gradients) to ``mu_i``,
+        through the tanh, then through the actors."""
+        n, a = self.n_agents, self.act_dim
+        own_obs, own_act = self._own_rows(batch)
+        actor_layers = self.actor.layer_params()
+        out, actor_inputs = backprop.forward(self._grouped(own_obs), actor_layers)  # (G, R, A)
+        pre = out.view(n, -1, a)
+        mu = torch.tanh(pre)
+        rest, w_own, h = self._actor_critic_first_layer(z, mu, own_act)
+        h = torch.relu_(h)
+        q, critic_inputs = backprop.forward(h, rest)  # (G, R, 1)
+        b = pre.shape[1]
+        loss = -q.view(n, b).mean(1)
+        dh = backprop.backward(critic_inputs, rest, torch.full_like(q, -1.0 / b), input_grad=True)
+        assert dh is not None
+        dh = torch.ops.aten.threshold_backward.grad_input(dh, h, 0.0, grad_input=dh)
+        dpre = torch.bmm(dh.view(n, b, -1), w_own.transpose(1, 2)).mul_(1.0 - mu.square())
+        if self.config.action_reg > 0:
+            loss = loss + self.config.action_reg * pre.square().mean((1, 2))
+            dpre.add_(pre, alpha=2.0 * self.config.action_reg / (b * a))
+        backprop.backward(actor_inputs, actor_layers, dpre.view(out.shape), self._actor_grads)
+        return loss
+
+    def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor,
+              grads: list[tuple[torch.Tensor, torch.Tensor]] | None = None) -> None:
+        """Backward the per-agent losses' sum (agents' params are disjoint), or take the
+        gradients formed by hand (``grads``, per layer); clip per net, step."""
+        if grads is None:
+            optim.zero_grad(set_to_none=True)
+            loss.sum().backward()
+        else:
+            for p, g in zip(net.parameters(), itertools.chain.from_iterable(grads), strict=True):
+                p.grad = g
         clip_grad_norm_per_stack_(net.parameters(), self.config.grad_clip)
         optim.step()
 

@@ -1,0 +1,133 @@
+"""Hand-written backward passes of stacked MLPs, for the update's two losses.
+
+The update's networks are small (64 units) and its batches wide (1024 rows per agent), so
+autograd's own work, recording the graph, running it node by node, the gradient buffers it
+allocates each step and the copies that undo the fused first layer's rearrangement, is a
+visible part of each step on a CPU. The two losses of an update only ever need the same
+few products, so they are written out here: :func:`forward` runs a stacked MLP and keeps
+each layer's input, :func:`backward` turns a gradient at its output into gradients of its
+weights (written into preallocated buffers) and, where asked, of its input.
+
+Both run under ``torch.no_grad``; nothing here builds a graph. The layers are the
+``(weight (S, in, out), bias (S, 1, out))`` pairs of :meth:`flockrl.nets.StackedMLP.layer_params`
+with ReLU between layers and no output activation. The tests check every gradient against
+autograd on the same networks (``tests/test_backprop.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from flockrl.nets import linear_grads, stacked_linear
+
+__all__ = ["backward", "forward", "grad_buffers"]
+
+Layers = Sequence[tuple[torch.Tensor, torch.Tensor]]
+
+
+@torch.no_grad()
+def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1
+            ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """A stacked MLP's output and every layer's input, for :func:`backward`.
+
+    Args:
+        x: ``(G, R, in_dim)``.
+        layers: ``n_copies * G`` stacks per layer; stack ``c * G + g`` reads ``x[g]`` (one
+            fused first-layer product, as :func:`flockrl.nets.mlp_forward_shared_input`).
+        n_copies: stacks per input (e.g. critics per agent).
+
+    Returns:
+        ``(n_copies * G, R, out_dim)`` and the layer inputs: ``x`` itself, then the ReLU
+        outputs of the hidden layers, ``(n_copies * G, R, hidden)`` each.
+    """
+    (w, b), rest = layers[0], layers[1:]
+    if n_copies > 1:
+        w, b = _fused(w, n_copies), _fused(b, n_copies)
+    h = stacked_linear(x, w, b)
+    if n_copies > 1:
+        h = _unfused(h, n_copies)
+    inputs = [x]
+    for w, b in rest:
+        h = torch.relu_(h)
+        inputs.append(h)
+        h = stacked_linear(h, w, b)
+    return h, inputs
+
+
+@torch.no_grad()
+def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Tensor,
+             grads: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
+             input_grad: bool = False, n_copies: int = 1) -> torch.Tensor | None:
+    """Back-propagate ``grad_out`` through the network :func:`forward` ran.
+
+    Args:
+        inputs: :func:`forward`'s layer inputs.
+        layers: the same layers.
+        grad_out: ``(n_copies * G, R, out_dim)``, the loss's gradient at the output.
+        grads: per layer, ``(weight grad, bias grad)`` buffers shaped like the layer's
+            parameters, overwritten with the gradients; None: weights get no gradient (a
+            loss differentiated through the network to its input only).
+        input_grad: also return the gradient at ``inputs[0]``.
+        n_copies: as in :func:`forward`.
+
+    Returns:
+        ``(G, R, in_dim)``, the input's gradient (summed over copies), or None.
+    """
+    g = grad_out
+    for layer in range(len(layers) - 1, -1, -1):
+        w = layers[layer][0]
+        x = inputs[layer]
+        first = layer == 0
+        fused = first and n_copies > 1
+        if fused:
+            w, g = _fused(w, n_copies), _fused_rows(g, n_copies)
+        need_dx = not first or input_grad
+        dx, dw, db = linear_grads(g, x, w, need_dx, grads is not None)
+        if grads is not None:
+            gw, gb = grads[layer]
+            assert dw is not None and db is not None
+            if fused:
+                gw.view(n_copies, -1, *gw.shape[1:]).copy_(_unfused_weight(dw, n_copies))
+                gb.view(n_copies, -1, *gb.shape[1:]).copy_(_unfused_weight(db, n_copies))
+            else:
+                gw.copy_(dw)
+                gb.copy_(db)
+        if first:
+            return dx
+        assert dx is not None
+        g = torch.ops.aten.threshold_backward.grad_input(dx, x, 0.0, grad_input=dx)
+    return None  # no layers
+
+
+def grad_buffers(params: Sequence[torch.nn.Parameter]) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """Zeroed ``(weight grad, bias grad)`` buffers for a network's parameters, in layer order
+    (``StackedMLP.parameters()``: weight, bias, weight, bias, ...)."""
+    bufs = [torch.zeros_like(p) for p in params]
+    return list(zip(bufs[0::2], bufs[1::2], strict=True))
+
+
+def _fused(w: torch.Tensor, k: int) -> torch.Tensor:
+    """``(k * G, D, H)`` copy-major stacks -> ``(G, D, k * H)``, the copies side by side."""
+    s, d, h = w.shape
+    g = s // k
+    return w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
+
+
+def _unfused(y: torch.Tensor, k: int) -> torch.Tensor:
+    """``(G, R, k * H)`` -> ``(k * G, R, H)``: each copy's columns as its own stack."""
+    g, r, kh = y.shape
+    return y.view(g, r, k, kh // k).permute(2, 0, 1, 3).reshape(k * g, r, kh // k)
+
+
+def _fused_rows(g: torch.Tensor, k: int) -> torch.Tensor:
+    """The inverse of :func:`_unfused`: ``(k * G, R, H)`` -> ``(G, R, k * H)``."""
+    s, r, h = g.shape
+    return g.view(k, s // k, r, h).permute(1, 2, 0, 3).reshape(s // k, r, k * h)
+
+
+def _unfused_weight(w: torch.Tensor, k: int) -> torch.Tensor:
+    """The inverse of :func:`_fused`: ``(G, D, k * H)`` -> ``(k * G, D, H)`` (a view)."""
+    g, d, kh = w.shape
+    return w.view(g, d, k, kh // k).permute(2, 0, 1, 3)
