@@ -10,10 +10,14 @@ while whole updates run (``--calls`` updates after ``--warmup``), and reported a
 * ``td_targets``: the TD targets, of which ``target_actions`` are the smoothed target actions
   (every agent's target actor on every agent's batch: ``N * B`` rows each) and the rest the
   target critics;
-* ``critic_values`` and ``critic_input``: all critic forward passes (target and online) and the
-  building of their inputs; they overlap ``td_targets``;
-* ``step``: backward, per-network gradient clipping and Adam, for critics and actors;
-* ``actor_loss``: the actor loss (on MATD3's every 2nd update, so about half an update's worth);
+* ``critic_values`` and ``critic_input``: the critic forward passes autograd records (the
+  target critics always, the online ones where the learner back-propagates with autograd) and
+  the building of their inputs; they overlap ``td_targets``;
+* ``critic_loss_by_hand``: where the learner back-propagates by hand (``hand_backward``, the
+  default in float32), the online critics' forward pass, loss and backward;
+* ``step``: (autograd's backward,) per-network gradient clipping and Adam, critics and actors;
+* ``actor_loss`` or ``actor_loss_by_hand``: the actor loss (and by hand its backward; on MATD3's
+  every 2nd update, so about half an update's worth);
 * ``update_targets``: the Polyak averaging;
 * with ``--per``, ``sample`` and ``update_priorities`` of a 1e6 prioritized buffer, as in training.
 
@@ -58,8 +62,8 @@ from update_throughput import (
 import flockrl  # noqa: F401 -- thread and heap settings, before any timing
 from flockrl.algos import make_learner
 
-STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input", "step",
-          "actor_loss", "update_targets")
+STAGES = ("update", "td_targets", "target_actions", "critic_values", "critic_input",
+          "critic_loss_by_hand", "step", "actor_loss", "actor_loss_by_hand", "update_targets")
 """Learner methods timed (``update`` is public, the rest are ``_name``)."""
 
 

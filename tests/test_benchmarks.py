@@ -222,7 +222,8 @@ def test_update_profile_times_every_stage() -> None:
     res = mod.main(["--json", "--n-agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "8",
                     "--calls", "4", "--warmup", "1", "--per", "--buffer-fill", "500", "--ops", "3"])
     ms = res["stages_ms"]
-    assert set(mod.STAGES) | {"sample", "update_priorities"} == set(ms)
+    # a float32 learner back-propagates by hand: autograd's actor loss never runs
+    assert set(mod.STAGES) - {"actor_loss"} | {"sample", "update_priorities"} == set(ms)
     assert all(v > 0 for v in ms.values())
     assert ms["update"] >= ms["td_targets"] >= ms["target_actions"]  # nested stages count inside
     assert len(res["ops"]) == 3 and all(op["ms_per_update"] > 0 for op in res["ops"])
