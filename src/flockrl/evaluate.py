@@ -327,19 +327,19 @@ def _evaluate_pettingzoo(run_dir: Path, cfg: TrainConfig, policy: str, episodes:
     if policy not in ("learned", "random"):
         raise ValueError(f"{run_dir}: trained on the PettingZoo env {cfg.env!r}, which has no "
                          f"scripted controller: policy must be 'learned' or 'random', got {policy!r}")
-    env = make_env(dataclasses.replace(cfg, num_envs=_pettingzoo_worlds(num_envs, episodes),
-                                       device="cpu"), FlockingConfig())
-    trained: dict[str, Any] = {}
-    if policy == "learned":
-        learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, device,
-                               **learner_overrides(cfg))
-        ck_path, counters = restore_learner(learner, run_dir, checkpoint)
-        trained = {"checkpoint": str(ck_path), "trained": counters}
-        pol: Policy = learner.act
-    else:
-        pol = UniformPolicy(env.act_dim, stream_seed(seed, "random_policy"))
-    ep = run_seeded_episodes(env, pol, episodes, seed)
-    result = summarize_returns(ep, env.agents, seed=seed)
+    with make_env(dataclasses.replace(cfg, num_envs=_pettingzoo_worlds(num_envs, episodes),
+                                      device="cpu"), FlockingConfig()) as env:
+        trained: dict[str, Any] = {}
+        if policy == "learned":
+            learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, device,
+                                   **learner_overrides(cfg))
+            ck_path, counters = restore_learner(learner, run_dir, checkpoint)
+            trained = {"checkpoint": str(ck_path), "trained": counters}
+            pol: Policy = learner.act
+        else:
+            pol = UniformPolicy(env.act_dim, stream_seed(seed, "random_policy"))
+        ep = run_seeded_episodes(env, pol, episodes, seed)
+        result = summarize_returns(ep, env.agents, seed=seed)
     result.update(episodes=episodes, seed=seed, policy=policy, run=str(run_dir),
                   env={"env": cfg.env, "env_kwargs": cfg.env_kwargs}, **trained)
     return _written(result, out if out is not None else _default_out(run_dir, policy, checkpoint))
@@ -353,19 +353,21 @@ def _evaluate_onnx_pettingzoo(deployed: Any, episodes: int, seed: int, num_envs:
     from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
     from flockrl.pettingzoo_eval import run_seeded_episodes, summarize_returns
 
-    env = PettingZooVecEnv(pettingzoo_factory(deployed.env_spec, deployed.env_kwargs),
-                           _pettingzoo_worlds(num_envs, episodes))
-    shape = [deployed.metadata.get(f"flockrl.{k}") for k in ("n_agents", "obs_dim")]
-    if shape != [str(env.n_agents), str(env.obs_dim)]:
-        raise ValueError(f"{deployed.path}: the model takes {shape[0]} agents' observations of "
-                         f"{shape[1]} values; {deployed.env_spec!r} now gives {env.n_agents} of "
-                         f"{env.obs_dim}")
-    if not (torch.equal(env.action_low, deployed.action_low)
-            and torch.equal(env.action_high, deployed.action_high)):
-        raise ValueError(f"{deployed.path}: {deployed.env_spec!r} now has the action bounds "
-                         f"{env.action_low.tolist()} to {env.action_high.tolist()}, the model was "
-                         f"trained on {deployed.action_low.tolist()} to {deployed.action_high.tolist()}")
-    result = summarize_returns(run_seeded_episodes(env, deployed, episodes, seed), env.agents, seed=seed)
+    with PettingZooVecEnv(pettingzoo_factory(deployed.env_spec, deployed.env_kwargs),
+                          _pettingzoo_worlds(num_envs, episodes)) as env:
+        shape = [deployed.metadata.get(f"flockrl.{k}") for k in ("n_agents", "obs_dim")]
+        if shape != [str(env.n_agents), str(env.obs_dim)]:
+            raise ValueError(f"{deployed.path}: the model takes {shape[0]} agents' observations of "
+                             f"{shape[1]} values; {deployed.env_spec!r} now gives {env.n_agents} "
+                             f"of {env.obs_dim}")
+        if not (torch.equal(env.action_low, deployed.action_low)
+                and torch.equal(env.action_high, deployed.action_high)):
+            raise ValueError(f"{deployed.path}: {deployed.env_spec!r} now has the action bounds "
+                             f"{env.action_low.tolist()} to {env.action_high.tolist()}, the model "
+                             f"was trained on {deployed.action_low.tolist()} to "
+                             f"{deployed.action_high.tolist()}")
+        ep = run_seeded_episodes(env, deployed, episodes, seed)
+        result = summarize_returns(ep, env.agents, seed=seed)
     result.update(episodes=episodes, seed=seed, policy="onnx", run=None,
                   env={"env": deployed.env_spec, "env_kwargs": deployed.env_kwargs},
                   onnx=str(deployed.path),

@@ -176,6 +176,7 @@ def export_run(run_dir: Path | str, out: Path | str | None = None,
     """
     from flockrl.algos import make_learner
     from flockrl.envs.spec import flocking_class
+    from flockrl.envs.vector import close_env
     from flockrl.evaluate import restore_learner
     from flockrl.train import learner_overrides, load_run_config, make_env
 
@@ -188,20 +189,23 @@ def export_run(run_dir: Path | str, out: Path | str | None = None,
     # a few worlds on the CPU, eager, to roll the policy out in for the check
     env = make_env(dataclasses.replace(cfg, num_envs=64 if env_class else 4, device="cpu",
                                        compile_env=False), env_cfg)
-    learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, "cpu", **learner_overrides(cfg))
-    ck_path, counters = restore_learner(learner, run_dir, checkpoint)
-    meta = {"flockrl.algo": cfg.algo, "flockrl.checkpoint": str(ck_path),
-            "flockrl.trained": json.dumps(counters)}
-    if env_class is not None:
-        meta["flockrl.env"] = f"{env_class.__module__}:{env_class.__qualname__}"
-        meta["flockrl.env_config"] = json.dumps(dataclasses.asdict(env_cfg))
-    else:
-        meta["flockrl.env"] = cfg.env
-        meta["flockrl.env_kwargs"] = json.dumps(cfg.env_kwargs)
-        meta["flockrl.action_low"] = json.dumps(env.action_low.tolist())
-        meta["flockrl.action_high"] = json.dumps(env.action_high.tolist())
-    out = Path(out) if out is not None else run_dir / "policy.onnx"
-    diff = export_onnx(learner, out, sample_observations(env, learner), meta)
+    try:
+        learner = make_learner(cfg.algo, env.n_agents, env.obs_dim, env.act_dim, "cpu", **learner_overrides(cfg))
+        ck_path, counters = restore_learner(learner, run_dir, checkpoint)
+        meta = {"flockrl.algo": cfg.algo, "flockrl.checkpoint": str(ck_path),
+                "flockrl.trained": json.dumps(counters)}
+        if env_class is not None:
+            meta["flockrl.env"] = f"{env_class.__module__}:{env_class.__qualname__}"
+            meta["flockrl.env_config"] = json.dumps(dataclasses.asdict(env_cfg))
+        else:
+            meta["flockrl.env"] = cfg.env
+            meta["flockrl.env_kwargs"] = json.dumps(cfg.env_kwargs)
+            meta["flockrl.action_low"] = json.dumps(env.action_low.tolist())
+            meta["flockrl.action_high"] = json.dumps(env.action_high.tolist())
+        out = Path(out) if out is not None else run_dir / "policy.onnx"
+        diff = export_onnx(learner, out, sample_observations(env, learner), meta)
+    finally:
+        close_env(env)
     return {"onnx": str(out), "env": meta["flockrl.env"],
             "input": ["batch", learner.n_agents, learner.obs_dim],
             "output": ["batch", learner.n_agents, learner.act_dim], "checkpoint": str(ck_path),

@@ -113,25 +113,26 @@ def record_pettingzoo_episode(make_env: Callable[[], Any], policy: PolicyFn, pat
     """
     if Path(path).suffix.lower() != ".gif":
         raise ValueError(f"{path}: the episode is written as a GIF: give a name ending in .gif")
-    vec = PettingZooVecEnv(make_env, 1)  # checks the spaces; its one world is the one recorded
-    env = vec.envs[0]
-    obs, _ = env.reset(seed=seed)
-    first = env.render()
-    if not isinstance(first, np.ndarray) or first.ndim != 3:
-        raise ValueError(f"{type(env).__name__} gave no RGB frame from render() with "
-                         f"render_mode='rgb_array' (got {type(first).__name__})")
-    frames = [first]
-    total = np.zeros(vec.n_agents)
-    length = 0
-    while env.agents:
-        with torch.no_grad():
-            a = policy(vec.observations(obs)[None])[0]
-        obs, rew, term, trunc, _ = env.step(vec.env_actions(a))
-        frames.append(env.render())
-        total += [float(rew.get(ag, 0.0)) for ag in vec.agents]
-        length += 1
-        if any(term.get(ag, False) or trunc.get(ag, False) for ag in vec.agents):
-            break
+    # checks the spaces; its one world is the one recorded
+    with PettingZooVecEnv(make_env, 1) as vec:
+        env = vec.envs[0]
+        obs, _ = env.reset(seed=seed)
+        first = env.render()
+        if not isinstance(first, np.ndarray) or first.ndim != 3:
+            raise ValueError(f"{type(env).__name__} gave no RGB frame from render() with "
+                             f"render_mode='rgb_array' (got {type(first).__name__})")
+        frames = [first]
+        total = np.zeros(vec.n_agents)
+        length = 0
+        while env.agents:
+            with torch.no_grad():
+                a = policy(vec.observations(obs)[None])[0]
+            obs, rew, term, trunc, _ = env.step(vec.env_actions(a))
+            frames.append(env.render())
+            total += [float(rew.get(ag, 0.0)) for ag in vec.agents]
+            length += 1
+            if any(term.get(ag, False) or trunc.get(ag, False) for ag in vec.agents):
+                break
 
     import imageio.v3 as iio
 
@@ -164,16 +165,17 @@ def render_pettingzoo_run(run_dir: str | os.PathLike, path: str | os.PathLike, s
         raise ValueError(f"{run_dir}: a PettingZoo env's run is drawn with policy 'learned' or "
                          f"'random', got {policy!r}")
     cfg, _ = load_run_config(Path(run_dir))
-    probe = PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), 1)
+    with PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), 1) as probe:
+        n_agents, obs_dim, act_dim = probe.n_agents, probe.obs_dim, probe.act_dim
     act: PolicyFn
     if policy == "learned":
-        learner = make_learner(cfg.algo, probe.n_agents, probe.obs_dim, probe.act_dim, "cpu",
+        learner = make_learner(cfg.algo, n_agents, obs_dim, act_dim, "cpu",
                                **learner_overrides(cfg))
         restore_learner(learner, Path(run_dir), None if checkpoint is None else os.fspath(checkpoint))
         act = learner.act
     elif checkpoint is not None:
         raise ValueError("a checkpoint is drawn with policy 'learned'")
     else:
-        act = UniformPolicy(probe.act_dim, stream_seed(seed, "random_policy"))
+        act = UniformPolicy(act_dim, stream_seed(seed, "random_policy"))
     make = pettingzoo_factory(cfg.env, {**cfg.env_kwargs, "render_mode": "rgb_array"})
     return record_pettingzoo_episode(make, act, path, seed=seed)

@@ -28,6 +28,7 @@ from flockrl.config import FlockingConfig
 from flockrl.devices import check_device
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
+from flockrl.envs.vector import close_env
 from flockrl.machine import machine_info, record_start, record_stop
 from flockrl.rng import restore_generator, stream_seed
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes, whole_episodes
@@ -181,6 +182,7 @@ class Trainer:
             self._open_folder(resume, machine)
         except BaseException:
             self._lock.close()
+            self._close_envs()
             raise
 
     def _open_folder(self, resume: bool, machine: dict[str, Any]) -> None:
@@ -519,14 +521,20 @@ class Trainer:
             self.close()
 
     def close(self) -> None:
-        """Close the logs and free the run folder for another process (``run`` ends with it;
-        a trainer that is never run should be closed, or its folder stays locked until it is
-        garbage-collected). Idempotent."""
+        """Close the logs and the envs (training, validation, bias measurement) and free the run
+        folder for another process (``run`` ends with it; a trainer that is never run should be
+        closed, or its folder stays locked until it is garbage-collected). Idempotent where the
+        envs' own ``close`` is (a :class:`~flockrl.envs.vector.PettingZooVecEnv`'s is)."""
         for log in self.logs:
             log.close()
         if self.tb is not None:
             self.tb.close()
         self._lock.close()
+        self._close_envs()
+
+    def _close_envs(self) -> None:
+        for env in (self.env, getattr(self, "_val_env", None), self._bias_env):
+            close_env(env)
 
     # ------------------------------------------------------------------ validation
     @torch.no_grad()

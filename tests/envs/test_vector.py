@@ -6,7 +6,7 @@ and returned (its log), not from the wrapper."""
 from __future__ import annotations
 
 import warnings
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import pytest
@@ -353,3 +353,61 @@ def test_the_trainer_stores_only_the_terminated_agent_as_terminal(tmp_path, monk
     seeds = [e["seed"] for e in made[world].log if e["kind"] == "reset"]
     assert seeds[0] == first[0] and seeds[-1] not in first  # constructed, then reset anew
     assert torch.equal(resumed.obs[0, :, 1], torch.zeros(2))  # at the start of an episode
+
+
+class Closing(Recorder):
+    """A Recorder that counts its ``close`` calls (``closes``), every instance in ``made``."""
+
+    made: ClassVar[list[Closing]] = []
+
+    def __init__(self, **kw: Any) -> None:
+        super().__init__(**kw)
+        self.closes = 0
+        Closing.made.append(self)
+
+    def close(self) -> None:
+        self.closes += 1
+
+
+def test_the_vector_env_closes_its_worlds_once() -> None:
+    Closing.made = []
+    with PettingZooVecEnv(Closing, num_envs=3) as vec:
+        assert [e.closes for e in Closing.made] == [0, 0, 0]
+    assert [e.closes for e in Closing.made] == [1, 1, 1]
+    vec.close()  # a second close closes nothing again
+    assert [e.closes for e in Closing.made] == [1, 1, 1]
+
+    class Refused(Closing):  # refused when the wrapper is built: the worlds made are closed
+        def action_space(self, agent: str) -> spaces.Space:
+            return spaces.Discrete(3)
+
+    Closing.made = []
+    with pytest.raises(ValueError, match="action space"):
+        PettingZooVecEnv(Refused, num_envs=2)
+    assert [e.closes for e in Closing.made] == [1, 1]
+
+
+def test_training_and_evaluation_close_every_env_they_make(tmp_path, monkeypatch) -> None:
+    """The trainer's worlds, its validation worlds, the bias measurement's probe and worlds, and
+    the worlds `evaluate` rolls the policy out in: each instance closed exactly once."""
+    import sys
+    import types
+
+    from flockrl.evaluate import evaluate
+    from flockrl.train import Trainer, resolve_config
+
+    monkeypatch.setitem(sys.modules, "closing_env", types.SimpleNamespace(parallel_env=Closing))
+    cfg, env_cfg = resolve_config(None, {
+        "env": "closing_env:parallel_env", "env_kwargs": {"max_cycles": 4}, "episodes": 6,
+        "num_envs": 2, "batch_size": 8, "buffer_size": 100, "learning_starts": 16,
+        "progress": False, "tensorboard": False, "num_units": 8, "val_episodes": 2,
+        "val_every": 3, "bias_every": 3, "bias_worlds": 2})
+    Closing.made = []
+    Trainer(cfg, env_cfg, tmp_path / "run").run()
+    kinds = [e.max_cycles for e in Closing.made]
+    assert kinds.count(4) >= 2 + 2 and kinds.count(4) < len(kinds)  # training + validation; bias
+    assert [e.closes for e in Closing.made] == [1] * len(Closing.made)
+
+    Closing.made = []
+    evaluate(tmp_path / "run", episodes=3, seed=0, out=tmp_path / "eval.json")
+    assert Closing.made and [e.closes for e in Closing.made] == [1] * len(Closing.made)

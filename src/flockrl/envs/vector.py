@@ -9,7 +9,7 @@ the learner are in [-1, 1] and are mapped affinely onto each agent's Box.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import torch
@@ -76,10 +76,16 @@ def longer_episodes(spec: str, kwargs: dict[str, Any] | None, steps: int) -> Cal
             if episode_length(env) == steps:
                 return make
         finally:
-            close = getattr(env, "close", None)
-            if callable(close):
-                close()
+            close_env(env)
     return None
+
+
+def close_env(env: Any) -> None:
+    """``env.close()`` where ``env`` has one (a ParallelEnv, a :class:`PettingZooVecEnv`); a
+    :class:`~flockrl.envs.FlockingEnv` holds nothing to close."""
+    close = getattr(env, "close", None)
+    if callable(close):
+        close()
 
 
 class PettingZooVecEnv:
@@ -92,10 +98,21 @@ class PettingZooVecEnv:
     ``terminated`` (num_envs,) says some agent terminated; ``info["agent_terminated"]``
     (num_envs, N) says which, so an agent whose episode was only cut off by another's
     termination is stored as not terminal.
+
+    :meth:`close` closes every world's env (a ``with`` block does it on leaving).
     """
 
     def __init__(self, make: Callable[[], Any], num_envs: int = 1, device: str | torch.device = "cpu") -> None:
-        self.envs = [make() for _ in range(num_envs)]
+        self.envs: list[Any] = []
+        self.closed = False
+        try:
+            self.envs.extend(make() for _ in range(num_envs))
+            self._read_spaces(num_envs, device)
+        except BaseException:  # a refused env (or a failing factory) is not left open
+            self.close()
+            raise
+
+    def _read_spaces(self, num_envs: int, device: str | torch.device) -> None:
         self.num_envs = num_envs
         self.device = torch.device(device)
         e0 = self.envs[0]
@@ -131,6 +148,19 @@ class PettingZooVecEnv:
         """The seed each world's current episode was reset with (None before the first reset):
         ``reset(seed=s)`` seeds world ``k`` with ``s + k``, and each later episode takes the next
         unused seed, in the order the worlds end."""
+
+    def close(self) -> None:
+        """Close every world's env (once; later calls do nothing)."""
+        if not self.closed:
+            self.closed = True
+            for env in self.envs:
+                close_env(env)
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def _obs(self, obs: dict[str, Any]) -> torch.Tensor:
         missing = [a for a in self.agents if a not in obs]
