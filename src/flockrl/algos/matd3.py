@@ -219,6 +219,9 @@ class MATD3:
         actor, critic: the online :class:`StackedMLP` networks (``G`` and ``K * G`` stacks).
         actor_target, critic_target: their Polyak-averaged copies.
         n_updates: number of :meth:`update` calls so far.
+        hand_backward: whether :meth:`update` back-propagates by hand (:mod:`flockrl.backprop`;
+            True unless autocast runs the forward passes). False gives autograd the same work:
+            the same gradients up to float rounding, slower.
         noise_generator: RNG of the target smoothing noise (seeded from the global torch
             RNG at construction, so ``torch.manual_seed`` makes a run reproducible).
     """
