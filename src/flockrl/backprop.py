@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import torch
 
-from flockrl.nets import linear_grads, stacked_linear
+from flockrl.nets import fuse_copies, linear_grads, split_copies, stacked_linear
 
 __all__ = ["backward", "forward", "grad_buffers"]
 
@@ -44,10 +44,10 @@ def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1
     """
     (w, b), rest = layers[0], layers[1:]
     if n_copies > 1:
-        w, b = _fused(w, n_copies), _fused(b, n_copies)
+        w, b = fuse_copies(w, n_copies), fuse_copies(b, n_copies)
     h = stacked_linear(x, w, b)
     if n_copies > 1:
-        h = _unfused(h, n_copies)
+        h = split_copies(h, n_copies)
     inputs = [x]
     for w, b in rest:
         h = torch.relu_(h)
@@ -82,18 +82,16 @@ def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Ten
         first = layer == 0
         fused = first and n_copies > 1
         if fused:
-            w, g = _fused(w, n_copies), _fused_rows(g, n_copies)
+            w, g = fuse_copies(w, n_copies), fuse_copies(g, n_copies)
         need_dx = not first or input_grad
         dx, dw, db = linear_grads(g, x, w, need_dx, grads is not None)
         if grads is not None:
             gw, gb = grads[layer]
             assert dw is not None and db is not None
             if fused:
-                gw.view(n_copies, -1, *gw.shape[1:]).copy_(_unfused_weight(dw, n_copies))
-                gb.view(n_copies, -1, *gb.shape[1:]).copy_(_unfused_weight(db, n_copies))
-            else:
-                gw.copy_(dw)
-                gb.copy_(db)
+                dw, db = split_copies(dw, n_copies), split_copies(db, n_copies)
+            gw.copy_(dw)
+            gb.copy_(db)
         if first:
             return dx
         assert dx is not None
@@ -106,28 +104,3 @@ def grad_buffers(params: Sequence[torch.nn.Parameter]) -> list[tuple[torch.Tenso
     (``StackedMLP.parameters()``: weight, bias, weight, bias, ...)."""
     bufs = [torch.zeros_like(p) for p in params]
     return list(zip(bufs[0::2], bufs[1::2], strict=True))
-
-
-def _fused(w: torch.Tensor, k: int) -> torch.Tensor:
-    """``(k * G, D, H)`` copy-major stacks -> ``(G, D, k * H)``, the copies side by side."""
-    s, d, h = w.shape
-    g = s // k
-    return w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
-
-
-def _unfused(y: torch.Tensor, k: int) -> torch.Tensor:
-    """``(G, R, k * H)`` -> ``(k * G, R, H)``: each copy's columns as its own stack."""
-    g, r, kh = y.shape
-    return y.view(g, r, k, kh // k).permute(2, 0, 1, 3).reshape(k * g, r, kh // k)
-
-
-def _fused_rows(g: torch.Tensor, k: int) -> torch.Tensor:
-    """The inverse of :func:`_unfused`: ``(k * G, R, H)`` -> ``(G, R, k * H)``."""
-    s, r, h = g.shape
-    return g.view(k, s // k, r, h).permute(1, 2, 0, 3).reshape(s // k, r, k * h)
-
-
-def _unfused_weight(w: torch.Tensor, k: int) -> torch.Tensor:
-    """The inverse of :func:`_fused`: ``(G, D, k * H)`` -> ``(k * G, D, H)`` (a view)."""
-    g, d, kh = w.shape
-    return w.view(g, d, k, kh // k).permute(2, 0, 1, 3)

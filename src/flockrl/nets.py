@@ -35,6 +35,7 @@ __all__ = [
     "clip_grad_norm_per_stack_",
     "cpuinfo_field",
     "fp32_matmul_route",
+    "fuse_copies",
     "linear_grads",
     "mlp_forward",
     "mlp_forward_shared_input",
@@ -42,6 +43,7 @@ __all__ = [
     "native_bf16",
     "onednn_fp32_matmuls",
     "onednn_switch_rounds",
+    "split_copies",
     "stacked_linear",
     "update_kernels",
 ]
@@ -407,13 +409,20 @@ def linear_grads(g: torch.Tensor, x: torch.Tensor, w: torch.Tensor, need_dx: boo
         Narrow float32 CPU layers use the products :func:`narrow_kernel` picks, as autograd
         does through :func:`stacked_linear`.
     """
-    if (x.device.type == "cpu" and w.shape[-1] <= NARROW_MAX
-            and not torch.is_autocast_enabled("cpu") and narrow_kernel() == "transposed"):
+    if _turned_around(x, w):
         return _turned_around_grads(g, x, w, need_dx, need_dw, need_dw)
     dx = torch.bmm(g, w.transpose(1, 2)) if need_dx else None
     dw = torch.bmm(x.transpose(1, 2), g) if need_dw else None
     db = g.sum(1, keepdim=True) if need_dw else None
     return dx, dw, db
+
+
+def _turned_around(x: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether the layer ``x @ w`` runs on :class:`_NarrowLinear`'s products: a narrow CPU
+    layer outside autocast, where :func:`narrow_kernel` picks them (forward and backward, by
+    autograd or by hand, follow this one rule)."""
+    return (x.device.type == "cpu" and w.shape[-1] <= NARROW_MAX
+            and not torch.is_autocast_enabled("cpu") and narrow_kernel() == "transposed")
 
 
 def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -437,7 +446,7 @@ def stacked_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.T
             return torch.baddbmm(b.float(), x.float(), w.float())
     if not autocast and x.device.type == "cpu":
         if w.shape[-1] <= NARROW_MAX:
-            narrow = _NarrowLinear.apply if narrow_kernel() == "transposed" else _bmm_add
+            narrow = _NarrowLinear.apply if _turned_around(x, w) else _bmm_add
             # Q-values and actions: float32 products even inside bf16_matmuls, and the
             # default BLAS with the chosen narrow kernel inside onednn_fp32_matmuls
             exact = _onednn_fp32_precision("none") if _bf16_matmuls_on() else contextlib.nullcontext()
@@ -512,12 +521,25 @@ def mlp_forward_shared_input(
     if n_copies == 1:
         return mlp_forward(x, layers, out_act)
     (w, b), rest = layers[0], layers[1:]
-    k, (g, r, d), h = n_copies, x.shape, w.shape[-1]
-    w_fused = w.view(k, g, d, h).permute(1, 2, 0, 3).reshape(g, d, k * h)
-    b_fused = b.view(k, g, 1, h).permute(1, 2, 0, 3).reshape(g, 1, k * h)
-    y = stacked_linear(x, w_fused, b_fused)  # (G, R, K*H)
-    y = y.view(g, r, k, h).permute(2, 0, 1, 3).reshape(k * g, r, h)
+    y = stacked_linear(x, fuse_copies(w, n_copies), fuse_copies(b, n_copies))  # (G, R, K*H)
+    y = split_copies(y, n_copies)
     return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
+
+
+def fuse_copies(t: torch.Tensor, k: int) -> torch.Tensor:
+    """``(k * G, M, H)`` copy-major stacks -> ``(G, M, k * H)``, stack ``c * G + g``'s
+    columns at ``[c * H, (c + 1) * H)`` of stack ``g``: a fused layer's weights or bias, or a
+    gradient at its output (:func:`mlp_forward_shared_input`, :mod:`flockrl.backprop`)."""
+    s, m, h = t.shape
+    g = s // k
+    return t.view(k, g, m, h).permute(1, 2, 0, 3).reshape(g, m, k * h)
+
+
+def split_copies(t: torch.Tensor, k: int) -> torch.Tensor:
+    """The inverse of :func:`fuse_copies`: ``(G, M, k * H)`` -> ``(k * G, M, H)``."""
+    g, m, kh = t.shape
+    h = kh // k
+    return t.view(g, m, k, h).permute(2, 0, 1, 3).reshape(k * g, m, h)
 
 
 class StackedMLP(nn.Module):
