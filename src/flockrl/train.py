@@ -28,7 +28,7 @@ from flockrl.config import FlockingConfig
 from flockrl.devices import check_device
 from flockrl.envs.flocking import PARTS, FlockingEnv
 from flockrl.envs.spec import flocking_class
-from flockrl.envs.vector import close_env
+from flockrl.envs.vector import PettingZooVecEnv, close_env, longer_episodes, pettingzoo_factory
 from flockrl.machine import machine_info, record_start, record_stop
 from flockrl.rng import restore_generator, stream_seed
 from flockrl.rollout import EPISODE_KEYS, episode_metrics, run_episodes, whole_episodes
@@ -94,8 +94,6 @@ def make_env(cfg: TrainConfig, env_cfg: FlockingConfig) -> Any:
     cls = flocking_class(cfg.env)
     if cls is not None:
         return cls(env_cfg, num_envs=cfg.num_envs, device=cfg.device, compile=cfg.compile_env)
-    from flockrl.envs.vector import PettingZooVecEnv, pettingzoo_factory
-
     return PettingZooVecEnv(pettingzoo_factory(cfg.env, cfg.env_kwargs), cfg.num_envs, cfg.device)
 
 
@@ -160,6 +158,7 @@ class Trainer:
                              "length, is unknown: set learning_starts")
         self.learning_starts = learning_starts(cfg, steps or 1)  # buffer.size stops at buffer_size
         self._bias_env: Any = None  # a PettingZoo run's, built at the first measurement
+        self._val_env: Any = None  # built at the first validation
         self._bias_make = None if self.is_flocking else self._longer_pettingzoo_env(steps)
         self.measures_bias = self.is_flocking or self._bias_make is not None
         # the first reset, before the run folder: an env that fails there leaves no run behind
@@ -211,7 +210,6 @@ class Trainer:
         # a PettingZoo env measures only the return (TrainConfig.val_every)
         self.best_metric = cfg.best_metric if self.is_flocking else "reward_total"
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
-        self._val_env: Any = None  # built at the first validation
         self.wall_before = 0.0  # seconds of training before this start (from the checkpoint)
         if resume:
             self._restore()
@@ -533,7 +531,7 @@ class Trainer:
         self._close_envs()
 
     def _close_envs(self) -> None:
-        for env in (self.env, getattr(self, "_val_env", None), self._bias_env):
+        for env in (self.env, self._val_env, self._bias_env):
             close_env(env)
 
     # ------------------------------------------------------------------ validation
@@ -599,8 +597,6 @@ class Trainer:
         than ``steps`` (:func:`flockrl.envs.vector.longer_episodes`, which makes and closes an
         instance or two to find the keyword), or None, with a warning that bias.csv stays
         empty, where the env cannot be made to run longer."""
-        from flockrl.envs.vector import longer_episodes
-
         cfg = self.cfg
         make = None
         if steps is not None:
@@ -623,8 +619,6 @@ class Trainer:
             row = measure_bias(self.learner, self.env_cfg, self.cfg.bias_worlds, seed=seed,
                                device=self.device, env_class=type(self.env))
         else:
-            from flockrl.envs.vector import PettingZooVecEnv
-
             if self._bias_env is None:
                 assert self._bias_make is not None  # measures_bias says so
                 self._bias_env = PettingZooVecEnv(self._bias_make, self.cfg.bias_worlds, self.device)
