@@ -640,3 +640,11 @@ def test_a_checkpoint_that_cannot_be_written_names_the_file_and_the_cause(
     assert capsys.readouterr().err.strip().splitlines() == [
         (f"flockrl train: error: cannot write checkpoint {path} (the one there before is kept): "
          "No space left on device")]
+
+
+@pytest.mark.parametrize("gain", [0.0, -0.5, 1.5, float("nan")])
+def test_baseline_velocity_gain_out_of_range_is_refused(gain: float) -> None:
+    from flockrl.baselines import PotentialFieldGains
+
+    with pytest.raises(ValueError, match=r"PotentialFieldGains.velocity_gain: must be in \(0, 1\]"):
+        PotentialFieldGains(velocity_gain=gain)

@@ -125,6 +125,23 @@ def test_baseline_reaches_formation_without_obstacles() -> None:
     assert ep["success"].mean() >= 0.95
 
 
+def test_baseline_keeps_its_links_without_obstacles() -> None:
+    """The damped velocity tracking: closing the whole velocity gap in one step (gain 1) set
+    linked pairs oscillating across the 0.5 range, a break every second step (about 60 per
+    episode at N = 5); the default gain holds the links, and the formation."""
+    from flockrl.baselines import PotentialFieldController, PotentialFieldGains
+
+    cfg = FlockingConfig(n_obstacles=0)
+    runs = {k: run_episodes(FlockingEnv(cfg, num_envs=100),
+                            PotentialFieldController(cfg, PotentialFieldGains(velocity_gain=k)),
+                            100, seed=10_000)
+            for k in (PotentialFieldGains().velocity_gain, 1.0)}
+    damped, deadbeat = runs.values()
+    assert damped["lost_links"].mean() < 2 and deadbeat["lost_links"].mean() > 30
+    assert damped["in_formation"].mean() == 1.0
+    assert damped["return"].mean() > deadbeat["return"].mean() + 50
+
+
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("run")

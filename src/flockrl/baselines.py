@@ -12,8 +12,9 @@ observations alone (what a learned actor sees) plus the formation's slot offsets
   instead of stopping in front of it;
 * separation: a push apart from neighbours inside the critical zone.
 
-The desired velocity is turned into the force that reaches it in one step of the
-double-integrator, clipped to the action box.
+The desired velocity is tracked by the double-integrator: each step's force closes a fixed
+fraction of the gap between the agent's velocity and the desired one (``velocity_gain``),
+clipped to the action box.
 """
 
 from __future__ import annotations
@@ -56,6 +57,17 @@ class PotentialFieldGains:
     formation opens up before the 0.4 critical zone is reached)."""
     max_speed: float = 1.0
     """Cap on the desired speed."""
+    velocity_gain: float = 0.9
+    """Fraction of the gap between the velocity and the desired one that one step's force
+    closes, in (0, 1]. At 1 (closing it in one step, as until 2026-12-24) the slot pull and
+    the separation push, which balance near the 0.5 link range, set each linked pair
+    oscillating across that range with a period of two steps, so every link broke on every
+    second step; 0.9 (picked on training seeds, docs/environment.md) damps it out."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.velocity_gain <= 1.0:
+            raise ValueError(f"PotentialFieldGains.velocity_gain: must be in (0, 1], "
+                             f"got {self.velocity_gain!r}")
 
 
 class PotentialFieldController:
@@ -108,8 +120,10 @@ class PotentialFieldController:
 
         vn = v_des.norm(dim=-1, keepdim=True)
         v_des = v_des * (g.max_speed / vn.clamp_min(g.max_speed))
-        # one double-integrator step: v' = (1 - damping) v + force_scale dt a
-        a = (v_des - (1.0 - c.damping) * vel) / (c.force_scale * c.dt)
+        # one double-integrator step, v' = (1 - damping) v + force_scale dt a, towards
+        # v' = v + velocity_gain (v_des - v)
+        v_next = vel + g.velocity_gain * (v_des - vel)
+        a = (v_next - (1.0 - c.damping) * vel) / (c.force_scale * c.dt)
         return a.clamp(-1.0, 1.0)
 
 
