@@ -132,11 +132,12 @@ def test_baseline_keeps_its_links_without_obstacles() -> None:
     from flockrl.baselines import PotentialFieldController, PotentialFieldGains
 
     cfg = FlockingConfig(n_obstacles=0)
-    runs = {k: run_episodes(FlockingEnv(cfg, num_envs=100),
-                            PotentialFieldController(cfg, PotentialFieldGains(velocity_gain=k)),
-                            100, seed=10_000)
-            for k in (PotentialFieldGains().velocity_gain, 1.0)}
-    damped, deadbeat = runs.values()
+
+    def episodes(gain: float) -> dict[str, torch.Tensor]:
+        policy = PotentialFieldController(cfg, PotentialFieldGains(velocity_gain=gain))
+        return run_episodes(FlockingEnv(cfg, num_envs=100), policy, 100, seed=10_000)
+
+    damped, deadbeat = episodes(PotentialFieldGains().velocity_gain), episodes(1.0)
     assert damped["lost_links"].mean() < 2 and deadbeat["lost_links"].mean() > 30
     assert damped["in_formation"].mean() == 1.0
     assert damped["return"].mean() > deadbeat["return"].mean() + 50
