@@ -1,6 +1,7 @@
 """The flockrl command line: train with overrides, resume, evaluate, render, demo, errors."""
 
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -27,9 +28,19 @@ def test_train_saves_resolved_config_and_resumes(tmp_path: Path, capsys: pytest.
     starts = len(json.loads((out / "system.json").read_text()))
     capsys.readouterr()
     assert main(["train", "--resume", str(out)]) == 0  # finished: says so, starts nothing
-    assert "has finished" in capsys.readouterr().err
+    assert "--episodes N (more than" in capsys.readouterr().err
     assert len(json.loads((out / "system.json").read_text())) == starts
-    # --resume takes --device (to go on elsewhere), --[no-]progress and nothing else
+    # --episodes trains a finished run further, to that many episodes in all (a copy: the
+    # run itself is compared below with one started from its config)
+    longer = tmp_path / "longer"
+    shutil.copytree(out, longer)
+    done = yaml.safe_load((out / "config.yaml").read_text())["train"]["episodes"]
+    assert main(["train", "--resume", str(longer), "--episodes", str(done + 2)]) == 0
+    assert yaml.safe_load((longer / "config.yaml").read_text())["train"]["episodes"] == done + 2
+    assert (longer / "checkpoints" / "final.pt").is_file()
+    assert main(["train", "--resume", str(longer), "--episodes", str(done)]) == 2  # fewer than trained
+    assert "TrainConfig.episodes" in capsys.readouterr().err
+    # --resume takes --device (to go on elsewhere), --episodes, --[no-]progress and nothing else
     assert main(["train", "--resume", str(out), "--lr-actor", "0.1"]) == 2
     assert main(["train", "--resume", str(out), "--device", "cpu", "--no-progress"]) == 0
     # the saved config restarts a new run

@@ -11,8 +11,8 @@ import pytest
 import torch
 import yaml
 
-from flockrl.runlog import load_checkpoint, read_csv
-from flockrl.train import METRIC_COLUMNS, TrainConfig, Trainer, resolve_config, train
+from flockrl.runlog import load_checkpoint, read_csv, save_checkpoint
+from flockrl.train import METRIC_COLUMNS, TrainConfig, Trainer, per_beta, resolve_config, train
 
 TINY = {"episodes": 24, "num_envs": 4, "batch_size": 32, "buffer_size": 2000, "learning_starts": 200,
         "train_every": 20, "checkpoint_every": 8, "log_updates_every": 2, "bias_every": 12,
@@ -321,6 +321,87 @@ def test_killed_run_resumes_without_duplicates(tmp_path: Path) -> None:
     train(cfg, env, tmp_path, resume=True)
     eps = [int(r["episode"]) for r in _rows(tmp_path / "metrics.csv")]
     assert eps == list(range(1, 25)), "every episode exactly once"
+
+
+def test_per_beta_anneals_from_its_start_to_one() -> None:
+    """Oracle: the schedule written out. A run's own start (0, beta0) is the linear anneal over
+    its episodes; an extension's start (e, beta there) goes on from there, never back down."""
+    assert per_beta(0, 40, (0, 0.4)) == pytest.approx(0.4)
+    assert per_beta(10, 40, (0, 0.4)) == pytest.approx(0.55)
+    assert per_beta(40, 40, (0, 0.4)) == per_beta(60, 40, (0, 0.4)) == 1.0
+    assert per_beta(12, 40, (12, 0.7)) == pytest.approx(0.7)
+    assert per_beta(26, 40, (12, 0.7)) == pytest.approx(0.85)
+    assert per_beta(30, 50, (24, 1.0)) == 1.0  # a finished run's beta stays 1
+
+
+def test_a_finished_run_extended_logs_every_episode_once_and_keeps_its_old_final(tmp_path: Path) -> None:
+    """A run of 24 episodes, finished, then resumed with episodes=40: it goes on from its
+    checkpoint (the same learner and counters), writes episodes 25..40 after the first 24 and
+    nothing twice, keeps the old final policy as ep0000024.pt, and anneals beta on from 1 (where
+    the 24-episode run ended) rather than back to 0.76 (24 of 40 from 0.4)."""
+    cfg, env = _cfg(checkpoint_buffer=True)
+    train(cfg, env, tmp_path)
+    old = load_checkpoint(tmp_path / "checkpoints" / "final.pt")
+    longer = dataclasses.replace(cfg, episodes=40)
+    t = Trainer(longer, env, tmp_path, resume=True)
+    assert (t.episodes, t.updates) == (24, old["counters"]["updates"])
+    assert t.beta_from == (24, 1.0) and t._beta() == 1.0
+    assert not (tmp_path / "checkpoints" / "final.pt").exists()  # until the longer run ends
+    kept = load_checkpoint(tmp_path / "checkpoints" / "ep0000024.pt")
+    for (n, p1), p2 in zip(kept["learner"]["actor"].items(), old["learner"]["actor"].values(), strict=True):
+        assert torch.equal(p1, p2), n
+    # the new schedule is on disk before config.yaml says it: a kill now resumes the extension
+    assert load_checkpoint(tmp_path / "checkpoints" / "latest.pt")["counters"]["beta_from"] == [24, 1.0]
+    t.close()
+    again = Trainer(longer, env, tmp_path, resume=True)
+    assert again.beta_from == (24, 1.0)
+    again.run()
+    eps = [int(r["episode"]) for r in _rows(tmp_path / "metrics.csv")]
+    assert eps == list(range(1, 41)), "every episode exactly once"
+    ck = load_checkpoint(tmp_path / "checkpoints" / "final.pt")
+    assert ck["counters"]["episodes"] == 40 and ck["counters"]["schedule_episodes"] == 40
+    assert ck["counters"]["updates"] > old["counters"]["updates"]
+    assert yaml.safe_load((tmp_path / "config.yaml").read_text())["train"]["episodes"] == 40
+    starts = json.loads((tmp_path / "system.json").read_text())
+    assert [s["episode"] for s in starts] == [0, 24, 24]
+
+
+def test_an_unfinished_run_extended_goes_on_from_its_beta(tmp_path: Path) -> None:
+    """Killed at 12 of 24 episodes (beta 0.7), resumed for 40: beta goes from 0.7 at 12 to 1
+    at 40. A checkpoint from before checkpoints recorded their schedule takes config.yaml's."""
+    cfg, env = _cfg()
+    t = Trainer(cfg, env, tmp_path)
+    while t.episodes < 12:
+        t.step()
+    beta_then = t._beta()
+    assert beta_then == pytest.approx(0.4 + 0.6 * t.episodes / 24)
+    t.save("latest")
+    t.close()
+    path = tmp_path / "checkpoints" / "latest.pt"
+    ck = load_checkpoint(path)
+    for key in ("schedule_episodes", "beta_from"):  # as an older flockrl wrote it
+        del ck["counters"][key]
+    save_checkpoint(path, ck)
+    same = Trainer(cfg, env, tmp_path, resume=True)  # the same length: a plain resume
+    assert same.beta_from == (0, cfg.per_beta0) and same._beta() == pytest.approx(beta_then)
+    same.close()
+    longer = Trainer(dataclasses.replace(cfg, episodes=40), env, tmp_path, resume=True)
+    e = longer.episodes
+    assert longer.beta_from == (e, pytest.approx(beta_then))
+    longer.episodes = (e + 40) // 2
+    assert longer._beta() == pytest.approx(beta_then + (1 - beta_then) * ((e + 40) // 2 - e) / (40 - e))
+    longer.close()
+
+
+def test_an_extension_to_no_more_episodes_than_trained_changes_nothing(tmp_path: Path) -> None:
+    cfg, env = _cfg()
+    train(cfg, env, tmp_path)
+    before = (tmp_path / "config.yaml").read_text()
+    with pytest.raises(ValueError, match=r"TrainConfig.episodes: 20, but the run has trained 24 "
+                                         r"episodes already \(of the 24"):
+        Trainer(dataclasses.replace(cfg, episodes=20), env, tmp_path, resume=True)
+    assert (tmp_path / "config.yaml").read_text() == before
+    assert (tmp_path / "checkpoints" / "final.pt").is_file()
 
 
 def test_determinism_under_seed(tmp_path: Path) -> None:

@@ -100,21 +100,26 @@ def _train(ns: argparse.Namespace) -> int:
         run = Path(ns.resume)
         device = train_over.pop("device", None)
         progress = train_over.pop("progress", None)  # shown or not: the run is the same
+        episodes = train_over.pop("episodes", None)  # a longer (or shorter) run from here on
         files = [f"--{name}" for name in ("out", "config", "preset") if getattr(ns, name) is not None]
         if train_over or env_over or files:
-            raise ValueError("--resume takes no other options than --device and "
+            raise ValueError("--resume takes no other options than --device, --episodes and "
                              "--[no-]progress: the run's config.yaml is used"
                              + (f" and the run stays in {run} (got {', '.join(files)})" if files else ""))
         cfg, env_cfg = load_run_config(run)
+        recorded = cfg.episodes
         if device is not None:  # go on elsewhere, e.g. on the CPU after a GPU was taken away
             cfg = dataclasses.replace(cfg, device=device)
-            validate_train_config(cfg)
+        if episodes is not None:
+            cfg = dataclasses.replace(cfg, episodes=episodes)
+        validate_train_config(cfg)
         if progress is not None:
             cfg = dataclasses.replace(cfg, progress=progress)
         final = run / "checkpoints" / "final.pt"
-        if final.is_file():
+        if final.is_file() and cfg.episodes == recorded:
             print(f"{run} has finished ({final} exists): nothing to resume; flockrl evaluate "
-                  f"{run} tests it", file=sys.stderr)
+                  f"{run} tests it, and --episodes N (more than {recorded}) trains it further",
+                  file=sys.stderr)
             return 0
         train(cfg, env_cfg, run, resume=True)
         _print_best(run)
@@ -367,7 +372,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--config", help="a config.yaml of an earlier run to start from")
     t.add_argument("--out", help="run folder (default runs/ALGO-sSEED)")
     t.add_argument("--resume", metavar="RUN_DIR",
-                   help="continue a run from its last checkpoint (with --device, on another device)")
+                   help="continue a run from its last checkpoint (with --device, on another "
+                   "device; with --episodes N, to N episodes in all: a finished run trains further)")
     _add_dataclass_flags(t, TrainConfig, "t_")  # --[no-]per, --[no-]share-params among them
     _add_dataclass_flags(t, FlockingConfig, "e_")
     t.set_defaults(func=_train)

@@ -77,6 +77,15 @@ Validation episodes always run their max_steps (``terminate_on_success`` off, su
 the last step, as evaluation does), so with that option on they are not training's episodes."""
 
 
+def per_beta(episode: int, episodes: int, start: tuple[int, float]) -> float:
+    """PER's importance-sampling exponent at ``episode``: linear from ``start = (e0, beta)``
+    to 1 at ``episodes``, then 1. A run starts at ``(0, per_beta0)``; a run extended at episode
+    e goes on from its beta there (a finished run's is 1, and stays 1)."""
+    e0, b0 = start
+    frac = min(1.0, (episode - e0) / max(1, episodes - e0))
+    return b0 + (1.0 - b0) * frac
+
+
 def init_checkpoint_path(source: str | Path) -> Path:
     """The checkpoint :attr:`TrainConfig.init_from` names: a file, or a run folder's
     ``checkpoints/final.pt`` (else ``latest.pt``)."""
@@ -197,12 +206,14 @@ class Trainer:
             tmp.unlink(missing_ok=True)
         if not resume:
             self._clear_for_a_new_run()
-        atomic_write_bytes(self.out / "config.yaml",
-                           yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
+        # the length the run had until now (a resume may give another: an extension)
+        recorded = self._recorded_episodes() if resume else cfg.episodes
         self.explore_gen = torch.Generator(self.device).manual_seed(stream_seed(cfg.seed, "explore"))
         self.sample_gen = torch.Generator(self.device).manual_seed(stream_seed(cfg.seed, "sample"))
         self.bias_every = cfg.bias_every or max(1, cfg.episodes // 20)
         self.episodes = self.env_steps = self.updates = self.pending = 0
+        # where PER's beta anneals from, (episode, beta): (0, beta0) unless the run was extended
+        self.beta_from: tuple[int, float] = (0, cfg.per_beta0)
         self.next_bias = self.bias_every
         self.validating = cfg.val_episodes > 0
         self.val_every = cfg.val_every or max(1, cfg.episodes // 20)
@@ -211,11 +222,38 @@ class Trainer:
         self.best_metric = cfg.best_metric if self.is_flocking else "reward_total"
         self.best: dict[str, Any] | None = None  # {"episode": e, "score": [metric, return]}
         self.wall_before = 0.0  # seconds of training before this start (from the checkpoint)
-        if resume:
-            self._restore()
+        extended = False
+        if resume:  # before config.yaml is rewritten: a checkpoint that cannot go on changes nothing
+            extended = self._restore(recorded)
         self._open_logs(resume)
-        record_start(self.out / "system.json", self.episodes, machine)
         self.t_start = time.perf_counter()
+        if extended:  # the checkpoint says its new schedule before config.yaml does
+            self._extend()
+        atomic_write_bytes(self.out / "config.yaml",
+                           yaml.safe_dump(config_to_dict(cfg, env_cfg), sort_keys=False).encode())
+        record_start(self.out / "system.json", self.episodes, machine)
+
+    def _recorded_episodes(self) -> int:
+        """The ``episodes`` of the run's config.yaml as it was before this start: the schedule
+        of a checkpoint from before checkpoints recorded their own (``schedule_episodes``)."""
+        try:
+            return int(yaml.safe_load((self.out / "config.yaml").read_text())["train"]["episodes"])
+        except (OSError, KeyError, TypeError, ValueError, yaml.YAMLError):
+            return self.cfg.episodes
+
+    def _extend(self) -> None:
+        """Make the run folder one of a longer (or shorter) run: a finished run's ``final.pt``
+        becomes the checkpoint of the episode it was written at (or goes, where
+        ``keep_checkpoints`` kept that checkpoint already), and ``latest.pt`` is saved at once
+        with the new schedule, so a kill before the next checkpoint resumes the extension."""
+        ck = self.out / "checkpoints"
+        final, kept = ck / "final.pt", ck / f"ep{self.episodes:07d}.pt"
+        if final.is_file():
+            if kept.is_file():
+                final.unlink()  # the same policy, kept under the episode's name
+            else:
+                final.replace(kept)
+        self.save("latest")
 
     def _killed_before_its_first_checkpoint(self) -> bool:
         """A run folder with its config.yaml and logs but nothing a run holds (no checkpoint
@@ -295,7 +333,8 @@ class Trainer:
             "learner": self.learner.state_dict(),
             "counters": {"episodes": self.episodes, "env_steps": self.env_steps,
                          "updates": self.updates, "pending": self.pending, "next_bias": self.next_bias,
-                         "last_val": self.last_val, "wall_s": self.wall_seconds()},
+                         "last_val": self.last_val, "wall_s": self.wall_seconds(),
+                         "schedule_episodes": self.cfg.episodes, "beta_from": list(self.beta_from)},
             "rng": {"torch": torch.get_rng_state(), "explore": self.explore_gen.get_state(),
                     "sample": self.sample_gen.get_state()},
             "obs": self.obs,
@@ -320,10 +359,14 @@ class Trainer:
         save_checkpoint(path, self._payload(with_buffer=name != "best"))
         return path
 
-    def _restore(self) -> None:
+    def _restore(self, recorded: int) -> bool:
+        """Restore from ``latest.pt``; whether the run goes on to another number of episodes
+        than its checkpoint was trained towards (``recorded``: config.yaml's, for a checkpoint
+        that does not say)."""
         path = self.out / "checkpoints" / "latest.pt"
         try:
-            self._restore_from(load_checkpoint(path, map_location=self.device, require=CHECKPOINT_KEYS))
+            return self._restore_from(load_checkpoint(path, map_location=self.device,
+                                                      require=CHECKPOINT_KEYS), recorded)
         except KeyError as exc:  # a checkpoint of another version, or edited
             raise ValueError(f"cannot resume from {path}: it holds no {exc}") from None
         except ValueError as exc:
@@ -331,12 +374,22 @@ class Trainer:
                 raise
             raise ValueError(f"cannot resume from {path}: {exc}") from None
 
-    def _restore_from(self, ck: dict[str, Any]) -> None:
+    def _restore_from(self, ck: dict[str, Any], recorded: int) -> bool:
         if ck.get("algo") != self.cfg.algo:
             raise ValueError(f"checkpoint is for algo {ck.get('algo')!r}, config says {self.cfg.algo!r}")
-        exact = [self.learner.load_state_dict(ck["learner"])]
         c = ck["counters"]
+        schedule = int(c.get("schedule_episodes", recorded))
+        extended = schedule != self.cfg.episodes
+        if extended and self.cfg.episodes <= c["episodes"]:
+            raise ValueError(f"TrainConfig.episodes: {self.cfg.episodes}, but the run has trained "
+                             f"{c['episodes']} episodes already (of the {schedule} it was started "
+                             "for): give more to extend it")
+        exact = [self.learner.load_state_dict(ck["learner"])]
         self.episodes, self.env_steps, self.updates = c["episodes"], c["env_steps"], c["updates"]
+        e0, b0 = c.get("beta_from", (0, self.cfg.per_beta0))
+        self.beta_from = (int(e0), float(b0))
+        if extended:  # beta goes on from where it is towards 1 at the new end, never back down
+            self.beta_from = (self.episodes, per_beta(self.episodes, schedule, self.beta_from))
         self.pending, self.next_bias = c["pending"], c["next_bias"]
         # validation is checked at every step, so the next one is always the next multiple
         self.next_val = (self.episodes // self.val_every + 1) * self.val_every
@@ -368,6 +421,7 @@ class Trainer:
             self.buffer.load_state_dict(ck["buffer"])
         # else the buffer starts empty and refills to learning_starts before the next update
         # (the learner acts meanwhile: self.updates > 0)
+        return extended
 
     def _init_from(self, source: str) -> None:
         """Load the learner of another run (:attr:`TrainConfig.init_from`)."""
@@ -402,8 +456,7 @@ class Trainer:
         return self.learner.act(self.obs, self.cfg.noise_std, self.explore_gen)
 
     def _beta(self) -> float:
-        frac = min(1.0, self.episodes / self.cfg.episodes)
-        return self.cfg.per_beta0 + (1.0 - self.cfg.per_beta0) * frac
+        return per_beta(self.episodes, self.cfg.episodes, self.beta_from)
 
     def _update(self) -> None:
         batch = self.buffer.sample(self.cfg.batch_size, self._beta(), self.sample_gen)
