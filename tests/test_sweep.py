@@ -634,6 +634,37 @@ def test_run_sweep_runs_stage_after_stage_and_skips_what_is_done(tmp_path: Path,
     assert yaml.safe_load((out / "sweep.yaml").read_text())["seeds"] == [1, 2, 3]
 
 
+def test_a_trial_trained_further_is_evaluated_again_not_summarised_stale(tmp_path: Path) -> None:
+    """A trial folder extended after its evaluation (``flockrl train --resume --episodes``)
+    holds a final.pt newer than its eval.json: the sweep resumes it (to evaluate it again) and
+    its summary leaves the old evaluation out, with a warning naming it."""
+    import json
+    import os
+
+    from flockrl.evaluate import EVAL_KEYS
+    from flockrl.sweep import _trial_state
+
+    spec = {"algos": ["matd3"], "seeds": [0, 1]}
+    (tmp_path / "sweep.yaml").write_text(yaml.safe_dump(spec))
+    dirs = []
+    for t in expand(spec):
+        d = tmp_path / "trials" / t.name
+        (d / "checkpoints").mkdir(parents=True)
+        (d / "checkpoints" / "final.pt").write_bytes(b"")
+        (d / "eval.json").write_text(json.dumps(
+            {k: {"mean": float(t.train["seed"]), "ci95": [0, 0]} for k in EVAL_KEYS}))
+        dirs.append(d)
+    assert [_trial_state(d) for d in dirs] == ["done", "done"]
+    later = (dirs[1] / "eval.json").stat().st_mtime + 10
+    os.utime(dirs[1] / "checkpoints" / "final.pt", (later, later))  # trained on since
+    assert [_trial_state(d) for d in dirs] == ["done", "resume"]
+    with pytest.warns(RuntimeWarning, match=rf"older than the checkpoints.*{dirs[1].name}/eval.json"):
+        summary(tmp_path)
+    agg = json.loads((tmp_path / "summary.json").read_text())
+    assert agg["configs"]["matd3"]["seeds"] == 1
+    assert agg["configs"]["matd3"]["return"]["mean"] == pytest.approx(0.0)  # seed 0's alone
+
+
 def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> None:
     """summary.json's numbers for a two-stage sweep with a trial not evaluated yet: the seed
     count, the mean (by hand), the IQM (scipy's trim_mean(x, 0.25), rliable's), the 95%

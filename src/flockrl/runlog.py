@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import os
 import pickle
 import tempfile
@@ -354,3 +355,13 @@ def read_csv(path: Path) -> dict[str, list[float]]:
             for h, v in zip(header, row, strict=True):
                 cols[h].append(float(v) if v != "" else float("nan"))
     return cols
+
+
+def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
+    """Whether the evaluation file ``path`` (eval.json, or eval_best.json with ``best``) of the
+    run folder ``run`` is no older than the checkpoint it evaluates: the newest of final.pt and
+    latest.pt (best.pt), i.e. the run has not trained (or validated a new best) since."""
+    names = ("best.pt",) if best else ("final.pt", "latest.pt")
+    ck = [run / "checkpoints" / n for n in names]
+    newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
+    return newest <= path.stat().st_mtime

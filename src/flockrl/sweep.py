@@ -54,7 +54,7 @@ import numpy as np
 import yaml
 
 from flockrl.config import FIELD_ALIASES, FlockingConfig
-from flockrl.runlog import atomic_write_bytes, folder_lock
+from flockrl.runlog import atomic_write_bytes, evaluated_since, folder_lock
 from flockrl.stats import format_interval, format_number
 
 if TYPE_CHECKING:
@@ -347,11 +347,14 @@ def _evaluation(spec: dict[str, Any]) -> dict[str, int]:
 
 
 def _trial_state(run_dir: Path) -> str:
-    """``"done"`` (trained to ``final.pt`` and evaluated), ``"resume"`` (a ``latest.pt`` to
-    continue from, or a ``final.pt`` still to evaluate) or ``"new"``."""
+    """``"done"`` (trained to ``final.pt`` and evaluated since), ``"resume"`` (a ``latest.pt``
+    to continue from, or a ``final.pt`` still to evaluate: an ``eval.json`` older than it
+    evaluated the policy of a run since trained further, ``flockrl train --resume --episodes``)
+    or ``"new"``."""
     ckpt = run_dir / "checkpoints"
     if (ckpt / "final.pt").exists():
-        return "done" if (run_dir / "eval.json").exists() else "resume"
+        ev = run_dir / "eval.json"
+        return "done" if ev.exists() and evaluated_since(run_dir, ev) else "resume"
     return "resume" if (ckpt / "latest.pt").exists() else "new"
 
 
@@ -705,11 +708,18 @@ def summary(out: Path | str) -> str:
     trials = expand(load_spec(out / "sweep.yaml"))
     final: dict[str, list[dict[str, Any]]] = {}
     best: dict[str, list[dict[str, Any]]] = {}
+    stale: list[str] = []
     for t in trials:
         for name, into in (("eval.json", final), ("eval_best.json", best)):
             ev = out / "trials" / t.name / name
-            if ev.exists():
+            if ev.exists() and not evaluated_since(ev.parent, ev, best=name == "eval_best.json"):
+                stale.append(f"{t.name}/{name}")  # of a policy the trial has trained past
+            elif ev.exists():
                 into.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
+    if stale:
+        warnings.warn(f"{out}: left out of the summary, evaluations older than the checkpoints "
+                      f"they evaluate (trained further since): {', '.join(stale)}; flockrl "
+                      f"sweep --resume {out} evaluates them again", RuntimeWarning, stacklevel=2)
     rows = _over_seeds(final)
     data: dict[str, Any] = {"ranked": sorted(rows, key=lambda c: -rows[c]["return"]["mean"]),
                             "configs": rows}

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from flockrl.report.groups import config_field, group_runs, load_config, pairs_by
-from flockrl.report.runs import counts_differ, evaluated_since, run_critic_bias
+from flockrl.report.runs import counts_differ, run_critic_bias
 from flockrl.report.stats import (
     BIAS_KEY,
     improvement_explained,
@@ -20,6 +20,7 @@ from flockrl.report.stats import (
     seed_table,
     seeded_pairs,
 )
+from flockrl.runlog import evaluated_since
 
 DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
                 "obstacle_hits_per_1000", "return")

@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from flockrl.report.groups import load_config
-from flockrl.runlog import peek_checkpoint, read_csv
+from flockrl.runlog import evaluated_since, peek_checkpoint, read_csv
 
 ALGO_COLORS = {"matd3": "tab:blue", "maddpg": "tab:orange"}
 PALETTE = ["tab:green", "tab:red", "tab:purple", "tab:brown", "tab:pink", "tab:olive",
@@ -193,16 +193,6 @@ def pettingzoo_run(run: Run) -> bool:
     from flockrl.run_config import names_pettingzoo_env
 
     return names_pettingzoo_env(str(run.config["train"].get("env", "flocking")))
-
-
-def evaluated_since(run: Path, path: Path, best: bool = False) -> bool:
-    """Whether the evaluation file ``path`` (eval.json, or eval_best.json with ``best``) is no
-    older than the checkpoint it evaluates: the newest of final.pt and latest.pt (best.pt),
-    i.e. the run has not trained (or validated a new best) since."""
-    names = ("best.pt",) if best else ("final.pt", "latest.pt")
-    ck = [run / "checkpoints" / n for n in names]
-    newest = max((c.stat().st_mtime for c in ck if c.is_file()), default=-math.inf)
-    return newest <= path.stat().st_mtime
 
 
 def _run_eval(run: Run, episodes: int, seed: int) -> None:
