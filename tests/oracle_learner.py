@@ -48,6 +48,7 @@ class Oracle:
         cfg = learner.config
         self.cfg, self.n, self.o, self.a = cfg, learner.n_agents, learner.obs_dim, learner.act_dim
         self.share = cfg.share_params
+        self.own_first = getattr(cfg, "own_first", False)
         self.K = cfg.n_critics
         self.dtype = dtype
         n, o, a, h = self.n, self.o, self.a, cfg.num_units
@@ -91,9 +92,17 @@ class Oracle:
         seq = self.actors[self.g(j)]
         return seq[:-1](self._inp(o, j))
 
-    def critic(self, nets, k, i, obs, act):
+    def joint(self, i, obs, act):
+        """Agent i's critic input: ``obs (B, N, O)``, ``act (B, N, A)`` side by side, in agent
+        order, or (own_first) agent i's first and then the others' in order; then its id."""
+        if self.own_first:
+            order = [i] + [j for j in range(self.n) if j != i]
+            obs, act = obs[:, order], act[:, order]
         z = torch.cat([obs.reshape(obs.shape[0], -1), act.reshape(act.shape[0], -1)], -1)
-        return nets[k][self.g(i)](self._inp(z, i))[:, 0]
+        return self._inp(z, i)
+
+    def critic(self, nets, k, i, obs, act):
+        return nets[k][self.g(i)](self.joint(i, obs, act))[:, 0]
 
     def _clip(self, module):
         """The gradient-norm clip, one norm per network (each actor, each twin critic)."""
@@ -161,8 +170,7 @@ class Oracle:
                 acts = torch.cat([act[i, :, :i], mu[:, None], act[i, :, i + 1:]], 1)
                 # critic 1 (k=0), its weights must not get grads: use functional call w/ detached
                 crit = self.critics[0][self.g(i)]
-                z = torch.cat([obs[i].reshape(B, -1), acts.reshape(B, -1)], -1)
-                zz = self._inp(z, i)
+                zz = self.joint(i, obs[i], acts)
                 params = {k_: v.detach() for k_, v in crit.named_parameters()}
                 q = torch.func.functional_call(crit, params, (zz,))[:, 0]
                 loss = -q.mean() + cfg.action_reg * (pre ** 2).mean()

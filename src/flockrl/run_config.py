@@ -79,6 +79,9 @@ class TrainConfig:
     """Hidden width of every network (in -> units -> units -> out)."""
     share_params: bool = False
     """One actor and one critic (pair) for all agents, with a one-hot agent id appended."""
+    own_first: bool = False
+    """With share_params: each agent's shared critic reads its own observation and action
+    first, then the others' in agent order, instead of all in one fixed order."""
     n_critics: int = 0
     """Critics per agent; 0 = the algorithm's default (MATD3 2, MADDPG 1)."""
     policy_delay: int = 0
@@ -344,6 +347,7 @@ def learner_overrides(c: TrainConfig) -> dict[str, Any]:
     out: dict[str, Any] = {"gamma": c.gamma, "tau": c.tau, "lr_actor": c.lr_actor,
                            "lr_critic": c.lr_critic, "grad_clip": c.grad_clip,
                            "num_units": c.num_units, "share_params": c.share_params,
+                           "own_first": c.own_first,
                            "target_noise_clip": c.target_noise_clip, "precision": c.precision,
                            "action_reg": c.action_reg}
     if c.n_critics > 0:

@@ -15,9 +15,11 @@ from flockrl.algos import make_learner
 from flockrl.buffers import ReplayBuffer
 
 
-def _compare(algo: str, share: bool, updates: int = 4, n: int = 3, obs: int = 5, batch: int = 64):
+def _compare(algo: str, share: bool, updates: int = 4, n: int = 3, obs: int = 5, batch: int = 64,
+             own_first: bool = False):
     torch.manual_seed(0)
-    learner = make_learner(algo, n, obs, 2, share_params=share, num_units=32, action_reg=1e-3)
+    learner = make_learner(algo, n, obs, 2, share_params=share, num_units=32, action_reg=1e-3,
+                           own_first=own_first)
     oracle = Oracle(learner)
     cap = 400
     g = torch.Generator().manual_seed(1)
@@ -51,3 +53,10 @@ def _compare(algo: str, share: bool, updates: int = 4, n: int = 3, obs: int = 5,
 def test_updates_follow_an_independent_per_agent_learner(algo: str, share: bool) -> None:
     actor_updates = _compare(algo, share)
     assert actor_updates == (2 if algo == "matd3" else 4)  # the policy delay: 2 and 1
+
+
+@pytest.mark.parametrize("algo", ["matd3", "maddpg"])
+def test_shared_critics_reading_their_own_agent_first_follow_the_oracle(algo: str) -> None:
+    """own_first: the oracle builds agent i's input as [o_i, o_others | a_i, a_others | id]
+    itself; four agents, so the others' order (ascending, i left out) is checked too."""
+    _compare(algo, True, n=4, own_first=True)

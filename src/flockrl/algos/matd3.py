@@ -129,6 +129,12 @@ class MATD3Config:
     """Hidden width of every network (>= 1): in -> units -> units -> out."""
     share_params: bool = False
     """One actor and K critics shared by all agents, fed ``one_hot(agent)`` as extra input."""
+    own_first: bool = False
+    """With ``share_params``: the shared critics read agent ``i``'s own observation and action
+    first, then the other agents' in their order (``[o_i, o_others | a_i, a_others]``), instead
+    of every agent's in one fixed order; the one-hot id stays. The input holds the same
+    numbers either way; only the shared network no longer has to find agent ``i``'s block by
+    its id. Own networks each read one fixed order already, so it needs ``share_params``."""
     action_reg: float = 1e-3
     """Weight of ``mean(pre_tanh(mu_i(o_i))^2)`` added to each actor's loss (>= 0; 0 disables).
     openai/maddpg and the MATD3 authors' code add ``1e-3 * mean(flatparam^2)``: without it the
@@ -166,8 +172,10 @@ class MATD3Config:
         for field in ("lr_actor", "lr_critic"):
             need(_is_real(getattr(self, field)) and getattr(self, field) > 0, field, "finite > 0")
         need(_is_number(self.grad_clip) and self.grad_clip > 0, "grad_clip", "> 0")
-        for field in ("share_params", "check_finite"):
+        for field in ("share_params", "own_first", "check_finite"):
             need(isinstance(getattr(self, field), bool), field, "a bool")
+        need(self.share_params or not self.own_first, "own_first",
+             "False without share_params (each agent's own critic reads one fixed order already)")
         need(self.precision in PRECISIONS, "precision", f"one of {sorted(PRECISIONS)}")
 
 
@@ -281,10 +289,19 @@ class MATD3:
         agents = torch.arange(n, device=dev)
         # Group (stack) that evaluates agent i: i itself, or the single shared net.
         self._group_of = torch.zeros_like(agents) if cfg.share_params else agents
-        # Columns of agent i's own action a_i in the critic input: (N, A).
-        self._own_act_cols = (
-            n * obs_dim + agents[:, None] * act_dim + torch.arange(act_dim, device=dev)
-        )
+        # own_first: agent i's critic-input columns, taken from the fixed-order joint row
+        # [o_1 .. o_N | a_1 .. a_N]: (N, D), its own blocks first, then the others' in order
+        self._own_first_cols: torch.Tensor | None = None
+        first = agents[:, None] if not cfg.own_first else torch.zeros_like(agents)[:, None]
+        if cfg.own_first:
+            others = agents.expand(n, n)[~torch.eye(n, dtype=torch.bool, device=dev)].view(n, n - 1)
+            order = torch.cat([agents[:, None], others], dim=1)  # (N, N): agent i, then j != i
+            obs_cols = (order[:, :, None] * obs_dim + torch.arange(obs_dim, device=dev)).flatten(1)
+            act_cols = n * obs_dim + (order[:, :, None] * act_dim
+                                      + torch.arange(act_dim, device=dev)).flatten(1)
+            self._own_first_cols = torch.cat([obs_cols, act_cols], dim=1)
+        # Columns of agent i's own action a_i in its critic's input: (N, A).
+        self._own_act_cols = n * obs_dim + first * act_dim + torch.arange(act_dim, device=dev)
 
     # ------------------------------------------------------------------ layout
     def _grouped(self, x: torch.Tensor) -> torch.Tensor:
@@ -316,6 +333,9 @@ class MATD3:
         n, b = obs.shape[:2]
         if joint is None:
             joint = torch.cat([obs.reshape(n, b, -1), actions.reshape(n, b, -1)], dim=-1)
+        if self._own_first_cols is not None:  # row i of agent i's batch: its own blocks first
+            cols = self._own_first_cols
+            joint = joint.gather(2, cols[:, None, :].expand(n, b, cols.shape[1]))
         return self._grouped(joint)
 
     def _critic_values(self, net: StackedMLP, z: torch.Tensor) -> torch.Tensor:
@@ -629,7 +649,9 @@ class MATD3:
     # ------------------------------------------------------------ persistence
     _NETS: ClassVar[tuple[str, ...]] = ("actor", "critic", "actor_target", "critic_target")
     _OPTIMS: ClassVar[tuple[str, ...]] = ("actor_optim", "critic_optim")
-    _STRUCTURE: ClassVar[tuple[str, ...]] = ("n_critics", "num_units", "share_params")
+    _STRUCTURE: ClassVar[tuple[str, ...]] = ("n_critics", "num_units", "share_params", "own_first")
+    # what a state saved before a structure field existed was trained with
+    _STRUCTURE_BEFORE: ClassVar[dict[str, Any]] = {"own_first": False}
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -679,10 +701,10 @@ class MATD3:
                 f"this learner has {shapes}"
             )
         for field in self._STRUCTURE:
-            if state["config"][field] != getattr(self.config, field):
+            saved = state["config"].get(field, self._STRUCTURE_BEFORE.get(field))
+            if saved != getattr(self.config, field):
                 raise ValueError(
-                    f"state has {field}={state['config'][field]!r}, "
-                    f"this learner has {getattr(self.config, field)!r}"
+                    f"state has {field}={saved!r}, this learner has {getattr(self.config, field)!r}"
                 )
         for name in self._NETS + self._OPTIMS:
             getattr(self, name).load_state_dict(state[name])
