@@ -648,3 +648,15 @@ def test_baseline_velocity_gain_out_of_range_is_refused(gain: float) -> None:
 
     with pytest.raises(ValueError, match=r"PotentialFieldGains.velocity_gain: must be in \(0, 1\]"):
         PotentialFieldGains(velocity_gain=gain)
+
+
+def test_own_first_without_shared_networks_is_refused_by_name(tmp_path: Path) -> None:
+    """--own-first reorders a shared critic's input; with own networks it would change nothing
+    and is refused before any run folder exists, naming the field and what it needs."""
+    from flockrl.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--preset", "quick", "--own-first", "--out", str(out)]) == 2
+    assert not out.exists()
+    with pytest.raises(ValueError, match=r"TrainConfig: own_first must be False without share_params"):
+        resolve_config("quick", {"own_first": True}, {})

@@ -569,3 +569,15 @@ def test_replay_samples_gathered_critic_inputs_give_the_concatenating_update(alg
         assert same(getattr(learner, name), getattr(twin, name))
     with pytest.raises(ValueError, match="batch.joint"):
         learner.update(s._replace(joint=s.joint[..., :-1]))
+
+
+def test_a_state_saved_before_own_first_loads_as_without_it():
+    """States saved before ``own_first`` existed hold no such config field: they trained with
+    every agent's block in one order, so they load into a learner without it and are refused,
+    naming the field, by one with it."""
+    torch.manual_seed(9)
+    old = MATD3(N, O, A, MATD3Config(share_params=True)).state_dict()
+    del old["config"]["own_first"]
+    MATD3(N, O, A, MATD3Config(share_params=True)).load_state_dict(old)
+    with pytest.raises(ValueError, match=r"state has own_first=False, this learner has True"):
+        MATD3(N, O, A, MATD3Config(share_params=True, own_first=True)).load_state_dict(old)
