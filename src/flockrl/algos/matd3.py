@@ -292,7 +292,6 @@ class MATD3:
         # own_first: agent i's critic-input columns, taken from the fixed-order joint row
         # [o_1 .. o_N | a_1 .. a_N]: (N, D), its own blocks first, then the others' in order
         self._own_first_cols: torch.Tensor | None = None
-        first = agents[:, None] if not cfg.own_first else torch.zeros_like(agents)[:, None]
         if cfg.own_first:
             others = agents.expand(n, n)[~torch.eye(n, dtype=torch.bool, device=dev)].view(n, n - 1)
             order = torch.cat([agents[:, None], others], dim=1)  # (N, N): agent i, then j != i
@@ -300,8 +299,12 @@ class MATD3:
             act_cols = n * obs_dim + (order[:, :, None] * act_dim
                                       + torch.arange(act_dim, device=dev)).flatten(1)
             self._own_first_cols = torch.cat([obs_cols, act_cols], dim=1)
-        # Columns of agent i's own action a_i in its critic's input: (N, A).
-        self._own_act_cols = n * obs_dim + first * act_dim + torch.arange(act_dim, device=dev)
+        # Columns of agent i's own action a_i in its critic's input: (N, A), the first action
+        # block with own_first, else block i.
+        own_block = torch.zeros_like(agents) if cfg.own_first else agents
+        self._own_act_cols = (
+            n * obs_dim + own_block[:, None] * act_dim + torch.arange(act_dim, device=dev)
+        )
 
     # ------------------------------------------------------------------ layout
     def _grouped(self, x: torch.Tensor) -> torch.Tensor:
