@@ -638,7 +638,6 @@ def test_a_trial_trained_further_is_evaluated_again_not_summarised_stale(tmp_pat
     """A trial folder extended after its evaluation (``flockrl train --resume --episodes``)
     holds a final.pt newer than its eval.json: the sweep resumes it (to evaluate it again) and
     its summary leaves the old evaluation out, with a warning naming it."""
-    import json
     import os
 
     from flockrl.evaluate import EVAL_KEYS

@@ -712,10 +712,12 @@ def summary(out: Path | str) -> str:
     for t in trials:
         for name, into in (("eval.json", final), ("eval_best.json", best)):
             ev = out / "trials" / t.name / name
-            if ev.exists() and not evaluated_since(ev.parent, ev, best=name == "eval_best.json"):
-                stale.append(f"{t.name}/{name}")  # of a policy the trial has trained past
-            elif ev.exists():
+            if not ev.exists():
+                continue
+            if evaluated_since(ev.parent, ev, best=name == "eval_best.json"):
                 into.setdefault(t.config_name, []).append(json.loads(ev.read_text()))
+            else:  # of a policy the trial has trained past
+                stale.append(f"{t.name}/{name}")
     if stale:
         warnings.warn(f"{out}: left out of the summary, evaluations older than the checkpoints "
                       f"they evaluate (trained further since): {', '.join(stale)}; flockrl "
