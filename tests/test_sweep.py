@@ -323,8 +323,21 @@ def test_a_sweep_folder_can_be_extended_but_not_changed(tmp_path: Path) -> None:
     _check_extends(base, more, tmp_path)  # only adds trials: accepted
     with pytest.raises(ValueError, match="trial 'matd3-soft-s2' is not in the new spec"):
         _check_extends(base, {**base, "seeds": [1]}, tmp_path)
-    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-soft-s1'"):
+    # more episodes for the first stage: its next stage has started from it as it was
+    with pytest.raises(ValueError, match="trial 'matd3-soft-s1' further, but its next stage "
+                                         "'matd3-paper-s1' has started"):
         _check_extends(base, {**base, "train": {"episodes": 200}}, tmp_path)
+    # more for the last stage alone: those trials are trained further
+    _check_extends(base, {**base, "stages": [base["stages"][0],
+                                             {"name": "paper", "episodes": 300}]}, tmp_path)
+    with pytest.raises(ValueError, match="trains its trial 'matd3-paper-s1' for 50 episodes, the "
+                                         "sweep for 100"):
+        _check_extends(base, {**base, "stages": [base["stages"][0],
+                                                 {"name": "paper", "episodes": 50}]}, tmp_path)
+    # episodes and anything else at once is a change, not an extension
+    with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-paper-s1'"):
+        _check_extends(base, {**base, "stages": [base["stages"][0], {
+            "name": "paper", "episodes": 300, "lr_actor": 0.001}]}, tmp_path)
     # a stage inserted before an existing one changes where that one starts from
     inserted = {**base, "stages": [base["stages"][0], {"name": "mid"}, base["stages"][1]]}
     with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-paper-s1'"):
@@ -664,6 +677,57 @@ def test_a_trial_trained_further_is_evaluated_again_not_summarised_stale(tmp_pat
     assert agg["configs"]["matd3"]["return"]["mean"] == pytest.approx(0.0)  # seed 0's alone
 
 
+def test_a_sweep_with_more_episodes_trains_its_trials_further(tmp_path: Path, monkeypatch,
+                                                              capsys) -> None:
+    """A finished sweep given again with more episodes: the dry run lists its trials as to
+    resume, each trial goes on from its final checkpoint (the schedule counters, the episodes
+    logged once, the old final policy kept under its episode's name) and is evaluated again,
+    and the summary is redone from the new evaluations. Ray is the in-process stand-in; the
+    trials really train and evaluate."""
+    import sys
+
+    import torch
+
+    from flockrl.cli import main
+    from flockrl.sweep import run_sweep
+
+    tune = _FakeTune()
+    monkeypatch.setitem(sys.modules, "ray", SimpleNamespace(
+        tune=tune, is_initialized=lambda: True, init=lambda **kw: None))
+    monkeypatch.setitem(sys.modules, "ray.tune", tune)
+    env = {"n_agents": 2, "n_obstacles": 0, "max_steps": 10}
+    spec = {"algos": ["matd3"], "seeds": [0, 1], "train": TINY, "env": env,
+            "evaluate": {"episodes": 4}}
+    out = (tmp_path / "sw").resolve()
+    first, longer = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    first.write_text(yaml.safe_dump(spec))
+    longer.write_text(yaml.safe_dump({**spec, "train": {**TINY, "episodes": 12}}))
+    dirs = run_sweep(first, out)
+    stamps = [(d / "eval.json").stat().st_mtime_ns for d in dirs]
+
+    assert main(["sweep", str(longer), "--out", str(out), "--dry-run"]) == 0
+    assert "2 trials in" in (text := capsys.readouterr().out) and "0 new, 2 to resume, 0 done" in text
+    tune.experiments.clear()
+    assert run_sweep(longer, out) == dirs
+    assert [e["trials"] for e in tune.experiments] == [["matd3-s0", "matd3-s1"]]
+    for d, stamp in zip(dirs, stamps, strict=True):
+        eps = [int(line.split(",")[0]) for line in (d / "metrics.csv").read_text().splitlines()[1:]]
+        assert eps == list(range(1, 13)), d.name
+        assert yaml.safe_load((d / "config.yaml").read_text())["train"]["episodes"] == 12
+        ck = torch.load(d / "checkpoints" / "final.pt", weights_only=True)["counters"]
+        assert (ck["episodes"], ck["schedule_episodes"], ck["beta_from"][0]) == (12, 12, 8)
+        assert (d / "checkpoints" / "ep0000008.pt").is_file()  # the old final policy
+        assert (d / "eval.json").stat().st_mtime_ns > stamp
+    agg = json.loads((out / "summary.json").read_text())
+    assert agg["configs"]["matd3"]["seeds"] == 2
+    assert yaml.safe_load((out / "sweep.yaml").read_text())["train"]["episodes"] == 12
+    # done now, and the first spec would shorten it
+    assert main(["sweep", str(longer), "--out", str(out), "--dry-run"]) == 0
+    assert "0 new, 0 to resume, 2 done" in capsys.readouterr().out
+    with pytest.raises(ValueError, match="for 8 episodes, the sweep for 12"):
+        run_sweep(first, out)
+
+
 def test_summary_per_config_and_stage_against_hand_and_scipy(tmp_path: Path) -> None:
     """summary.json's numbers for a two-stage sweep with a trial not evaluated yet: the seed
     count, the mean (by hand), the IQM (scipy's trim_mean(x, 0.25), rliable's), the 95%
@@ -890,8 +954,9 @@ def test_a_failed_start_does_not_block_the_corrected_file(tmp_path: Path, monkey
     (folder / "trials" / "matd3-s2").mkdir()  # a folder, nothing trained: still new
     _check_extends(base, {**base, "seeds": [1]}, folder)  # matd3-s2 may go
     _check_extends(base, {**base, "seeds": [1, 2, 3]}, folder)
+    _check_extends(base, {**base, "train": {"episodes": 200}}, folder)  # it will go on further
     with pytest.raises(ValueError, match="changes the settings of its trial 'matd3-s1'"):
-        _check_extends(base, {**base, "train": {"episodes": 200}}, folder)
+        _check_extends(base, {**base, "train": {"episodes": 100, "lr_actor": 0.2}}, folder)
     with pytest.raises(ValueError, match="trial 'matd3-s1' is not in the new spec"):
         _check_extends(base, {**base, "seeds": [2]}, folder)
 

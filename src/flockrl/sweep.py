@@ -305,9 +305,12 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
     A sweep may be extended in place (more seeds, algorithms, grid values, variants or
     stages): every trial of the saved spec ``before`` that has started (a checkpoint in its run
     folder, :func:`_trial_state` not ``"new"``) must still be in ``spec``'s expansion with the
-    same settings, so the finished trials stay valid and only the new ones run. Trials that
-    never started may change or go (e.g. after a start that failed), and so may a saved spec
-    that no longer expands when none of the folder's trials has started.
+    same settings, so the finished trials stay valid and only the new ones run. The one setting
+    a started trial may change is ``episodes``, to more: the sweep then trains it further from
+    its checkpoint (as ``flockrl train --resume RUN --episodes N``) and evaluates it again,
+    unless a later stage has already started from it. Trials that never started may change or
+    go (e.g. after a start that failed), and so may a saved spec that no longer expands when
+    none of the folder's trials has started.
     """
     new = {t.name: t for t in expand(spec)}
     evaluated = sorted(p.parent.name for p in (out / "trials").glob("*/eval.json"))
@@ -327,17 +330,57 @@ def _check_extends(before: dict[str, Any], spec: dict[str, Any], out: Path) -> N
                              "the sweep cannot be replaced: correct the saved spec, or pick "
                              "another --out") from None
         return  # nothing of it ever ran: the new spec replaces it
+    begun = {t.name for t in old if _trial_state(out / "trials" / t.name) != "new"}
     for t in old:
-        if _trial_state(out / "trials" / t.name) == "new":
+        if t.name not in begun:
             continue  # never started: nothing of it to keep
         if t.name not in new:
             raise ValueError(f"{out} holds a different sweep: its trial {t.name!r} is not in the "
                              f"new spec (a sweep can be extended, not narrowed); resume it with "
                              f"--resume {out}, or pick another --out")
-        if new[t.name] != t:
+        if new[t.name] == t:
+            continue
+        if not _only_longer(t, new[t.name]):
             raise ValueError(f"{out} holds a different sweep: the new spec changes the settings "
                              f"of its trial {t.name!r}; resume it with --resume {out}, or pick "
                              "another --out")
+        before_eps, after_eps = _trial_episodes(t), _trial_episodes(new[t.name])
+        if after_eps <= before_eps:
+            raise ValueError(f"{out} holds a different sweep: the new spec trains its trial "
+                             f"{t.name!r} for {after_eps} episodes, the sweep for {before_eps} (a "
+                             "sweep's trials can be trained further, not shortened); resume it "
+                             f"with --resume {out}, or pick another --out")
+        later = sorted(u.name for u in old if u.after == t.name and u.name in begun)
+        if later:
+            raise ValueError(f"{out} holds a different sweep: the new spec trains its trial "
+                             f"{t.name!r} further, but its next stage {later[0]!r} has started "
+                             "from it as it was; train the last stage further, or pick another "
+                             "--out")
+
+
+def _only_longer(old: Trial, new: Trial) -> bool:
+    """Whether ``new`` is ``old`` with another number of training episodes and nothing else."""
+    rest = {k: v for k, v in new.train.items() if k != "episodes"}
+    return (dataclasses.replace(old, train={k: v for k, v in old.train.items() if k != "episodes"})
+            == dataclasses.replace(new, train=rest))
+
+
+def _trial_episodes(t: Trial) -> int:
+    """The episodes the trial ``t`` trains for, its preset's or the default when unset."""
+    from flockrl.run_config import resolve_config
+
+    return resolve_config(None, t.train, t.env)[0].episodes
+
+
+def _trained_for(run_dir: Path) -> int | None:
+    """The episodes a trial's run folder was set up to train for (its config.yaml's), None
+    without a readable one."""
+    from flockrl.runlog import read_yaml
+
+    try:
+        return int(read_yaml(run_dir / "config.yaml", "config")["train"]["episodes"])
+    except (OSError, KeyError, TypeError, ValueError):
+        return None
 
 
 def _evaluation(spec: dict[str, Any]) -> dict[str, int]:
@@ -346,20 +389,24 @@ def _evaluation(spec: dict[str, Any]) -> dict[str, int]:
     return {"episodes": int(ev.get("episodes", 1000)), "seed": int(ev.get("seed", 10_000))}
 
 
-def _trial_state(run_dir: Path) -> str:
+def _trial_state(run_dir: Path, episodes: int | None = None) -> str:
     """``"done"`` (trained to ``final.pt`` and evaluated since), ``"resume"`` (a ``latest.pt``
-    to continue from, or a ``final.pt`` still to evaluate: an ``eval.json`` older than it
-    evaluated the policy of a run since trained further, ``flockrl train --resume --episodes``)
-    or ``"new"``."""
+    to continue from, a ``final.pt`` still to evaluate: an ``eval.json`` older than it
+    evaluated the policy of a run since trained further, ``flockrl train --resume --episodes``;
+    or, given the ``episodes`` the sweep now trains the trial for, a run set up for fewer: to
+    train further) or ``"new"``."""
     ckpt = run_dir / "checkpoints"
     if (ckpt / "final.pt").exists():
+        if episodes is not None and (recorded := _trained_for(run_dir)) is not None \
+                and recorded < episodes:
+            return "resume"
         ev = run_dir / "eval.json"
         return "done" if ev.exists() and evaluated_since(run_dir, ev) else "resume"
     return "resume" if (ckpt / "latest.pt").exists() else "new"
 
 
-def _trial_done(run_dir: Path) -> bool:
-    return _trial_state(run_dir) == "done"
+def _trial_done(run_dir: Path, episodes: int | None = None) -> bool:
+    return _trial_state(run_dir, episodes) == "done"
 
 
 def run_trial(config: dict[str, Any]) -> dict[str, Any]:
@@ -374,18 +421,21 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
     t = config["trial"]
     run_dir = Path(t["dir"])
     report = _tune_report()
-    if not (run_dir / "checkpoints" / "final.pt").exists():  # else only the evaluation is left
-        if _trial_state(run_dir) == "resume":
+    episodes = _trial_run_config(t)[0].episodes  # more than the run's own: train it further
+    recorded = _trained_for(run_dir)
+    longer = recorded is not None and recorded < episodes
+    if longer or not (run_dir / "checkpoints" / "final.pt").exists():  # else only the evaluation
+        if _trial_state(run_dir, episodes) == "resume":
             cfg, env_cfg = load_run_config(run_dir)
-            train(cfg, env_cfg, run_dir, resume=True, callback=report)
+            train(dataclasses.replace(cfg, episodes=max(episodes, cfg.episodes)), env_cfg,
+                  run_dir, resume=True, callback=report)
         else:
             cfg, env_cfg = _trial_run_config(t)
             train(cfg, env_cfg, run_dir, callback=report)
     ev = _evaluation(config)  # null in a sweep file: the defaults
-    episodes, seed = ev["episodes"], ev["seed"]
     if (run_dir / "checkpoints" / "best.pt").is_file():  # eval_best.json, before eval.json marks done
-        evaluate(run_dir, episodes=episodes, seed=seed, checkpoint="best")
-    res = evaluate(run_dir, episodes=episodes, seed=seed)
+        evaluate(run_dir, episodes=ev["episodes"], seed=ev["seed"], checkpoint="best")
+    res = evaluate(run_dir, episodes=ev["episodes"], seed=ev["seed"])
     final = {k: v["mean"] for k, v in res.items() if isinstance(v, dict) and "mean" in v}
     if report is not None:
         report({"done": 1, **final})
@@ -497,7 +547,7 @@ def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False,
     out = Path(out).resolve()
     states = []
     for t in select(expand(_resolve_spec(spec_path, out, resume)), only):
-        states.append((t, _trial_state(out / "trials" / t.name)))
+        states.append((t, _trial_state(out / "trials" / t.name, _trial_episodes(t))))
     return states
 
 
@@ -529,10 +579,11 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
         if not resume:
             atomic_write_bytes(out / "sweep.yaml", yaml.safe_dump(spec, sort_keys=False).encode())
         dirs = [out / "trials" / t.name for t in trials]
+        episodes = {t.name: _trial_episodes(t) for t in trials}
         started = time.strftime("%Y%m%d-%H%M%S")
         for stage in sorted({t.stage for t in trials}):  # a stage starts once the one before is done
-            todo = [_trial_config(t, out)
-                    for t, d in zip(trials, dirs, strict=True) if t.stage == stage and not _trial_done(d)]
+            todo = [_trial_config(t, out) for t, d in zip(trials, dirs, strict=True)
+                    if t.stage == stage and not _trial_done(d, episodes[t.name])]
             if not todo:
                 continue
             if not ray.is_initialized():
@@ -556,12 +607,13 @@ def run_sweep(spec_path: Path | str | None, out: Path | str, max_concurrent: int
                 raise TrialsFailed(_failure_message(failed, [t["name"] for t in todo], out))
             # a stopped Tune run (Ctrl+C reaches only the driver) returns without errors: the next
             # stage would start from an unfinished stage's latest.pt
-            unfinished = [t["name"] for t in todo if not _trial_done(Path(t["dir"]))]
+            unfinished = [t["name"] for t in todo
+                          if not _trial_done(Path(t["dir"]), episodes[t["name"]])]
             if unfinished:
                 raise TrialsFailed(f"sweep stage {stage + 1} stopped with trials not finished: "
                                    f"{unfinished}; the stages after it did not start (resume with "
                                    f"flockrl sweep --resume {out})")
-        missing = [d for d in dirs if not _trial_done(d)]
+        missing = [d for d in dirs if not _trial_done(d, episodes[d.name])]
         if missing:
             raise TrialsFailed(f"sweep trials not finished: {[d.name for d in missing]}")
         summary(out)
