@@ -250,11 +250,12 @@ def update_flops(
 
 
 def learner_flops(learner: Any, b: int) -> float:
-    """:func:`update_flops` for a flockrl learner's own shapes (parameter sharing included)."""
+    """:func:`update_flops` for a flockrl learner's own shapes (parameter sharing included:
+    a shared network's agent id enters its first layer as a per-agent bias, no product)."""
     cfg = learner.config
-    actor_in = learner.obs_dim + (learner.n_agents if cfg.share_params else 0)
-    return update_flops(learner.n_agents, actor_in, learner.critic_in_dim, learner.act_dim, b,
-                        cfg.num_units, cfg.n_critics, cfg.policy_delay)
+    id_cols = learner.n_agents if cfg.share_params else 0
+    return update_flops(learner.n_agents, learner.obs_dim, learner.critic_in_dim - id_cols,
+                        learner.act_dim, b, cfg.num_units, cfg.n_critics, cfg.policy_delay)
 
 
 # ------------------------------------------------------------------ timings

@@ -9,7 +9,7 @@ from batches import random_batch
 
 from flockrl import backprop
 from flockrl.algos import make_learner
-from flockrl.nets import NARROW_KERNEL_ENV, StackedMLP, mlp_forward_shared_input
+from flockrl.nets import NARROW_KERNEL_ENV, AgentFirstLayer, StackedMLP, mlp_forward_shared_input
 
 
 @pytest.mark.parametrize("kernel", ["bmm", "transposed"])
@@ -42,6 +42,48 @@ def test_backward_equals_autograd(monkeypatch: pytest.MonkeyPatch, kernel: str, 
     assert backprop.backward(inputs, net.layer_params(), probe) is None
     torch.testing.assert_close(backprop.backward(inputs, net.layer_params(), probe,
                                                  input_grad=True, n_copies=n_copies), x.grad)
+
+
+@pytest.mark.parametrize("reorder", [False, True])
+@pytest.mark.parametrize("strided", [False, True])
+@pytest.mark.parametrize("n_copies", [1, 2])
+def test_a_shared_first_layer_per_agent_equals_the_network_on_the_id_concatenated_input(
+        reorder: bool, strided: bool, n_copies: int) -> None:
+    """The oracle: the shared network on agent i's columns in its own order with one_hot(i)
+    appended, all agents' rows stacked (as the learner built its input until 2026-12-25).
+    AgentFirstLayer's output, through mlp_forward_shared_input and backprop.forward, and its
+    weight gradients by hand equal it and autograd's through it; for an input that is a
+    strided view (the target actors' rows) and contiguous, with and without a reordering."""
+    torch.manual_seed(1)
+    n, r, f = 3, 5, 4
+    net = StackedMLP(n_copies, f + n, 1, hidden=6, n_layers=3)
+    base = torch.randn(r, n, f)
+    x = base.transpose(0, 1) if strided else base.transpose(0, 1).contiguous()  # (N, R, F)
+    cols = torch.stack([torch.randperm(f) for _ in range(n)]) if reorder else None
+    rows = torch.argsort(cols, dim=1) if cols is not None else None
+    first = AgentFirstLayer(n, f, rows)
+
+    xi = x if cols is None else x.gather(2, cols[:, None, :].expand(n, r, f))
+    oracle_in = torch.cat([xi, torch.eye(n)[:, None, :].expand(n, r, n)], -1).reshape(1, n * r, -1)
+    want = mlp_forward_shared_input(oracle_in, net.layer_params(), n_copies)
+    probe = torch.randn_like(want)
+    (probe * want).sum().backward()
+
+    got = mlp_forward_shared_input(x, net.layer_params(), n_copies, first=first)
+    torch.testing.assert_close(got, want)
+    mine, inputs = backprop.forward(x, net.layer_params(), n_copies, first)
+    torch.testing.assert_close(mine, want.detach())
+    grads = backprop.grad_buffers(list(net.parameters()))
+    assert backprop.backward(inputs, net.layer_params(), probe, grads, n_copies=n_copies,
+                             first=first) is None
+    for (gw, gb), layer in zip(grads, net.layers, strict=True):
+        torch.testing.assert_close(gw, layer.weight.grad)
+        torch.testing.assert_close(gb, layer.bias.grad)
+    with pytest.raises(ValueError, match="no input gradient through an AgentFirstLayer"):
+        backprop.backward(inputs, net.layer_params(), probe, grads, input_grad=True,
+                          n_copies=n_copies, first=first)
+    with pytest.raises(ValueError, match=r"first layer of 5 \+ 3 input rows expected, got weight \(\d, 7, 6\)"):
+        AgentFirstLayer(n, f + 1).weights(*net.layer_params()[0])
 
 
 def test_the_relu_masks_matter() -> None:

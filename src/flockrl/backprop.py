@@ -20,7 +20,7 @@ from collections.abc import Sequence
 
 import torch
 
-from flockrl.nets import fuse_copies, linear_grads, split_copies, stacked_linear
+from flockrl.nets import AgentFirstLayer, fuse_copies, linear_grads, split_copies, stacked_linear
 
 __all__ = ["backward", "forward", "grad_buffers"]
 
@@ -28,15 +28,17 @@ Layers = Sequence[tuple[torch.Tensor, torch.Tensor]]
 
 
 @torch.no_grad()
-def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1
-            ) -> tuple[torch.Tensor, list[torch.Tensor]]:
+def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1,
+            first: AgentFirstLayer | None = None) -> tuple[torch.Tensor, list[torch.Tensor]]:
     """A stacked MLP's output and every layer's input, for :func:`backward`.
 
     Args:
-        x: ``(G, R, in_dim)``.
+        x: ``(G, R, in_dim)``; with ``first``, ``(N, B, F)`` (``G = 1``, ``R = N * B``).
         layers: ``n_copies * G`` stacks per layer; stack ``c * G + g`` reads ``x[g]`` (one
             fused first-layer product, as :func:`flockrl.nets.mlp_forward_shared_input`).
         n_copies: stacks per input (e.g. critics per agent).
+        first: a shared network's first layer run per agent
+            (:class:`flockrl.nets.AgentFirstLayer`).
 
     Returns:
         ``(n_copies * G, R, out_dim)`` and the layer inputs: ``x`` itself, then the ReLU
@@ -45,7 +47,7 @@ def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1
     (w, b), rest = layers[0], layers[1:]
     if n_copies > 1:
         w, b = fuse_copies(w, n_copies), fuse_copies(b, n_copies)
-    h = stacked_linear(x, w, b)
+    h = first.forward(x, w, b) if first is not None else stacked_linear(x, w, b)
     if n_copies > 1:
         h = split_copies(h, n_copies)
     inputs = [x]
@@ -59,7 +61,8 @@ def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1
 @torch.no_grad()
 def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Tensor,
              grads: Sequence[tuple[torch.Tensor, torch.Tensor]] | None = None,
-             input_grad: bool = False, n_copies: int = 1) -> torch.Tensor | None:
+             input_grad: bool = False, n_copies: int = 1,
+             first: AgentFirstLayer | None = None) -> torch.Tensor | None:
     """Back-propagate ``grad_out`` through the network :func:`forward` ran.
 
     Args:
@@ -70,21 +73,31 @@ def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Ten
             parameters, overwritten with the gradients; None: weights get no gradient (a
             loss differentiated through the network to its input only).
         input_grad: also return the gradient at ``inputs[0]``.
-        n_copies: as in :func:`forward`.
+        n_copies, first: as in :func:`forward` (``first`` forms no input gradient: a shared
+            network's input is data, never differentiated).
 
     Returns:
         ``(G, R, in_dim)``, the input's gradient (summed over copies), or None.
     """
+    if first is not None and input_grad:
+        raise ValueError("backprop.backward: no input gradient through an AgentFirstLayer")
     g = grad_out
     for layer in range(len(layers) - 1, -1, -1):
         w = layers[layer][0]
         x = inputs[layer]
-        first = layer == 0
-        fused = first and n_copies > 1
+        bottom = layer == 0
+        fused = bottom and n_copies > 1
         if fused:
             w, g = fuse_copies(w, n_copies), fuse_copies(g, n_copies)
-        need_dx = not first or input_grad
-        dx, dw, db = linear_grads(g, x, w, need_dx, grads is not None)
+        dx: torch.Tensor | None = None
+        dw: torch.Tensor | None
+        db: torch.Tensor | None
+        if bottom and first is not None:
+            if grads is None:
+                return None
+            dw, db = first.weight_grads(x, g)
+        else:
+            dx, dw, db = linear_grads(g, x, w, not bottom or input_grad, grads is not None)
         if grads is not None:
             gw, gb = grads[layer]
             assert dw is not None and db is not None
@@ -92,7 +105,7 @@ def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Ten
                 dw, db = split_copies(dw, n_copies), split_copies(db, n_copies)
             gw.copy_(dw)
             gb.copy_(db)
-        if first:
+        if bottom:
             return dx
         assert dx is not None
         g = torch.ops.aten.threshold_backward.grad_input(dx, x, 0.0, grad_input=dx)

@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 __all__ = [
+    "AgentFirstLayer",
     "StackedLinear",
     "StackedMLP",
     "UpdateKernels",
@@ -461,22 +462,94 @@ def _bmm_add(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     return torch.bmm(x, w).add_(b)
 
 
+@dataclasses.dataclass(frozen=True)
+class AgentFirstLayer:
+    """The first layer of a network shared by ``N`` agents, run on their rows as they are.
+
+    A shared network reads agent ``i``'s input ``x_i`` (``F`` columns) with ``one_hot(i)``
+    appended, and, with ``MATD3Config.own_first``, with ``x_i``'s columns reordered so that
+    its own blocks come first. The stored weight ``W`` has ``F + N`` rows (the last ``N`` for
+    the id). Since the layer is linear, ``[x_i[cols_i], one_hot(i)] W + b = x_i W_i + b_i``
+    with ``W_i = W[rows_i]`` (``rows_i`` the inverse of ``cols_i``: row ``rows_i[c]`` of ``W``
+    multiplies column ``c`` of ``x_i``) and ``b_i = b + W[F + i]``. So the input stays the
+    agent-major tensor it is (a replay sample's joint rows, a strided view of observations)
+    and the small per-agent weights are formed instead of a copy of the input with the id
+    columns (or the reordered columns) in it: at 17 agents that copy was a quarter of a
+    shared update.
+
+    Args:
+        n_agents: ``N``.
+        in_dim: ``F``, the input columns without the id.
+        rows: ``(N, F)`` long, ``rows_i``; None for the identity (no reordering), where
+            ``W_i`` is a broadcast view of ``W[:F]``.
+    """
+
+    n_agents: int
+    in_dim: int
+    rows: torch.Tensor | None = None
+
+    def weights(self, w: torch.Tensor, b: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Stored ``w (1, F + N, H)``, ``b (1, 1, H)`` -> per agent ``(N, F, H)``, ``(N, 1, H)``
+        (differentiable: autograd sums the agents' gradients back into the stored rows)."""
+        n, f = self.n_agents, self.in_dim
+        if tuple(w.shape[:2]) != (1, f + n):
+            raise ValueError(f"AgentFirstLayer: a shared first layer of {f} + {n} input rows "
+                             f"expected, got weight {tuple(w.shape)}")
+        w0 = w[0]
+        wg = w0[:f].expand(n, f, w.shape[-1]) if self.rows is None else w0[self.rows]
+        return wg, (b[0] + w0[f:]).unsqueeze(1)
+
+    def forward(self, x: torch.Tensor, w: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        """``x (N, R, F)`` -> the layer's output ``(1, N * R, H)``, agent-major rows: what the
+        shared network's next layers read (as from ``[x_i, one_hot(i)]`` stacked)."""
+        wg, bg = self.weights(w, b)
+        return stacked_linear(x, wg, bg).view(1, -1, w.shape[-1])
+
+    def weight_grads(self, x: torch.Tensor, g: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The stored weight's and bias's gradients, ``(1, F + N, H)`` and ``(1, 1, H)``, from
+        the input ``x (N, R, F)`` and the gradient ``g`` at :meth:`forward`'s output
+        (``(1, N * R, H)``)."""
+        n, f = self.n_agents, self.in_dim
+        h = g.shape[-1]
+        g = g.reshape(n, -1, h)
+        dw = g.new_empty(1, f + n, h)
+        db_i = g.sum(1)  # (N, H): the id rows' gradients
+        if self.rows is None and x.is_contiguous():  # one product over all agents' rows
+            torch.mm(x.view(-1, f).t(), g.view(-1, h), out=dw[0, :f])
+        else:
+            dw_i = torch.bmm(x.transpose(1, 2), g)  # (N, F, H)
+            if self.rows is None:
+                torch.sum(dw_i, 0, out=dw[0, :f])
+            else:
+                dw[0, :f].zero_().index_add_(0, self.rows.reshape(-1), dw_i.view(-1, h))
+        dw[0, f:] = db_i
+        return dw, db_i.sum(0).view(1, 1, h)
+
+
 def mlp_forward(
     x: torch.Tensor,
     layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
     out_act: OutAct = None,
+    first: AgentFirstLayer | None = None,
 ) -> torch.Tensor:
     """Functional stacked MLP: ReLU between layers, optional tanh at the end.
 
     Args:
-        x: ``(S, B, in_dim)``.
+        x: ``(S, B, in_dim)``; with ``first``, ``(N, B, F)``, the agents' own rows.
         layers: ``(weight (S, in, out), bias (S, 1, out))`` per layer; may be slices
             or detached views of a :class:`StackedMLP`'s parameters.
         out_act: ``"tanh"`` or ``None``.
+        first: a shared network's first layer run per agent (:class:`AgentFirstLayer`).
 
     Returns:
-        ``(S, B, out_dim)``.
+        ``(S, B, out_dim)``; with ``first``, ``(1, N * B, out_dim)``.
     """
+    if first is not None:
+        (w, b), layers = layers[0], layers[1:]
+        x = first.forward(x, w, b)
+        if not layers:
+            return _out_activation(x, out_act)
+        x = torch.relu_(x)
     last = len(layers) - 1
     for i, (w, b) in enumerate(layers):
         x = stacked_linear(x, w, b)
@@ -500,6 +573,7 @@ def mlp_forward_shared_input(
     layers: Sequence[tuple[torch.Tensor, torch.Tensor]],
     n_copies: int,
     out_act: OutAct = None,
+    first: AgentFirstLayer | None = None,
 ) -> torch.Tensor:
     """Stacked MLP whose ``n_copies * G`` stacks read ``G`` inputs, ``n_copies`` stacks each.
 
@@ -512,16 +586,18 @@ def mlp_forward_shared_input(
         x: ``(G, R, in_dim)``.
         layers: per-layer ``(weight (n_copies*G, in, out), bias (n_copies*G, 1, out))``.
         n_copies: stacks per input (e.g. critics per agent).
-        out_act: as in :func:`mlp_forward`.
+        out_act, first: as in :func:`mlp_forward` (with ``first``, ``G = 1`` and ``x`` is
+            ``(N, B, F)``, ``R = N * B``).
 
     Returns:
         ``(n_copies * G, R, out_dim)``, identical (up to rounding) to
         ``mlp_forward(x.repeat(n_copies, 1, 1), layers, out_act)``.
     """
     if n_copies == 1:
-        return mlp_forward(x, layers, out_act)
+        return mlp_forward(x, layers, out_act, first)
     (w, b), rest = layers[0], layers[1:]
-    y = stacked_linear(x, fuse_copies(w, n_copies), fuse_copies(b, n_copies))  # (G, R, K*H)
+    w, b = fuse_copies(w, n_copies), fuse_copies(b, n_copies)
+    y = first.forward(x, w, b) if first is not None else stacked_linear(x, w, b)  # (G, R, K*H)
     y = split_copies(y, n_copies)
     return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
 

@@ -13,7 +13,10 @@ hot path:
 With ``share_params=True`` there is one actor and ``K`` critics shared by all
 agents; their inputs get ``one_hot(i, N)`` appended and all agents' rows are
 flattened into the batch axis. Internally both cases are handled by *groups*:
-``G = N`` groups of ``R = rows`` rows, or ``G = 1`` group of ``R = N * rows``.
+``G = N`` groups of ``R = rows`` rows, or ``G = 1`` group of ``R = N * rows``. A shared
+network's first layer runs on the agents' rows as they are, the id (and ``own_first``'s
+reordering) folded into per-agent first-layer weights (:class:`~flockrl.nets.AgentFirstLayer`),
+so no copy of the input carries them.
 
 MADDPG is this class with ``n_critics=1, policy_delay=1, target_noise=0``
 (see :mod:`flockrl.algos.maddpg`).
@@ -52,6 +55,7 @@ from flockrl.algos.core import (
     weighted_mse_grad,
 )
 from flockrl.nets import (
+    AgentFirstLayer,
     StackedMLP,
     bf16_matmuls,
     clip_grad_norm_per_stack_,
@@ -285,7 +289,6 @@ class MATD3:
         self._last_actor_loss = torch.full((n,), math.nan, device=dev)
 
         # Constant index helpers (built once, so the hot path only does tensor ops).
-        self._eye = torch.eye(n, device=dev)
         agents = torch.arange(n, device=dev)
         # Group (stack) that evaluates agent i: i itself, or the single shared net.
         self._group_of = torch.zeros_like(agents) if cfg.share_params else agents
@@ -299,6 +302,14 @@ class MATD3:
             act_cols = n * obs_dim + (order[:, :, None] * act_dim
                                       + torch.arange(act_dim, device=dev)).flatten(1)
             self._own_first_cols = torch.cat([obs_cols, act_cols], dim=1)
+        # Shared networks read the agents' rows as they are: the id and own_first's order go
+        # into per-agent first-layer weights (row rows_i[c] of W multiplies column c of the joint)
+        self._actor_first = self._critic_first = None
+        if cfg.share_params:
+            joint_dim = self.critic_in_dim - n
+            rows = None if self._own_first_cols is None else torch.argsort(self._own_first_cols, dim=1)
+            self._actor_first = AgentFirstLayer(n, obs_dim)
+            self._critic_first = AgentFirstLayer(n, joint_dim, rows)
         # Columns of agent i's own action a_i in its critic's input: (N, A), the first action
         # block with own_first, else block i.
         own_block = torch.zeros_like(agents) if cfg.own_first else agents
@@ -307,46 +318,34 @@ class MATD3:
         )
 
     # ------------------------------------------------------------------ layout
-    def _grouped(self, x: torch.Tensor) -> torch.Tensor:
-        """Agent-major rows ``(N, M, F)`` -> network input ``(G, R, F [+ N])``.
-
-        Without sharing this is the identity (stack ``i`` = agent ``i``); with sharing
-        ``one_hot(i)`` is appended and the agents are flattened into the row axis.
-        """
-        if not self.config.share_params:
-            return x
-        n, m, _ = x.shape
-        one_hot = self._eye[:, None, :].expand(n, m, n)
-        return torch.cat([x, one_hot], dim=-1).reshape(1, n * m, -1)
-
     def _policy(self, net: StackedMLP, obs: torch.Tensor, pre_tanh: bool = False) -> torch.Tensor:
         """``obs (N, M, O)``, row ``i`` = agent ``i``'s observations -> actions ``(N, M, A)``
         (or, with ``pre_tanh``, the actor's outputs before its tanh)."""
         n, m, _ = obs.shape
         out_act = None if pre_tanh else net.out_act
-        return mlp_forward(self._grouped(obs), net.layer_params(), out_act).reshape(n, m, self.act_dim)
+        return mlp_forward(obs, net.layer_params(), out_act,
+                           self._actor_first).reshape(n, m, self.act_dim)
 
     def _critic_input(self, obs: torch.Tensor, actions: torch.Tensor,
                       joint: torch.Tensor | None = None) -> torch.Tensor:
-        """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> ``(G, R, critic_in_dim)``.
+        """``obs (N, B, N, O)``, ``actions (N, B, N, A)`` -> the joint rows ``(N, B, D)``,
+        ``D = N * (O + A)``, agent ``i``'s batch in row ``i``: what the critics read (a shared
+        critic adds the id and ``own_first``'s order in its first layer).
 
-        ``joint``: the same rows already side by side, ``(N, B, N * (O + A))`` (a replay
-        sample's :attr:`~flockrl.buffers.ReplaySample.joint`), used as is when given.
+        ``joint``: the same rows already side by side (a replay sample's
+        :attr:`~flockrl.buffers.ReplaySample.joint`), used as is when given.
         """
         n, b = obs.shape[:2]
         if joint is None:
             joint = torch.cat([obs.reshape(n, b, -1), actions.reshape(n, b, -1)], dim=-1)
-        if self._own_first_cols is not None:  # row i of agent i's batch: its own blocks first
-            cols = self._own_first_cols
-            joint = joint.gather(2, cols[:, None, :].expand(n, b, cols.shape[1]))
-        return self._grouped(joint)
+        return joint
 
     def _critic_values(self, net: StackedMLP, z: torch.Tensor) -> torch.Tensor:
-        """All ``K`` critics of every agent on its own batch: ``(G, R, D)`` -> ``(K, N, B)``."""
+        """All ``K`` critics of every agent on its own batch: ``(N, B, D)`` -> ``(K, N, B)``."""
         k = self.config.n_critics
         # The K critics of a group read the same rows: fused first layer, no input copy.
-        q = mlp_forward_shared_input(z, net.layer_params(), k)  # (K*G, R, 1)
-        return q.view(k, self.n_agents, -1)
+        q = mlp_forward_shared_input(z, net.layer_params(), k, first=self._critic_first)
+        return q.view(k, self.n_agents, -1)  # from (K*G, R, 1)
 
     def _target_actions(self, next_obs: torch.Tensor) -> torch.Tensor:
         """Smoothed target actions ``a'_j = mu'_j(o'_j)`` for every agent's batch.
@@ -565,11 +564,12 @@ class MATD3:
         critic's other layers and the rows ``W1[a_i rows]``, ``(N, A, H)``."""
         layers = self.critic.layer_params(slice(0, self.n_groups), detach=detach)  # k = 1
         (w1, b1), rest = layers[0], layers[1:]
-        with torch.no_grad():
-            h = stacked_linear(z, w1, b1)
+        with torch.no_grad():  # (N, B, H): agent i's rows, a shared critic's per-agent weights
+            first = self._critic_first
+            h = stacked_linear(z, *(first.weights(w1, b1) if first is not None else (w1, b1)))
         w_own = w1[self._group_of[:, None], self._own_act_cols]
         h = h.add_(torch.bmm(mu - own_act, w_own).view(h.shape))  # in place: h is not saved
-        return rest, w_own, h
+        return rest, w_own, h.view(self.n_groups, -1, h.shape[-1])
 
     @torch.no_grad()
     def _critic_loss_by_hand(
@@ -579,11 +579,12 @@ class MATD3:
         path forms them, with the losses' gradients written into ``self._critic_grads``."""
         k = self.config.n_critics
         layers = self.critic.layer_params()
-        out, inputs = backprop.forward(z, layers, k)  # (K*G, R, 1)
+        first = self._critic_first
+        out, inputs = backprop.forward(z, layers, k, first)  # (K*G, R, 1)
         q = out.view(k, self.n_agents, -1)
         loss = weighted_mse(q, y, weights).sum(0)
         backprop.backward(inputs, layers, weighted_mse_grad(q, y, weights).view(out.shape),
-                          self._critic_grads, n_copies=k)
+                          self._critic_grads, n_copies=k, first=first)
         return q, loss
 
     @torch.no_grad()
@@ -594,7 +595,7 @@ class MATD3:
         n, a = self.n_agents, self.act_dim
         own_obs, own_act = self._own_rows(batch)
         actor_layers = self.actor.layer_params()
-        out, actor_inputs = backprop.forward(self._grouped(own_obs), actor_layers)  # (G, R, A)
+        out, actor_inputs = backprop.forward(own_obs, actor_layers, first=self._actor_first)
         pre = out.view(n, -1, a)
         mu = torch.tanh(pre)
         rest, w_own, h = self._actor_critic_first_layer(z, mu, own_act)
@@ -609,7 +610,8 @@ class MATD3:
         if self.config.action_reg > 0:
             loss = loss + self.config.action_reg * pre.square().mean((1, 2))
             dpre.add_(pre, alpha=2.0 * self.config.action_reg / (b * a))
-        backprop.backward(actor_inputs, actor_layers, dpre.view(out.shape), self._actor_grads)
+        backprop.backward(actor_inputs, actor_layers, dpre.view(out.shape), self._actor_grads,
+                          first=self._actor_first)
         return loss
 
     def _step(self, net: StackedMLP, optim: torch.optim.Optimizer, loss: torch.Tensor,
