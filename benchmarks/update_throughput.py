@@ -264,7 +264,7 @@ def time_update(algo: str, args: argparse.Namespace, device: torch.device,
     torch.manual_seed(0)
     learner = make_learner(
         algo, args.n_agents, args.obs_dim, args.act_dim, device, num_units=args.units,
-        share_params=args.share_params, precision=precision,
+        share_params=args.share_params, own_first=args.own_first, precision=precision,
     )
     batch = synth_batch(args.n_agents, args.batch, args.obs_dim, args.act_dim, device)
     calls = even_calls(args.calls)
@@ -524,6 +524,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--num-envs", type=int, default=100,
                    help="parallel worlds of the training loop (the paper presets' 100)")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
+    p.add_argument("--own-first", action="store_true",
+                   help="with --share-params: each agent's critic reads its own blocks first")
     p.add_argument("--peak-size", type=int, default=4096,
                    help="side of the square matmul that measures the peak GFLOP/s")
     p.add_argument("--precisions", default=None,
