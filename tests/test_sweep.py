@@ -706,7 +706,9 @@ def test_a_sweep_with_more_episodes_trains_its_trials_further(tmp_path: Path, mo
     stamps = [(d / "eval.json").stat().st_mtime_ns for d in dirs]
 
     assert main(["sweep", str(longer), "--out", str(out), "--dry-run"]) == 0
-    assert "2 trials in" in (text := capsys.readouterr().out) and "0 new, 2 to resume, 0 done" in text
+    text = capsys.readouterr().out
+    assert re.findall(r"^longer  stage 1  (\S+)$", text, re.MULTILINE) == ["matd3-s0", "matd3-s1"]
+    assert "2 trials in" in text and "0 new, 0 to resume, 2 to train further, 0 done" in text
     tune.experiments.clear()
     assert run_sweep(longer, out) == dirs
     assert [e["trials"] for e in tune.experiments] == [["matd3-s0", "matd3-s1"]]

@@ -333,10 +333,11 @@ def _sweep(ns: argparse.Namespace) -> int:
         states = plan(ns.spec, out, resume=ns.resume is not None, only=ns.only)
         for t, state in states:
             print(f"{state:6s}  stage {t.stage + 1}  {t.name}")
-        counts = {k: sum(s == k for _, s in states) for k in ("new", "resume", "done")}
+        counts = {k: sum(s == k for _, s in states) for k in ("new", "resume", "longer", "done")}
         chosen = " selected by --only" if ns.only else ""
+        longer = f"{counts['longer']} to train further, " if counts["longer"] else ""
         print(f"{len(states)} trials{chosen} in {Path(out) / 'trials'}: {counts['new']} new, "
-              f"{counts['resume']} to resume, {counts['done']} done (nothing was run)")
+              f"{counts['resume']} to resume, {longer}{counts['done']} done (nothing was run)")
         return 0
     dirs = run_sweep(ns.spec, out, max_concurrent=ns.max_concurrent, address=ns.address,
                      resume=ns.resume is not None, only=ns.only)

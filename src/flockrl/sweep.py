@@ -391,18 +391,19 @@ def _evaluation(spec: dict[str, Any]) -> dict[str, int]:
 
 def _trial_state(run_dir: Path, episodes: int | None = None) -> str:
     """``"done"`` (trained to ``final.pt`` and evaluated since), ``"resume"`` (a ``latest.pt``
-    to continue from, a ``final.pt`` still to evaluate: an ``eval.json`` older than it
-    evaluated the policy of a run since trained further, ``flockrl train --resume --episodes``;
-    or, given the ``episodes`` the sweep now trains the trial for, a run set up for fewer: to
-    train further) or ``"new"``."""
+    to continue from, or a ``final.pt`` still to evaluate: an ``eval.json`` older than it
+    evaluated the policy of a run since trained further, ``flockrl train --resume --episodes``),
+    ``"longer"`` (given the ``episodes`` the sweep now trains the trial for: a checkpoint of a
+    run set up for fewer, to train further) or ``"new"``."""
     ckpt = run_dir / "checkpoints"
-    if (ckpt / "final.pt").exists():
-        if episodes is not None and (recorded := _trained_for(run_dir)) is not None \
-                and recorded < episodes:
-            return "resume"
+    final, latest = (ckpt / "final.pt").exists(), (ckpt / "latest.pt").exists()
+    if (final or latest) and episodes is not None \
+            and (recorded := _trained_for(run_dir)) is not None and recorded < episodes:
+        return "longer"
+    if final:
         ev = run_dir / "eval.json"
         return "done" if ev.exists() and evaluated_since(run_dir, ev) else "resume"
-    return "resume" if (ckpt / "latest.pt").exists() else "new"
+    return "resume" if latest else "new"
 
 
 def _trial_done(run_dir: Path, episodes: int | None = None) -> bool:
@@ -425,7 +426,7 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
     recorded = _trained_for(run_dir)
     longer = recorded is not None and recorded < episodes
     if longer or not (run_dir / "checkpoints" / "final.pt").exists():  # else only the evaluation
-        if _trial_state(run_dir, episodes) == "resume":
+        if _trial_state(run_dir, episodes) in ("resume", "longer"):
             cfg, env_cfg = load_run_config(run_dir)
             train(dataclasses.replace(cfg, episodes=max(episodes, cfg.episodes)), env_cfg,
                   run_dir, resume=True, callback=report)
@@ -543,7 +544,7 @@ def plan(spec_path: Path | str | None, out: Path | str, resume: bool = False,
          only: Sequence[str] | None = None) -> list[tuple[Trial, str]]:
     """What :func:`run_sweep` with the same arguments would do, without doing it: every trial
     (of those ``only`` selects, see :func:`select`) with its state, as :func:`_trial_state`
-    tells it: ``"done"`` (skipped), ``"resume"`` or ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
+    tells it: ``"done"`` (skipped), ``"resume"``, ``"longer"`` (to train further) or ``"new"``. Raises the same errors for a bad or conflicting spec; writes nothing."""
     out = Path(out).resolve()
     states = []
     for t in select(expand(_resolve_spec(spec_path, out, resume)), only):
