@@ -292,24 +292,21 @@ class MATD3:
         agents = torch.arange(n, device=dev)
         # Group (stack) that evaluates agent i: i itself, or the single shared net.
         self._group_of = torch.zeros_like(agents) if cfg.share_params else agents
-        # own_first: agent i's critic-input columns, taken from the fixed-order joint row
-        # [o_1 .. o_N | a_1 .. a_N]: (N, D), its own blocks first, then the others' in order
-        self._own_first_cols: torch.Tensor | None = None
-        if cfg.own_first:
-            others = agents.expand(n, n)[~torch.eye(n, dtype=torch.bool, device=dev)].view(n, n - 1)
-            order = torch.cat([agents[:, None], others], dim=1)  # (N, N): agent i, then j != i
-            obs_cols = (order[:, :, None] * obs_dim + torch.arange(obs_dim, device=dev)).flatten(1)
-            act_cols = n * obs_dim + (order[:, :, None] * act_dim
-                                      + torch.arange(act_dim, device=dev)).flatten(1)
-            self._own_first_cols = torch.cat([obs_cols, act_cols], dim=1)
         # Shared networks read the agents' rows as they are: the id and own_first's order go
         # into per-agent first-layer weights (row rows_i[c] of W multiplies column c of the joint)
         self._actor_first = self._critic_first = None
         if cfg.share_params:
-            joint_dim = self.critic_in_dim - n
-            rows = None if self._own_first_cols is None else torch.argsort(self._own_first_cols, dim=1)
+            rows = None
+            if cfg.own_first:  # agent i's input columns, taken from the fixed-order joint row
+                # [o_1 .. o_N | a_1 .. a_N]: (N, D), its own blocks first, then the others' in order
+                others = agents.expand(n, n)[~torch.eye(n, dtype=torch.bool, device=dev)].view(n, n - 1)
+                order = torch.cat([agents[:, None], others], dim=1)  # (N, N): agent i, then j != i
+                obs_cols = (order[:, :, None] * obs_dim + torch.arange(obs_dim, device=dev)).flatten(1)
+                act_cols = n * obs_dim + (order[:, :, None] * act_dim
+                                          + torch.arange(act_dim, device=dev)).flatten(1)
+                rows = torch.argsort(torch.cat([obs_cols, act_cols], dim=1), dim=1)
             self._actor_first = AgentFirstLayer(n, obs_dim)
-            self._critic_first = AgentFirstLayer(n, joint_dim, rows)
+            self._critic_first = AgentFirstLayer(n, self.critic_in_dim - n, rows)
         # Columns of agent i's own action a_i in its critic's input: (N, A), the first action
         # block with own_first, else block i.
         own_block = torch.zeros_like(agents) if cfg.own_first else agents
