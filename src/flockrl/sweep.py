@@ -423,16 +423,14 @@ def run_trial(config: dict[str, Any]) -> dict[str, Any]:
     run_dir = Path(t["dir"])
     report = _tune_report()
     episodes = _trial_run_config(t)[0].episodes  # more than the run's own: train it further
-    recorded = _trained_for(run_dir)
-    longer = recorded is not None and recorded < episodes
-    if longer or not (run_dir / "checkpoints" / "final.pt").exists():  # else only the evaluation
-        if _trial_state(run_dir, episodes) in ("resume", "longer"):
-            cfg, env_cfg = load_run_config(run_dir)
-            train(dataclasses.replace(cfg, episodes=max(episodes, cfg.episodes)), env_cfg,
-                  run_dir, resume=True, callback=report)
-        else:
-            cfg, env_cfg = _trial_run_config(t)
-            train(cfg, env_cfg, run_dir, callback=report)
+    state = _trial_state(run_dir, episodes)
+    if state == "new":
+        cfg, env_cfg = _trial_run_config(t)
+        train(cfg, env_cfg, run_dir, callback=report)
+    elif state == "longer" or not (run_dir / "checkpoints" / "final.pt").exists():
+        cfg, env_cfg = load_run_config(run_dir)  # else only the evaluation is left
+        train(dataclasses.replace(cfg, episodes=max(episodes, cfg.episodes)), env_cfg,
+              run_dir, resume=True, callback=report)
     ev = _evaluation(config)  # null in a sweep file: the defaults
     if (run_dir / "checkpoints" / "best.pt").is_file():  # eval_best.json, before eval.json marks done
         evaluate(run_dir, episodes=ev["episodes"], seed=ev["seed"], checkpoint="best")
