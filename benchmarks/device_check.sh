@@ -46,11 +46,15 @@ fi
 if [[ "$DEV" == cpu ]]; then  # a rehearsal (tests/test_benchmarks.py): the same steps, tiny
     ENV_ARGS=(--num-envs 1 16 --steps 4 --repeats 1)
     UPDATE_ARGS=(--batch 64 --calls 2 --repeats 1 --warmup 0 --buffer-fill 5000 --peak-size 512
-                 --precisions fp32 --train-transitions 200)
+                 --precisions fp32 --train-transitions 200 --train-batch 64
+                 --train-buffer-size 20000)
+    # the suite runs every test; the rehearsal only shows that the step runs and reports
+    TEST_ARGS=(tests/test_device.py)
 else
     # each size from 64 up compiles the fused step once (tens of seconds): few sizes
     ENV_ARGS=(--num-envs 1 1024 16384 65536 --steps 100 --repeats 5 --compile)
     UPDATE_ARGS=(--precisions fp32,bf16 --train-transitions 30000)
+    TEST_ARGS=(tests/test_device.py tests/buffers)
 fi
 
 failed=0
@@ -78,8 +82,7 @@ if [[ $SUITE == 1 ]]; then
 fi
 # the limits add up to 9 minutes, inside one call of the device tool (10)
 step system 30 system.json python3 -m flockrl.machine --device "$DEV"
-step tests 180 tests.txt python3 -m pytest -q -p no:cacheprovider \
-    tests/test_device.py tests/buffers
+step tests 180 tests.txt python3 -m pytest -q -p no:cacheprovider "${TEST_ARGS[@]}"
 step env 180 env.json python3 benchmarks/env_throughput.py --device "$DEV" --no-peers --json \
     "${ENV_ARGS[@]}"
 step update 150 update.json python3 benchmarks/update_throughput.py --device "$DEV" --json \

@@ -453,10 +453,14 @@ def time_training(algo: str, args: argparse.Namespace, transitions: int,
 
     from flockrl.train import Trainer, resolve_config
 
-    cfg, env_cfg = resolve_config(f"paper-{algo}", {
-        "device": args.device, "num_envs": args.num_envs, "progress": False, "tensorboard": False,
-        "precision": precision,
-        "bias_every": 10**9, "checkpoint_every": 10**9})
+    over = {"device": args.device, "num_envs": args.num_envs, "progress": False,
+            "tensorboard": False, "precision": precision,
+            "bias_every": 10**9, "checkpoint_every": 10**9}
+    if args.train_batch is not None:  # a smaller batch starts learning sooner (rehearsals)
+        over["batch_size"] = args.train_batch
+    if args.train_buffer_size is not None:  # and a smaller buffer is allocated sooner
+        over["buffer_size"] = args.train_buffer_size
+    cfg, env_cfg = resolve_config(f"paper-{algo}", over)
     with tempfile.TemporaryDirectory() as tmp:
         tr = Trainer(cfg, env_cfg, Path(tmp))
         while tr.buffer.size < tr.learning_starts:  # random-action warm-up, not timed
@@ -523,6 +527,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
                         "rate is the figure (0: skip)")
     p.add_argument("--num-envs", type=int, default=100,
                    help="parallel worlds of the training loop (the paper presets' 100)")
+    p.add_argument("--train-batch", type=int, default=None,
+                   help="the training loop's batch (default: the paper presets' 1024; learning "
+                        "starts after batch x 50 random transitions, so a small one rehearses fast)")
+    p.add_argument("--train-buffer-size", type=int, default=None,
+                   help="the training loop's replay capacity (default: the paper presets' 1e6)")
     p.add_argument("--share-params", action="store_true", help="one actor/critic pair for all agents")
     p.add_argument("--own-first", action="store_true",
                    help="with --share-params: each agent's critic reads its own blocks first")

@@ -242,14 +242,16 @@ def test_compiled_step_rejects_nonfinite_actions_and_keeps_the_state() -> None:
 
 
 @pytest.mark.needs_compiler
-@pytest.mark.parametrize("cfg,num_envs", [
-    (FlockingConfig(), 256),
-    (FlockingConfig(obstacle_layout="uniform"), 256),
-    (FlockingConfig(obstacle_min_separation=0.0), 256),
-    (FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8), 300),
-    (FlockingConfig(n_agents=9), 256),
+@pytest.mark.parametrize("cfg,num_envs,seeds", [
+    # the paper's worlds at the oracle test's 12, so the compiled kernels are the ones built
+    # there (inductor's cache): 30 resets of 12 worlds need the fallback about 11 times
+    (FlockingConfig(), 12, 30),
+    (FlockingConfig(obstacle_layout="uniform"), 256, 3),
+    (FlockingConfig(obstacle_min_separation=0.0), 256, 3),
+    (FlockingConfig(n_agents=2, n_obstacles=14, arena_width=2.6, arena_height=1.8), 300, 3),
+    (FlockingConfig(n_agents=9), 256, 3),
 ], ids=["band", "uniform", "no-separation", "crowded", "nine"])
-def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: int) -> None:
+def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: int, seeds: int) -> None:
     """The compiled reset draws the same numbers and places the same obstacles, bit for bit,
     also where no candidate fits and the least violating one is taken (a few percent of the
     worlds at the paper's settings; in the crowded arena nearly all, which the compiled path
@@ -267,14 +269,14 @@ def test_compiled_reset_gives_the_eager_episodes(cfg: FlockingConfig, num_envs: 
         return pick
 
     eager._least_violating = counting
-    for seed in range(3):
+    for seed in range(seeds):
         obs_eager, obs_fused = eager.reset(seed=seed), fused.reset(seed=seed)
         assert torch.equal(eager.state.obstacles, fused.state.obstacles)
         assert torch.equal(eager.state.goal, fused.state.goal)
         torch.testing.assert_close(obs_fused, obs_eager, rtol=0, atol=1e-6)
         for flags in ("_in_sep", "_in_obs", "_broken"):
             assert torch.equal(getattr(eager, flags), getattr(fused, flags)), flags
-    assert fallbacks > (0.8 * 3 * num_envs if cfg.n_obstacles == 14 else 3)  # needed, and matched
+    assert fallbacks > (0.8 * seeds * num_envs if cfg.n_obstacles == 14 else 3)  # needed, and matched
 
 
 @pytest.mark.needs_compiler
