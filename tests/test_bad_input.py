@@ -218,6 +218,17 @@ def test_devices_that_are_not_here_are_named() -> None:
         Trainer(cfg, env, Path("/nonexistent/never-made"))
 
 
+def test_train_on_a_missing_gpu_stops_before_it_says_it_trains(tmp_path: Path, capsys) -> None:
+    from flockrl.cli import main
+
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is here")
+    rc = main(["train", "--preset", "quick", "--device", "cuda", "--out", str(tmp_path / "r")])
+    err = capsys.readouterr().err
+    assert rc != 0 and "TrainConfig.device: 'cuda' requested but CUDA is not available" in err
+    assert "training" not in err and "Traceback" not in err and not (tmp_path / "r").exists()
+
+
 def test_evaluate_names_its_own_options() -> None:
     from flockrl.evaluate import evaluate
 

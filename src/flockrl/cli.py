@@ -151,6 +151,9 @@ def _train(ns: argparse.Namespace) -> int:
         # name the file: the bad value may be in it (the options are checked together)
         raise ValueError(f"{exc} (with --config {ns.config})") from None
     out = Path(ns.out) if ns.out else Path("runs") / f"{cfg.algo}-s{cfg.seed}"
+    from flockrl.devices import check_device
+
+    check_device(cfg.device, "TrainConfig.device")  # before saying it trains: is it here?
     # the trainer refuses a folder that holds a run (flockrl.train.Trainer)
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
