@@ -241,6 +241,29 @@ def test_algorithm_pairs_are_the_same_experiment_with_another_algorithm(tmp_path
     assert algorithm_pairs(group_runs([stages[1], other])) == []
 
 
+def test_compare_by_fields_together_pairs_groups_that_differ_in_several(tmp_path: Path) -> None:
+    """Shared networks of another width against own networks differ in two fields: no
+    one-field pairing finds them, the two fields joined by '+' do, own networks (the
+    defaults) first, seed against seed as for one field."""
+    from flockrl.report.compare import compare_runs
+    from flockrl.report.groups import config_fields
+
+    runs = [fake_run(tmp_path, "matd3", s, **over)
+            for over in ({"share_params": True, "num_units": 128}, {}) for s in (0, 1, 2)]
+    for one in ("share_params", "num_units"):
+        assert "Seed against seed" not in compare_runs(runs, ["return"], by=[one])
+    text = compare_runs(runs, ["return"], by=["share_params+num_units"])
+    assert "differ only in `share_params` and `num_units` together" in text
+    shared, own = list(group_runs(runs))
+    assert "share_params=False" in own and f"| P({own} better than {shared}) |" in text
+    with pytest.raises(ValueError, match="a field name is missing around"):
+        config_fields("share_params+")
+    with pytest.raises(ValueError, match="names a field twice"):
+        config_fields("per+train.per")
+    with pytest.raises(ValueError, match="no config field 'nope'"):
+        compare_runs(runs, ["return"], by=["per+nope"])
+
+
 def test_compare_critic_bias_from_bias_csv(tmp_path: Path) -> None:
     from flockrl.report.compare import compare_runs
     from flockrl.report.runs import run_critic_bias, tail_mean
@@ -273,7 +296,7 @@ def test_compare_critic_bias_from_bias_csv(tmp_path: Path) -> None:
 
 
 def test_pairs_by_any_field(tmp_path: Path) -> None:
-    from flockrl.report.groups import config_field, pairs_by
+    from flockrl.report.groups import config_field, config_fields, pairs_by
 
     # an ablation: each variant pairs with the full method, which comes first in the pair
     # (it has the default), and not with another variant
@@ -283,6 +306,11 @@ def test_pairs_by_any_field(tmp_path: Path) -> None:
     assert pairs_by(g, config_field("per")) == [("MATD3", "MATD3 (per=False)")]
     assert pairs_by(g, config_field("train.policy_delay")) == [("MATD3", "MATD3 (policy_delay=1)")]
     assert pairs_by(g, config_field("algo")) == pairs_by(g, config_field("lr_actor")) == []
+    # fields together: every two groups whose configs differ only there, the defaults first
+    assert pairs_by(g, config_fields("per+policy_delay")) == [
+        ("MATD3 (per=False)", "MATD3 (policy_delay=1)"), ("MATD3", "MATD3 (per=False)"),
+        ("MATD3", "MATD3 (policy_delay=1)")]
+    assert pairs_by(g, config_fields("per")) == pairs_by(g, config_field("per"))
     # two curricula whose first stages differ in an env field pair stage by stage, although
     # their later stages' own configs are equal; neither has the default (10) at every stage,
     # so the order of the groups decides

@@ -163,7 +163,8 @@ def _train(ns: argparse.Namespace) -> int:
 
 BY_HELP = ("comma-separated config fields: groups that differ only in one of them are compared "
            "seed against seed (default: algo; e.g. algo,per for an ablation, penalty_value, "
-           "env.n_agents)")
+           "env.n_agents); fields joined by + pair groups that differ in those together, e.g. "
+           "share_params+own_first+num_units")
 
 
 def _names(text: str) -> list[str]:

@@ -19,7 +19,7 @@ from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures
 from flockrl.report.groups import (
     IGNORED_FIELDS,
     _env_heading,
-    config_field,
+    config_fields,
     group_runs,
     load_config,
     pairs_by,
@@ -199,7 +199,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
             ``val_seed``).
         by: config fields to compare groups by, seed against seed, where two groups differ
             only in one of them (:func:`~flockrl.report.groups.config_field`; the algorithm by
-            default).
+            default), or, for fields joined by ``+``, in those together.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml; ValueError naming
@@ -210,7 +210,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
 
     if not runs:
         raise ValueError("make_report needs at least one run folder")
-    fields = [config_field(f) for f in by]
+    fields = [config_fields(f) for f in by]
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise ValueError(f"{out} is a file: the report is a folder (report.md and its figures)")

@@ -11,7 +11,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from flockrl.report.groups import config_field, group_runs, load_config, pairs_by
+from flockrl.report.groups import config_fields, fields_label, group_runs, load_config, pairs_by
 from flockrl.report.runs import counts_differ, run_critic_bias
 from flockrl.report.stats import (
     BIAS_KEY,
@@ -53,7 +53,8 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
         best: compare the best validated policies (``eval_best.json``), not the final ones.
         by: config fields (:func:`~flockrl.report.groups.config_field`: ``"algo"``, ``"per"``,
             ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
-            default, an ablated ingredient for an ablation.
+            default, an ablated ingredient for an ablation; fields joined by ``+``
+            (``"share_params+num_units"``) pair groups that differ in those together.
 
     Raises:
         ValueError: an unknown metric (naming the known ones), an unknown or ignored field of
@@ -77,7 +78,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     if best and BIAS_KEY in keys:
         raise ValueError(f"{BIAS_KEY} is measured on the critics during training, so it belongs "
                          "to the final policy, not to best.pt: compare it without --best")
-    fields = [config_field(f) for f in by]
+    fields = [config_fields(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
     evals: dict[str, list[dict[str, Any]]] = {}
     missing: list[Path] = []
@@ -153,18 +154,19 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     return "\n".join(lines).rstrip() + "\n"
 
 
-def improvement_lines(field_pairs: Sequence[tuple[tuple[str, str], Sequence[tuple[str, str]]]],
+def improvement_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
                       evals: dict[str, list[dict[str, Any]]], keys: Sequence[str],
                       transpose: bool = False) -> list[str]:
     """Markdown lines: for each ``(field, pairs)`` (pairs of groups that differ only in that
-    config field, :func:`~flockrl.report.groups.pairs_by`), the seed-against-seed table of the
+    config field, or in those fields together, :func:`~flockrl.report.groups.pairs_by`), the
+    seed-against-seed table of the
     pairs whose groups both have two or more evaluated seeds in ``evals``, the explanation once
     above them, and a line naming the field above each table where there are several; no
     lines where no pair has the seeds."""
     tables = []
     for field, pairs in field_pairs:
         if compared := seeded_pairs(pairs, evals):
-            what = "the algorithm" if field == ("train", "algo") else f"`{field[1]}`"
+            what = fields_label(field)
             tables.append((what, improvement_table(compared, evals, keys, transpose=transpose)))
     if len(tables) == 1:
         return [improvement_explained(tables[0][0]), "", tables[0][1], ""]

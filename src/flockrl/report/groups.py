@@ -131,15 +131,15 @@ def _source_config(cfg: dict[str, Any], depth: int) -> dict[str, Any] | None:
 
 
 def _with_lineage(cfg: dict[str, Any], depth: int = 0,
-                  without: tuple[str, str] | None = None) -> dict[str, Any]:
+                  without: Sequence[tuple[str, str]] = ()) -> dict[str, Any]:
     """``cfg`` with ``train.init_from`` replaced by ``{"stage": n, "from": <the source's group
     key>}`` (and ``"checkpoint"``: :func:`source_checkpoint`, where it is not the final one)
     when the source run can be read: the stages of a curriculum then group across seeds
     (their init_from paths differ per seed) and apart from each other (their configs may be
-    equal). An unreadable source keeps the path. With ``without`` (a ``(section, field)``), that
-    field is left out (None) at every stage, the run's own and its sources' (:func:`pairs_by`)."""
-    if without is not None:
-        section, name = without
+    equal). An unreadable source keeps the path. With ``without`` (``(section, field)`` pairs),
+    those fields are left out (None) at every stage, the run's own and its sources'
+    (:func:`pairs_by`)."""
+    for section, name in without:
         cfg = {**cfg, section: {**cfg[section], name: None}}
     source = _source_config(cfg, depth)
     if source is None:
@@ -182,26 +182,66 @@ def config_field(name: str) -> tuple[str, str]:
     return found[0]
 
 
-def pairs_by(groups: dict[str, list[Path]], field: tuple[str, str] = ("train", "algo"),
+def config_fields(name: str) -> tuple[tuple[str, str], ...]:
+    """The fields of one ``--by`` entry: a field (:func:`config_field`), or several joined by
+    ``+`` (``"share_params+own_first+num_units"``) for groups that differ in those together.
+
+    Raises:
+        ValueError naming the entry: an empty name around a ``+``, a field named twice, or
+        what :func:`config_field` refuses.
+    """
+    parts = [part.strip() for part in name.split("+")]
+    if not all(parts):
+        raise ValueError(f"{name!r}: a field name is missing around '+' (e.g. share_params+num_units)")
+    fields = tuple(config_field(part) for part in parts)
+    if len(set(fields)) < len(fields):
+        raise ValueError(f"{name!r} names a field twice")
+    return fields
+
+
+def field_set(field: tuple[str, str] | tuple[tuple[str, str], ...]) -> tuple[tuple[str, str], ...]:
+    """``field`` as a tuple of ``(section, field)`` pairs: one pair, or the pairs as they are."""
+    if len(field) == 2 and all(isinstance(part, str) for part in field):
+        return (field,)  # type: ignore[return-value]
+    return tuple(field)  # type: ignore[arg-type]
+
+
+def fields_label(field: tuple[str, str] | tuple[tuple[str, str], ...]) -> str:
+    """How the tables name what their groups differ in: "the algorithm", "`per`", "`share_params`
+    and `num_units` together"."""
+    fields = field_set(field)
+    if fields == (("train", "algo"),):
+        return "the algorithm"
+    names = [f"`{f[1]}`" for f in fields]
+    if len(names) == 1:
+        return names[0]
+    return ", ".join(names[:-1]) + f" and {names[-1]} together"
+
+
+def pairs_by(groups: dict[str, list[Path]],
+             field: tuple[str, str] | tuple[tuple[str, str], ...] = ("train", "algo"),
              ) -> list[tuple[str, str]]:
     """The pairs of groups of :func:`group_runs` that are one experiment run with two values of
-    one config field: their configs agree in everything but ``field``, which may differ at any
-    curriculum stage behind them too (MATD3 and MADDPG at the same stage of the same curriculum,
-    say, or two curricula whose first stage's penalty differs, stage by stage). Each pair once,
-    ordered by curriculum stage and then by the groups' order. The first of a pair is the
-    group that has the package default of ``field`` at every stage (MATD3 against MADDPG, the
-    full MATD3 against one without PER) where only one of the two has it, else the group that
-    comes first.
+    one config field (or of several together, :func:`config_fields`): their configs agree in
+    everything but ``field``, which may differ at any curriculum stage behind them too (MATD3
+    and MADDPG at the same stage of the same curriculum, say, or two curricula whose first
+    stage's penalty differs, stage by stage). Each pair once, ordered by curriculum stage and
+    then by the groups' order. The first of a pair is the group that has the package default
+    of ``field`` (of every field named) at every stage (MATD3 against MADDPG, the full MATD3
+    against one without PER, own networks against shared ones of another width) where only
+    one of the two has it, else the group that comes first.
 
     Raises:
         FileNotFoundError naming the folder when a run has no config.yaml.
     """
+    fields = field_set(field)
     configs = {label: load_config(paths[0]) for label, paths in groups.items()}
-    lineage = {label: _with_lineage(cfg, without=field) for label, cfg in configs.items()}
+    lineage = {label: _with_lineage(cfg, without=fields) for label, cfg in configs.items()}
     keys = {label: _group_key(cfg) for label, cfg in lineage.items()}
-    default = _defaults()[field]
-    plain = {label: all(json.dumps(flat.get(field), default=str) == default
-                        for flat in _lineage_flats(cfg)) for label, cfg in configs.items()}
+    defaults = _defaults()
+    plain = {label: all(json.dumps(flat.get(f), default=str) == defaults[f]
+                        for flat in _lineage_flats(cfg) for f in fields)
+             for label, cfg in configs.items()}
     labels = list(groups)
     pairs = [(b, a) if plain[b] and not plain[a] else (a, b)
              for i, a in enumerate(labels) for b in labels[i + 1:] if keys[a] == keys[b]]
