@@ -135,6 +135,49 @@ def test_compare_probability_of_improvement_and_p_value_match_scipy(tmp_path: Pa
     assert cells[KEYS.index("return")].startswith("0.79 [")
 
 
+def test_compare_paired_is_the_mean_difference_over_shared_seeds_with_scipys_tests(tmp_path: Path) -> None:
+    """--paired: over the seeds both groups ran (0-2; MADDPG's seed 3 has no partner), the mean
+    of MATD3 - MADDPG in the metric's units, scipy's t-interval of it (a rate's cut to +-1) and
+    scipy's exact sign-flip permutation test of the mean; without the flag, no such table."""
+    from flockrl.stats import paired_sign_flip_p
+
+    runs = _runs(tmp_path)
+    assert "Paired by training seed" not in compare_runs(runs, KEYS)
+    text = compare_runs(runs, KEYS, paired=True)
+    assert "Paired by training seed" in text
+    cells = _cells(text, "MATD3 − MADDPG (3 seeds)")
+    for k, cell in zip(KEYS, cells, strict=True):
+        d = np.array(VALUES[k]["matd3"][:3]) - np.array(VALUES[k]["maddpg"][:3])
+        m, lo, hi = _t_interval(d)
+        span = RANGE[k][1] - RANGE[k][0]
+        want = [m, max(lo, -span), min(hi, span)]
+        head, tail = cell.split(", p = ")
+        assert _numbers(head) == pytest.approx(want, rel=6e-3, abs=1e-12), (k, cell, want)
+        p = stats.permutation_test((d,), lambda x: abs(np.mean(x)), permutation_type="samples",
+                                   n_resamples=np.inf, alternative="greater").pvalue
+        assert tail == f"{p:.2g}", (k, cell, p)
+    # the success rates differ by 0.9, 0.97, 0.9: the interval is cut at 1, p = 2/8
+    assert cells[0].endswith("1], p = 0.25")
+    # the test alone: 4 differences of one sign give its smallest value, 2/16; zeros flip to
+    # themselves; random flips beyond max_exact estimate it
+    assert paired_sign_flip_p([1.0, 2.0, 0.5, 3.0]) == 0.125
+    assert paired_sign_flip_p([0.0, 0.0]) == 1.0 and math.isnan(paired_sign_flip_p([]))
+    rng = np.random.default_rng(0)
+    d = rng.normal(0.3, 1.0, 12)
+    assert paired_sign_flip_p(d, max_exact=5, n_flip=200_000) == pytest.approx(paired_sign_flip_p(d), abs=0.005)
+
+
+def test_compare_paired_says_when_no_groups_share_seeds(tmp_path: Path) -> None:
+    runs = _runs(tmp_path)
+    maddpg = [r for r in runs if r.name.startswith("maddpg")]
+    for i, run in enumerate(maddpg):  # MADDPG on seeds 10-13, MATD3 on 0-2
+        cfg = yaml.safe_load((run / "config.yaml").read_text())
+        cfg["train"]["seed"] = 10 + i
+        (run / "config.yaml").write_text(yaml.safe_dump(cfg))
+    text = compare_runs(runs, ["return"], paired=True)
+    assert "no two groups compared above share two training seeds" in text
+
+
 def test_an_evaluation_older_than_its_checkpoint_is_left_out_and_named(tmp_path: Path) -> None:
     """compare evaluates nothing, so a run trained (or validated) further since its eval.json
     (eval_best.json) is named and left out of the tables, not counted as it stood."""

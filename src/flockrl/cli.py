@@ -177,7 +177,8 @@ def _compare(ns: argparse.Namespace) -> int:
     from flockrl.status import find_runs
 
     keys = _names(ns.metrics) if ns.metrics else None
-    print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=_names(ns.by)), end="")
+    print(compare_runs(find_runs(ns.paths), keys, best=ns.best, by=_names(ns.by), paired=ns.paired),
+          end="")
     return 0
 
 
@@ -427,6 +428,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--best", action="store_true",
                    help="the best validated policies (eval_best.json) instead of the final ones")
     c.add_argument("--by", default="algo", help=BY_HELP)
+    c.add_argument("--paired", action="store_true",
+                   help="also pair the compared groups' runs by training seed: the mean "
+                        "difference over the seeds both ran, its t-interval and the exact "
+                        "sign-flip p-value")
     c.set_defaults(func=_compare)
 
     g = sub.add_parser("render", help="write a GIF of one evaluation episode")

@@ -133,3 +133,30 @@ def improvement_p_value(x: Sequence[float] | np.ndarray, y: Sequence[float] | np
         extra = 1  # the observed split counts among the random ones
     far = distance(splits) >= observed - 1e-12
     return float((far.sum() + extra) / (len(splits) + extra))
+
+
+def paired_sign_flip_p(d: Sequence[float] | np.ndarray, max_exact: int = 20, n_flip: int = 100_000,
+                       seed: int = 0) -> float:
+    """Two-sided p-value of the mean of paired differences ``d`` against 0: the share of the
+    ``2**n`` ways to flip the differences' signs whose mean is at least as far from 0 as the
+    observed one (a permutation test that assumes only that, with no effect, each difference
+    is as likely negative as positive; no normality, unlike the paired t-test).
+
+    Exact up to ``max_exact`` pairs; beyond, ``n_flip`` random flips estimate it, counting the
+    observed one. Its smallest value is ``2 / 2**n``: 0.5 for two pairs, 0.25 for three, 0.125
+    for four, 0.0625 for five, whatever the differences. NaN without a pair.
+    """
+    a = np.asarray(d, dtype=np.float64).ravel()
+    n = a.size
+    if n == 0:
+        return math.nan
+    observed = abs(a.mean())
+    if n <= max_exact:
+        signs = 1 - 2 * ((np.arange(2**n)[:, None] >> np.arange(n)) & 1)  # (2**n, n) of +-1
+        extra = 0
+    else:
+        signs = np.random.default_rng(seed).choice([-1, 1], size=(n_flip, n))
+        extra = 1
+    far = np.abs((signs * a).mean(1)) >= observed - 1e-12 * max(1.0, observed)
+    return float((far.sum() + extra) / (len(signs) + extra))
+

@@ -17,6 +17,9 @@ from flockrl.report.stats import (
     BIAS_KEY,
     improvement_explained,
     improvement_table,
+    matched_seeds,
+    paired_explained,
+    paired_table,
     seed_table,
     seeded_pairs,
 )
@@ -34,7 +37,7 @@ trains, so grouping ignores them, but --best compares what they chose."""
 
 
 def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
-                 best: bool = False, by: Sequence[str] = ("algo",)) -> str:
+                 best: bool = False, by: Sequence[str] = ("algo",), paired: bool = False) -> str:
     """Markdown, a row per group and a column per metric: each group's evaluation means over
     its seeds with their 95% t-interval (:func:`~flockrl.report.stats.seed_table`) and, for
     each field of ``by``, a row per pair of groups that differ only in that field and have two
@@ -55,6 +58,9 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
             ``"env.penalty_value"``...) to pair groups by, one table each: the algorithm by
             default, an ablated ingredient for an ablation; fields joined by ``+``
             (``"share_params+num_units"``) pair groups that differ in those together.
+        paired: also, for the same pairs, the mean difference over the training seeds both
+            groups ran, with its t-interval and sign-flip p-value
+            (:func:`~flockrl.report.stats.paired_table`).
 
     Raises:
         ValueError: an unknown metric (naming the known ones), an unknown or ignored field of
@@ -81,6 +87,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     fields = [config_fields(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
     evals: dict[str, list[dict[str, Any]]] = {}
+    by_seed: dict[str, dict[int, dict[str, Any]]] = {}  # label -> training seed -> result
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
@@ -118,6 +125,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                                      f"{BIAS_KEY} needs (they are made every --bias-every episodes)")
                 res = {**res, BIAS_KEY: {"mean": bias}}
             evals.setdefault(label, []).append(res)
+            by_seed.setdefault(label, {})[int(configs[run]["train"].get("seed", 0))] = res
             episodes[run] = (res.get("episodes"), res.get("seed"))
 
     lines: list[str] = []
@@ -126,8 +134,10 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                   f"{len(evals)} groups: the mean over each group's training seeds of the runs' "
                   "means [95% Student-t interval over seeds, cut to the metric's range]."), "",
                   seed_table(evals, keys, transpose=True), ""]
-        lines += improvement_lines([(f, pairs_by(groups, f)) for f in fields], evals, keys,
-                                   transpose=True)
+        field_pairs = [(f, pairs_by(groups, f)) for f in fields]
+        lines += improvement_lines(field_pairs, evals, keys, transpose=True)
+        if paired:
+            lines += paired_lines(field_pairs, by_seed, keys)
     else:
         lines += [f"No run has {name}.", ""]
     first = next(iter(episodes.values()), None)
@@ -152,6 +162,22 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                      "further since): " + ", ".join(f"`{r}`" for r in stale)
                      + f"; `flockrl evaluate RUN{again}` brings it up to date.")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def paired_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
+                 by_seed: dict[str, dict[int, dict[str, Any]]], keys: Sequence[str]) -> list[str]:
+    """Markdown lines: for each ``(field, pairs)``, the paired table
+    (:func:`~flockrl.report.stats.paired_table`) of the pairs whose groups share two or more
+    training seeds, under the explanation once; a line where no pair shares two seeds."""
+    tables = [(fields_label(field), paired_table(compared, by_seed, keys))
+              for field, pairs in field_pairs if (compared := matched_seeds(pairs, by_seed))]
+    if not tables:
+        return ["Paired by seed: no two groups compared above share two training seeds.", ""]
+    lines = [paired_explained(), ""]
+    for what, table in tables:
+        lines += ([f"Differing only in {what}, paired by seed:", ""] if len(tables) > 1 else [])
+        lines += [table, ""]
+    return lines
 
 
 def improvement_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],

@@ -15,6 +15,7 @@ from flockrl.stats import (
     format_interval,
     format_number,
     improvement_p_value,
+    paired_sign_flip_p,
     probability_of_improvement,
     probability_of_improvement_ci,
 )
@@ -163,6 +164,56 @@ def improvement_table(pairs: Sequence[tuple[str, str]], groups: dict[str, list[d
         cells.append(row)
     return _markdown("pair" if transpose else "metric", list(keys),
                      [f"P({a} better than {b})" for a, b in pairs], cells, transpose)
+
+
+def matched_seeds(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping[int, Any]],
+                  min_seeds: int = 2) -> list[tuple[str, str]]:
+    """The pairs of ``pairs`` whose two groups share ``min_seeds`` or more training seeds in
+    ``by_seed`` (label -> training seed -> result)."""
+    return [(a, b) for a, b in pairs
+            if len(set(by_seed.get(a, {})) & set(by_seed.get(b, {}))) >= min_seeds]
+
+
+def paired_explained() -> str:
+    """How to read :func:`paired_table` (``flockrl compare --paired`` prints it above)."""
+    return (
+        "Paired by training seed, for the same groups: the mean over the seeds both groups ran "
+        "of (first − second), in the metric's own units [95% Student-t interval over those "
+        "seeds], and p: the exact two-sided sign-flip test of that mean against 0. Two runs of "
+        "one seed share its seeded streams (the training worlds, the exploration noise), not "
+        "their networks, so pairing takes out what a seed's draws do to both. The smallest p "
+        "that n seeds can give is 2 / 2^n: 0.5 for 2, 0.25 for 3, 0.125 for 4, 0.0625 for 5.")
+
+
+def paired_table(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping[int, dict[str, Any]]],
+                 keys: Sequence[str]) -> str:
+    """A Markdown table, one row per pair ``(A, B)`` and one column per metric of ``keys``:
+    the mean over the training seeds both groups ran of ``A - B`` (each run's evaluation mean)
+    [95% Student-t interval over those seeds, cut to the differences the metric's range allows:
+    within +-1 for a rate] and the two-sided sign-flip p-value of that mean
+    (:func:`flockrl.stats.paired_sign_flip_p`), with the number of seeds paired.
+
+    Args:
+        pairs: the groups to compare (e.g. :func:`~flockrl.report.groups.pairs_by`).
+        by_seed: label -> training seed -> the run's eval.json result.
+        keys: the metrics (each result's ``[k]["mean"]``).
+    """
+    cells = []
+    for a, b in pairs:
+        seeds = sorted(set(by_seed[a]) & set(by_seed[b]))
+        row = []
+        for k in keys:
+            d = np.array([by_seed[a][s][k]["mean"] - by_seed[b][s][k]["mean"] for s in seeds],
+                         dtype=np.float64)
+            mean = float(d.mean())
+            half = t975(d.size - 1) * float(d.std(ddof=1)) / math.sqrt(d.size)
+            lo, hi = metric_range(k)  # a difference of two values in [lo, hi]
+            span = hi - lo
+            row.append(f"{format_interval(mean, max(mean - half, -span), min(mean + half, span))}"
+                       f", p = {paired_sign_flip_p(d):.2g}")
+        cells.append(row)
+    return _markdown("pair", [f"{a} − {b} ({len(set(by_seed[a]) & set(by_seed[b]))} seeds)"
+                              for a, b in pairs], list(keys), cells)
 
 
 def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
