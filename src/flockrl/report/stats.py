@@ -198,9 +198,10 @@ def paired_table(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping
         by_seed: label -> training seed -> the run's eval.json result.
         keys: the metrics (each result's ``[k]["mean"]``).
     """
-    cells = []
+    cells, rows = [], []
     for a, b in pairs:
         seeds = sorted(set(by_seed[a]) & set(by_seed[b]))
+        rows.append(f"{a} − {b} ({len(seeds)} seeds)")
         row = []
         for k in keys:
             d = np.array([by_seed[a][s][k]["mean"] - by_seed[b][s][k]["mean"] for s in seeds],
@@ -212,8 +213,7 @@ def paired_table(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping
             row.append(f"{format_interval(mean, max(mean - half, -span), min(mean + half, span))}"
                        f", p = {paired_sign_flip_p(d):.2g}")
         cells.append(row)
-    return _markdown("pair", [f"{a} − {b} ({len(set(by_seed[a]) & set(by_seed[b]))} seeds)"
-                              for a, b in pairs], list(keys), cells)
+    return _markdown("pair", rows, list(keys), cells)
 
 
 def windowed(x: Sequence[float] | np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
