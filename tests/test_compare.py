@@ -178,6 +178,24 @@ def test_compare_paired_says_when_no_groups_share_seeds(tmp_path: Path) -> None:
     assert "no two groups compared above share two training seeds" in text
 
 
+def test_compare_paired_leaves_out_and_names_a_seed_run_twice_in_a_group(tmp_path: Path) -> None:
+    """Two runs of one training seed in a group (MADDPG's seed-3 run relabelled seed 0): the
+    pairing cannot choose between them, so that seed leaves it (seeds 1-2 are paired), both
+    runs are named, and the unpaired tables still count all four runs."""
+    runs = _runs(tmp_path)
+    cfg = yaml.safe_load((tmp_path / "maddpg-s3" / "config.yaml").read_text())
+    cfg["train"]["seed"] = 0
+    (tmp_path / "maddpg-s3" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    text = compare_runs(runs, ["return"], paired=True)
+    (cell,) = _cells(text, "MATD3 − MADDPG (2 seeds)")
+    d = np.array(VALUES["return"]["matd3"][1:3]) - np.array(VALUES["return"]["maddpg"][1:3])
+    assert _numbers(cell.split(", p = ")[0])[0] == pytest.approx(d.mean(), rel=6e-3)
+    named = [line for line in text.splitlines() if line.startswith("Left out of the paired")]
+    assert named == [(f"Left out of the paired tables, MADDPG's seed 0: its runs "
+                     f"`{tmp_path / 'maddpg-s0'}`, `{tmp_path / 'maddpg-s3'}` share that training seed")]
+    assert "MADDPG (4 seeds)" in text
+
+
 def test_an_evaluation_older_than_its_checkpoint_is_left_out_and_named(tmp_path: Path) -> None:
     """compare evaluates nothing, so a run trained (or validated) further since its eval.json
     (eval_best.json) is named and left out of the tables, not counted as it stood."""

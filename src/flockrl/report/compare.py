@@ -88,6 +88,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     name = "eval_best.json" if best else "eval.json"
     evals: dict[str, list[dict[str, Any]]] = {}
     by_seed: dict[str, dict[int, dict[str, Any]]] = {}  # label -> training seed -> result
+    seed_runs: dict[str, dict[int, list[Path]]] = {}  # label -> training seed -> its runs
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
@@ -125,7 +126,9 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                                      f"{BIAS_KEY} needs (they are made every --bias-every episodes)")
                 res = {**res, BIAS_KEY: {"mean": bias}}
             evals.setdefault(label, []).append(res)
-            by_seed.setdefault(label, {})[int(configs[run]["train"].get("seed", 0))] = res
+            seed = int(configs[run]["train"].get("seed", 0))
+            by_seed.setdefault(label, {})[seed] = res
+            seed_runs.setdefault(label, {}).setdefault(seed, []).append(run)
             episodes[run] = (res.get("episodes"), res.get("seed"))
 
     lines: list[str] = []
@@ -137,7 +140,16 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
         field_pairs = [(f, pairs_by(groups, f)) for f in fields]
         lines += improvement_lines(field_pairs, evals, keys, transpose=True)
         if paired:
-            lines += paired_lines(field_pairs, by_seed, keys)
+            # two runs of one seed in one group (a copy, a rerun): which is its partner is not
+            # for us to choose, so that seed leaves the group's pairing, named below
+            twice = {label: {s: rs for s, rs in seeds.items() if len(rs) > 1}
+                     for label, seeds in seed_runs.items()}
+            unique = {label: {s: r for s, r in seeds.items() if s not in twice[label]}
+                      for label, seeds in by_seed.items()}
+            lines += paired_lines(field_pairs, unique, keys)
+            lines += [f"Left out of the paired tables, {label}'s seed {s}: its runs "
+                      + ", ".join(f"`{r}`" for r in rs) + " share that training seed"
+                      for label, seeds in twice.items() for s, rs in seeds.items()]
     else:
         lines += [f"No run has {name}.", ""]
     first = next(iter(episodes.values()), None)
