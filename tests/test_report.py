@@ -902,6 +902,36 @@ def test_report_by_an_env_field_compares_across_the_env_sections(tmp_path: Path)
     assert "| return | 0.00 [0.00, 0.00], p = 0.33 |" in after
 
 
+def test_report_paired_pairs_runs_by_seed_across_env_sections_and_names_a_seed_run_twice(
+        tmp_path: Path) -> None:
+    """--paired in the report: the pairs of --by penalty_value (in different env sections)
+    paired by training seed, as compare --paired does; a copy of one run (seed 2 twice in its
+    group) takes that seed out of the pairing and is named, seeds 0 and 1 are paired."""
+    import shutil
+
+    runs = [fake_run(tmp_path, "matd3", s, logs=False, env={"penalty_value": pv})
+            for pv in (10.0, 3.0) for s in (0, 1, 2)]
+    for r in runs:
+        ret = (1.0 if "penalty_value3" in r.name else 0.0) + 0.1 * float(r.name[len("matd3-s")])
+        ev = {k: {"mean": ret, "ci95": [0, 0]} for k in EVAL_KEYS}
+        (r / "eval.json").write_text(json.dumps({**ev, "episodes": 4, "seed": 10_000}))
+    copy = tmp_path / "copy-of-s2"
+    shutil.copytree(runs[-1], copy)
+    plain = make_report([*runs, copy], tmp_path / "rep", episodes=4, gifs=False,
+                        by=["penalty_value"]).read_text()
+    assert "Paired by training seed" not in plain
+    md = make_report([*runs, copy], tmp_path / "rep2", episodes=4, gifs=False,
+                     by=["penalty_value"], paired=True).read_text()
+    after = md.split("### Across environments")[1]
+    # every seed's difference is -1 (penalty 10 scores 0 + 0.1 s, penalty 3 1 + 0.1 s)
+    row = "| MATD3 (penalty_value=10) − MATD3 (penalty_value=3) (2 seeds) |"
+    cells = next(line for line in after.splitlines() if line.startswith(row))
+    assert "| return | " not in cells and cells.count("p = 0.5") == len(EVAL_KEYS), cells
+    assert f"its runs `{copy}`, `{runs[-1]}` share that training seed" in after
+    # each env section holds one group: nothing to pair there, so nothing said
+    assert md.count("Paired by training seed") == 1 and md.count("Left out of the paired") == 1
+
+
 def test_seeds_on_other_schedules_are_interpolated_not_matched_by_position() -> None:
     """Validations every 300 and every 700 episodes share no x value: the second run is read
     at the first run's episodes inside both ranges, not its k-th value at the first's k-th."""

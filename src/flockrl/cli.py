@@ -165,6 +165,8 @@ BY_HELP = ("comma-separated config fields: groups that differ only in one of the
            "seed against seed (default: algo; e.g. algo,per for an ablation, penalty_value, "
            "env.n_agents); fields joined by + pair groups that differ in those together, e.g. "
            "share_params+own_first+num_units")
+PAIRED_HELP = ("also pair the compared groups' runs by training seed: the mean difference over "
+               "the seeds both ran, its t-interval and the exact sign-flip p-value")
 
 
 def _names(text: str) -> list[str]:
@@ -219,7 +221,7 @@ def _report(ns: argparse.Namespace) -> int:
         else:  # a run folder, or a folder of them (docs/results/*/runs), as compare reads them
             runs.extend(find_runs([r]))
     path = make_report(runs, Path(ns.out), episodes=ns.episodes, gifs=not ns.no_gif,
-                       by=_names(ns.by))
+                       by=_names(ns.by), paired=ns.paired)
     if sweeps:
         from flockrl.runlog import atomic_write_bytes
         from flockrl.sweep import summary
@@ -411,6 +413,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--episodes", type=int, default=1000, help="evaluation episodes per run")
     r.add_argument("--no-gif", action="store_true")
     r.add_argument("--by", default="algo", help=BY_HELP)
+    r.add_argument("--paired", action="store_true", help=PAIRED_HELP)
     r.set_defaults(func=_report)
 
     c = sub.add_parser("compare", help="groups of runs side by side over seeds, from their eval.json",
@@ -428,10 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--best", action="store_true",
                    help="the best validated policies (eval_best.json) instead of the final ones")
     c.add_argument("--by", default="algo", help=BY_HELP)
-    c.add_argument("--paired", action="store_true",
-                   help="also pair the compared groups' runs by training seed: the mean "
-                        "difference over the seeds both ran, its t-interval and the exact "
-                        "sign-flip p-value")
+    c.add_argument("--paired", action="store_true", help=PAIRED_HELP)
     c.set_defaults(func=_compare)
 
     g = sub.add_parser("render", help="write a GIF of one evaluation episode")

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -87,8 +87,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     fields = [config_fields(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
     evals: dict[str, list[dict[str, Any]]] = {}
-    by_seed: dict[str, dict[int, dict[str, Any]]] = {}  # label -> training seed -> result
-    seed_runs: dict[str, dict[int, list[Path]]] = {}  # label -> training seed -> its runs
+    seed_runs: dict[str, dict[int, list[tuple[Path, dict[str, Any]]]]] = {}  # label -> seed -> runs
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
@@ -127,8 +126,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                 res = {**res, BIAS_KEY: {"mean": bias}}
             evals.setdefault(label, []).append(res)
             seed = int(configs[run]["train"].get("seed", 0))
-            by_seed.setdefault(label, {})[seed] = res
-            seed_runs.setdefault(label, {}).setdefault(seed, []).append(run)
+            seed_runs.setdefault(label, {}).setdefault(seed, []).append((run, res))
             episodes[run] = (res.get("episodes"), res.get("seed"))
 
     lines: list[str] = []
@@ -140,16 +138,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
         field_pairs = [(f, pairs_by(groups, f)) for f in fields]
         lines += improvement_lines(field_pairs, evals, keys, transpose=True)
         if paired:
-            # two runs of one seed in one group (a copy, a rerun): which is its partner is not
-            # for us to choose, so that seed leaves the group's pairing, named below
-            twice = {label: {s: rs for s, rs in seeds.items() if len(rs) > 1}
-                     for label, seeds in seed_runs.items()}
-            unique = {label: {s: r for s, r in seeds.items() if s not in twice[label]}
-                      for label, seeds in by_seed.items()}
-            lines += paired_lines(field_pairs, unique, keys)
-            lines += [f"Left out of the paired tables, {label}'s seed {s}: its runs "
-                      + ", ".join(f"`{r}`" for r in rs) + " share that training seed"
-                      for label, seeds in twice.items() for s, rs in seeds.items()]
+            lines += seed_paired_lines(field_pairs, seed_runs, keys)
     else:
         lines += [f"No run has {name}.", ""]
     first = next(iter(episodes.values()), None)
@@ -174,6 +163,28 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                      "further since): " + ", ".join(f"`{r}`" for r in stale)
                      + f"; `flockrl evaluate RUN{again}` brings it up to date.")
     return "\n".join(lines).rstrip() + "\n"
+
+
+def seed_paired_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
+                      seed_runs: Mapping[str, Mapping[int, Sequence[tuple[Path, dict[str, Any]]]]],
+                      keys: Sequence[str]) -> list[str]:
+    """:func:`paired_lines` from each group's runs by training seed (label -> seed -> the
+    ``(run folder, evaluation)`` of each run of that seed). A seed that a group ran twice (a
+    copy, a rerun at newer code) has no one partner, so it leaves that group's pairing, and a
+    line names its runs. Nothing where no pair's two groups are both in ``seed_runs``."""
+    field_pairs = [(f, [(a, b) for a, b in pairs if a in seed_runs and b in seed_runs])
+                   for f, pairs in field_pairs]
+    compared = {label for _, pairs in field_pairs for pair in pairs for label in pair}
+    if not compared:
+        return []
+    twice = {(label, s): [str(run) for run, _ in rs] for label, seeds in seed_runs.items()
+             if label in compared for s, rs in seeds.items() if len(rs) > 1}
+    by_seed = {label: {s: rs[0][1] for s, rs in seeds.items() if (label, s) not in twice}
+               for label, seeds in seed_runs.items()}
+    named = [f"Left out of the paired tables, {label}'s seed {s}: its runs "
+             + ", ".join(f"`{r}`" for r in runs) + " share that training seed"
+             for (label, s), runs in twice.items()]
+    return [*paired_lines(field_pairs, by_seed, keys), *named, *([""] if named else [])]
 
 
 def paired_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
