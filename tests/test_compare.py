@@ -158,6 +158,12 @@ def test_compare_paired_is_the_mean_difference_over_shared_seeds_with_scipys_tes
         assert tail == f"{p:.2g}", (k, cell, p)
     # the success rates differ by 0.9, 0.97, 0.9: the interval is cut at 1, p = 2/8
     assert cells[0].endswith("1], p = 0.25")
+    # and seed by seed, the differences themselves, three significant digits
+    per_seed = text.split("Seed by seed, MATD3 − MADDPG:")[1]
+    for seed in range(3):
+        want = [VALUES[k]["matd3"][seed] - VALUES[k]["maddpg"][seed] for k in KEYS]
+        assert _numbers(" ".join(_cells(per_seed, str(seed)))) == pytest.approx(want, rel=5e-3), seed
+    assert "| 3 |" not in per_seed  # MADDPG's seed 3 has no partner
     # the test alone: 4 differences of one sign give its smallest value, 2/16; zeros flip to
     # themselves; random flips beyond max_exact estimate it
     assert paired_sign_flip_p([1.0, 2.0, 0.5, 3.0]) == 0.125

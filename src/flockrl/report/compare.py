@@ -20,6 +20,7 @@ from flockrl.report.stats import (
     matched_seeds,
     paired_explained,
     paired_table,
+    per_seed_table,
     seed_table,
     seeded_pairs,
 )
@@ -191,15 +192,19 @@ def paired_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
                  by_seed: dict[str, dict[int, dict[str, Any]]], keys: Sequence[str]) -> list[str]:
     """Markdown lines: for each ``(field, pairs)``, the paired table
     (:func:`~flockrl.report.stats.paired_table`) of the pairs whose groups share two or more
-    training seeds, under the explanation once; a line where no pair shares two seeds."""
-    tables = [(fields_label(field), paired_table(compared, by_seed, keys))
-              for field, pairs in field_pairs if (compared := matched_seeds(pairs, by_seed))]
+    training seeds, each pair's differences seed by seed below it
+    (:func:`~flockrl.report.stats.per_seed_table`), under the explanation once; a line where
+    no pair shares two seeds."""
+    tables = [(fields_label(field), compared) for field, pairs in field_pairs
+              if (compared := matched_seeds(pairs, by_seed))]
     if not tables:
         return ["Paired by seed: no two groups compared above share two training seeds.", ""]
     lines = [paired_explained(), ""]
-    for what, table in tables:
+    for what, compared in tables:
         lines += ([f"Differing only in {what}, paired by seed:", ""] if len(tables) > 1 else [])
-        lines += [table, ""]
+        lines += [paired_table(compared, by_seed, keys), ""]
+        for a, b in compared:
+            lines += [f"Seed by seed, {a} − {b}:", "", per_seed_table(a, b, by_seed, keys), ""]
     return lines
 
 

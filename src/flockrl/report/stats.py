@@ -185,6 +185,25 @@ def paired_explained() -> str:
         "that n seeds can give is 2 / 2^n: 0.5 for 2, 0.25 for 3, 0.125 for 4, 0.0625 for 5.")
 
 
+def paired_differences(a: str, b: str, by_seed: Mapping[str, Mapping[Any, dict[str, Any]]],
+                       keys: Sequence[str]) -> tuple[list[Any], list[np.ndarray]]:
+    """The training seeds groups ``a`` and ``b`` both ran (sorted) and, per metric of ``keys``,
+    the differences ``a - b`` of their runs' evaluation means on those seeds, shape (seeds,)."""
+    seeds = sorted(set(by_seed[a]) & set(by_seed[b]))
+    return seeds, [np.array([by_seed[a][s][k]["mean"] - by_seed[b][s][k]["mean"] for s in seeds],
+                            dtype=np.float64) for k in keys]
+
+
+def per_seed_table(a: str, b: str, by_seed: Mapping[str, Mapping[Any, dict[str, Any]]],
+                   keys: Sequence[str]) -> str:
+    """A Markdown table of ``a - b`` seed by seed (:func:`paired_differences`): one row per
+    training seed both groups ran, one column per metric, so the signs behind
+    :func:`paired_table`'s sign-flip p can be read."""
+    seeds, diffs = paired_differences(a, b, by_seed, keys)
+    cells = [[format_number(float(d[i])) for d in diffs] for i in range(len(seeds))]
+    return _markdown("seed", [str(s) for s in seeds], list(keys), cells)
+
+
 def paired_table(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping[int, dict[str, Any]]],
                  keys: Sequence[str]) -> str:
     """A Markdown table, one row per pair ``(A, B)`` and one column per metric of ``keys``:
@@ -200,12 +219,10 @@ def paired_table(pairs: Sequence[tuple[str, str]], by_seed: Mapping[str, Mapping
     """
     cells, rows = [], []
     for a, b in pairs:
-        seeds = sorted(set(by_seed[a]) & set(by_seed[b]))
+        seeds, diffs = paired_differences(a, b, by_seed, keys)
         rows.append(f"{a} − {b} ({len(seeds)} seeds)")
         row = []
-        for k in keys:
-            d = np.array([by_seed[a][s][k]["mean"] - by_seed[b][s][k]["mean"] for s in seeds],
-                         dtype=np.float64)
+        for k, d in zip(keys, diffs, strict=True):
             mean = float(d.mean())
             half = t975(d.size - 1) * float(d.std(ddof=1)) / math.sqrt(d.size)
             lo, hi = metric_range(k)  # a difference of two values in [lo, hi]
