@@ -491,7 +491,9 @@ def test_make_report_missing_logs_and_stale_eval(tmp_path: Path) -> None:
     _checkpoint(a)
     c = fake_run(tmp_path, "maddpg", 1, logs=False)  # no logs, no eval.json, no checkpoint
     out = tmp_path / "rep"
-    md = make_report([a, c], out, episodes=8, gifs=False).read_text()
+    with pytest.warns(UserWarning, match="replacing an evaluation of 999 episodes from seed 10000 "
+                                         "with one of 8"):  # said, as the stale file goes
+        md = make_report([a, c], out, episodes=8, gifs=False).read_text()
     assert "overestimation.png: skipped" in md and "losses.png: skipped" in md
     assert not (out / "overestimation.png").exists() and not (out / "losses.png").exists()
     _check_png(out / "reward_total.png")  # MATD3 still has metrics
