@@ -197,6 +197,7 @@ def test_corrupt_or_missing_checkpoint_names_the_file(tiny_run: Path, tmp_path: 
         evaluate(bad, episodes=4)
 
 
+@pytest.mark.filterwarnings("ignore:.*replacing an evaluation of 12 episodes:UserWarning")  # an earlier test's
 def test_an_earlier_checkpoint_is_evaluated_and_named(tiny_run: Path, tmp_path: Path) -> None:
     import shutil
 

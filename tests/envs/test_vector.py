@@ -185,7 +185,8 @@ def test_the_episode_length_is_read_from_the_env_or_refused_when_unknown(tmp_pat
         Trainer(cfg, env_cfg, tmp_path / "run")
     assert not (tmp_path / "run").exists()
     cfg, env_cfg = resolve_config(None, {**base, "learning_starts": 16})
-    assert Trainer(cfg, env_cfg, tmp_path / "run").learning_starts == 16
+    with pytest.warns(RuntimeWarning, match="overestimation bias is not measured"):
+        assert Trainer(cfg, env_cfg, tmp_path / "run").learning_starts == 16
 
 
 def test_flocking_env_options_for_a_pettingzoo_env_are_refused() -> None:
