@@ -97,6 +97,17 @@ def _earlier(out: Path, episodes: int, seed: int) -> dict[str, list[dict]]:
     return old.get("evaluated", {})
 
 
+def _styles(runs: list[Path]) -> dict[str, dict]:
+    """A colour per group of runs that differ only in their seed (``group_runs``), a line style
+    per run inside its group, by run: the runs of one config read as one family of curves."""
+    from flockrl.report.groups import group_runs
+
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    dashes = ("-", "--", ":", "-.")
+    return {str(run): {"color": colours[g % len(colours)], "linestyle": dashes[i % len(dashes)]}
+            for g, paths in enumerate(group_runs(runs).values()) for i, run in enumerate(paths)}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path)
@@ -121,12 +132,15 @@ def main() -> None:
     atomic_write_bytes(a.out / "checkpoints.json", json.dumps(
         {"episodes": a.episodes, "seed": a.seed, "runs": table,
          "evaluated": {run: every for run, (_, every) in curves.items()}}, indent=1).encode())
-    fig, axes = plt.subplots(1, len(PANELS), figsize=(4 * len(PANELS), 3.2))
+    drawn = (*PANELS, ("in_formation_rate", "in formation at the goal"))
+    fig, axes = plt.subplots(1, len(drawn), figsize=(3.6 * len(drawn), 3.2))
+    styles = _styles(a.runs)
     for run, rows in {**drawn_too, **table}.items():
         x = [r["episodes_trained"] / 1000 for r in rows]
-        for ax, (k, _) in zip(axes, PANELS, strict=True):
-            ax.plot(x, [r[k] for r in rows], marker=".", label=Path(run).name)
-    for ax, (_, title) in zip(axes, PANELS, strict=True):
+        for ax, (k, _) in zip(axes, drawn, strict=True):  # files of before in_formation: NaN
+            ax.plot(x, [r.get(k, float("nan")) for r in rows], marker=".", label=Path(run).name,
+                    **styles.get(run, {}))
+    for ax, (_, title) in zip(axes, drawn, strict=True):
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("episodes trained (thousands)")
         ax.grid(alpha=0.3)

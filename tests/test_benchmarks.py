@@ -151,6 +151,18 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     with pytest.raises(SystemExit, match="made with --episodes 5"):
         mod.main()
 
+    # the figure's styles: a colour per config, a line style per seed inside it
+    import yaml
+
+    for name, over in (("s1", {"seed": 1}), ("lr", {"lr_actor": 1e-3})):
+        cfg = yaml.safe_load((run / "config.yaml").read_text())
+        cfg["train"].update(over)
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "config.yaml").write_text(yaml.safe_dump(cfg))
+    styles = mod._styles([run, tmp_path / "s1", tmp_path / "lr"])
+    assert styles[str(run)]["color"] == styles[str(tmp_path / "s1")]["color"] != styles[str(tmp_path / "lr")]["color"]
+    assert styles[str(run)]["linestyle"] != styles[str(tmp_path / "s1")]["linestyle"]
+
 
 def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
     import subprocess
