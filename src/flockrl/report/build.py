@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from flockrl.report.compare import improvement_lines, seed_paired_lines
+from flockrl.report.compare import SeedRuns, improvement_lines, seed_paired_lines, seed_results
 from flockrl.report.figures import _bias_figure, _loss_figure, _training_figures, _validation_figure
 from flockrl.report.groups import (
     IGNORED_FIELDS,
@@ -134,35 +134,27 @@ BIAS_ROW = (f" `{BIAS_KEY}`: the critics' Q - Monte Carlo return over the last q
             "run's measurements (bias.csv).")
 
 
-SeedRuns = dict[str, dict[Any, list[tuple[Path, dict[str, Any]]]]]
-"""label -> training seed -> the (run folder, evaluation) of each of its runs of that seed."""
-
-
-def _seeded_with_bias(runs: list[Run], keys: Sequence[str]
-                      ) -> tuple[dict[str, list[dict[str, Any]]], SeedRuns, list[str]]:
-    """Each group's evaluations (``runs`` are evaluated), each with its run's critic bias
-    (bias.csv, read once by ``_load_runs``) beside it, as a list and by training seed;
-    ``keys`` and :data:`BIAS_KEY` where every run measured it, else ``keys``."""
-    seeded: dict[str, list[dict[str, Any]]] = {}
+def _seeded_with_bias(runs: list[Run], keys: Sequence[str]) -> tuple[SeedRuns, list[str]]:
+    """Each group's evaluations by training seed (``runs`` are evaluated), each with its
+    run's critic bias (bias.csv, read once by ``_load_runs``) beside it; ``keys`` and
+    :data:`BIAS_KEY` where every run measured it, else ``keys``."""
     by_seed: SeedRuns = {}
     biases = []
     for r in runs:
         bias = critic_bias(r.bias)
         biases.append(bias)
         res = {**r.eval, BIAS_KEY: {"mean": bias}}  # type: ignore[dict-item]
-        seeded.setdefault(r.label, []).append(res)
         by_seed.setdefault(r.label, {}).setdefault(r.seed, []).append((r.path, res))
     measured = all(b is not None and not math.isnan(b) for b in biases)
-    return seeded, by_seed, [*keys, BIAS_KEY] if measured else list(keys)
+    return by_seed, [*keys, BIAS_KEY] if measured else list(keys)
 
 
-def _seed_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
-                seeded: dict[str, list[dict[str, Any]]], by_seed: SeedRuns, keys: Sequence[str],
-                paired: bool) -> list[str]:
+def _seed_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]], by_seed: SeedRuns,
+                keys: Sequence[str], paired: bool) -> list[str]:
     """Seed against seed (:func:`~flockrl.report.compare.improvement_lines`) and, with
     ``paired``, the runs paired by training seed
     (:func:`~flockrl.report.compare.seed_paired_lines`)."""
-    lines = improvement_lines(field_pairs, seeded, keys)
+    lines = improvement_lines(field_pairs, seed_results(by_seed), keys)
     return lines + seed_paired_lines(field_pairs, by_seed, keys) if paired else lines
 
 
@@ -193,12 +185,13 @@ def _pettingzoo_sections(loaded: list[Run], field_pairs: list[Any], episodes: in
                f"on the episodes seeded {seed} to {seed + episodes - 1}; random: uniform actions "
                "on the env's Box (no scripted controller for another env)."), "",
                format_table(cols, PZ_EVAL_KEYS), ""]
-        seeded, by_seed, keys = _seeded_with_bias(runs, PZ_EVAL_KEYS)
+        by_seed, keys = _seeded_with_bias(runs, PZ_EVAL_KEYS)
+        seeded = seed_results(by_seed)
         if any(len(v) > 1 for v in seeded.values()):
             md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
                    "Student-t interval over seeds]." + (BIAS_ROW if BIAS_KEY in keys else "")), "",
                    seed_table(seeded, keys), ""]
-        md += _seed_lines(field_pairs, seeded, by_seed, keys, paired)
+        md += _seed_lines(field_pairs, by_seed, keys, paired)
     return md
 
 
@@ -331,8 +324,7 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
                               "over agents; success = every agent in its slot at the end with no "
                               "collision and no obstacle hit." if env_cfgs else ""))
     md.append("")
-    across: dict[str, list[dict[str, Any]]] = {}  # every env's seeded evaluations, by group
-    across_by_seed: SeedRuns = {}
+    across: SeedRuns = {}  # every env's evaluations, by group and seed
     env_of: dict[str, int] = {}
     for k, cfg in enumerate(env_cfgs):
         cols: dict[str, Any] = {}
@@ -346,24 +338,24 @@ def make_report(runs: Sequence[Path | str], out: Path | str, episodes: int = 100
             md += [f"### {_env_heading(cfg, env_cfgs)}"
                    + (f", env {envs[k][0].__module__}:{envs[k][0].__name__}" if named else ""), ""]
         md += [format_table(cols), ""]  # type: ignore[arg-type]
-        seeded, by_seed, keys = _seeded_with_bias(
+        by_seed, keys = _seeded_with_bias(
             [loaded[i] for i, e in run_env.items() if e == k and loaded[i].eval is not None], EVAL_KEYS)
+        seeded = seed_results(by_seed)
         if any(len(v) > 1 for v in seeded.values()):
             md += [("Over seeds: the mean over training seeds of each run's evaluation mean [95% "
                     "Student-t interval of that mean over seeds, cut to the metric's range]. With "
                     "few seeds the interval is wide by construction (t = 12.7 for 2 seeds, 4.30 "
                     "for 3)." + (BIAS_ROW if BIAS_KEY in keys else "")), "",
                    seed_table(seeded, keys), ""]
-        md += _seed_lines(field_pairs, seeded, by_seed, keys, paired)
-        across.update(seeded)
-        across_by_seed.update(by_seed)
-        env_of.update(dict.fromkeys(seeded, k))
+        md += _seed_lines(field_pairs, by_seed, keys, paired)
+        across.update(by_seed)
+        env_of.update(dict.fromkeys(by_seed, k))
     # pairs whose two groups ran in different envs (--by an env field): compared here, as
     # each env's section above only holds its own groups
     apart = [(f, [(a, b) for a, b in pairs if a in env_of and b in env_of and env_of[a] != env_of[b]])
              for f, pairs in field_pairs]
     if any(pairs for _, pairs in apart) and (
-            lines := _seed_lines(apart, across, across_by_seed, list(EVAL_KEYS), paired)):
+            lines := _seed_lines(apart, across, list(EVAL_KEYS), paired)):
         md += ["### Across environments", "", *lines]
     md += _pettingzoo_sections(loaded, field_pairs, episodes, eval_seed, out, paired)
     if not env_cfgs and not any(pettingzoo_run(r) for r in loaded):

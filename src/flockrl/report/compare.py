@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +35,10 @@ DEFAULT_KEYS = ("success_rate", "in_formation_rate", "collisions_per_1000",
 BEST_FIELDS = ("best_metric", "val_every", "val_episodes", "val_seed")
 """The config fields that decide which validation a run keeps as best.pt: not what a run
 trains, so grouping ignores them, but --best compares what they chose."""
+
+
+SeedRuns = dict[str, dict[Any, list[tuple[Path, dict[str, Any]]]]]
+"""label -> training seed -> the (run folder, evaluation) of each of the group's runs of that seed."""
 
 
 def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
@@ -87,8 +91,7 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                          "to the final policy, not to best.pt: compare it without --best")
     fields = [config_fields(f) for f in by]
     name = "eval_best.json" if best else "eval.json"
-    evals: dict[str, list[dict[str, Any]]] = {}
-    seed_runs: dict[str, dict[int, list[tuple[Path, dict[str, Any]]]]] = {}  # label -> seed -> runs
+    seed_runs: SeedRuns = {}
     missing: list[Path] = []
     stale: list[Path] = []
     episodes: dict[Path, tuple[Any, Any]] = {}
@@ -125,11 +128,11 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
                     raise ValueError(f"{run / 'bias.csv'} holds no bias measurement, which "
                                      f"{BIAS_KEY} needs (they are made every --bias-every episodes)")
                 res = {**res, BIAS_KEY: {"mean": bias}}
-            evals.setdefault(label, []).append(res)
             seed = int(configs[run]["train"].get("seed", 0))
             seed_runs.setdefault(label, {}).setdefault(seed, []).append((run, res))
             episodes[run] = (res.get("episodes"), res.get("seed"))
 
+    evals = seed_results(seed_runs)
     lines: list[str] = []
     if evals:
         lines += [(f"Held-out evaluation ({name}) of {sum(map(len, evals.values()))} runs in "
@@ -166,9 +169,14 @@ def compare_runs(runs: Sequence[Path | str], keys: Sequence[str] | None = None,
     return "\n".join(lines).rstrip() + "\n"
 
 
+def seed_results(seed_runs: SeedRuns) -> dict[str, list[dict[str, Any]]]:
+    """Each group's evaluations, every run's (a seed's runs in a row): ``seed_runs`` flat."""
+    return {label: [res for runs in seeds.values() for _, res in runs]
+            for label, seeds in seed_runs.items()}
+
+
 def seed_paired_lines(field_pairs: Sequence[tuple[Any, Sequence[tuple[str, str]]]],
-                      seed_runs: Mapping[str, Mapping[int, Sequence[tuple[Path, dict[str, Any]]]]],
-                      keys: Sequence[str]) -> list[str]:
+                      seed_runs: SeedRuns, keys: Sequence[str]) -> list[str]:
     """:func:`paired_lines` from each group's runs by training seed (label -> seed -> the
     ``(run folder, evaluation)`` of each run of that seed). A seed that a group ran twice (a
     copy, a rerun at newer code) has no one partner, so it leaves that group's pairing, and a
