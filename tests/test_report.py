@@ -928,7 +928,7 @@ def test_report_paired_pairs_runs_by_seed_across_env_sections_and_names_a_seed_r
     # every seed's difference is -1 (penalty 10 scores 0 + 0.1 s, penalty 3 1 + 0.1 s)
     row = "| MATD3 (penalty_value=10) − MATD3 (penalty_value=3) (2 seeds) |"
     cells = next(line for line in after.splitlines() if line.startswith(row))
-    assert "| return | " not in cells and cells.count("p = 0.5") == len(EVAL_KEYS), cells
+    assert "| return | " not in cells and cells.count("-1 [-1, -1], p = 0.5") == len(EVAL_KEYS), cells
     assert f"its runs `{copy}`, `{runs[-1]}` share that training seed" in after
     # each env section holds one group: nothing to pair there, so nothing said
     assert md.count("Paired by training seed") == 1 and md.count("Left out of the paired") == 1
