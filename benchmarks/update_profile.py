@@ -24,8 +24,12 @@ while whole updates run (``--calls`` updates after ``--warmup``), and reported a
 With ``--floor`` it also prints the update's matmul floor: every matrix product of two updates
 (one with MATD3's actor step, one without; backward included) is recorded with its shapes,
 strides and dtype, each distinct product is then timed alone on fresh tensors laid out the
-same way, and the sum is what the products would cost if nothing else ran. What an eager
-update spends above it is elementwise work, the optimiser and dispatch.
+same way, and the sum is what the products would cost if nothing else ran. The products are
+also timed where they run, inside whole updates (a wall clock around each, the rest of the
+update run as usual): what they take there above the floor is what running among the
+update's other work costs them (operands not in cache, threads woken), and what the update
+spends beyond the products inside it is elementwise work, the optimiser and dispatch (the
+dispatch mode that times them adds a little to that rest, not to the products).
 
 Nested stages count inside their parents, so the column does not sum to ``update``. With
 ``--ops N`` the N heaviest ops of a separate profiled run (``torch.profiler``, by self CPU
@@ -39,6 +43,7 @@ import argparse
 import contextlib
 import functools
 import json
+import statistics
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -160,6 +165,15 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
     with rec:
         learner.update(batch)
         learner.update(batch)
+    # the same products timed where they run, inside updates (median of pairs of updates)
+    in_update = []
+    for _ in range(repeats):
+        timer = RecordMatmuls()
+        with timer:
+            for _ in range(max(1, calls // 10)):
+                learner.update(batch)
+                learner.update(batch)
+        in_update.append(timer.seconds * 1e3 / (2 * max(1, calls // 10)))
     rows = []
     with learner.matmul_mode():  # the update's oneDNN switch, if any
         for (name, *operands), count in rec.counts.items():
@@ -174,7 +188,8 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
     total_ms = sum(r["ms_per_update"] for r in rows)
     gflop = sum(r["calls_per_update"] * r["gflop_each"] for r in rows)
     return {"ms_per_update": total_ms, "gflop_per_update": gflop,
-            "gflops": gflop / total_ms * 1e3 if total_ms else None, "products": rows}
+            "gflops": gflop / total_ms * 1e3 if total_ms else None,
+            "in_update_ms_per_update": statistics.median(in_update), "products": rows}
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -221,6 +236,10 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
               f"({floor['gflop_per_update']:.2f} GFLOP at {floor['gflops']:.0f} GFLOP/s, each "
               f"product alone); the update spends {update_ms - floor['ms_per_update']:.3f} ms "
               "above it")
+        inside = floor["in_update_ms_per_update"]
+        print(f"the same products inside the update: {inside:.3f} ms per update "
+              f"({inside / floor['ms_per_update']:.2f}x alone); the rest of the update: "
+              f"{update_ms - inside:.3f} ms")
         for r in floor["products"]:
             shapes = " @ ".join("x".join(map(str, s)) for s in r["shapes"])
             print(f"  {r['ms_per_update']:7.3f} ms  x{r['calls_per_update']:<4g} {r['op']:7s} "

@@ -182,18 +182,30 @@ MATMULS = ("mm", "bmm", "addmm", "baddbmm")
 
 class RecordMatmuls(TorchDispatchMode):
     """Counts every aten product of :data:`MATMULS` by (op, shapes, strides, dtypes), backward
-    passes included; ``update_profile.py --floor`` and AgileRL's FLOP count use it."""
+    passes included, and adds up the wall seconds spent inside them (``seconds``; on CUDA
+    each product is synchronised around); ``update_profile.py --floor`` and AgileRL's FLOP
+    count use it."""
 
     def __init__(self) -> None:
         super().__init__()
         self.counts: Counter[tuple[Any, ...]] = Counter()
+        self.seconds = 0.0
 
     def __torch_dispatch__(self, func: Any, types: Any, args: Any = (), kwargs: Any = None) -> Any:
         name = func.overloadpacket.__name__
-        if name in MATMULS:
-            self.counts[(name, *((tuple(a.shape), a.stride(), a.dtype)
-                                 for a in args if isinstance(a, torch.Tensor)))] += 1
-        return func(*args, **(kwargs or {}))
+        if name not in MATMULS:
+            return func(*args, **(kwargs or {}))
+        tensors = [a for a in args if isinstance(a, torch.Tensor)]
+        self.counts[(name, *((tuple(a.shape), a.stride(), a.dtype) for a in tensors))] += 1
+        cuda = any(a.is_cuda for a in tensors)
+        if cuda:
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        out = func(*args, **(kwargs or {}))
+        if cuda:
+            torch.cuda.synchronize()
+        self.seconds += time.perf_counter() - t0
+        return out
 
 
 def product_flop(name: str, *tensors: tuple[Any, ...]) -> float:

@@ -279,10 +279,24 @@ def test_update_profile_matmul_floor(monkeypatch: pytest.MonkeyPatch) -> None:
                            "--warmup", "1"])
     floor = mod.matmul_floor(args, repeats=1, calls=2)
     assert floor["ms_per_update"] > 0 and floor["products"]
+    assert floor["in_update_ms_per_update"] > 0
     assert floor["ms_per_update"] == pytest.approx(sum(r["ms_per_update"] for r in floor["products"]))
     assert floor["gflop_per_update"] == pytest.approx(
         _load("update_throughput").learner_flops(
             mod.learner_and_batch(args)[0], args.batch) / 1e9, rel=1e-9)
+
+
+def test_record_matmuls_times_only_the_products() -> None:
+    thr = _load("update_throughput")
+    torch = thr.torch
+    x = torch.ones(64, 64)
+    with thr.RecordMatmuls() as rec:
+        (x * 2).relu_().sum()
+    assert rec.seconds == 0.0 and not rec.counts
+    with thr.RecordMatmuls() as rec:
+        torch.mm(x, x)
+        torch.bmm(x[None], x[None])
+    assert rec.seconds > 0.0 and sum(rec.counts.values()) == 2
 
 
 def test_synthetic_batch_is_laid_out_like_a_replay_sample() -> None:
