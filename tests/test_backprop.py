@@ -14,15 +14,17 @@ from flockrl.nets import NARROW_KERNEL_ENV, AgentFirstLayer, StackedMLP, mlp_for
 
 @pytest.mark.parametrize("kernel", ["bmm", "transposed"])
 @pytest.mark.parametrize("n_copies", [1, 2, 3])
-@pytest.mark.parametrize("n_layers, out_dim", [(1, 2), (2, 1), (3, 1), (3, 2), (3, 9)])
+@pytest.mark.parametrize("n_layers, out_dim", [(1, 2), (2, 1), (3, 1), (3, 2), (3, 9), (2, 12)])
+@pytest.mark.parametrize("hidden", [6, 16])
 def test_backward_equals_autograd(monkeypatch: pytest.MonkeyPatch, kernel: str, n_copies: int,
-                                  n_layers: int, out_dim: int) -> None:
+                                  n_layers: int, out_dim: int, hidden: int) -> None:
     """Weight, bias and input gradients of an arbitrary loss at the output, for the narrow
-    layers' two kernels, wide outputs (9 > NARROW_MAX) and copies sharing an input."""
+    layers' two kernels, wide outputs (9 > NARROW_MAX) and copies sharing an input (a first
+    layer wider than NARROW_MAX runs one product per copy: nets.copies_linear)."""
     monkeypatch.setenv(NARROW_KERNEL_ENV, kernel)
     torch.manual_seed(0)
     g, r, d = 2, 7, 5
-    net = StackedMLP(n_copies * g, d, out_dim, hidden=6, n_layers=n_layers)
+    net = StackedMLP(n_copies * g, d, out_dim, hidden=hidden, n_layers=n_layers)
     x = torch.randn(g, r, d, requires_grad=True)
     probe = torch.randn(n_copies * g, r, out_dim)  # loss = sum(probe * out)
 
@@ -35,6 +37,12 @@ def test_backward_equals_autograd(monkeypatch: pytest.MonkeyPatch, kernel: str, 
     dx = backprop.backward(inputs, net.layer_params(), probe, grads, input_grad=True,
                            n_copies=n_copies)
     torch.testing.assert_close(dx, x.grad)
+    for (gw, gb), layer in zip(grads, net.layers, strict=True):
+        torch.testing.assert_close(gw, layer.weight.grad)
+        torch.testing.assert_close(gb, layer.bias.grad)
+    # weight gradients without the input's (the critic loss's case)
+    grads = backprop.grad_buffers(list(net.parameters()))
+    assert backprop.backward(inputs, net.layer_params(), probe, grads, n_copies=n_copies) is None
     for (gw, gb), layer in zip(grads, net.layers, strict=True):
         torch.testing.assert_close(gw, layer.weight.grad)
         torch.testing.assert_close(gb, layer.bias.grad)

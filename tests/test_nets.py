@@ -11,16 +11,21 @@ from flockrl import nets
 from flockrl.nets import (
     FP32_MATMUL_ENV,
     NARROW_KERNEL_ENV,
+    NARROW_MAX,
     StackedLinear,
     StackedMLP,
     bf16_matmuls,
     bf16_matmuls_available,
     clip_grad_norm_per_stack_,
+    copies_linear,
     fp32_matmul_route,
+    fuse_copies,
     mlp_forward_shared_input,
     narrow_kernel,
     onednn_fp32_matmuls,
     onednn_switch_rounds,
+    per_copy_products,
+    split_copies,
     stacked_linear,
 )
 
@@ -144,6 +149,28 @@ def test_mlp_forward_shared_input_equals_repeated_input(n_layers):
     net(x.repeat(2, 1, 1)).square().sum().backward()
     for g, p in zip(grads, net.parameters()):
         torch.testing.assert_close(g, p.grad)
+
+
+@pytest.mark.parametrize("hidden", [8, 16])
+def test_copies_linear_per_copy_products_equal_the_fused_product(hidden):
+    """Outside autograd a first layer wider than NARROW_MAX runs one product per copy; it
+    gives the fused product's values, and autograd, autocast and narrow layers keep the
+    fused one."""
+    torch.manual_seed(2)
+    k, g, r, d = 3, 2, 5, 7
+    w, b = torch.randn(k * g, d, hidden), torch.randn(k * g, 1, hidden)
+    x = torch.randn(g, r, d)
+    fused = split_copies(stacked_linear(x, fuse_copies(w, k), fuse_copies(b, k)), k)
+    with torch.no_grad():
+        assert per_copy_products(x, w) == (hidden > NARROW_MAX)
+        torch.testing.assert_close(copies_linear(x, w, b, k), fused)
+    for c in range(k):  # stack c * G + j is copy c of group j
+        stacks = slice(c * g, (c + 1) * g)
+        torch.testing.assert_close(fused[stacks], torch.bmm(x, w[stacks]) + b[stacks])
+    assert not per_copy_products(x, w.requires_grad_())  # autograd records the fused product
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert not per_copy_products(x, w.detach())
+    assert not per_copy_products(x.double(), w.detach().double())
 
 
 def test_stacked_linear_under_autocast_keeps_narrow_outputs_float32():

@@ -20,7 +20,15 @@ from collections.abc import Sequence
 
 import torch
 
-from flockrl.nets import AgentFirstLayer, fuse_copies, linear_grads, split_copies, stacked_linear
+from flockrl.nets import (
+    AgentFirstLayer,
+    copies_linear,
+    fuse_copies,
+    linear_grads,
+    per_copy_products,
+    split_copies,
+    stacked_linear,
+)
 
 __all__ = ["backward", "forward", "grad_buffers"]
 
@@ -46,10 +54,9 @@ def forward(x: torch.Tensor, layers: Layers, n_copies: int = 1,
     """
     (w, b), rest = layers[0], layers[1:]
     if n_copies > 1:
-        w, b = fuse_copies(w, n_copies), fuse_copies(b, n_copies)
-    h = first.forward(x, w, b) if first is not None else stacked_linear(x, w, b)
-    if n_copies > 1:
-        h = split_copies(h, n_copies)
+        h = copies_linear(x, w, b, n_copies, first)
+    else:
+        h = first.forward(x, w, b) if first is not None else stacked_linear(x, w, b)
     inputs = [x]
     for w, b in rest:
         h = torch.relu_(h)
@@ -86,6 +93,16 @@ def backward(inputs: Sequence[torch.Tensor], layers: Layers, grad_out: torch.Ten
         w = layers[layer][0]
         x = inputs[layer]
         bottom = layer == 0
+        if (bottom and n_copies > 1 and first is None and not input_grad and grads is not None
+                and per_copy_products(x, w)):
+            # as copies_linear's forward: each copy's weight gradient straight into its buffer
+            gw, gb = grads[0]
+            xt, groups = x.transpose(1, 2), x.shape[0]
+            for c in range(n_copies):  # the copies (twin critics), not the agents
+                stacks = slice(c * groups, (c + 1) * groups)
+                torch.bmm(xt, g[stacks], out=gw[stacks])
+            torch.sum(g, 1, keepdim=True, out=gb)
+            return None
         fused = bottom and n_copies > 1
         if fused:
             w, g = fuse_copies(w, n_copies), fuse_copies(g, n_copies)

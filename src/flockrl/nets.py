@@ -34,6 +34,7 @@ __all__ = [
     "bf16_matmuls",
     "bf16_matmuls_available",
     "clip_grad_norm_per_stack_",
+    "copies_linear",
     "cpuinfo_field",
     "fp32_matmul_route",
     "fuse_copies",
@@ -44,6 +45,7 @@ __all__ = [
     "native_bf16",
     "onednn_fp32_matmuls",
     "onednn_switch_rounds",
+    "per_copy_products",
     "split_copies",
     "stacked_linear",
     "update_kernels",
@@ -596,10 +598,54 @@ def mlp_forward_shared_input(
     if n_copies == 1:
         return mlp_forward(x, layers, out_act, first)
     (w, b), rest = layers[0], layers[1:]
+    y = copies_linear(x, w, b, n_copies, first)  # (K*G, R, H)
+    return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
+
+
+def copies_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, n_copies: int,
+                  first: AgentFirstLayer | None = None) -> torch.Tensor:
+    """The first layer of :func:`mlp_forward_shared_input`: stack ``c * G + g`` applied to
+    ``x[g]``, without copying ``x``.
+
+    On the CPU in float32 outside autograd and autocast (the target critics, the update's
+    hand-written passes) each copy's product writes straight into its slice of the output,
+    one ``bmm`` per copy (the twin critics: two), since the weights of copy ``c`` are the
+    contiguous stacks ``[c * G, (c + 1) * G)``. Elsewhere the copies' weights are fused into
+    one wider product whose output is rearranged (:func:`fuse_copies`, :func:`split_copies`):
+    autograd cannot record ``out=`` products, and on a GPU one launch beats two. At the
+    paper's shapes the per-copy products took 0.10-0.14 ms less than the fused product and
+    its copies, forward and backward each (docs/benchmarks.md, 2026-12-25, thirty-second
+    session).
+
+    Args:
+        x: ``(G, R, in)``; with ``first``, ``(N, B, F)`` (``G = 1``, ``R = N * B``).
+        w, b: ``(n_copies * G, in, H)``, ``(n_copies * G, 1, H)``.
+        n_copies: ``K``.
+        first: a shared network's first layer (:class:`AgentFirstLayer`; always fused).
+
+    Returns:
+        ``(n_copies * G, R, H)``.
+    """
+    if first is None and per_copy_products(x, w):
+        g = x.shape[0]
+        out = x.new_empty(n_copies * g, x.shape[1], w.shape[-1])
+        for c in range(n_copies):  # the copies of one network (twin critics), not the agents
+            stacks = slice(c * g, (c + 1) * g)
+            torch.bmm(x, w[stacks], out=out[stacks])
+        return out.add_(b)
     w, b = fuse_copies(w, n_copies), fuse_copies(b, n_copies)
     y = first.forward(x, w, b) if first is not None else stacked_linear(x, w, b)  # (G, R, K*H)
-    y = split_copies(y, n_copies)
-    return mlp_forward(torch.relu_(y), rest, out_act) if rest else _out_activation(y, out_act)
+    return split_copies(y, n_copies)
+
+
+def per_copy_products(x: torch.Tensor, w: torch.Tensor) -> bool:
+    """Whether :func:`copies_linear` (and :func:`flockrl.backprop.backward`'s first layer) run
+    one ``out=`` product per copy: float32 on the CPU, a layer wider than
+    :data:`NARROW_MAX`, outside autocast and bf16 matmuls, nothing for autograd to record."""
+    return (x.device.type == "cpu" and x.dtype == torch.float32 and w.dtype == torch.float32
+            and w.shape[-1] > NARROW_MAX and not torch.is_autocast_enabled("cpu")
+            and not _bf16_matmuls_on()
+            and not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad)))
 
 
 def fuse_copies(t: torch.Tensor, k: int) -> torch.Tensor:
