@@ -167,6 +167,9 @@ def test_copies_linear_per_copy_products_equal_the_fused_product(hidden):
     for c in range(k):  # stack c * G + j is copy c of group j
         stacks = slice(c * g, (c + 1) * g)
         torch.testing.assert_close(fused[stacks], torch.bmm(x, w[stacks]) + b[stacks])
+    if nets.onednn_switch_rounds() is False:  # oneDNN's float32 kernels keep it
+        with torch.no_grad(), onednn_fp32_matmuls():
+            assert per_copy_products(x, w) == (hidden > NARROW_MAX)
     assert not per_copy_products(x, w.requires_grad_())  # autograd records the fused product
     with torch.autocast("cpu", dtype=torch.bfloat16):
         assert not per_copy_products(x, w.detach())

@@ -640,11 +640,12 @@ def copies_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, n_copies: i
 
 def per_copy_products(x: torch.Tensor, w: torch.Tensor) -> bool:
     """Whether :func:`copies_linear` (and :func:`flockrl.backprop.backward`'s first layer) run
-    one ``out=`` product per copy: float32 on the CPU, a layer wider than
-    :data:`NARROW_MAX`, outside autocast and bf16 matmuls, nothing for autograd to record."""
+    one ``out=`` product per copy: float32 on the CPU (torch's default BLAS or oneDNN's
+    float32 kernels, :func:`onednn_fp32_matmuls`), a layer wider than :data:`NARROW_MAX`,
+    outside autocast and bf16 matmuls, nothing for autograd to record."""
     return (x.device.type == "cpu" and x.dtype == torch.float32 and w.dtype == torch.float32
             and w.shape[-1] > NARROW_MAX and not torch.is_autocast_enabled("cpu")
-            and not _bf16_matmuls_on()
+            and not (_bf16_matmuls_on() and onednn_switch_rounds())  # bf16 products
             and not (torch.is_grad_enabled() and (x.requires_grad or w.requires_grad)))
 
 

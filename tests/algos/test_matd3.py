@@ -512,6 +512,26 @@ def test_fp32_update_on_onednn_kernels_matches_the_default_route(algo, monkeypat
             torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.parametrize("route", ["default", "onednn"])
+def test_fp32_twin_critics_run_one_product_per_critic(route, monkeypatch):
+    """In float32 on the CPU the twin critics' first layer runs one product per critic
+    (nets.copies_linear), never the fused product and its copies, on either matmul route;
+    the hand computation above checks its values."""
+    from flockrl import backprop, nets
+    if route == "onednn" and nets.onednn_switch_rounds() is not False:
+        pytest.skip("oneDNN's float32 route is not available on this CPU (or torch)")
+    monkeypatch.setenv("FLOCKRL_FP32_MATMUL", route)
+    learner = make_learner("matd3", 3, 5, A, policy_delay=1)
+
+    def fused(*args, **kwargs):
+        raise AssertionError("the twin critics' products were fused")
+
+    monkeypatch.setattr(nets, "fuse_copies", fused)
+    monkeypatch.setattr(backprop, "fuse_copies", fused)
+    out = learner.update(make_batch(n=3, b=16, o=5, seed=2))
+    assert out["actor_updated"] is True
+
+
 @pytest.mark.parametrize("algo", ["matd3", "maddpg"])
 @pytest.mark.parametrize("share", [False, True])
 @pytest.mark.parametrize("autocast", [False, True], ids=["native", "autocast"])
