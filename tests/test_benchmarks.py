@@ -404,3 +404,21 @@ def test_peer_training_trains_validates_and_evaluates_the_peer(tmp_path: Path) -
     assert [v["episode"] for v in res["validation"]] == [3, 6]
     lo, hi = res["eval"]["return"]["ci95"]
     assert lo <= res["eval"]["return"]["mean"] <= hi and len(res["eval"]["return_per_agent"]) == 3
+
+
+def test_twin_first_layer_ways_agree_and_time(capsys: pytest.CaptureFixture) -> None:
+    mod = _load("twin_first_layer")
+    torch = mod.torch
+    fns = mod.first_layer_fns(3, 16, 11, 12)
+    torch.testing.assert_close(fns["per_copy_forward"](), fns["fused_forward"]())
+    torch.testing.assert_close(fns["per_copy_grad"](), fns["fused_grad"]())
+    res = mod.main(["--agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "12",
+                    "--calls", "2", "--repeats", "1", "--update-rounds", "2",
+                    "--update-calls", "1"])
+    assert res["fused_forward_ms"] > 0 and res["per_copy_grad_ms"] > 0
+    assert res["paired_ratio"] > 0 and len(res["paired_ratio_central80"]) == 2
+    assert "whole MATD3 updates" in capsys.readouterr().out
+    # the switch is restored: the learner's float32 passes take the per-copy path again
+    assert mod.nets.per_copy_products is mod.backprop.per_copy_products
+    with torch.no_grad():
+        assert mod.nets.per_copy_products(torch.ones(2, 3, 4), torch.ones(4, 4, 12))
