@@ -99,12 +99,15 @@ def _earlier(out: Path, episodes: int, seed: int) -> dict[str, list[dict]]:
 
 def _styles(runs: list[Path]) -> dict[str, dict]:
     """A colour per group of runs that differ only in their seed (``group_runs``), a line style
-    per run inside its group, by run: the runs of one config read as one family of curves."""
+    and a marker per run inside its group, by run: the runs of one config read as one family
+    of curves, and up to 12 runs of a family apart (4 dashes, 6 markers)."""
     from flockrl.report.groups import group_runs
 
     colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
     dashes = ("-", "--", ":", "-.")
-    return {str(run): {"color": colours[g % len(colours)], "linestyle": dashes[i % len(dashes)]}
+    markers = ("o", "s", "^", "D", "v", "P")
+    return {str(run): {"color": colours[g % len(colours)], "linestyle": dashes[i % len(dashes)],
+                       "marker": markers[i % len(markers)]}
             for g, paths in enumerate(group_runs(runs).values()) for i, run in enumerate(paths)}
 
 
@@ -138,8 +141,8 @@ def main() -> None:
     for run, rows in {**drawn_too, **table}.items():
         x = [r["episodes_trained"] / 1000 for r in rows]
         for ax, (k, _) in zip(axes, drawn, strict=True):  # files of before in_formation: NaN
-            ax.plot(x, [r.get(k, float("nan")) for r in rows], marker=".", label=Path(run).name,
-                    **styles.get(run, {}))
+            ax.plot(x, [r.get(k, float("nan")) for r in rows], label=Path(run).name,
+                    markersize=3.5, **styles.get(run, {"marker": "."}))
     for ax, (_, title) in zip(axes, drawn, strict=True):
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("episodes trained (thousands)")

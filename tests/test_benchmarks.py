@@ -162,6 +162,7 @@ def test_checkpoint_curve_evaluates_every_saved_checkpoint(tmp_path: Path,
     styles = mod._styles([run, tmp_path / "s1", tmp_path / "lr"])
     assert styles[str(run)]["color"] == styles[str(tmp_path / "s1")]["color"] != styles[str(tmp_path / "lr")]["color"]
     assert styles[str(run)]["linestyle"] != styles[str(tmp_path / "s1")]["linestyle"]
+    assert styles[str(run)]["marker"] != styles[str(tmp_path / "s1")]["marker"]
 
 
 def test_ab_revisions_runs_both_sides(capsys: pytest.CaptureFixture) -> None:
