@@ -211,3 +211,16 @@ def test_audit_of_the_config_layer(tmp_path: Path, capsys: pytest.CaptureFixture
     with pytest.raises(SystemExit):
         main(["train", *TINY, "--noise", "0.3", "--out", str(tmp_path / "abbrev")])
     assert "unrecognized arguments: --noise" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("spec, error", [("nomodule", "env must be 'flocking' or 'module:attr'"),
+                                         ("nosuchmodule:Env", "cannot import 'nosuchmodule'"),
+                                         ("flockrl.envs:NoSuchEnv", "'flockrl.envs' has no 'NoSuchEnv'")])
+def test_train_names_an_env_that_does_not_import_before_it_starts(
+        spec: str, error: str, tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    out = tmp_path / "run"
+    train_only = TINY[:TINY.index("--agents")]  # flocking-env options would be refused first
+    assert main(["train", *train_only, "--env", spec, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert error in err and "training" not in err
+    assert not out.exists()

@@ -154,6 +154,9 @@ def _train(ns: argparse.Namespace) -> int:
     from flockrl.devices import check_device
 
     check_device(cfg.device, "TrainConfig.device")  # before saying it trains: is it here?
+    from flockrl.envs.spec import flocking_class
+
+    flocking_class(cfg.env)  # and does the env it names import?
     # the trainer refuses a folder that holds a run (flockrl.train.Trainer)
     print(f"training {cfg.algo} into {out}", file=sys.stderr)
     train(cfg, env_cfg, out)
