@@ -9,9 +9,13 @@ act)`` columns, ``--units`` per critic, two critics), times the two ways
 
 * ``fused``: the critics' weights rearranged into one ``(N, D, 2H)`` product whose output is
   rearranged into their ``(2N, B, H)`` stacks; its weight gradient likewise, from the
-  gradient at the stacks rearranged the other way;
+  gradient at the stacks rearranged the other way, then copied into the gradient buffers;
 * ``per_copy``: each critic's product written into its half of the output (``bmm(...,
   out=)``), and each critic's weight gradient into its half of the gradient buffer.
+
+Both are the library's own code (:func:`flockrl.nets.copies_linear` and the first layer of
+:func:`flockrl.backprop.backward`), the path chosen by switching
+:func:`flockrl.nets.per_copy_products` off for the fused one.
 
 Each figure is the median of ``--repeats`` blocks of ``--calls`` calls. With
 ``--update-rounds K``, whole MATD3 updates (random replay batch, no sampling) run with the
@@ -45,38 +49,35 @@ COPIES = 2
 
 def first_layer_fns(n: int, batch: int, d: int, hidden: int, seed: int = 0
                     ) -> dict[str, Callable[[], torch.Tensor]]:
-    """The forward and weight-gradient products of both ways, on fresh random tensors:
-    ``{"fused_forward", "per_copy_forward", "fused_grad", "per_copy_grad"}``, each returning
-    its ``(2N, B, H)`` output or ``(2N, D, H)`` weight gradient."""
+    """The library's first layer both ways, on fresh random tensors: the forward pass
+    (:func:`flockrl.nets.copies_linear`) and the weight gradient (:func:`flockrl.backprop.backward`
+    of a one-layer network, so its bottom layer alone, bias gradient included), each run with
+    the per-copy path on and off (:func:`per_copy`): ``{"fused_forward", "per_copy_forward",
+    "fused_grad", "per_copy_grad"}``, each returning its ``(2N, B, H)`` output or ``(2N, D, H)``
+    weight gradient (each way its own gradient buffers)."""
     g = torch.Generator().manual_seed(seed)
     x = torch.randn(n, batch, d, generator=g)
     w = torch.randn(COPIES * n, d, hidden, generator=g) * d ** -0.5
     b = torch.randn(COPIES * n, 1, hidden, generator=g)
     grad_out = torch.randn(COPIES * n, batch, hidden, generator=g)
-    out = torch.empty(COPIES * n, batch, hidden)
-    dw = torch.empty(COPIES * n, d, hidden)
-    xt = x.transpose(1, 2)
-    halves = [slice(c * n, (c + 1) * n) for c in range(COPIES)]
 
-    def fused_forward() -> torch.Tensor:
-        wf, bf = nets.fuse_copies(w, COPIES), nets.fuse_copies(b, COPIES)
-        return nets.split_copies(torch.bmm(x, wf).add_(bf), COPIES)
+    def forward(on: bool) -> Callable[[], torch.Tensor]:
+        def run() -> torch.Tensor:
+            with torch.no_grad(), per_copy(on):
+                return nets.copies_linear(x, w, b, COPIES)
+        return run
 
-    def per_copy_forward() -> torch.Tensor:
-        for half in halves:
-            torch.bmm(x, w[half], out=out[half])
-        return out.add_(b)
+    def weight_grad(on: bool) -> Callable[[], torch.Tensor]:
+        grads = [(torch.empty_like(w), torch.empty_like(b))]
 
-    def fused_grad() -> torch.Tensor:
-        return nets.split_copies(torch.bmm(xt, nets.fuse_copies(grad_out, COPIES)), COPIES)
+        def run() -> torch.Tensor:
+            with per_copy(on):
+                backprop.backward([x], [(w, b)], grad_out, grads, n_copies=COPIES)
+            return grads[0][0]
+        return run
 
-    def per_copy_grad() -> torch.Tensor:
-        for half in halves:
-            torch.bmm(xt, grad_out[half], out=dw[half])
-        return dw
-
-    return {"fused_forward": fused_forward, "per_copy_forward": per_copy_forward,
-            "fused_grad": fused_grad, "per_copy_grad": per_copy_grad}
+    return {"fused_forward": forward(False), "per_copy_forward": forward(True),
+            "fused_grad": weight_grad(False), "per_copy_grad": weight_grad(True)}
 
 
 @contextmanager

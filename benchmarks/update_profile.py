@@ -167,13 +167,14 @@ def matmul_floor(args: argparse.Namespace, repeats: int = 7, calls: int = 50) ->
         learner.update(batch)
     # the same products timed where they run, inside updates (median of pairs of updates)
     in_update = []
+    pairs = max(1, calls // 10)
     for _ in range(repeats):
         timer = RecordMatmuls()
         with timer:
-            for _ in range(max(1, calls // 10)):
+            for _ in range(pairs):
                 learner.update(batch)
                 learner.update(batch)
-        in_update.append(timer.seconds * 1e3 / (2 * max(1, calls // 10)))
+        in_update.append(timer.seconds * 1e3 / (2 * pairs))
     rows = []
     with learner.matmul_mode():  # the update's oneDNN switch, if any
         for (name, *operands), count in rec.counts.items():

@@ -407,12 +407,22 @@ def test_peer_training_trains_validates_and_evaluates_the_peer(tmp_path: Path) -
     assert lo <= res["eval"]["return"]["mean"] <= hi and len(res["eval"]["return_per_agent"]) == 3
 
 
-def test_twin_first_layer_ways_agree_and_time(capsys: pytest.CaptureFixture) -> None:
+def test_twin_first_layer_ways_agree_and_time(capsys: pytest.CaptureFixture,
+                                              monkeypatch: pytest.MonkeyPatch) -> None:
     mod = _load("twin_first_layer")
     torch = mod.torch
     fns = mod.first_layer_fns(3, 16, 11, 12)
     torch.testing.assert_close(fns["per_copy_forward"](), fns["fused_forward"]())
     torch.testing.assert_close(fns["per_copy_grad"](), fns["fused_grad"]())
+    with monkeypatch.context() as m:  # the per-copy ways never fuse
+        def fused(*args: object) -> None:
+            raise AssertionError("fused")
+        m.setattr(mod.nets, "fuse_copies", fused)
+        m.setattr(mod.backprop, "fuse_copies", fused)
+        fns["per_copy_forward"]()
+        fns["per_copy_grad"]()
+        with pytest.raises(AssertionError, match="fused"):
+            fns["fused_forward"]()
     res = mod.main(["--agents", "2", "--obs-dim", "4", "--batch", "16", "--units", "12",
                     "--calls", "2", "--repeats", "1", "--update-rounds", "2",
                     "--update-calls", "1"])

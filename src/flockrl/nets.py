@@ -613,9 +613,10 @@ def copies_linear(x: torch.Tensor, w: torch.Tensor, b: torch.Tensor, n_copies: i
     contiguous stacks ``[c * G, (c + 1) * G)``. Elsewhere the copies' weights are fused into
     one wider product whose output is rearranged (:func:`fuse_copies`, :func:`split_copies`):
     autograd cannot record ``out=`` products, and on a GPU one launch beats two. At the
-    paper's shapes the per-copy products took 0.10-0.14 ms less than the fused product and
-    its copies, forward and backward each (docs/benchmarks.md, 2026-12-25, thirty-second
-    session).
+    paper's shapes the per-copy products took mostly 0.7-0.9x the time of the fused product
+    and its copies (single runs 0.5-1.1x), forward and weight gradient each, and whole updates were no faster beyond the
+    VM's noise (``benchmarks/twin_first_layer.py``; docs/benchmarks.md, 2026-12-25,
+    thirty-second session).
 
     Args:
         x: ``(G, R, in)``; with ``first``, ``(N, B, F)`` (``G = 1``, ``R = N * B``).
